@@ -1,0 +1,1 @@
+//! Import of datasets into the workspace.

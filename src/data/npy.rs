@@ -1,0 +1,1 @@
+//! A reader for the `.npy` files of the authors' coords.

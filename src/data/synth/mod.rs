@@ -1,0 +1,1 @@
+//! Synthetic RoboCup@Work scenes (filled in by the synth work).

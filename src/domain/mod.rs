@@ -1,0 +1,12 @@
+//! Plain types of the problem: classes, circle labels, the seeded random generator and the
+//! geometry that turns circles into masks. No IO, no tensors, no SQL: every other layer
+//! depends on this one and this one depends on nothing of needle's.
+
+pub mod class;
+pub mod geometry;
+pub mod label;
+pub mod rng;
+
+pub use class::{ClassId, ClassTable, ROBOCUP_CLASSES};
+pub use label::{Circle, DEFAULT_RADIUS_AT_NET, NET_HEIGHT, NET_WIDTH};
+pub use rng::Rng;

@@ -1,0 +1,23 @@
+//! needle: one-shot object segmentation for picking robots.
+//!
+//! The map of the crate, and the direction of its dependencies (inward only):
+//!
+//! ```text
+//! domain  <-  data, model, store  <-  train, eval  <-  engine  <-  web, tui, cli
+//! ```
+//!
+//! - [`domain`]: classes, circle labels, masks from circles, the seeded RNG. No IO.
+//! - [`data`]: image decoding with limits, dataset formats, import/export, synthetic scenes.
+//! - [`model`]: the network, losses, presets and weight (de)serialisation: tensors in,
+//!   tensors out; it never sees a path, SQL or a terminal.
+//! - [`store`]: the workspace database (sqlx + SQLite). Every SQL statement lives here.
+//! - [`train`]: the training loop, pair sampling, the optimizer, checkpoints and progress
+//!   events. It never prints: front ends render its events.
+//! - `cli` (in the binary's tree): the subcommands.
+
+pub mod data;
+pub mod domain;
+pub mod model;
+pub mod store;
+pub mod train;
+pub mod workspace;

@@ -1,0 +1,1 @@
+//! The one-shot network (filled in by the model work).
