@@ -66,7 +66,7 @@ pub fn dimensions(bytes: &[u8]) -> Result<(u32, u32), DataError> {
     let fmt = sniff(bytes)?;
     let reader = ImageReader::with_format(Cursor::new(bytes), fmt);
     guarded(|| reader.into_dimensions())
-        .and_then(|r| r.map_err(|e| DataError::Invalid(format!("unreadable image header: {e}"))))
+        .and_then(|r| r.map_err(|e| DataError::Invalid(format!("the image is corrupt or truncated (header: {e})"))))
 }
 
 /// Decodes with `limits`: sizes are checked before pixels are decoded.
