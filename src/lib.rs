@@ -3,7 +3,7 @@
 //! The map of the crate, and the direction of its dependencies (inward only):
 //!
 //! ```text
-//! domain  <-  data, model, store  <-  train, eval  <-  engine  <-  web, tui, cli
+//! domain  <-  data, model, store  <-  modelfile, workspace  <-  train, eval  <-  engine  <-  web, tui, cli
 //! ```
 //!
 //! - [`domain`]: classes, circle labels, masks from circles, the seeded RNG. No IO.
@@ -11,6 +11,9 @@
 //! - [`model`]: the network, losses, presets and weight (de)serialisation: tensors in,
 //!   tensors out; it never sees a path, SQL or a terminal.
 //! - [`store`]: the workspace database (sqlx + SQLite). Every SQL statement lives here.
+//! - [`modelfile`]: model files on disk (weights + card), checked on load.
+//! - [`workspace`]: the home folder: content-addressed images, models, runs, and moving
+//!   datasets into and out of the store.
 //! - [`train`]: the training loop, pair sampling, the optimizer, checkpoints and progress
 //!   events. It never prints: front ends render its events.
 //! - `cli` (in the binary's tree): the subcommands.
@@ -18,6 +21,7 @@
 pub mod data;
 pub mod domain;
 pub mod model;
+pub mod modelfile;
 pub mod store;
 pub mod train;
 pub mod workspace;

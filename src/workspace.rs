@@ -1,6 +1,25 @@
-//! The workspace folder (`--home`): where the database, images and models live.
+//! The workspace folder (`--home`): the database, content-addressed image files, models and
+//! training runs. Moves datasets into the store and labels out of it; it is the one place
+//! that knows both the files under the home and the store's rows.
 
 use std::path::{Path, PathBuf};
+
+use crate::data::export::{ExportCircle, ExportImage};
+use crate::data::image_io::{self, DecodeLimits};
+use crate::data::import::{ImportItem, ItemResult};
+use crate::data::{sha256_hex, write_atomic, DataError, Frame};
+use crate::domain::{Circle, ClassId, ClassTable};
+use crate::store::{ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum WorkspaceError {
+    #[error("{0}")]
+    Io(String),
+    #[error("{0}")]
+    Data(#[from] DataError),
+    #[error("{0}")]
+    Store(#[from] StoreError),
+}
 
 /// Layout of a home folder. Creating it is idempotent.
 #[derive(Debug, Clone)]
@@ -8,15 +27,30 @@ pub struct Workspace {
     pub root: PathBuf,
 }
 
+/// What an import did.
+#[derive(Debug, Default, Clone, serde::Serialize)]
+pub struct ImportSummary {
+    pub imported: usize,
+    pub labels: usize,
+    pub duplicates: usize,
+    pub problems: Vec<String>,
+}
+
 impl Workspace {
-    pub fn open(root: &Path) -> std::io::Result<Self> {
+    pub fn open(root: &Path) -> Result<Self, WorkspaceError> {
         let ws = Self {
             root: root.to_path_buf(),
         };
-        std::fs::create_dir_all(ws.images_dir())?;
-        std::fs::create_dir_all(ws.models_dir())?;
-        std::fs::create_dir_all(ws.runs_dir())?;
+        for d in [ws.images_dir(), ws.models_dir(), ws.runs_dir()] {
+            std::fs::create_dir_all(&d).map_err(|e| {
+                WorkspaceError::Io(format!("cannot create the workspace folder {}: {e}", d.display()))
+            })?;
+        }
         Ok(ws)
+    }
+
+    pub async fn store(&self) -> Result<Store, WorkspaceError> {
+        Ok(Store::open(&self.db_path()).await?)
     }
 
     pub fn db_path(&self) -> PathBuf {
@@ -35,5 +69,195 @@ impl Workspace {
     /// Checkpoints and logs of training runs, one folder per run.
     pub fn runs_dir(&self) -> PathBuf {
         self.root.join("runs")
+    }
+
+    /// A path stored in the database (relative to the home) as a file path.
+    pub fn path(&self, rel: &str) -> Result<PathBuf, WorkspaceError> {
+        crate::data::dataset::check_relative(rel)?;
+        Ok(self.root.join(rel))
+    }
+
+    /// Writes bytes under their sha256 (once: the same content is never written twice) and
+    /// returns (sha256, path relative to the home).
+    pub fn put_file(&self, bytes: &[u8], ext: &str) -> Result<(String, String), WorkspaceError> {
+        let sha = sha256_hex(bytes);
+        let rel = format!("images/{}/{sha}.{ext}", &sha[..2]);
+        let abs = self.root.join(&rel);
+        if !abs.exists() {
+            if let Some(p) = abs.parent() {
+                std::fs::create_dir_all(p)
+                    .map_err(|e| WorkspaceError::Io(format!("cannot create {}: {e}", p.display())))?;
+            }
+            write_atomic(&abs, bytes)?;
+        }
+        Ok((sha, rel))
+    }
+
+    /// Stores one item: its files, its image row and, when the image is new, its labels as
+    /// confirmed. Returns (created, labels written).
+    pub async fn import_item(
+        &self,
+        store: &Store,
+        item: &ImportItem,
+        source: ImageSource,
+        origin: Origin,
+    ) -> Result<(bool, usize), WorkspaceError> {
+        let (sha, file) = self.put_file(&item.rgb, item.ext)?;
+        let depth_file = match &item.depth_png {
+            Some(d) => Some(self.put_file(d, "png")?.1),
+            None => None,
+        };
+        let (row, created) = store
+            .put_image(
+                NewImage {
+                    sha256: sha,
+                    file,
+                    width: item.width,
+                    height: item.height,
+                    has_depth: depth_file.is_some(),
+                    depth_file,
+                    source,
+                },
+                origin,
+            )
+            .await?;
+        if !created || item.objects.is_empty() {
+            return Ok((created, 0));
+        }
+        let mut circles = Vec::with_capacity(item.objects.len());
+        for o in &item.objects {
+            let class = store.ensure_class(&o.class, origin).await?;
+            circles.push(NewCircle {
+                class_id: class.id,
+                x: o.x as f64,
+                y: o.y as f64,
+                radius: o.radius as f64,
+            });
+        }
+        store
+            .save_frame_labels(row.id, row.labels_version, &circles, LabelState::Confirmed, origin)
+            .await?;
+        Ok((true, circles.len()))
+    }
+
+    /// Imports every item; a bad file is a problem line, not a failure of the whole import.
+    pub async fn import(
+        &self,
+        store: &Store,
+        items: impl Iterator<Item = ItemResult>,
+        source: ImageSource,
+        progress: &mut dyn FnMut(&ImportSummary),
+    ) -> Result<ImportSummary, WorkspaceError> {
+        let mut s = ImportSummary::default();
+        for item in items {
+            match item {
+                Err(p) => s.problems.push(p.to_string()),
+                Ok(item) => match self.import_item(store, &item, source, Origin::Import).await {
+                    Ok((true, n)) => {
+                        s.imported += 1;
+                        s.labels += n;
+                    }
+                    Ok((false, _)) => s.duplicates += 1,
+                    Err(WorkspaceError::Store(e @ StoreError::Db(_))) => return Err(e.into()),
+                    Err(e) => s.problems.push(format!("skipped {}: {e}", item.source)),
+                },
+            }
+            progress(&s);
+        }
+        Ok(s)
+    }
+
+    /// The store's classes as a table (ordered by id) and the map from store ids.
+    pub async fn class_table(&self, store: &Store) -> Result<(ClassTable, Vec<i64>), WorkspaceError> {
+        let rows = store.classes().await?;
+        let ids = rows.iter().map(|c| c.id).collect();
+        Ok((ClassTable::new(rows.into_iter().map(|c| c.name).collect()), ids))
+    }
+
+    /// Reads an image row's colour (and depth) from its files.
+    pub fn read_frame(&self, row: &ImageRow, with_depth: bool) -> Result<Frame, WorkspaceError> {
+        let limits = DecodeLimits::default();
+        let rgb = image_io::read_rgb(&self.path(&row.file)?, &limits)?;
+        let depth = match (&row.depth_file, with_depth) {
+            (Some(d), true) => {
+                let (w, h, d) = image_io::read_depth(&self.path(d)?, &limits)?;
+                if (w, h) != rgb.dimensions() {
+                    return Err(DataError::Invalid(format!(
+                        "image {}: depth and colour sizes differ",
+                        row.id
+                    ))
+                    .into());
+                }
+                Some(d)
+            }
+            _ => None,
+        };
+        Ok(Frame { rgb, depth })
+    }
+
+    /// Every labelled frame with its circles (class ids index the returned table), in id
+    /// order: what training on the store's labels reads. Drafts count only once confirmed.
+    pub async fn labeled_frames(
+        &self,
+        store: &Store,
+        with_depth: bool,
+    ) -> Result<(ClassTable, Vec<(i64, Frame, Vec<Circle>)>), WorkspaceError> {
+        let (table, ids) = self.class_table(store).await?;
+        let images = store
+            .list_images(&crate::store::ImageFilter {
+                label_state: Some(LabelState::Confirmed),
+                ..Default::default()
+            })
+            .await?;
+        let mut out = Vec::with_capacity(images.len());
+        for row in images {
+            let labels = store.labels_for_image(row.id).await?;
+            let circles: Vec<Circle> = labels
+                .iter()
+                .filter_map(|l| {
+                    ids.iter().position(|&i| i == l.class_id).map(|k| Circle {
+                        class: ClassId(k as u32),
+                        x: l.x as f32,
+                        y: l.y as f32,
+                        radius: l.radius as f32,
+                    })
+                })
+                .collect();
+            let frame = self.read_frame(&row, with_depth)?;
+            out.push((row.id, frame, circles));
+        }
+        Ok((table, out))
+    }
+
+    /// All labels as COCO export input.
+    pub async fn export_images(
+        &self,
+        store: &Store,
+    ) -> Result<(Vec<String>, Vec<ExportImage>), WorkspaceError> {
+        let (table, ids) = self.class_table(store).await?;
+        let mut out = Vec::new();
+        for row in store.list_images(&Default::default()).await? {
+            let circles = store
+                .labels_for_image(row.id)
+                .await?
+                .into_iter()
+                .filter_map(|l| {
+                    ids.iter().position(|&i| i == l.class_id).map(|k| ExportCircle {
+                        class: k,
+                        x: l.x as f32,
+                        y: l.y as f32,
+                        radius: l.radius as f32,
+                    })
+                })
+                .collect();
+            out.push(ExportImage {
+                id: row.id,
+                file_name: row.file.clone(),
+                width: row.width as u32,
+                height: row.height as u32,
+                circles,
+            });
+        }
+        Ok((table.names().to_vec(), out))
     }
 }

@@ -7,6 +7,7 @@ pub mod export;
 pub mod image_io;
 pub mod import;
 pub mod npy;
+pub mod prepare;
 pub mod synth;
 
 use std::io::Write;

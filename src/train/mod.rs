@@ -1,1 +1,104 @@
-//! The training loop.
+//! Training: loading samples, pair sampling, the loop (the network's four tasks and their
+//! weighting), the saveable Adam, crash-safe checkpoints and exact resume. Progress is a
+//! stream of [`TrainEvent`]s given to a callback: this module never prints; the CLI, the
+//! terminal app and the web page all render the same events.
+
+pub mod adam;
+pub mod checkpoint;
+pub mod events;
+pub mod run;
+pub mod sampler;
+pub mod samples;
+
+use serde::{Deserialize, Serialize};
+
+pub use events::TrainEvent;
+pub use run::{train, TrainOutcome};
+pub use samples::{Sample, TrainSet};
+
+use crate::model::preset::{Channels, Preset};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{0}")]
+    Data(String),
+    #[error("{0}")]
+    Config(String),
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    #[error("the loss became NaN at iteration {0}: lower the learning rate or check the data")]
+    NotFinite(u64),
+    #[error("tensor error: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{0}")]
+    Model(#[from] crate::model::ModelError),
+    #[error("{0}")]
+    Io(String),
+}
+
+impl From<crate::data::DataError> for TrainError {
+    fn from(e: crate::data::DataError) -> Self {
+        TrainError::Data(e.to_string())
+    }
+}
+
+/// Everything that determines a run. Stored with every checkpoint, so a resume uses the
+/// same settings as the run it continues.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub preset: Preset,
+    pub channels: Channels,
+    pub iterations: u64,
+    pub batch: usize,
+    pub lr: f64,
+    /// "1", "1-3", "1-4", or a list like "1,2,4".
+    pub tasks: String,
+    /// "aux" (the paper's auxiliary network), "kgc" (the code's variance weighting) or "equal".
+    pub weighting: String,
+    /// Class names held out of training.
+    pub holdout: Vec<String>,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+}
+
+impl TrainConfig {
+    pub fn new(preset: Preset, channels: Channels) -> Self {
+        Self {
+            batch: preset.batch,
+            lr: preset.lr,
+            preset,
+            channels,
+            iterations: 4000,
+            tasks: "1-4".into(),
+            weighting: "aux".into(),
+            holdout: Vec::new(),
+            seed: 1,
+            checkpoint_every: 500,
+            keep_checkpoints: 2,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), TrainError> {
+        if self.iterations == 0 {
+            return Err(TrainError::Config("--iterations must be at least 1".into()));
+        }
+        if self.batch == 0 {
+            return Err(TrainError::Config("--batch must be at least 1".into()));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(TrainError::Config("--lr must be a positive number".into()));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(TrainError::Config("--checkpoint-every must be at least 1".into()));
+        }
+        self.tasks
+            .parse::<crate::model::losses::TaskSet>()
+            .map_err(|e| TrainError::Config(format!("--tasks: {e}")))?;
+        self.weighting
+            .parse::<crate::model::weighting::Weighting>()
+            .map_err(|e| TrainError::Config(format!("--weighting: {e}")))?;
+        self.preset.validate()?;
+        Ok(())
+    }
+}

@@ -1,0 +1,137 @@
+//! Model files: the weights as safetensors plus a JSON card beside them (`NAME.safetensors`
+//! and `NAME.json`) that says what network they belong to, which classes it was trained
+//! on, its metrics and the weights' sha256. The card is written last and atomically; a
+//! model whose weights do not match its card's hash is refused, never loaded half-broken.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::data::{sha256_hex, write_atomic};
+use crate::model::net::OneShotNet;
+use crate::model::preset::ModelConfig;
+use crate::model::weighting::AuxNet;
+use crate::model::weights;
+
+pub const CARD_FORMAT: &str = "needle-model";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelCard {
+    pub format: String,
+    pub version: u32,
+    pub config: ModelConfig,
+    pub classes: Vec<String>,
+    pub iterations: u64,
+    /// The training settings, as given (free-form JSON so that old cards still read).
+    #[serde(default)]
+    pub training: serde_json::Value,
+    #[serde(default)]
+    pub metrics: serde_json::Value,
+    pub sha256: String,
+    pub created_ms: i64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelFileError {
+    #[error("{0}")]
+    Io(String),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl From<crate::data::DataError> for ModelFileError {
+    fn from(e: crate::data::DataError) -> Self {
+        ModelFileError::Io(e.to_string())
+    }
+}
+
+/// The network and its auxiliary weighting net in one VarMap (`net.*`, `aux.*`), so one
+/// file holds all a resume needs and every loader builds the same variable set.
+pub struct Built {
+    pub varmap: VarMap,
+    pub net: OneShotNet,
+    pub aux: AuxNet,
+}
+
+pub fn build(cfg: &ModelConfig, device: &Device) -> Result<Built, crate::model::ModelError> {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    let net = OneShotNet::new(cfg, vb.pp("net"))?;
+    let aux = AuxNet::new(vb.pp("aux"))?;
+    Ok(Built { varmap, net, aux })
+}
+
+pub struct LoadedModel {
+    pub net: OneShotNet,
+    pub varmap: VarMap,
+    pub card: ModelCard,
+    pub path: PathBuf,
+}
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// The card's path for a weights file.
+pub fn card_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+/// Writes `dir/model-<sha16>.safetensors` and its card; returns the weights path.
+pub fn write(dir: &Path, weights_bytes: &[u8], mut card: ModelCard) -> Result<PathBuf, ModelFileError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| ModelFileError::Io(format!("cannot create {}: {e}", dir.display())))?;
+    card.sha256 = sha256_hex(weights_bytes);
+    let path = dir.join(format!("model-{}.safetensors", &card.sha256[..16]));
+    write_atomic(&path, weights_bytes)?;
+    let json = serde_json::to_vec_pretty(&card)
+        .map_err(|e| ModelFileError::Invalid(format!("cannot encode the model card: {e}")))?;
+    write_atomic(&card_path(&path), &json)?;
+    Ok(path)
+}
+
+pub fn read_card(path: &Path) -> Result<ModelCard, ModelFileError> {
+    let cp = card_path(path);
+    let text = std::fs::read(&cp).map_err(|e| {
+        ModelFileError::Io(format!("cannot read the model card {}: {e}", cp.display()))
+    })?;
+    let card: ModelCard = serde_json::from_slice(&text).map_err(|e| {
+        ModelFileError::Invalid(format!("{} is not a needle model card: {e}", cp.display()))
+    })?;
+    if card.format != CARD_FORMAT {
+        return Err(ModelFileError::Invalid(format!(
+            "{} is not a needle model card",
+            cp.display()
+        )));
+    }
+    Ok(card)
+}
+
+/// Loads and checks a model: the card, the hash, every tensor's presence, shape and
+/// finiteness.
+pub fn load(path: &Path, device: &Device) -> Result<LoadedModel, ModelFileError> {
+    let card = read_card(path)?;
+    let bytes = std::fs::read(path)
+        .map_err(|e| ModelFileError::Io(format!("cannot read the model {}: {e}", path.display())))?;
+    if sha256_hex(&bytes) != card.sha256 {
+        return Err(ModelFileError::Invalid(format!(
+            "the model {} is corrupt (its sha256 does not match its card)",
+            path.display()
+        )));
+    }
+    let built = build(&card.config, device)
+        .map_err(|e| ModelFileError::Invalid(format!("{}: {e}", path.display())))?;
+    weights::load_safetensors(&built.varmap, &bytes)
+        .map_err(|e| ModelFileError::Invalid(format!("{}: {e}", path.display())))?;
+    Ok(LoadedModel {
+        net: built.net,
+        varmap: built.varmap,
+        card,
+        path: path.to_path_buf(),
+    })
+}

@@ -1,0 +1,42 @@
+//! The progress events of a training run: one stream that every front end renders.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum TrainEvent {
+    Started {
+        preset: String,
+        iterations: u64,
+        start_iteration: u64,
+        pairs: usize,
+        classes: Vec<String>,
+        parameters: usize,
+    },
+    Iteration {
+        iteration: u64,
+        total: u64,
+        /// Task 1..4 losses; null for tasks that are off.
+        losses: [Option<f32>; 4],
+        /// The weight each task got this step.
+        weights: [f32; 4],
+        total_loss: f32,
+        /// Mean distance (network pixels) between the Task 1 map's centroid and the
+        /// needle's pickup point in the haystack.
+        pickup_px: f32,
+        iterations_per_second: f32,
+        eta_seconds: f32,
+    },
+    Checkpoint {
+        iteration: u64,
+        file: String,
+    },
+    Stopped {
+        iteration: u64,
+    },
+    Finished {
+        iterations: u64,
+        seconds: f64,
+        file: String,
+    },
+}
