@@ -1,0 +1,284 @@
+//! Model rows: trained weights files and their life (candidate, active, retired, rejected).
+//! At most one model is active; the schema enforces it with a partial unique index, and
+//! `promote`/`rollback` swap the active one inside one transaction. The weights themselves
+//! are files the engine writes and loads; the store keeps their names and hashes.
+
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use sqlx::SqliteConnection;
+
+use super::events::append_event;
+use super::{
+    check_json, check_relative_path, check_sha256, invalid, now_ms, ModelState, Origin, Result,
+    Store, StoreError,
+};
+
+#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
+pub struct ModelRow {
+    pub id: i64,
+    /// The weights file, relative to the home folder.
+    pub file: String,
+    pub sha256: String,
+    #[sqlx(json)]
+    pub preset: serde_json::Value,
+    #[sqlx(json)]
+    pub classes: serde_json::Value,
+    #[sqlx(json)]
+    pub metrics: serde_json::Value,
+    pub created_at: i64,
+    pub state: ModelState,
+    /// Why it was promoted or rejected, as the caller put it.
+    pub reason: Option<String>,
+    pub training_run_id: Option<i64>,
+}
+
+/// A model to register. The JSON fields are JSON texts (checked to parse).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct NewModel {
+    pub file: String,
+    pub sha256: String,
+    pub preset_json: String,
+    pub classes_json: String,
+    pub metrics_json: String,
+    pub training_run_id: Option<i64>,
+}
+
+async fn model_on(conn: &mut SqliteConnection, id: i64) -> Result<ModelRow> {
+    sqlx::query_as("SELECT * FROM models WHERE id = ?")
+        .bind(id)
+        .fetch_optional(conn)
+        .await?
+        .ok_or(StoreError::NotFound { what: "model", id })
+}
+
+fn check_reason(reason: &str) -> Result<()> {
+    if reason.chars().count() > 2000 {
+        return Err(invalid("A reason is longer than 2000 characters."));
+    }
+    Ok(())
+}
+
+impl Store {
+    /// Registers a trained model as a `candidate`. The event's origin is `engine`: models
+    /// come from training runs.
+    pub async fn register_model(&self, new: NewModel) -> Result<ModelRow> {
+        check_relative_path("model file", &new.file)?;
+        let sha256 = new.sha256.to_ascii_lowercase();
+        check_sha256(&sha256)?;
+        check_json("model preset", &new.preset_json)?;
+        check_json("model classes", &new.classes_json)?;
+        check_json("model metrics", &new.metrics_json)?;
+        let mut tx = self.write().await?;
+        if let Some(run_id) = new.training_run_id {
+            let found: Option<i64> =
+                sqlx::query_scalar("SELECT id FROM training_runs WHERE id = ?")
+                    .bind(run_id)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if found.is_none() {
+                return Err(StoreError::NotFound {
+                    what: "training run",
+                    id: run_id,
+                });
+            }
+        }
+        let row: ModelRow = sqlx::query_as(
+            "INSERT INTO models (file, sha256, preset, classes, metrics, created_at, state,
+                                 training_run_id)
+             VALUES (?, ?, ?, ?, ?, ?, 'candidate', ?)
+             RETURNING *",
+        )
+        .bind(&new.file)
+        .bind(&sha256)
+        .bind(&new.preset_json)
+        .bind(&new.classes_json)
+        .bind(&new.metrics_json)
+        .bind(now_ms())
+        .bind(new.training_run_id)
+        .fetch_one(&mut *tx)
+        .await?;
+        append_event(
+            &mut tx,
+            "model.register",
+            Origin::Engine,
+            &format!("model:{}", row.id),
+            &json!({ "file": row.file, "sha256": row.sha256,
+                     "training_run_id": row.training_run_id }),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(row)
+    }
+
+    pub async fn model(&self, id: i64) -> Result<ModelRow> {
+        let mut conn = self.pool.acquire().await?;
+        model_on(&mut conn, id).await
+    }
+
+    /// All models, newest first.
+    pub async fn models(&self) -> Result<Vec<ModelRow>> {
+        Ok(sqlx::query_as("SELECT * FROM models ORDER BY id DESC")
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    pub async fn active_model(&self) -> Result<Option<ModelRow>> {
+        Ok(
+            sqlx::query_as("SELECT * FROM models WHERE state = 'active'")
+                .fetch_optional(&self.pool)
+                .await?,
+        )
+    }
+
+    /// Makes a candidate (or retired) model the active one; the previous active one is
+    /// retired in the same transaction.
+    pub async fn promote(&self, id: i64, origin: Origin, reason: Option<&str>) -> Result<ModelRow> {
+        if let Some(r) = reason {
+            check_reason(r)?;
+        }
+        self.swap_active(
+            id,
+            origin,
+            reason,
+            "model.promote",
+            &[ModelState::Candidate, ModelState::Retired],
+        )
+        .await
+    }
+
+    /// Makes a previously active (now retired) model the active one again.
+    pub async fn rollback(&self, to_id: i64, origin: Origin) -> Result<ModelRow> {
+        self.swap_active(
+            to_id,
+            origin,
+            None,
+            "model.rollback",
+            &[ModelState::Retired],
+        )
+        .await
+    }
+
+    async fn swap_active(
+        &self,
+        id: i64,
+        origin: Origin,
+        reason: Option<&str>,
+        kind: &str,
+        allowed: &[ModelState],
+    ) -> Result<ModelRow> {
+        let mut tx = self.write().await?;
+        let target = model_on(&mut tx, id).await?;
+        if !allowed.contains(&target.state) {
+            let allowed: Vec<&str> = allowed.iter().map(|s| s.as_str()).collect();
+            return Err(invalid(format!(
+                "Model {id} is {}; only a {} model can be made active this way.",
+                target.state,
+                allowed.join(" or ")
+            )));
+        }
+        // Retire first: the partial unique index allows one active row at any moment.
+        let previous: Option<i64> = sqlx::query_scalar(
+            "UPDATE models SET state = 'retired' WHERE state = 'active' RETURNING id",
+        )
+        .fetch_optional(&mut *tx)
+        .await?;
+        let row: ModelRow = sqlx::query_as(
+            "UPDATE models SET state = 'active', reason = COALESCE(?, reason) WHERE id = ?
+             RETURNING *",
+        )
+        .bind(reason)
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+        append_event(
+            &mut tx,
+            kind,
+            origin,
+            &format!("model:{id}"),
+            &json!({ "previous": previous, "from_state": target.state, "reason": reason }),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(row)
+    }
+
+    /// Marks a model as refused (by the gate or a person). The active model cannot be
+    /// rejected: roll back or promote another first.
+    pub async fn reject(&self, id: i64, reason: &str, origin: Origin) -> Result<ModelRow> {
+        check_reason(reason)?;
+        let mut tx = self.write().await?;
+        let target = model_on(&mut tx, id).await?;
+        if target.state == ModelState::Active {
+            return Err(invalid(format!(
+                "Model {id} is the active model; promote or roll back to another before rejecting it."
+            )));
+        }
+        let row: ModelRow = sqlx::query_as(
+            "UPDATE models SET state = 'rejected', reason = ? WHERE id = ? RETURNING *",
+        )
+        .bind(reason)
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+        append_event(
+            &mut tx,
+            "model.reject",
+            origin,
+            &format!("model:{id}"),
+            &json!({ "reason": reason, "from_state": target.state }),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(row)
+    }
+
+    /// Replaces a model's metrics (after an evaluation).
+    pub async fn set_model_metrics(&self, id: i64, metrics_json: &str) -> Result<ModelRow> {
+        check_json("model metrics", metrics_json)?;
+        let mut tx = self.write().await?;
+        let row: Option<ModelRow> =
+            sqlx::query_as("UPDATE models SET metrics = ? WHERE id = ? RETURNING *")
+                .bind(metrics_json)
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let row = row.ok_or(StoreError::NotFound { what: "model", id })?;
+        append_event(
+            &mut tx,
+            "model.metrics",
+            Origin::Engine,
+            &format!("model:{id}"),
+            &json!({ "metrics": row.metrics }),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(row)
+    }
+
+    /// Removes a model's row (pruning old retired or rejected ones; the caller deletes the
+    /// file). The active model cannot be removed. Drafts and runs that point at it keep
+    /// their rows, with the reference cleared.
+    pub async fn delete_model_row(&self, id: i64) -> Result<()> {
+        let mut tx = self.write().await?;
+        let target = model_on(&mut tx, id).await?;
+        if target.state == ModelState::Active {
+            return Err(invalid(format!(
+                "Model {id} is the active model and cannot be deleted."
+            )));
+        }
+        sqlx::query("DELETE FROM models WHERE id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        append_event(
+            &mut tx,
+            "model.delete",
+            Origin::Engine,
+            &format!("model:{id}"),
+            &json!({ "file": target.file, "sha256": target.sha256, "state": target.state }),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+}
