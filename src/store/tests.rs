@@ -1,1 +1,1139 @@
+//! The store against a real SQLite file in a temporary folder: every query, the conflicts,
+//! the pragmas on pooled connections, concurrent writers, and reopening.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use serde_json::json;
+
+use super::*;
+
+async fn fresh() -> (tempfile::TempDir, Store) {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&dir.path().join("needle.db")).await.unwrap();
+    (dir, store)
+}
+
+fn sha(n: u32) -> String {
+    format!("{n:064x}")
+}
+
+fn new_image(n: u32) -> NewImage {
+    let sha = sha(n);
+    NewImage {
+        file: format!("images/{}/{}.png", &sha[..2], sha),
+        sha256: sha,
+        width: 640,
+        height: 480,
+        has_depth: true,
+        depth_file: None,
+        source: ImageSource::Synth,
+    }
+}
+
+fn circle(class_id: i64, x: f64, y: f64) -> NewCircle {
+    NewCircle {
+        class_id,
+        x,
+        y,
+        radius: 37.5,
+    }
+}
+
+fn new_model(n: u32, run: Option<i64>) -> NewModel {
+    NewModel {
+        file: format!("models/{n}.safetensors"),
+        sha256: sha(1000 + n),
+        preset_json: r#"{"name":"tiny","width":0.125}"#.into(),
+        classes_json: r#"["Axis","M20"]"#.into(),
+        metrics_json: r#"{"accuracy":0.5}"#.into(),
+        training_run_id: run,
+    }
+}
+
+async fn all_events(store: &Store) -> Vec<EventRow> {
+    let mut ev = store.events(10_000, None).await.unwrap();
+    ev.reverse();
+    ev
+}
+
+fn kinds_since(events: &[EventRow], after: i64) -> Vec<(String, Origin, String)> {
+    events
+        .iter()
+        .filter(|e| e.id > after)
+        .map(|e| (e.kind.clone(), e.origin, e.subject.clone()))
+        .collect()
+}
+
+async fn last_event_id(store: &Store) -> i64 {
+    store
+        .events(1, None)
+        .await
+        .unwrap()
+        .first()
+        .map_or(0, |e| e.id)
+}
+
+#[tokio::test]
+async fn pragmas_are_set_on_every_pooled_connection() {
+    let (_dir, store) = fresh().await;
+    // Hold the whole pool so that each check runs on a different connection.
+    let mut conns = Vec::new();
+    for _ in 0..POOL_SIZE {
+        conns.push(store.pool.acquire().await.unwrap());
+    }
+    for conn in &mut conns {
+        let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
+            .fetch_one(&mut **conn)
+            .await
+            .unwrap();
+        assert_eq!(mode, "wal");
+        let sync: i64 = sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(&mut **conn)
+            .await
+            .unwrap();
+        assert_eq!(sync, 2, "synchronous must be FULL");
+        let fk: i64 = sqlx::query_scalar("PRAGMA foreign_keys")
+            .fetch_one(&mut **conn)
+            .await
+            .unwrap();
+        assert_eq!(fk, 1);
+        let busy: i64 = sqlx::query_scalar("PRAGMA busy_timeout")
+            .fetch_one(&mut **conn)
+            .await
+            .unwrap();
+        assert_eq!(busy, BUSY_TIMEOUT.as_millis() as i64);
+    }
+    drop(conns);
+    assert!(store.integrity_check().await.unwrap());
+    store.close().await;
+}
+
+#[tokio::test]
+async fn the_story_of_a_workspace() {
+    let (_dir, store) = fresh().await;
+    assert_eq!(store.count_images().await.unwrap(), 0);
+    assert!(store.active_model().await.unwrap().is_none());
+    assert!(store.last_run().await.unwrap().is_none());
+
+    // Images: content-addressed, idempotent on sha256.
+    let (img1, created) = store.put_image(new_image(1), Origin::Import).await.unwrap();
+    assert!(created);
+    assert_eq!(img1.label_state, LabelState::None);
+    assert_eq!(img1.labels_version, 0);
+    assert_eq!((img1.width, img1.height, img1.has_depth), (640, 480, true));
+    let mut again = new_image(1);
+    again.file = "images/elsewhere.png".into();
+    again.sha256 = again.sha256.to_uppercase();
+    let (same, created) = store.put_image(again, Origin::Import).await.unwrap();
+    assert!(!created);
+    assert_eq!(same.id, img1.id);
+    assert_eq!(same.file, img1.file);
+    let (img2, _) = store.put_image(new_image(2), Origin::Synth).await.unwrap();
+    let (img3, _) = store.put_image(new_image(3), Origin::Synth).await.unwrap();
+    assert_eq!(store.count_images().await.unwrap(), 3);
+    assert_eq!(store.image(img2.id).await.unwrap().sha256, sha(2));
+    assert!(matches!(
+        store.image(999).await,
+        Err(StoreError::NotFound {
+            what: "image",
+            id: 999
+        })
+    ));
+    assert_eq!(
+        store.image_by_sha(&sha(3)).await.unwrap().unwrap().id,
+        img3.id
+    );
+    assert!(store.image_by_sha(&sha(4)).await.unwrap().is_none());
+
+    // Classes: case-insensitive, created once.
+    let motor = store.ensure_class("Motor", Origin::Import).await.unwrap();
+    let motor2 = store.ensure_class("  motor ", Origin::Web).await.unwrap();
+    assert_eq!(motor.id, motor2.id);
+    assert_eq!(motor2.name, "Motor");
+    let axis = store.ensure_class("Axis", Origin::Import).await.unwrap();
+    assert_eq!(store.class(axis.id).await.unwrap().name, "Axis");
+    assert_eq!(
+        store.class_by_name("AXIS").await.unwrap().unwrap().id,
+        axis.id
+    );
+    assert!(store.class_by_name("Bearing").await.unwrap().is_none());
+    assert!(matches!(
+        store.require_class("Bearing").await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert_eq!(store.require_class("motor").await.unwrap().id, motor.id);
+    let names: Vec<String> = store
+        .classes()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|c| c.name)
+        .collect();
+    assert_eq!(names, ["Motor", "Axis"]);
+    let proto = store
+        .set_prototype(motor.id, img2.id, Origin::Tui)
+        .await
+        .unwrap();
+    assert_eq!(proto.prototype_image_id, Some(img2.id));
+    assert!(matches!(
+        store.set_prototype(motor.id, 999, Origin::Tui).await,
+        Err(StoreError::NotFound { what: "image", .. })
+    ));
+    assert!(matches!(
+        store.set_prototype(999, img2.id, Origin::Tui).await,
+        Err(StoreError::NotFound { what: "class", .. })
+    ));
+
+    // Labels, with versions.
+    let l1 = store
+        .add_label(
+            NewLabel {
+                image_id: img1.id,
+                class_id: motor.id,
+                x: 100.0,
+                y: 120.0,
+                radius: 37.5,
+            },
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    assert_eq!(l1.version, 1);
+    assert_eq!(l1.origin, Origin::Web);
+    let img1_now = store.image(img1.id).await.unwrap();
+    assert_eq!(img1_now.label_state, LabelState::Draft);
+    assert_eq!(img1_now.labels_version, 1);
+    let edit = LabelEdit {
+        class_id: axis.id,
+        x: 110.0,
+        y: 121.5,
+        radius: 30.0,
+    };
+    let l1v2 = store
+        .update_label(l1.id, 1, edit, Origin::Tui)
+        .await
+        .unwrap();
+    assert_eq!(l1v2.version, 2);
+    assert_eq!(
+        (l1v2.class_id, l1v2.x, l1v2.origin),
+        (axis.id, 110.0, Origin::Tui)
+    );
+    assert_eq!(store.label(l1.id).await.unwrap().version, 2);
+
+    // A stale update is refused with the label as it is now.
+    let stale = LabelEdit { x: 5.0, ..edit };
+    match store.update_label(l1.id, 1, stale, Origin::Web).await {
+        Err(e @ StoreError::Conflict { .. }) => {
+            assert!(e.to_string().contains("version 1"), "{e}");
+            let StoreError::Conflict {
+                what,
+                id,
+                expected,
+                current,
+            } = e
+            else {
+                unreachable!()
+            };
+            assert_eq!((what, id, expected), ("label", l1.id, 1));
+            let Current::Label(cur) = *current else {
+                panic!("expected the current label")
+            };
+            assert_eq!((cur.version, cur.x), (2, 110.0));
+        }
+        other => panic!("expected a conflict, got {other:?}"),
+    }
+    assert!(matches!(
+        store.update_label(999, 1, edit, Origin::Web).await,
+        Err(StoreError::NotFound {
+            what: "label",
+            id: 999
+        })
+    ));
+    // A stale delete is refused too; the label stays.
+    assert!(matches!(
+        store.delete_label(l1.id, 1, Origin::Web).await,
+        Err(StoreError::Conflict { .. })
+    ));
+    assert!(matches!(
+        store.delete_label(999, 1, Origin::Web).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    let l2 = store
+        .add_label(
+            NewLabel {
+                image_id: img1.id,
+                class_id: motor.id,
+                x: 300.0,
+                y: 200.0,
+                radius: 37.5,
+            },
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    store.delete_label(l2.id, 1, Origin::Web).await.unwrap();
+    let labels = store.labels_for_image(img1.id).await.unwrap();
+    assert_eq!(labels.len(), 1);
+    assert_eq!(labels[0].version, 2);
+    assert!(matches!(
+        store.labels_for_image(999).await,
+        Err(StoreError::NotFound { .. })
+    ));
+
+    // Whole-frame saves: two editors load the same frame; the second save is refused.
+    let frame = store.frame_labels(img1.id).await.unwrap();
+    assert_eq!(frame.labels_version, 4); // add, update, add, delete
+    let web = store
+        .save_frame_labels(
+            img1.id,
+            frame.labels_version,
+            &[circle(motor.id, 10.0, 10.0), circle(axis.id, 20.0, 30.0)],
+            LabelState::Confirmed,
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    assert_eq!(web.labels_version, 5);
+    assert_eq!(web.label_state, LabelState::Confirmed);
+    assert_eq!(web.labels.len(), 2);
+    match store
+        .save_frame_labels(
+            img1.id,
+            frame.labels_version,
+            &[circle(axis.id, 1.0, 1.0)],
+            LabelState::Draft,
+            Origin::Tui,
+        )
+        .await
+    {
+        Err(StoreError::Conflict {
+            what: "image",
+            expected: 4,
+            current,
+            ..
+        }) => {
+            let Current::Frame(cur) = *current else {
+                panic!("expected the current frame")
+            };
+            assert_eq!(cur.labels_version, 5);
+            assert_eq!(cur.labels.len(), 2);
+            assert_eq!(cur.label_state, LabelState::Confirmed);
+        }
+        other => panic!("expected a conflict, got {other:?}"),
+    }
+    assert_eq!(store.labels_for_image(img1.id).await.unwrap().len(), 2);
+
+    // Drafts: written on unlabeled frames, never over confirmed ones or a person's work.
+    let m0 = store.register_model(new_model(0, None)).await.unwrap();
+    let draft = store
+        .set_draft(
+            img2.id,
+            &[circle(motor.id, 50.0, 60.0)],
+            0.25,
+            Some(m0.id),
+            Origin::Model,
+        )
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(draft.label_state, LabelState::Draft);
+    assert_eq!(draft.labels[0].origin, Origin::Model);
+    let img2_now = store.image(img2.id).await.unwrap();
+    assert_eq!(img2_now.confidence, Some(0.25));
+    assert_eq!(img2_now.draft_model_id, Some(m0.id));
+    // A later model refreshes its own draft.
+    let redraft = store
+        .set_draft(
+            img2.id,
+            &[circle(motor.id, 51.0, 61.0)],
+            0.75,
+            Some(m0.id),
+            Origin::Model,
+        )
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(redraft.labels_version, draft.labels_version + 1);
+    assert!(store
+        .set_draft(
+            img1.id,
+            &[circle(motor.id, 1.0, 1.0)],
+            0.9,
+            None,
+            Origin::Model
+        )
+        .await
+        .unwrap()
+        .is_none());
+    assert_eq!(
+        store.labels_for_image(img1.id).await.unwrap()[0].origin,
+        Origin::Web
+    );
+    // Someone fixed one label of the draft: the model leaves the frame alone.
+    let fixed = store
+        .update_label(
+            redraft.labels[0].id,
+            1,
+            LabelEdit {
+                class_id: motor.id,
+                x: 52.0,
+                y: 62.0,
+                radius: 37.5,
+            },
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    assert!(store
+        .set_draft(img2.id, &[], 0.1, None, Origin::Model)
+        .await
+        .unwrap()
+        .is_none());
+    assert_eq!(store.label(fixed.id).await.unwrap().x, 52.0);
+    assert!(matches!(
+        store
+            .set_draft(img3.id, &[], 0.1, Some(999), Origin::Model)
+            .await,
+        Err(StoreError::NotFound { what: "model", .. })
+    ));
+    store
+        .set_draft(img3.id, &[], 0.5, None, Origin::Model)
+        .await
+        .unwrap()
+        .unwrap();
+
+    // Listing: by state, by class, by confidence with unscored frames last.
+    let confirmed = store
+        .list_images(&ImageFilter {
+            label_state: Some(LabelState::Confirmed),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        confirmed.iter().map(|i| i.id).collect::<Vec<_>>(),
+        [img1.id]
+    );
+    let with_axis = store
+        .list_images(&ImageFilter {
+            class_id: Some(axis.id),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        with_axis.iter().map(|i| i.id).collect::<Vec<_>>(),
+        [img1.id]
+    );
+    let with_motor = store
+        .list_images(&ImageFilter {
+            class_id: Some(motor.id),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        with_motor.iter().map(|i| i.id).collect::<Vec<_>>(),
+        [img1.id, img2.id]
+    );
+    let by_conf = store
+        .list_images(&ImageFilter {
+            order: ImageOrder::ConfidenceAsc,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    // img3 0.5, img2 0.75, img1 unscored.
+    assert_eq!(
+        by_conf.iter().map(|i| i.id).collect::<Vec<_>>(),
+        [img3.id, img2.id, img1.id]
+    );
+    let newest = store
+        .list_images(&ImageFilter {
+            order: ImageOrder::IdDesc,
+            limit: Some(2),
+            offset: 0,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        newest.iter().map(|i| i.id).collect::<Vec<_>>(),
+        [img3.id, img2.id]
+    );
+    let page2 = store
+        .list_images(&ImageFilter {
+            limit: Some(2),
+            offset: 2,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(page2.iter().map(|i| i.id).collect::<Vec<_>>(), [img3.id]);
+    let drafts = store
+        .list_images(&ImageFilter {
+            label_state: Some(LabelState::Draft),
+            class_id: Some(motor.id),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    assert_eq!(drafts.iter().map(|i| i.id).collect::<Vec<_>>(), [img2.id]);
+
+    let all = store.all_labels().await.unwrap();
+    assert_eq!(all.len(), 3);
+    assert!(all
+        .windows(2)
+        .all(|w| (w[0].image_id, w[0].id) < (w[1].image_id, w[1].id)));
+    let confirmed_labels = store.labels_in_state(LabelState::Confirmed).await.unwrap();
+    assert_eq!(confirmed_labels.len(), 2);
+    assert!(confirmed_labels.iter().all(|l| l.image_id == img1.id));
+
+    // Models: register, promote, promote another (one active), roll back, reject.
+    let m1 = store.register_model(new_model(1, None)).await.unwrap();
+    assert_eq!(m1.state, ModelState::Candidate);
+    assert_eq!(m1.preset["name"], "tiny");
+    assert_eq!(m1.classes, json!(["Axis", "M20"]));
+    let a1 = store
+        .promote(m1.id, Origin::Cli, Some("first model"))
+        .await
+        .unwrap();
+    assert_eq!(a1.state, ModelState::Active);
+    assert_eq!(a1.reason.as_deref(), Some("first model"));
+    let m2 = store.register_model(new_model(2, None)).await.unwrap();
+    store.promote(m2.id, Origin::Engine, None).await.unwrap();
+    let active: Vec<_> = store
+        .models()
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|m| m.state == ModelState::Active)
+        .collect();
+    assert_eq!(active.len(), 1);
+    assert_eq!(active[0].id, m2.id);
+    assert_eq!(store.model(m1.id).await.unwrap().state, ModelState::Retired);
+    assert!(matches!(
+        store.promote(m2.id, Origin::Cli, None).await,
+        Err(StoreError::Invalid(_))
+    ));
+    let back = store.rollback(m1.id, Origin::Tui).await.unwrap();
+    assert_eq!(back.state, ModelState::Active);
+    assert_eq!(store.active_model().await.unwrap().unwrap().id, m1.id);
+    assert_eq!(store.model(m2.id).await.unwrap().state, ModelState::Retired);
+    assert!(matches!(
+        store.rollback(m0.id, Origin::Tui).await,
+        Err(StoreError::Invalid(_))
+    ));
+    let m3 = store.register_model(new_model(3, None)).await.unwrap();
+    let rej = store
+        .reject(m3.id, "holdout accuracy 0.41 < 0.52", Origin::Engine)
+        .await
+        .unwrap();
+    assert_eq!(rej.state, ModelState::Rejected);
+    assert!(matches!(
+        store.promote(m3.id, Origin::Cli, None).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store.reject(m1.id, "active", Origin::Cli).await,
+        Err(StoreError::Invalid(_))
+    ));
+    let m2m = store
+        .set_model_metrics(m2.id, r#"{"accuracy":0.8}"#)
+        .await
+        .unwrap();
+    assert_eq!(m2m.metrics["accuracy"], 0.8);
+    assert!(matches!(
+        store.set_model_metrics(999, "{}").await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(matches!(
+        store.delete_model_row(m1.id).await,
+        Err(StoreError::Invalid(_))
+    ));
+    store.delete_model_row(m0.id).await.unwrap();
+    assert!(matches!(
+        store.model(m0.id).await,
+        Err(StoreError::NotFound { what: "model", .. })
+    ));
+    // The draft that pointed at the pruned model keeps its labels, reference cleared.
+    assert_eq!(store.image(img2.id).await.unwrap().draft_model_id, None);
+    assert_eq!(store.models().await.unwrap().len(), 3);
+
+    // Training runs.
+    let run = store
+        .start_run(4000, r#"{"preset":"tiny"}"#, "runs/1", Origin::Cli)
+        .await
+        .unwrap();
+    assert_eq!(run.status, RunStatus::Running);
+    assert!(matches!(
+        store.start_run(10, "{}", "runs/2", Origin::Web).await,
+        Err(StoreError::Invalid(_))
+    ));
+    store.update_run_progress(run.id, 500, 12.5).await.unwrap();
+    let r = store.run(run.id).await.unwrap();
+    assert_eq!((r.iterations_done, r.seconds), (500, 12.5));
+    assert!(matches!(
+        store.update_run_progress(run.id, 4001, 13.0).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store.update_run_progress(999, 1, 1.0).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    let m4 = store
+        .register_model(new_model(4, Some(run.id)))
+        .await
+        .unwrap();
+    assert_eq!(m4.training_run_id, Some(run.id));
+    let done = store
+        .finish_run(run.id, Some(m4.id), 99.0, Origin::Engine)
+        .await
+        .unwrap();
+    assert_eq!(done.status, RunStatus::Finished);
+    assert_eq!(done.iterations_done, 4000);
+    assert_eq!(done.model_id, Some(m4.id));
+    assert!(done.finished_at.is_some());
+    assert!(matches!(
+        store.update_run_progress(run.id, 1, 1.0).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store.finish_run(run.id, None, 1.0, Origin::Engine).await,
+        Err(StoreError::Invalid(_))
+    ));
+    let run2 = store
+        .start_run(100, "{}", "runs/2", Origin::Web)
+        .await
+        .unwrap();
+    let failed = store
+        .fail_run(run2.id, "out of memory", Origin::Engine)
+        .await
+        .unwrap();
+    assert_eq!(failed.status, RunStatus::Failed);
+    assert_eq!(failed.error.as_deref(), Some("out of memory"));
+    assert!(matches!(
+        store.resume_run(run2.id, Origin::Cli).await,
+        Err(StoreError::Invalid(_))
+    ));
+    let run3 = store
+        .start_run(100, "{}", "runs/3", Origin::Tui)
+        .await
+        .unwrap();
+    let cancelled = store.cancel_run(run3.id, Origin::Tui).await.unwrap();
+    assert_eq!(cancelled.status, RunStatus::Cancelled);
+    assert!(matches!(
+        store.cancel_run(run3.id, Origin::Tui).await,
+        Err(StoreError::Invalid(_))
+    ));
+    let resumed = store.resume_run(run3.id, Origin::Cli).await.unwrap();
+    assert_eq!(resumed.status, RunStatus::Running);
+    assert!(resumed.finished_at.is_none());
+    // The process "dies"; the next start finds the run still running.
+    let interrupted = store.mark_interrupted_runs(Origin::Engine).await.unwrap();
+    assert_eq!(interrupted.len(), 1);
+    assert_eq!(interrupted[0].id, run3.id);
+    assert_eq!(interrupted[0].status, RunStatus::Interrupted);
+    assert!(store
+        .mark_interrupted_runs(Origin::Engine)
+        .await
+        .unwrap()
+        .is_empty());
+    let runs = store.runs().await.unwrap();
+    assert_eq!(
+        runs.iter().map(|r| r.id).collect::<Vec<_>>(),
+        [run3.id, run2.id, run.id]
+    );
+    assert_eq!(store.last_run().await.unwrap().unwrap().id, run3.id);
+    store.resume_run(run3.id, Origin::Cli).await.unwrap();
+    store.update_run_progress(run3.id, 100, 5.0).await.unwrap();
+
+    // A caller's own event.
+    let ev = store
+        .append_event(
+            "import",
+            Origin::Cli,
+            "dataset:robocup",
+            json!({"images": 3}),
+        )
+        .await
+        .unwrap();
+    assert_eq!(ev.kind, "import");
+    assert_eq!(ev.detail["images"], 3);
+    assert!(matches!(
+        store
+            .append_event("Bad Kind", Origin::Cli, "x", json!({}))
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+
+    // Every change above left its event, with the right kind, origin and subject.
+    let events = all_events(&store).await;
+    let got = kinds_since(&events, 0);
+    let o = |k: &str, origin: Origin, s: String| (k.to_string(), origin, s);
+    let expected = vec![
+        o("image.add", Origin::Import, format!("image:{}", img1.id)),
+        o("image.add", Origin::Synth, format!("image:{}", img2.id)),
+        o("image.add", Origin::Synth, format!("image:{}", img3.id)),
+        o(
+            "class.create",
+            Origin::Import,
+            format!("class:{}", motor.id),
+        ),
+        o("class.create", Origin::Import, format!("class:{}", axis.id)),
+        o("prototype.set", Origin::Tui, format!("class:{}", motor.id)),
+        o("label.add", Origin::Web, format!("label:{}", l1.id)),
+        o("label.update", Origin::Tui, format!("label:{}", l1.id)),
+        o("label.add", Origin::Web, format!("label:{}", l2.id)),
+        o("label.delete", Origin::Web, format!("label:{}", l2.id)),
+        o("frame.save", Origin::Web, format!("image:{}", img1.id)),
+        o("model.register", Origin::Engine, format!("model:{}", m0.id)),
+        o("frame.draft", Origin::Model, format!("image:{}", img2.id)),
+        o("frame.draft", Origin::Model, format!("image:{}", img2.id)),
+        o("label.update", Origin::Web, format!("label:{}", fixed.id)),
+        o("frame.draft", Origin::Model, format!("image:{}", img3.id)),
+        o("model.register", Origin::Engine, format!("model:{}", m1.id)),
+        o("model.promote", Origin::Cli, format!("model:{}", m1.id)),
+        o("model.register", Origin::Engine, format!("model:{}", m2.id)),
+        o("model.promote", Origin::Engine, format!("model:{}", m2.id)),
+        o("model.rollback", Origin::Tui, format!("model:{}", m1.id)),
+        o("model.register", Origin::Engine, format!("model:{}", m3.id)),
+        o("model.reject", Origin::Engine, format!("model:{}", m3.id)),
+        o("model.metrics", Origin::Engine, format!("model:{}", m2.id)),
+        o("model.delete", Origin::Engine, format!("model:{}", m0.id)),
+        o("train.start", Origin::Cli, format!("run:{}", run.id)),
+        o("model.register", Origin::Engine, format!("model:{}", m4.id)),
+        o("train.finish", Origin::Engine, format!("run:{}", run.id)),
+        o("train.start", Origin::Web, format!("run:{}", run2.id)),
+        o("train.fail", Origin::Engine, format!("run:{}", run2.id)),
+        o("train.start", Origin::Tui, format!("run:{}", run3.id)),
+        o("train.cancel", Origin::Tui, format!("run:{}", run3.id)),
+        o("train.resume", Origin::Cli, format!("run:{}", run3.id)),
+        o(
+            "train.interrupted",
+            Origin::Engine,
+            format!("run:{}", run3.id),
+        ),
+        o("train.resume", Origin::Cli, format!("run:{}", run3.id)),
+        o("import", Origin::Cli, "dataset:robocup".to_string()),
+    ];
+    assert_eq!(got, expected);
+    let promote = events.iter().find(|e| e.kind == "model.rollback").unwrap();
+    assert_eq!(promote.detail["previous"], m2.id);
+    let update = events.iter().find(|e| e.kind == "label.update").unwrap();
+    assert_eq!(update.detail["from"]["x"], 100.0);
+    assert_eq!(update.detail["to"]["x"], 110.0);
+    assert!(events.windows(2).all(|w| w[0].at <= w[1].at));
+
+    // events(): newest first, limited, and "only newer than".
+    let newest = store.events(3, None).await.unwrap();
+    assert_eq!(newest.len(), 3);
+    assert_eq!(newest[0].kind, "import");
+    assert!(newest[0].id > newest[1].id);
+    let cut = events[events.len() - 3].id;
+    let after = store.events(100, Some(cut)).await.unwrap();
+    assert_eq!(after.len(), 2);
+    assert!(after.iter().all(|e| e.id > cut));
+
+    assert!(store.integrity_check().await.unwrap());
+    store.close().await;
+}
+
+#[tokio::test]
+async fn bad_input_is_invalid_not_a_database_error() {
+    let (_dir, store) = fresh().await;
+    let (img, _) = store.put_image(new_image(1), Origin::Import).await.unwrap();
+    let class = store.ensure_class("M20", Origin::Import).await.unwrap();
+    let before = last_event_id(&store).await;
+
+    let mut bad = new_image(2);
+    bad.sha256 = "not-a-sha".into();
+    assert!(matches!(
+        store.put_image(bad, Origin::Import).await,
+        Err(StoreError::Invalid(_))
+    ));
+    for path in [
+        "../etc/passwd",
+        "/etc/passwd",
+        "images/../../x.png",
+        "images\\x.png",
+        "C:/x.png",
+        "images//x.png",
+        "",
+    ] {
+        let mut bad = new_image(3);
+        bad.file = path.into();
+        assert!(
+            matches!(
+                store.put_image(bad, Origin::Import).await,
+                Err(StoreError::Invalid(_))
+            ),
+            "{path:?} accepted"
+        );
+    }
+    let mut bad = new_image(4);
+    bad.depth_file = Some("../d.png".into());
+    assert!(store.put_image(bad, Origin::Import).await.is_err());
+    let mut bad = new_image(5);
+    bad.width = 0;
+    assert!(store.put_image(bad, Origin::Import).await.is_err());
+
+    for name in ["", "   ", "a\nb", &"x".repeat(65)] {
+        assert!(
+            matches!(
+                store.ensure_class(name, Origin::Web).await,
+                Err(StoreError::Invalid(_))
+            ),
+            "{name:?} accepted"
+        );
+    }
+
+    let label = |class_id, x, y, radius| NewLabel {
+        image_id: img.id,
+        class_id,
+        x,
+        y,
+        radius,
+    };
+    for (l, why) in [
+        (label(class.id, 10.0, 10.0, 0.0), "zero radius"),
+        (label(class.id, f64::NAN, 10.0, 5.0), "NaN"),
+        (label(class.id, 641.0, 10.0, 5.0), "outside"),
+        (label(class.id, 10.0, -1.0, 5.0), "negative"),
+        (label(999, 10.0, 10.0, 5.0), "unknown class"),
+    ] {
+        assert!(
+            matches!(
+                store.add_label(l, Origin::Web).await,
+                Err(StoreError::Invalid(_))
+            ),
+            "{why} accepted"
+        );
+    }
+    assert!(matches!(
+        store
+            .add_label(label(class.id, 10.0, 10.0, 5.0), Origin::Engine)
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store
+            .add_label(
+                NewLabel {
+                    image_id: 999,
+                    ..label(class.id, 1.0, 1.0, 5.0)
+                },
+                Origin::Web
+            )
+            .await,
+        Err(StoreError::NotFound { what: "image", .. })
+    ));
+    // A frame with labels cannot be 'none'; an empty one can.
+    assert!(matches!(
+        store
+            .save_frame_labels(
+                img.id,
+                0,
+                &[circle(class.id, 1.0, 1.0)],
+                LabelState::None,
+                Origin::Web
+            )
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+    // One bad circle refuses the whole save.
+    assert!(matches!(
+        store
+            .save_frame_labels(
+                img.id,
+                0,
+                &[circle(class.id, 1.0, 1.0), circle(class.id, 1e6, 1.0)],
+                LabelState::Confirmed,
+                Origin::Web
+            )
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(store.labels_for_image(img.id).await.unwrap().is_empty());
+    assert!(matches!(
+        store
+            .set_draft(img.id, &[], f64::INFINITY, None, Origin::Model)
+            .await,
+        Err(StoreError::Invalid(_))
+    ));
+
+    let mut bad = new_model(1, None);
+    bad.preset_json = "{not json".into();
+    assert!(matches!(
+        store.register_model(bad).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store.register_model(new_model(2, Some(999))).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    assert!(matches!(
+        store.start_run(0, "{}", "runs/1", Origin::Cli).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store.start_run(10, "nope", "runs/1", Origin::Cli).await,
+        Err(StoreError::Invalid(_))
+    ));
+    assert!(matches!(
+        store.resume_run(999, Origin::Cli).await,
+        Err(StoreError::NotFound { .. })
+    ));
+
+    // Nothing above changed anything, so nothing was logged.
+    assert_eq!(last_event_id(&store).await, before);
+    assert_eq!(store.count_images().await.unwrap(), 1);
+    store.close().await;
+}
+
+#[tokio::test]
+async fn an_unknown_state_in_the_database_is_an_error_not_a_panic() {
+    let (_dir, store) = fresh().await;
+    let m = store.register_model(new_model(1, None)).await.unwrap();
+    let mut conn = store.pool.acquire().await.unwrap();
+    // Only a foreign writer could do this: the schema's CHECKs refuse it otherwise.
+    sqlx::query("PRAGMA ignore_check_constraints = ON")
+        .execute(&mut *conn)
+        .await
+        .unwrap();
+    sqlx::query("UPDATE models SET state = 'exploded' WHERE id = ?")
+        .bind(m.id)
+        .execute(&mut *conn)
+        .await
+        .unwrap();
+    sqlx::query("PRAGMA ignore_check_constraints = OFF")
+        .execute(&mut *conn)
+        .await
+        .unwrap();
+    drop(conn);
+    match store.model(m.id).await {
+        Err(StoreError::Db(msg)) => assert!(msg.contains("exploded"), "{msg}"),
+        other => panic!("expected a Db error, got {other:?}"),
+    }
+    assert!(matches!(store.models().await, Err(StoreError::Db(_))));
+    store.close().await;
+}
+
+#[tokio::test]
+async fn the_schema_refuses_what_the_code_must_never_do() {
+    let (_dir, store) = fresh().await;
+    let a = store.register_model(new_model(1, None)).await.unwrap();
+    let b = store.register_model(new_model(2, None)).await.unwrap();
+    store.promote(a.id, Origin::Cli, None).await.unwrap();
+    // A second active model, written behind the store's back.
+    let two_active = sqlx::query("UPDATE models SET state = 'active' WHERE id = ?")
+        .bind(b.id)
+        .execute(&store.pool)
+        .await;
+    assert!(two_active.is_err());
+    let e = store
+        .append_event("import", Origin::Cli, "x", json!({}))
+        .await
+        .unwrap();
+    // The audit log is append-only.
+    assert!(sqlx::query("UPDATE events SET kind = 'x' WHERE id = ?")
+        .bind(e.id)
+        .execute(&store.pool)
+        .await
+        .is_err());
+    assert!(sqlx::query("DELETE FROM events")
+        .execute(&store.pool)
+        .await
+        .is_err());
+    // Two running runs.
+    store
+        .start_run(10, "{}", "runs/1", Origin::Cli)
+        .await
+        .unwrap();
+    let now = now_ms();
+    assert!(sqlx::query(
+        "INSERT INTO training_runs (status, iterations_total, config, checkpoint_dir,
+                                    started_at, updated_at)
+         VALUES ('running', 1, '{}', 'r', ?, ?)"
+    )
+    .bind(now)
+    .bind(now)
+    .execute(&store.pool)
+    .await
+    .is_err());
+    store.close().await;
+}
+
+#[tokio::test]
+async fn an_abandoned_write_rolls_back_and_frees_the_lock() {
+    let (_dir, store) = fresh().await;
+    {
+        let mut tx = store.write().await.unwrap();
+        append_event(&mut tx, "import", Origin::Cli, "gone", &json!({}))
+            .await
+            .unwrap();
+        // Dropped without commit, as an early `?` return does.
+    }
+    // The next writer gets the lock at once and the abandoned event is gone.
+    let kept = tokio::time::timeout(
+        std::time::Duration::from_secs(5),
+        store.append_event("import", Origin::Cli, "kept", json!({})),
+    )
+    .await
+    .expect("the write lock was not released")
+    .unwrap();
+    let events = store.events(10, None).await.unwrap();
+    assert_eq!(events.len(), 1);
+    assert_eq!(events[0].id, kept.id);
+    assert_eq!(events[0].subject, "kept");
+    store.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_versioned_updates_lose_nothing() {
+    const TASKS: usize = 24;
+    const UPDATES_EACH: usize = 4;
+    let (_dir, store) = fresh().await;
+    let (img, _) = store.put_image(new_image(1), Origin::Import).await.unwrap();
+    let class = store.ensure_class("Bearing", Origin::Import).await.unwrap();
+    let label = store
+        .add_label(
+            NewLabel {
+                image_id: img.id,
+                class_id: class.id,
+                x: 0.0,
+                y: 0.0,
+                radius: 10.0,
+            },
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    let conflicts = Arc::new(AtomicUsize::new(0));
+    let mut handles = Vec::new();
+    for t in 0..TASKS {
+        let store = store.clone();
+        let conflicts = conflicts.clone();
+        handles.push(tokio::spawn(async move {
+            let mut version = store.label(label.id).await.unwrap().version;
+            let mut wins = Vec::new();
+            while wins.len() < UPDATES_EACH {
+                let edit = LabelEdit {
+                    class_id: class.id,
+                    x: t as f64,
+                    y: wins.len() as f64,
+                    radius: 10.0,
+                };
+                let origin = if t % 2 == 0 { Origin::Web } else { Origin::Tui };
+                match store.update_label(label.id, version, edit, origin).await {
+                    Ok(row) => {
+                        wins.push(row.version);
+                        version = row.version;
+                    }
+                    Err(StoreError::Conflict { current, .. }) => {
+                        conflicts.fetch_add(1, Ordering::Relaxed);
+                        version = current.version();
+                    }
+                    Err(e) => panic!("a writer got {e}"),
+                }
+            }
+            wins
+        }));
+    }
+    let mut versions = Vec::new();
+    for h in handles {
+        versions.extend(h.await.unwrap());
+    }
+    let successes = TASKS * UPDATES_EACH;
+    // Each success produced a distinct version: no two writers both "won" the same one.
+    versions.sort_unstable();
+    versions.dedup();
+    assert_eq!(versions.len(), successes);
+    let last = store.label(label.id).await.unwrap();
+    assert_eq!(last.version as usize, 1 + successes);
+    assert_eq!(*versions.last().unwrap(), last.version);
+    let updates = store
+        .events(10_000, None)
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|e| e.kind == "label.update")
+        .count();
+    assert_eq!(updates, successes);
+    // add + every update bumped the frame.
+    let frame = store.frame_labels(img.id).await.unwrap();
+    assert_eq!(frame.labels_version as usize, 1 + successes);
+    assert!(
+        conflicts.load(Ordering::Relaxed) > 0,
+        "the test did not exercise a conflict"
+    );
+    assert!(store.integrity_check().await.unwrap());
+    store.close().await;
+}
+
+#[tokio::test]
+async fn reopening_keeps_the_data_and_migrates_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("needle.db");
+    let (image_id, label_id) = {
+        let store = Store::open(&path).await.unwrap();
+        let (img, _) = store.put_image(new_image(7), Origin::Import).await.unwrap();
+        let class = store.ensure_class("R20", Origin::Import).await.unwrap();
+        let frame = store
+            .save_frame_labels(
+                img.id,
+                0,
+                &[circle(class.id, 5.0, 6.0)],
+                LabelState::Confirmed,
+                Origin::Import,
+            )
+            .await
+            .unwrap();
+        let m = store.register_model(new_model(1, None)).await.unwrap();
+        store.promote(m.id, Origin::Cli, None).await.unwrap();
+        store
+            .start_run(10, "{}", "runs/1", Origin::Cli)
+            .await
+            .unwrap();
+        store.close().await;
+        (img.id, frame.labels[0].id)
+    };
+    for _ in 0..2 {
+        let store = Store::open(&path).await.unwrap();
+        assert_eq!(store.path(), path.as_path());
+        let frame = store.frame_labels(image_id).await.unwrap();
+        assert_eq!(frame.label_state, LabelState::Confirmed);
+        assert_eq!(frame.labels_version, 1);
+        assert_eq!(frame.labels[0].id, label_id);
+        assert_eq!(frame.labels[0].x, 5.0);
+        assert!(store.active_model().await.unwrap().is_some());
+        assert_eq!(store.classes().await.unwrap().len(), 1);
+        let migrations: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations")
+            .fetch_one(&store.pool)
+            .await
+            .unwrap();
+        assert_eq!(migrations, MIGRATOR.iter().count() as i64);
+        // The run the "dead" process left is found and marked.
+        let _ = store.mark_interrupted_runs(Origin::Engine).await.unwrap();
+        assert_eq!(
+            store.last_run().await.unwrap().unwrap().status,
+            RunStatus::Interrupted
+        );
+        assert!(store.integrity_check().await.unwrap());
+        store.close().await;
+    }
+}
+
+#[tokio::test]
+async fn open_reports_a_missing_folder_as_one_sentence() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("no-such-folder").join("needle.db");
+    match Store::open(&path).await {
+        Err(StoreError::Db(msg)) => {
+            assert!(msg.contains("no-such-folder"), "{msg}");
+            assert!(!msg.contains('\n'), "{msg}");
+        }
+        other => panic!("expected a Db error, got {other:?}"),
+    }
+}
