@@ -74,7 +74,7 @@ impl Store {
     pub async fn require_class(&self, name: &str) -> Result<ClassRow> {
         self.class_by_name(name)
             .await?
-            .ok_or_else(|| invalid(format!("There is no class named '{}'.", name.trim())))
+            .ok_or_else(|| invalid(format!("there is no class named '{}'", name.trim())))
     }
 
     /// All classes, in the order they were created.

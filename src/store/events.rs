@@ -31,7 +31,7 @@ fn check_kind(kind: &str) -> Result<()> {
         Ok(())
     } else {
         Err(invalid(format!(
-            "'{}' is not an event kind (lowercase letters, digits, '.' and '_').",
+            "'{}' is not an event kind (lowercase letters, digits, '.' and '_')",
             kind.chars().take(80).collect::<String>()
         )))
     }

@@ -80,7 +80,7 @@ impl Store {
         }
         if new.width == 0 || new.height == 0 {
             return Err(invalid(format!(
-                "An image of {}x{} pixels is empty.",
+                "an image of {}x{} pixels is empty",
                 new.width, new.height
             )));
         }

@@ -114,7 +114,7 @@ async fn check_class_on(conn: &mut SqliteConnection, class_id: i64) -> Result<()
         .await?;
     match found {
         Some(_) => Ok(()),
-        None => Err(invalid(format!("There is no class with id {class_id}."))),
+        None => Err(invalid(format!("there is no class with id {class_id}"))),
     }
 }
 
@@ -122,16 +122,16 @@ async fn check_class_on(conn: &mut SqliteConnection, class_id: i64) -> Result<()
 /// here than trained on.
 fn check_circle(image: &ImageRow, x: f64, y: f64, radius: f64) -> Result<()> {
     if !(x.is_finite() && y.is_finite() && radius.is_finite()) {
-        return Err(invalid("A label's x, y and radius must be finite numbers."));
+        return Err(invalid("a label's x, y and radius must be finite numbers"));
     }
     if radius <= 0.0 || radius > image.width.max(image.height) as f64 {
         return Err(invalid(format!(
-            "A label's radius must be above 0 and at most the image's size; it is {radius}."
+            "a label's radius must be above 0 and at most the image's size; it is {radius}"
         )));
     }
     if x < 0.0 || y < 0.0 || x > image.width as f64 || y > image.height as f64 {
         return Err(invalid(format!(
-            "The point ({x}, {y}) lies outside image {} ({}x{}).",
+            "the point ({x}, {y}) lies outside image {} ({}x{})",
             image.id, image.width, image.height
         )));
     }
@@ -186,7 +186,7 @@ async fn replace_frame_on(
 ) -> Result<FrameLabels> {
     if state == LabelState::None && !circles.is_empty() {
         return Err(invalid(
-            "A frame with labels cannot be in the state 'none'; save it as a draft or confirmed.",
+            "a frame with labels cannot be in the state 'none'; save it as a draft or confirmed",
         ));
     }
     let mut seen_classes = Vec::new();
@@ -433,7 +433,7 @@ impl Store {
     ) -> Result<Option<FrameLabels>> {
         check_origin_for_label(origin)?;
         if !confidence.is_finite() {
-            return Err(invalid("A draft's confidence must be a finite number."));
+            return Err(invalid("a draft's confidence must be a finite number"));
         }
         let mut tx = self.write().await?;
         let image = image_on(&mut tx, image_id).await?;

@@ -189,16 +189,16 @@ fn invalid(msg: impl Into<String>) -> StoreError {
 /// terminals and log lines).
 fn check_text(field: &str, value: &str, max_chars: usize) -> Result<()> {
     if value.trim().is_empty() {
-        return Err(invalid(format!("The {field} must not be empty.")));
+        return Err(invalid(format!("the {field} must not be empty")));
     }
     if value.chars().count() > max_chars {
         return Err(invalid(format!(
-            "The {field} is longer than {max_chars} characters."
+            "the {field} is longer than {max_chars} characters"
         )));
     }
     if value.chars().any(char::is_control) {
         return Err(invalid(format!(
-            "The {field} must not contain control characters."
+            "the {field} must not contain control characters"
         )));
     }
     Ok(())
@@ -209,7 +209,7 @@ fn check_text(field: &str, value: &str, max_chars: usize) -> Result<()> {
 fn check_json(field: &str, value: &str) -> Result<()> {
     serde_json::from_str::<serde_json::Value>(value)
         .map(|_| ())
-        .map_err(|e| invalid(format!("The {field} is not valid JSON: {e}.")))
+        .map_err(|e| invalid(format!("the {field} is not valid JSON: {e}")))
 }
 
 /// A lowercase hex sha256, as the content addresses are written.
@@ -222,7 +222,7 @@ fn check_sha256(value: &str) -> Result<()> {
         Ok(())
     } else {
         Err(invalid(format!(
-            "'{}' is not a sha256 (64 lowercase hex digits).",
+            "'{}' is not a sha256 (64 lowercase hex digits)",
             value.chars().take(80).collect::<String>()
         )))
     }
@@ -241,7 +241,7 @@ fn check_relative_path(field: &str, value: &str) -> Result<()> {
             .any(|part| part.is_empty() || part == "." || part == "..");
     if bad {
         return Err(invalid(format!(
-            "The {field} '{value}' is not a plain relative path inside the home folder."
+            "the {field} '{value}' is not a plain relative path inside the home folder"
         )));
     }
     Ok(())
@@ -252,7 +252,7 @@ fn check_origin_for_label(origin: Origin) -> Result<()> {
         Ok(())
     } else {
         Err(invalid(format!(
-            "A label cannot have the origin '{origin}'."
+            "a label cannot have the origin '{origin}'"
         )))
     }
 }

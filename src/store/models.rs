@@ -53,7 +53,7 @@ async fn model_on(conn: &mut SqliteConnection, id: i64) -> Result<ModelRow> {
 
 fn check_reason(reason: &str) -> Result<()> {
     if reason.chars().count() > 2000 {
-        return Err(invalid("A reason is longer than 2000 characters."));
+        return Err(invalid("a reason is longer than 2000 characters"));
     }
     Ok(())
 }
@@ -171,7 +171,7 @@ impl Store {
         if !allowed.contains(&target.state) {
             let allowed: Vec<&str> = allowed.iter().map(|s| s.as_str()).collect();
             return Err(invalid(format!(
-                "Model {id} is {}; only a {} model can be made active this way.",
+                "model {id} is {}; only a {} model can be made active this way",
                 target.state,
                 allowed.join(" or ")
             )));
@@ -210,7 +210,7 @@ impl Store {
         let target = model_on(&mut tx, id).await?;
         if target.state == ModelState::Active {
             return Err(invalid(format!(
-                "Model {id} is the active model; promote or roll back to another before rejecting it."
+                "model {id} is the active model; promote or roll back to another before rejecting it"
             )));
         }
         let row: ModelRow = sqlx::query_as(
@@ -263,7 +263,7 @@ impl Store {
         let target = model_on(&mut tx, id).await?;
         if target.state == ModelState::Active {
             return Err(invalid(format!(
-                "Model {id} is the active model and cannot be deleted."
+                "model {id} is the active model and cannot be deleted"
             )));
         }
         sqlx::query("DELETE FROM models WHERE id = ?")

@@ -54,7 +54,7 @@ fn check_seconds(seconds: f64) -> Result<()> {
         Ok(())
     } else {
         Err(invalid(format!(
-            "A run's time must be a non-negative number of seconds, not {seconds}."
+            "a run's time must be a non-negative number of seconds, not {seconds}"
         )))
     }
 }
@@ -70,7 +70,7 @@ impl Store {
     ) -> Result<RunRow> {
         if iterations_total < 1 {
             return Err(invalid(format!(
-                "A training run needs at least 1 iteration, not {iterations_total}."
+                "a training run needs at least 1 iteration, not {iterations_total}"
             )));
         }
         check_json("run config", config_json)?;
@@ -78,7 +78,7 @@ impl Store {
         let mut tx = self.write().await?;
         if let Some(other) = running_on(&mut tx).await? {
             return Err(invalid(format!(
-                "Training run {other} is still running; cancel it or wait for it to finish."
+                "training run {other} is still running; cancel it or wait for it to finish"
             )));
         }
         let now = now_ms();
@@ -111,7 +111,7 @@ impl Store {
     pub async fn update_run_progress(&self, id: i64, done: i64, seconds: f64) -> Result<()> {
         check_seconds(seconds)?;
         if done < 0 {
-            return Err(invalid("A run's iterations done cannot be negative."));
+            return Err(invalid("a run's iterations done cannot be negative"));
         }
         let mut tx = self.write().await?;
         let updated = sqlx::query(
@@ -129,10 +129,10 @@ impl Store {
         if updated == 0 {
             let run = run_on(&mut tx, id).await?;
             return Err(if run.status != RunStatus::Running {
-                invalid(format!("Training run {id} is {}, not running.", run.status))
+                invalid(format!("training run {id} is {}, not running", run.status))
             } else {
                 invalid(format!(
-                    "Training run {id} has {} iterations; {done} cannot be done.",
+                    "training run {id} has {} iterations; {done} cannot be done",
                     run.iterations_total
                 ))
             });
@@ -154,7 +154,7 @@ impl Store {
         let run = run_on(&mut tx, id).await?;
         if run.status != RunStatus::Running {
             return Err(invalid(format!(
-                "Training run {id} is {}; only a running run can finish.",
+                "training run {id} is {}; only a running run can finish",
                 run.status
             )));
         }
@@ -222,7 +222,7 @@ impl Store {
         let run = run_on(&mut tx, id).await?;
         if run.status != RunStatus::Running {
             return Err(invalid(format!(
-                "Training run {id} is {}, not running.",
+                "training run {id} is {}, not running",
                 run.status
             )));
         }
@@ -284,13 +284,13 @@ impl Store {
         let run = run_on(&mut tx, id).await?;
         if !matches!(run.status, RunStatus::Interrupted | RunStatus::Cancelled) {
             return Err(invalid(format!(
-                "Training run {id} is {}; only an interrupted or cancelled run can be resumed.",
+                "training run {id} is {}; only an interrupted or cancelled run can be resumed",
                 run.status
             )));
         }
         if let Some(other) = running_on(&mut tx).await? {
             return Err(invalid(format!(
-                "Training run {other} is still running; cancel it or wait for it to finish."
+                "training run {other} is still running; cancel it or wait for it to finish"
             )));
         }
         let row: RunRow = sqlx::query_as(

@@ -1137,3 +1137,113 @@ async fn open_reports_a_missing_folder_as_one_sentence() {
         other => panic!("expected a Db error, got {other:?}"),
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_creates_make_one_row() {
+    let (_dir, store) = fresh().await;
+    let mut handles = Vec::new();
+    for t in 0..16 {
+        let store = store.clone();
+        handles.push(tokio::spawn(async move {
+            let (img, created) = store.put_image(new_image(9), Origin::Web).await.unwrap();
+            let name = if t % 2 == 0 {
+                "Distance_Tube"
+            } else {
+                "distance_tube"
+            };
+            let class = store.ensure_class(name, Origin::Web).await.unwrap();
+            (img.id, created, class.id)
+        }));
+    }
+    let mut created = 0;
+    let mut ids = Vec::new();
+    for h in handles {
+        let (img, c, class) = h.await.unwrap();
+        created += usize::from(c);
+        ids.push((img, class));
+    }
+    assert_eq!(created, 1);
+    ids.dedup();
+    assert_eq!(ids.len(), 1);
+    assert_eq!(store.count_images().await.unwrap(), 1);
+    assert_eq!(store.classes().await.unwrap().len(), 1);
+    let events = all_events(&store).await;
+    assert_eq!(events.iter().filter(|e| e.kind == "image.add").count(), 1);
+    assert_eq!(
+        events.iter().filter(|e| e.kind == "class.create").count(),
+        1
+    );
+    store.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_frame_saves_apply_one_at_a_time() {
+    const EDITORS: usize = 16;
+    let (_dir, store) = fresh().await;
+    let (img, _) = store.put_image(new_image(1), Origin::Import).await.unwrap();
+    let class = store
+        .ensure_class("S40_40_G", Origin::Import)
+        .await
+        .unwrap();
+    let mut handles = Vec::new();
+    for t in 0..EDITORS {
+        let store = store.clone();
+        handles.push(tokio::spawn(async move {
+            let mut version = store.frame_labels(img.id).await.unwrap().labels_version;
+            loop {
+                // Each editor's frame has t+1 circles: a mixed result would show.
+                let circles: Vec<NewCircle> = (0..=t)
+                    .map(|k| circle(class.id, t as f64, k as f64))
+                    .collect();
+                let origin = if t % 2 == 0 { Origin::Web } else { Origin::Tui };
+                match store
+                    .save_frame_labels(img.id, version, &circles, LabelState::Confirmed, origin)
+                    .await
+                {
+                    Ok(frame) => return frame.labels_version,
+                    Err(StoreError::Conflict { current, .. }) => version = current.version(),
+                    Err(e) => panic!("an editor got {e}"),
+                }
+            }
+        }));
+    }
+    let mut versions = Vec::new();
+    for h in handles {
+        versions.push(h.await.unwrap());
+    }
+    versions.sort_unstable();
+    assert_eq!(versions, (1..=EDITORS as i64).collect::<Vec<_>>());
+    let frame = store.frame_labels(img.id).await.unwrap();
+    assert_eq!(frame.labels_version, EDITORS as i64);
+    // The frame is exactly one editor's save, not a mix.
+    let t = frame.labels[0].x;
+    assert_eq!(frame.labels.len(), t as usize + 1);
+    assert!(frame.labels.iter().all(|l| l.x == t));
+    store.close().await;
+}
+
+#[test]
+fn error_messages_are_one_sentence() {
+    let frame = FrameLabels {
+        image_id: 3,
+        labels_version: 7,
+        label_state: LabelState::Draft,
+        labels: vec![],
+    };
+    let e = StoreError::Conflict {
+        what: "image",
+        id: 3,
+        expected: 5,
+        current: Box::new(Current::Frame(frame)),
+    };
+    assert_eq!(
+        e.to_string(),
+        "image 3 was changed by someone else: the edit was based on version 5 but it is now \
+         at version 7; reload and try again"
+    );
+    let e = StoreError::NotFound {
+        what: "training run",
+        id: 4,
+    };
+    assert_eq!(e.to_string(), "training run 4 does not exist");
+}
