@@ -232,7 +232,8 @@ impl Store {
     }
 
     /// One frame's labels with the `labels_version` a whole-frame save must name. Read in
-    /// one transaction, so the version matches the labels.
+    /// one transaction, so the version matches the labels (read-only, so the deferred
+    /// `BEGIN` cannot hit the busy trap that writes avoid with `BEGIN IMMEDIATE`).
     pub async fn frame_labels(&self, image_id: i64) -> Result<FrameLabels> {
         let mut tx = self.pool.begin().await?;
         let frame = frame_on(&mut tx, image_id).await?;
