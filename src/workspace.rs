@@ -261,3 +261,77 @@ impl Workspace {
         Ok((table.names().to_vec(), out))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::dataset::{Dataset, DatasetMeta, ObjectMeta, SceneMeta};
+    use crate::data::import::{read_dir, Format};
+
+    fn write_dataset(dir: &Path) {
+        std::fs::create_dir_all(dir.join("rgb")).unwrap();
+        let mut scenes = Vec::new();
+        for (i, objs) in [vec![("Axis", 10.0, 12.0)], vec![("Axis", 30.0, 20.0), ("M20", 50.0, 40.0)]]
+            .into_iter()
+            .enumerate()
+        {
+            let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 3, y as u8 * 5, i as u8 * 90]));
+            let rel = format!("rgb/{i:06}.png");
+            img.save(dir.join(&rel)).unwrap();
+            scenes.push(SceneMeta {
+                id: format!("{i:06}"),
+                rgb: rel,
+                depth: None,
+                mask: None,
+                width: 64,
+                height: 48,
+                objects: objs
+                    .into_iter()
+                    .map(|(c, x, y)| ObjectMeta { class: c.into(), x, y, radius: 3.75, depth_mm: None })
+                    .collect(),
+            });
+        }
+        let meta = DatasetMeta {
+            format: "needle".into(),
+            version: 1,
+            classes: vec!["Axis".into(), "M20".into()],
+            source: "test".into(),
+            scenes,
+        };
+        Dataset::write_meta(dir, &meta).unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn import_is_idempotent_and_exports_every_circle() {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        write_dataset(&data);
+        let ws = Workspace::open(&tmp.path().join("home")).unwrap();
+        let store = ws.store().await.unwrap();
+        let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
+        let s = ws.import(&store, items, ImageSource::Import, &mut |_| {}).await.unwrap();
+        assert_eq!((s.imported, s.labels, s.duplicates, s.problems.len()), (2, 3, 0, 0));
+        let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
+        let s = ws.import(&store, items, ImageSource::Import, &mut |_| {}).await.unwrap();
+        assert_eq!((s.imported, s.duplicates), (0, 2));
+        assert_eq!(store.count_images().await.unwrap(), 2);
+
+        let (table, frames) = ws.labeled_frames(&store, false).await.unwrap();
+        assert_eq!(table.names(), &["Axis".to_string(), "M20".to_string()]);
+        assert_eq!(frames.len(), 2);
+        assert_eq!(frames[1].2.len(), 2);
+        assert_eq!(frames[1].2[1].class, ClassId(1));
+        assert_eq!(frames[0].1.rgb.dimensions(), (64, 48));
+
+        let (names, images) = ws.export_images(&store).await.unwrap();
+        let doc = crate::data::export::coco(&images, &names);
+        let (_, back) = crate::data::export::read_coco(&doc).unwrap();
+        assert_eq!(back, images);
+        assert_eq!(back[1].circles[1].x, 50.0);
+        // Files are content-addressed under the home and nothing escapes it.
+        let row = store.image(images[0].id).await.unwrap();
+        assert!(row.file.starts_with("images/"));
+        assert!(ws.path(&row.file).unwrap().exists());
+        assert!(ws.path("../etc/passwd").is_err());
+    }
+}
