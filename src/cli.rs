@@ -335,7 +335,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         let run = rt
             .block_on(store.runs())?
             .into_iter()
-            .find(|r| matches!(r.status, RunStatus::Interrupted | RunStatus::Cancelled | RunStatus::Failed))
+            .find(|r| matches!(r.status, RunStatus::Interrupted | RunStatus::Cancelled))
             .ok_or_else(|| BadInput("there is no interrupted or stopped training run to resume".into()))?;
         let cfg: TrainConfig = serde_json::from_value(run.config.clone())
             .context("the run's stored settings are unreadable")?;

@@ -1,0 +1,46 @@
+//! Helpers for the integration tests: they drive the real `needle` binary in a temp dir.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_needle"))
+}
+
+pub fn needle(home: &Path, args: &[&str]) -> Output {
+    Command::new(bin())
+        .arg("--home")
+        .arg(home)
+        .args(args)
+        .env_remove("NEEDLE_HOME")
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run needle")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts a failure with `code` whose stderr is one clear line without a panic trace.
+pub fn assert_clean_failure(o: &Output, code: i32, needle_text: &str) {
+    let err = stderr(o);
+    assert_eq!(o.status.code(), Some(code), "stderr: {err}");
+    assert!(err.contains(needle_text), "expected {needle_text:?} in {err:?}");
+    assert!(!err.contains("panicked") && !err.contains("RUST_BACKTRACE"), "{err}");
+    assert!(err.trim().lines().count() <= 2, "not one clear line: {err}");
+}
+
+/// The committed fixture: about 20 small synthetic scenes.
+pub fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/fixture")
+}
+
+pub fn sha256_file(p: &Path) -> String {
+    needle::data::sha256_hex(&std::fs::read(p).unwrap())
+}

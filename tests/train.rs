@@ -1,0 +1,170 @@
+//! `needle train` on the committed fixture with the `tiny` preset: the loss falls, the run
+//! is registered, a SIGKILLed run resumes to the same weights as one that never stopped,
+//! and bad input gives one clear line.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+use common::*;
+
+fn events(out: &str) -> Vec<serde_json::Value> {
+    out.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .collect()
+}
+
+const TRAIN: &[&str] = &[
+    "train", "--preset", "tiny", "--iterations", "30", "--checkpoint-every", "10", "--seed", "3", "--json",
+];
+
+fn with_data<'a>(args: &[&'a str], data: &'a str) -> Vec<&'a str> {
+    let mut v = args.to_vec();
+    v.extend(["--data", data]);
+    v
+}
+
+#[test]
+fn trains_on_the_workspace_labels_and_registers_the_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let o = needle(&home, &["import", fixture().to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = needle(
+        &home,
+        &["train", "--preset", "tiny", "--iterations", "60", "--checkpoint-every", "30", "--json",
+          "--lr", "0.002", "--weighting", "equal", "--tasks", "1-4"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ev = events(&stdout(&o));
+    let its: Vec<&serde_json::Value> = ev.iter().filter(|e| e["event"] == "iteration").collect();
+    assert_eq!(its.len(), 60);
+    let mean = |xs: &[&serde_json::Value], k: usize| {
+        xs.iter().map(|e| e["losses"][k].as_f64().unwrap()).sum::<f64>() / xs.len() as f64
+    };
+    // Task 2 (find every part) is the easiest signal: it must fall within a few dozen steps.
+    let (first, last) = (mean(&its[..10], 1), mean(&its[50..], 1));
+    assert!(last < first, "task 2 loss did not fall: {first} -> {last}");
+    for e in &its {
+        for k in 0..4 {
+            assert!(e["losses"][k].as_f64().unwrap().is_finite());
+        }
+    }
+    assert_eq!(ev.iter().filter(|e| e["event"] == "checkpoint").count(), 2);
+    let model = ev.iter().find(|e| e["event"] == "model").expect("model event");
+    assert_eq!(model["state"], "active", "the first model of a workspace is active");
+    let file = home.join(model["file"].as_str().unwrap());
+    assert_eq!(sha256_file(&file), model["sha256"].as_str().unwrap());
+    assert!(file.with_extension("json").exists(), "model card beside the weights");
+    let o = needle(&home, &["status", "--json"]);
+    let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(st["runs"][0]["status"], "finished");
+    assert_eq!(st["models"][0]["state"], "active");
+}
+
+#[test]
+fn a_run_killed_with_sigkill_resumes_to_the_same_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = fixture();
+    let data = data.to_str().unwrap();
+
+    // The reference: one uninterrupted run.
+    let o = needle(&tmp.path().join("a"), &with_data(TRAIN, data));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let reference = events(&stdout(&o));
+    let ref_sha = reference.iter().find(|e| e["event"] == "model").unwrap()["sha256"].clone();
+
+    // The same run, killed after its second checkpoint.
+    let home = tmp.path().join("b");
+    let mut child = Command::new(bin())
+        .arg("--home")
+        .arg(&home)
+        .args(with_data(TRAIN, data))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let reader = BufReader::new(child.stdout.take().unwrap());
+    for line in reader.lines() {
+        let line = line.unwrap();
+        if line.contains("\"checkpoint\"") && line.contains("\"iteration\":20") {
+            break;
+        }
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+
+    let o = needle(&home, &["status", "--json"]);
+    let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(st["runs"][0]["status"], "interrupted", "{st}");
+    assert!(st["models"].as_array().unwrap().is_empty());
+
+    let o = needle(&home, &["train", "--resume", "--json", "--data", data]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ev = events(&stdout(&o));
+    let started = ev.iter().find(|e| e["event"] == "started").unwrap();
+    assert_eq!(started["start_iteration"], 20);
+    assert_eq!(ev.iter().filter(|e| e["event"] == "iteration").count(), 10);
+    let sha = ev.iter().find(|e| e["event"] == "model").unwrap()["sha256"].clone();
+    assert_eq!(sha, ref_sha, "resumed weights differ from the uninterrupted run's");
+
+    // The losses of the last ten iterations are the reference's, exactly.
+    let tail = |evs: &[serde_json::Value]| -> Vec<String> {
+        evs.iter()
+            .filter(|e| e["event"] == "iteration" && e["iteration"].as_u64().unwrap() > 20)
+            .map(|e| e["losses"].to_string())
+            .collect()
+    };
+    assert_eq!(tail(&ev), tail(&reference));
+}
+
+#[test]
+fn bad_training_input_is_one_clear_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let data = fixture();
+    let data = data.to_str().unwrap();
+
+    let o = needle(&home, &["train", "--preset", "tiny", "--iterations", "5"]);
+    assert_clean_failure(&o, 2, "no labelled images");
+
+    let o = needle(&home, &["train", "--preset", "tiny", "--data", "/no/such/dir"]);
+    assert_clean_failure(&o, 2, "cannot read");
+
+    let o = needle(&home, &["train", "--preset", "tiny", "--data", data, "--holdout", "Gearbox"]);
+    assert_clean_failure(&o, 2, "unknown class \"Gearbox\" in --holdout");
+
+    let o = needle(&home, &["train", "--resume"]);
+    assert_clean_failure(&o, 2, "no interrupted or stopped training run");
+
+    // A run whose checkpoints are all corrupt cannot resume, and says so.
+    let mut child = Command::new(bin())
+        .arg("--home")
+        .arg(&home)
+        .args(with_data(TRAIN, data))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let reader = BufReader::new(child.stdout.take().unwrap());
+    for line in reader.lines() {
+        if line.unwrap().contains("\"checkpoint\"") {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    for e in std::fs::read_dir(home.join("runs")).unwrap().flatten() {
+        for f in std::fs::read_dir(e.path()).unwrap().flatten() {
+            if f.file_name().to_string_lossy().ends_with(".safetensors") {
+                std::fs::write(f.path(), b"not a tensor file").unwrap();
+            }
+        }
+    }
+    let o = needle(&home, &["train", "--resume", "--data", data]);
+    let err = stderr(&o);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(err.contains("no usable checkpoint"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
