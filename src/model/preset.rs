@@ -1,0 +1,401 @@
+//! Presets: the network's layer table and training hyperparameters as data (serde), stored
+//! with every checkpoint so that a model is rebuilt exactly as it was trained.
+//!
+//! `paper` is the authors' code's exact layer table (reference/original-code.md §2);
+//! `cpu` and `tiny` are the same table with every width scaled by a multiplier and a smaller
+//! input, so a preset other than `paper` is a choice of (multiplier, resolution).
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use super::{invalid, ModelError};
+
+/// The code's encoder table: conv output widths of the six gated stacks.
+const PAPER_STACKS: [&[usize]; 6] = [
+    &[64, 64],
+    &[128, 128],
+    &[256, 256, 256, 256],
+    &[512, 512, 512, 1024],
+    &[1024, 1024, 1024, 1024],
+    &[2048, 2048],
+];
+const PAPER_HEAD: [usize; 2] = [4096, 4096];
+const PAPER_DECODER: [usize; 2] = [1024, 256];
+const PAPER_VECTOR_CONVS: usize = 3;
+
+/// The provisional `cpu` preset, in ONE place: width multiplier and input size. The lead
+/// picks the final values by measurement (training time for 4000 iterations on 2 cores and
+/// how well it learns); 1/8 at 128x96 is what the reference reproduction used.
+pub const CPU_WIDTH: f64 = 1.0 / 8.0;
+pub const CPU_INPUT: (usize, usize) = (128, 96);
+/// Adam learning rate of the scaled-down presets (the reference reproduction's).
+pub const CPU_LR: f64 = 3e-4;
+
+/// The `tiny` preset, for tests: six stacks still, head kernel 1x1 (pool6 is 1x1 at 64x48).
+pub const TINY_WIDTH: f64 = 1.0 / 32.0;
+pub const TINY_INPUT: (usize, usize) = (64, 48);
+
+/// How the needle vector is scaled after L2 normalisation, which sets the gates' magnitude.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateNorm {
+    /// ‖v‖ = V, as the code: elements ≈ √V (≈67 at full width), and the scale compounds
+    /// over the six gated stacks (method-notes: the output then ignores the needle).
+    Code,
+    /// ‖v‖ = √V: elements of unit RMS.
+    UnitRms,
+    /// Each stack's slice normalised on its own to unit RMS (‖slice‖ = √width).
+    PerStack,
+}
+
+/// Input channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Channels {
+    Rgb,
+    Rgbd,
+}
+
+impl Channels {
+    pub fn in_channels(self) -> usize {
+        match self {
+            Channels::Rgb => 3,
+            Channels::Rgbd => 4,
+        }
+    }
+}
+
+impl FromStr for Channels {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().as_str() {
+            "rgb" => Ok(Channels::Rgb),
+            "rgbd" => Ok(Channels::Rgbd),
+            _ => invalid(format!("unknown channels '{s}', expected rgb or rgbd")),
+        }
+    }
+}
+
+impl fmt::Display for Channels {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Channels::Rgb => "rgb",
+            Channels::Rgbd => "rgbd",
+        })
+    }
+}
+
+/// Everything needed to build a network: the preset and the input channels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub preset: Preset,
+    pub channels: Channels,
+}
+
+/// A layer table plus the hyperparameters that go with it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Preset {
+    pub name: String,
+    pub input_width: usize,
+    pub input_height: usize,
+    /// Conv output widths of each of the 6 gated stacks; a stack's gate slice is as wide as
+    /// its last conv.
+    pub stacks: Vec<Vec<usize>>,
+    /// `[conp7_0, conv7_1]` widths; conp7_0 is VALID with a kernel of pool6's size.
+    pub head: Vec<usize>,
+    /// Number of 1x1 convs of width V (the vector length) in stack 8.
+    pub vector_convs: usize,
+    /// decv2 and decv3 output widths (= the widths of pool4 and pool3 they are added to).
+    pub decoder: [usize; 2],
+    /// Dropout probability (the paper's 15 %).
+    pub dropout: f32,
+    pub leaky_alpha: f64,
+    pub gate_norm: GateNorm,
+    /// Adam learning rate.
+    pub lr: f64,
+    pub batch: usize,
+}
+
+/// Output channels of decv4: the code has 2, only channel 1 is the belief map.
+pub const OUTPUT_CHANNELS: usize = 2;
+/// The belief map's channel in decv4's output.
+pub const BELIEF_CHANNEL: usize = 1;
+
+impl Preset {
+    /// The code's exact table at 256x192: 322,577,090 parameters with RGB-D. GPU only.
+    /// Gates use [`GateNorm::UnitRms`], not the code's ×V (see method-notes); the layer
+    /// table itself is unchanged.
+    pub fn paper() -> Self {
+        Preset {
+            name: "paper".into(),
+            input_width: 256,
+            input_height: 192,
+            stacks: PAPER_STACKS.iter().map(|s| s.to_vec()).collect(),
+            head: PAPER_HEAD.to_vec(),
+            vector_convs: PAPER_VECTOR_CONVS,
+            decoder: PAPER_DECODER,
+            dropout: 0.15,
+            leaky_alpha: 0.02,
+            gate_norm: GateNorm::UnitRms,
+            lr: 1e-5,
+            batch: 6,
+        }
+    }
+
+    /// The CPU default (provisional: see [`CPU_WIDTH`], [`CPU_INPUT`]).
+    pub fn cpu() -> Self {
+        let mut p = Self::scaled("cpu", CPU_WIDTH, CPU_INPUT.0, CPU_INPUT.1);
+        p.lr = CPU_LR;
+        p
+    }
+
+    /// For tests: width 1/32 at 64x48; a training step takes a fraction of a second.
+    pub fn tiny() -> Self {
+        let mut p = Self::scaled("tiny", TINY_WIDTH, TINY_INPUT.0, TINY_INPUT.1);
+        p.lr = CPU_LR;
+        p
+    }
+
+    pub fn names() -> &'static [&'static str] {
+        &["paper", "cpu", "tiny"]
+    }
+
+    pub fn by_name(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "cpu" => Some(Self::cpu()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// The paper's table with every width × `width_multiplier` (rounded, at least 1) at the
+    /// given input size. Other hyperparameters are the paper's (lr 1e-5 included: the named
+    /// scaled presets set their own).
+    pub fn scaled(
+        name: &str,
+        width_multiplier: f64,
+        input_width: usize,
+        input_height: usize,
+    ) -> Self {
+        let m = |c: usize| ((c as f64 * width_multiplier).round() as usize).max(1);
+        let paper = Self::paper();
+        Preset {
+            name: name.into(),
+            input_width,
+            input_height,
+            stacks: paper
+                .stacks
+                .iter()
+                .map(|s| s.iter().map(|&c| m(c)).collect())
+                .collect(),
+            head: paper.head.iter().map(|&c| m(c)).collect(),
+            decoder: [m(paper.decoder[0]), m(paper.decoder[1])],
+            ..paper
+        }
+    }
+
+    /// The needle vector's length V: the sum of the stacks' gate slice widths.
+    pub fn vector_len(&self) -> usize {
+        self.slice_widths().iter().sum()
+    }
+
+    /// Gate slice width of every stack (its last conv's width).
+    pub fn slice_widths(&self) -> Vec<usize> {
+        self.stacks
+            .iter()
+            .map(|s| s.last().copied().unwrap_or(0))
+            .collect()
+    }
+
+    /// Label circle radius at this input width: 15 px at 256 wide, scaled.
+    pub fn circle_radius(&self) -> f32 {
+        15.0 * self.input_width as f32 / 256.0
+    }
+
+    /// (H, W) each stack works at; entry 6 is pool6's output (the head's kernel). TF SAME
+    /// pooling rounds up.
+    pub fn stack_sizes(&self) -> Vec<(usize, usize)> {
+        let mut hw = (self.input_height, self.input_width);
+        let mut out = vec![hw];
+        for _ in 0..self.stacks.len() {
+            hw = (hw.0.div_ceil(2), hw.1.div_ceil(2));
+            out.push(hw);
+        }
+        out
+    }
+
+    /// The head's kernel (kh, kw) = pool6's output size.
+    pub fn head_kernel(&self) -> (usize, usize) {
+        self.stack_sizes()[self.stacks.len()]
+    }
+
+    /// Parameter count computed from the table (k_h·k_w·Cin·Cout + Cout per layer).
+    pub fn parameter_count(&self, channels: Channels) -> usize {
+        let layer = |k: usize, cin: usize, cout: usize| k * cin * cout + cout;
+        let mut n = 0;
+        let mut cin = channels.in_channels();
+        for stack in &self.stacks {
+            for &cout in stack {
+                n += layer(9, cin, cout);
+                cin = cout;
+            }
+        }
+        let c6 = cin;
+        let (kh, kw) = self.head_kernel();
+        let mut cin = cin;
+        for (i, &cout) in self.head.iter().enumerate() {
+            n += layer(if i == 0 { kh * kw } else { 1 }, cin, cout);
+            cin = cout;
+        }
+        let v = self.vector_len();
+        for _ in 0..self.vector_convs {
+            n += layer(1, cin, v);
+            cin = v;
+        }
+        n += layer(16, c6, self.decoder[0]);
+        n += layer(16, self.decoder[0], self.decoder[1]);
+        n += layer(256, self.decoder[1], OUTPUT_CHANNELS);
+        n
+    }
+
+    /// Checks that the table can be built: 6 non-empty stacks, positive widths, a 2-entry
+    /// head, decoder widths equal to the skips they are added to, sane hyperparameters.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let p = &self.name;
+        if self.stacks.len() != 6 {
+            return invalid(format!(
+                "preset {p}: {} stacks, expected 6",
+                self.stacks.len()
+            ));
+        }
+        if let Some(i) = self
+            .stacks
+            .iter()
+            .position(|s| s.is_empty() || s.contains(&0))
+        {
+            return invalid(format!(
+                "preset {p}: stack {} is empty or has a zero width",
+                i + 1
+            ));
+        }
+        if self.head.len() != 2 || self.head.contains(&0) {
+            return invalid(format!("preset {p}: head must be two positive widths"));
+        }
+        if self.vector_convs == 0 {
+            return invalid(format!("preset {p}: vector_convs must be at least 1"));
+        }
+        let w = self.slice_widths();
+        if self.decoder != [w[3], w[2]] {
+            return invalid(format!(
+                "preset {p}: decoder widths {:?} must equal the pool4 and pool3 widths [{}, {}]",
+                self.decoder, w[3], w[2]
+            ));
+        }
+        if self.input_width < 1 || self.input_height < 1 {
+            return invalid(format!("preset {p}: empty input size"));
+        }
+        if self.input_width > 4096 || self.input_height > 4096 {
+            return invalid(format!("preset {p}: input larger than 4096 px"));
+        }
+        let (kh, kw) = self.head_kernel();
+        if kh == 0 || kw == 0 {
+            return invalid(format!("preset {p}: head kernel is empty"));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return invalid(format!(
+                "preset {p}: dropout {} not in [0, 1)",
+                self.dropout
+            ));
+        }
+        if !(0.0..1.0).contains(&self.leaky_alpha) {
+            return invalid(format!(
+                "preset {p}: leaky_alpha {} not in [0, 1)",
+                self.leaky_alpha
+            ));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return invalid(format!(
+                "preset {p}: learning rate {} must be positive",
+                self.lr
+            ));
+        }
+        if self.batch == 0 {
+            return invalid(format!("preset {p}: batch must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_table_has_the_codes_parameter_count() {
+        let p = Preset::paper();
+        p.validate().unwrap();
+        assert_eq!(p.vector_len(), 4544);
+        assert_eq!(p.head_kernel(), (3, 4));
+        assert_eq!(p.parameter_count(Channels::Rgbd), 322_577_090);
+        // RGB drops conv1_1's fourth input channel: 9·64 weights.
+        assert_eq!(p.parameter_count(Channels::Rgb), 322_577_090 - 9 * 64);
+        assert_eq!(p.circle_radius(), 15.0);
+    }
+
+    #[test]
+    fn scaled_presets_follow_the_multiplier() {
+        let c = Preset::cpu();
+        c.validate().unwrap();
+        assert_eq!(c.slice_widths(), vec![8, 16, 32, 128, 128, 256]);
+        assert_eq!(c.vector_len(), 568);
+        assert_eq!(c.head_kernel(), (2, 2));
+        assert_eq!(c.stack_sizes()[5], (3, 4));
+        assert_eq!(c.circle_radius(), 7.5);
+        assert_eq!(c.lr, 3e-4);
+        let t = Preset::tiny();
+        t.validate().unwrap();
+        assert_eq!(t.stacks.len(), 6);
+        assert_eq!(t.head_kernel(), (1, 1));
+        assert_eq!(t.vector_len(), 2 + 4 + 8 + 32 + 32 + 64);
+        for n in Preset::names() {
+            assert_eq!(&Preset::by_name(n).unwrap().name, n);
+        }
+        assert!(Preset::by_name("huge").is_none());
+        let m = Preset::scaled("x", 1e-4, 256, 192);
+        assert!(m.stacks.iter().flatten().all(|&c| c == 1));
+        m.validate().unwrap();
+    }
+
+    #[test]
+    fn bad_presets_are_rejected_with_a_reason() {
+        let mut p = Preset::tiny();
+        p.stacks.pop();
+        assert!(p.validate().unwrap_err().to_string().contains("5 stacks"));
+        let mut p = Preset::tiny();
+        p.decoder[0] += 1;
+        assert!(p.validate().unwrap_err().to_string().contains("decoder"));
+        let mut p = Preset::tiny();
+        p.dropout = 1.0;
+        assert!(p.validate().is_err());
+        let mut p = Preset::tiny();
+        p.stacks[2] = vec![];
+        assert!(p.validate().is_err());
+    }
+
+    #[test]
+    fn presets_and_channels_round_trip_through_json() {
+        let cfg = ModelConfig {
+            preset: Preset::cpu(),
+            channels: Channels::Rgb,
+        };
+        let s = serde_json::to_string(&cfg).unwrap();
+        assert!(s.contains("\"unit_rms\"") && s.contains("\"rgb\""));
+        assert_eq!(serde_json::from_str::<ModelConfig>(&s).unwrap(), cfg);
+        assert_eq!("RGBD".parse::<Channels>().unwrap(), Channels::Rgbd);
+        assert!("rgba".parse::<Channels>().is_err());
+        assert_eq!(Channels::Rgbd.to_string(), "rgbd");
+    }
+}
