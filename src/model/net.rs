@@ -13,8 +13,9 @@
 //! - stack 7: `conv0` VALID with a kernel of pool6's size → 1x1, `conv1` 1x1; stack 8:
 //!   `vector_convs` 1x1 convs of width V; leaky ReLU after each but the last; then L2
 //!   normalisation and the [`GateNorm`] scale.
-//! - decoder (linear, as the code): decv2 4x4/2 from stack 6's output, + pool4; decv3 4x4/2,
-//!   + pool3; decv4 16x16/8 to 2 channels at input size; channel 1 is the belief map.
+//! - decoder (linear, as the code): decv2 4x4/2 from stack 6's output, plus pool4; decv3
+//!   4x4/2, plus pool3; decv4 16x16/8 to 2 channels at input size; channel 1 is the belief
+//!   map.
 //!   Transposed convs follow TF SAME output sizes: an odd skip size is met by cropping as TF
 //!   does, so any input size works.
 

@@ -64,10 +64,10 @@ pub fn conv_transpose(
     if cin != wcin {
         bail!("conv_transpose: input has {cin} channels, the kernel expects {wcin}")
     }
-    if stride == 0
-        || (h - 1) * stride + kh < 2 * padding + 1
-        || (wd - 1) * stride + kw < 2 * padding + 1
-    {
+    if h == 0 || wd == 0 || stride == 0 {
+        bail!("conv_transpose: empty input or zero stride")
+    }
+    if (h - 1) * stride + kh <= 2 * padding || (wd - 1) * stride + kw <= 2 * padding {
         bail!("conv_transpose: stride {stride} / padding {padding} leave no output")
     }
     check_bias(cout, b)?;

@@ -50,6 +50,30 @@ pub enum GateNorm {
     PerStack,
 }
 
+impl FromStr for GateNorm {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s.to_ascii_lowercase().replace('-', "_").as_str() {
+            "code" => Ok(GateNorm::Code),
+            "unit_rms" => Ok(GateNorm::UnitRms),
+            "per_stack" => Ok(GateNorm::PerStack),
+            _ => invalid(format!(
+                "unknown gate norm '{s}', expected code, unit_rms or per_stack"
+            )),
+        }
+    }
+}
+
+impl fmt::Display for GateNorm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            GateNorm::Code => "code",
+            GateNorm::UnitRms => "unit_rms",
+            GateNorm::PerStack => "per_stack",
+        })
+    }
+}
+
 /// Input channels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -245,7 +269,6 @@ impl Preset {
         }
         let c6 = cin;
         let (kh, kw) = self.head_kernel();
-        let mut cin = cin;
         for (i, &cout) in self.head.iter().enumerate() {
             n += layer(if i == 0 { kh * kw } else { 1 }, cin, cout);
             cin = cout;
@@ -397,5 +420,10 @@ mod tests {
         assert_eq!("RGBD".parse::<Channels>().unwrap(), Channels::Rgbd);
         assert!("rgba".parse::<Channels>().is_err());
         assert_eq!(Channels::Rgbd.to_string(), "rgbd");
+        for g in [GateNorm::Code, GateNorm::UnitRms, GateNorm::PerStack] {
+            assert_eq!(g.to_string().parse::<GateNorm>().unwrap(), g);
+        }
+        assert_eq!("unit-rms".parse::<GateNorm>().unwrap(), GateNorm::UnitRms);
+        assert!("l2".parse::<GateNorm>().is_err());
     }
 }
