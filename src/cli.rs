@@ -424,7 +424,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 _ => {}
             }
         };
-        let r = train::train(&cfg, &set, &run_dir, resume, &stop, &dev, &mut on_event);
+        let r = train::train(&cfg, &set, &run_dir, resume, &stop, &dev, None, &mut on_event);
         pb.finish_and_clear();
         Ok(r?)
     })();

@@ -21,7 +21,7 @@
 pub mod data;
 pub mod domain;
 pub mod model;
-// pub mod modelfile;
+pub mod modelfile;
 pub mod store;
-// pub mod train;
+pub mod train;
 pub mod workspace;

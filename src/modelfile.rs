@@ -47,20 +47,70 @@ impl From<crate::data::DataError> for ModelFileError {
     }
 }
 
-/// The network and its auxiliary weighting net in one VarMap (`net.*`, `aux.*`), so one
-/// file holds all a resume needs and every loader builds the same variable set.
+/// The network and the paper's auxiliary weighting net. They live in two VarMaps: a model
+/// file holds the network alone (inference needs nothing else), a training checkpoint
+/// holds both (an exact resume needs the auxnet too).
 pub struct Built {
     pub varmap: VarMap,
     pub net: OneShotNet,
+    pub aux_varmap: VarMap,
     pub aux: AuxNet,
 }
 
 pub fn build(cfg: &ModelConfig, device: &Device) -> Result<Built, crate::model::ModelError> {
     let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-    let net = OneShotNet::new(cfg, vb.pp("net"))?;
-    let aux = AuxNet::new(vb.pp("aux"))?;
-    Ok(Built { varmap, net, aux })
+    let net = OneShotNet::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+    let aux_varmap = VarMap::new();
+    let aux = AuxNet::new(VarBuilder::from_varmap(&aux_varmap, DType::F32, device))?;
+    Ok(Built {
+        varmap,
+        net,
+        aux_varmap,
+        aux,
+    })
+}
+
+impl Built {
+    /// Every variable of both nets by checkpoint name (the auxnet's start with `aux.`).
+    pub fn named_vars(&self) -> std::collections::BTreeMap<String, candle_core::Var> {
+        let mut out = std::collections::BTreeMap::new();
+        for vm in [&self.varmap, &self.aux_varmap] {
+            let data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
+            out.extend(data.iter().map(|(k, v)| (k.clone(), v.clone())));
+        }
+        out
+    }
+
+    /// Both nets' weights in one safetensors buffer.
+    pub fn checkpoint_bytes(&self) -> Result<Vec<u8>, crate::model::ModelError> {
+        let vars = self.named_vars();
+        safetensors::serialize(vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())), None)
+            .map_err(|e| crate::model::ModelError::Invalid(format!("cannot encode weights: {e}")))
+    }
+
+    /// Restores both nets from [`Built::checkpoint_bytes`], through the strict loader of
+    /// each (every variable present, same shapes, finite).
+    pub fn load_checkpoint_bytes(&self, bytes: &[u8]) -> Result<(), crate::model::ModelError> {
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
+            crate::model::ModelError::Invalid(format!("not a safetensors file: {e}"))
+        })?;
+        let (mut aux, mut net) = (Vec::new(), Vec::new());
+        for (name, view) in st.tensors() {
+            if name.starts_with("aux.") {
+                aux.push((name, view));
+            } else {
+                net.push((name, view));
+            }
+        }
+        let enc = |v: Vec<(String, safetensors::tensor::TensorView<'_>)>| {
+            safetensors::serialize(v, None).map_err(|e| {
+                crate::model::ModelError::Invalid(format!("cannot re-encode weights: {e}"))
+            })
+        };
+        let (net, aux) = (enc(net)?, enc(aux)?);
+        weights::load_safetensors(&self.varmap, &net)?;
+        weights::load_safetensors(&self.aux_varmap, &aux)
+    }
 }
 
 pub struct LoadedModel {

@@ -27,6 +27,11 @@ pub enum TrainEvent {
         iterations_per_second: f32,
         eta_seconds: f32,
     },
+    /// A periodic evaluation (learning curves): whatever the evaluation reported.
+    Eval {
+        iteration: u64,
+        metrics: serde_json::Value,
+    },
     Checkpoint {
         iteration: u64,
         file: String,

@@ -13,7 +13,7 @@ pub mod samples;
 use serde::{Deserialize, Serialize};
 
 pub use events::TrainEvent;
-pub use run::{train, TrainOutcome};
+pub use run::{train, EvalHook, TrainOutcome};
 pub use samples::{Sample, TrainSet};
 
 use crate::model::preset::{Channels, Preset};

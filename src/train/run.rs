@@ -17,7 +17,7 @@ use super::{TrainConfig, TrainError, TrainEvent, TrainSet};
 use crate::domain::geometry::target_mask;
 use crate::domain::{ClassId, Rng};
 use crate::model::losses::{self, TaskSet};
-use crate::model::net::init_weights;
+use crate::model::net::{init_weights, OneShotNet};
 use crate::model::preset::ModelConfig;
 use crate::model::weighting::{self, LossStats, Weighting};
 use crate::modelfile::{build, Built};
@@ -36,11 +36,15 @@ pub struct TrainOutcome {
     pub classes: Vec<String>,
 }
 
-fn named_vars(varmap: &VarMap) -> NamedVars {
-    let data = varmap.data().lock().unwrap_or_else(|p| p.into_inner());
-    data.iter().map(|(k, v)| (k.clone(), v.clone())).collect()
+/// A periodic evaluation during training (`needle train --eval-every N`): called with the
+/// iteration and the network in eval mode; its JSON result becomes a [`TrainEvent::Eval`].
+pub struct EvalHook<'a> {
+    pub every: u64,
+    #[allow(clippy::type_complexity)]
+    pub run: &'a mut dyn FnMut(u64, &OneShotNet) -> Result<serde_json::Value, TrainError>,
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn train(
     cfg: &TrainConfig,
     set: &TrainSet,
@@ -48,6 +52,7 @@ pub fn train(
     resume: bool,
     stop: &AtomicBool,
     device: &Device,
+    mut eval: Option<EvalHook<'_>>,
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainOutcome, TrainError> {
     cfg.validate()?;
@@ -77,11 +82,11 @@ pub fn train(
         channels: cfg.channels,
     };
     let built = build(&mcfg, device)?;
-    let vars = named_vars(&built.varmap);
+    let vars: NamedVars = built.named_vars();
     let params = AdamParams::with_lr(cfg.lr);
 
     let mut rng = Rng::derive(cfg.seed, 0x7EA1);
-    let mut stats = LossStats::default();
+    let mut stats = LossStats::new();
     let mut adam = Adam::new(params);
     let mut start = 0u64;
     let mut seconds_before = 0.0f64;
@@ -99,7 +104,7 @@ pub fn train(
                 "the checkpoint was made with another preset or channels".into(),
             ));
         }
-        weights::load_safetensors(&built.varmap, &l.weights)?;
+        built.load_checkpoint_bytes(&l.weights)?;
         let moments = candle_core::safetensors::load_buffer(&l.adam, device)?;
         adam = Adam::restore(params, l.meta.adam_step, moments, &vars, device)?;
         rng = l.meta.rng.clone();
@@ -109,6 +114,7 @@ pub fn train(
         last_losses = l.meta.last_losses;
     } else {
         init_weights(&built.varmap, cfg.seed)?;
+        init_weights(&built.aux_varmap, cfg.seed ^ 0xA0C5)?;
     }
 
     let class_names: Vec<String> = set.classes.names().to_vec();
@@ -132,7 +138,7 @@ pub fn train(
                 last: [Option<f32>; 4],
                 seconds: f64|
      -> Result<PathBuf, TrainError> {
-        let w = weights::to_safetensors(&built.varmap)?;
+        let w = built.checkpoint_bytes()?;
         let a = safetensors::serialize(adam.state_tensors(), None)
             .map_err(|e| TrainError::Checkpoint(format!("cannot encode optimizer state: {e}")))?;
         let meta = CheckpointMeta {
@@ -197,6 +203,15 @@ pub fn train(
             iterations_per_second: rate,
             eta_seconds: (cfg.iterations - it) as f32 / rate.max(1e-6),
         });
+        if let Some(hook) = eval.as_mut() {
+            if hook.every > 0 && (it % hook.every == 0 || it == cfg.iterations) {
+                let metrics = (hook.run)(it, &built.net)?;
+                on_event(TrainEvent::Eval {
+                    iteration: it,
+                    metrics,
+                });
+            }
+        }
         if it % cfg.checkpoint_every == 0 || it == cfg.iterations {
             let secs = seconds_before + t0.elapsed().as_secs_f64();
             let side = save(it, &rng, &stats, &adam, last_losses, secs)?;
