@@ -386,7 +386,20 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         let pb = if json { ProgressBar::hidden() } else { bar(cfg.iterations, "training") };
         let plain = !json && pb.is_hidden();
         let step_print = (cfg.iterations / 20).max(1);
+        // Every event also goes to the run's log: learning curves and reports read it.
+        std::fs::create_dir_all(&run_dir)
+            .with_context(|| format!("cannot create {}", run_dir.display()))?;
+        let log_path = run_dir.join(train::EVENTS_FILE);
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("cannot open {}", log_path.display()))?;
         let mut on_event = |e: TrainEvent| {
+            if let Ok(s) = serde_json::to_string(&e) {
+                use std::io::Write;
+                let _ = writeln!(log, "{s}");
+            }
             if json {
                 if let Ok(s) = serde_json::to_string(&e) {
                     println!("{s}");

@@ -13,6 +13,9 @@ pub mod samples;
 use serde::{Deserialize, Serialize};
 
 pub use events::TrainEvent;
+
+/// The run folder's event log, one JSON object per line (appended across resumes).
+pub const EVENTS_FILE: &str = "events.jsonl";
 pub use run::{train, EvalHook, TrainOutcome};
 pub use samples::{Sample, TrainSet};
 
