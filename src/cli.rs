@@ -363,10 +363,12 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             cfg.lr = lr;
         }
         cfg.validate().map_err(|e| BadInput(e.to_string()))?;
+        // Named before the run row exists, so the row records where its checkpoints go.
+        let dir = format!("runs/run-{}-{}", modelfile::now_ms(), std::process::id());
         let run = rt.block_on(store.start_run(
             cfg.iterations as i64,
             &serde_json::to_string(&cfg)?,
-            "runs/pending",
+            &dir,
             Origin::Cli,
         ))?;
         (run, cfg, false)
@@ -376,8 +378,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             cfg.iterations = n;
         }
     }
-    let run_rel = format!("runs/run-{}", run.id);
-    let run_dir = ws.path(&run_rel)?;
+    let run_dir = ws.path(&run.checkpoint_dir)?;
     let outcome = (|| -> Result<train::TrainOutcome> {
         let set = load_train_set(&ws, &store, &rt, a.data.as_deref(), &cfg, &dev)?;
         let stop = Arc::new(AtomicBool::new(false));
