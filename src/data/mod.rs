@@ -3,6 +3,7 @@
 //! RoboCup@Work scenes. Knows files and pixels; knows nothing of tensors, SQL or the UI.
 
 pub mod dataset;
+pub mod draw;
 pub mod export;
 pub mod image_io;
 pub mod import;
