@@ -301,7 +301,7 @@ fn write_examples() {
             .find(|(_, s)| want(s))
             .unwrap()
     };
-    let (ni, needle) = find(&|s| s.objects.len() == 1);
+    let (ni, needle) = find(&|s| s.objects.len() == 1 && s.objects[0].class == "Motor");
     needle.rgb.save(dir.join("needle.png")).unwrap();
     let (hi, hay) = find(&|s| (5..=7).contains(&s.objects.len()));
     let mut img = hay.rgb.clone();
