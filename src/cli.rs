@@ -11,8 +11,8 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use needle::data::import::{self, Format};
 use needle::data::image_io::DecodeLimits;
+use needle::data::import::{self, Format};
 use needle::data::synth::{self, SynthConfig};
 use needle::model::preset::{Channels, Preset};
 use needle::modelfile::{self, ModelCard};
@@ -31,7 +31,12 @@ use needle::workspace::Workspace;
 )]
 pub struct Cli {
     /// The workspace folder: needle.db (SQLite), images, models, training runs.
-    #[arg(long, global = true, env = "NEEDLE_HOME", default_value = "./needle-home")]
+    #[arg(
+        long,
+        global = true,
+        env = "NEEDLE_HOME",
+        default_value = "./needle-home"
+    )]
     pub home: PathBuf,
     /// More log output on stderr (also RUST_LOG).
     #[arg(long, short, global = true)]
@@ -203,7 +208,9 @@ fn synth_cmd(a: SynthArgs) -> Result<()> {
         bail!(BadInput("--scenes must be at least 1".into()));
     }
     if !(32..=4096).contains(&a.width) || !(24..=4096).contains(&a.height) {
-        bail!(BadInput("--width must be 32..4096 and --height 24..4096".into()));
+        bail!(BadInput(
+            "--width must be 32..4096 and --height 24..4096".into()
+        ));
     }
     if !(0.0..=1.0).contains(&a.needle_share) {
         bail!(BadInput("--needle-share must be between 0 and 1".into()));
@@ -319,7 +326,9 @@ fn parse_channels(s: &str) -> Result<Channels> {
     match s {
         "rgb" => Ok(Channels::Rgb),
         "rgbd" => Ok(Channels::Rgbd),
-        o => bail!(BadInput(format!("unknown --channels {o:?} (expected rgb or rgbd)"))),
+        o => bail!(BadInput(format!(
+            "unknown --channels {o:?} (expected rgb or rgbd)"
+        ))),
     }
 }
 
@@ -336,7 +345,9 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             .block_on(store.runs())?
             .into_iter()
             .find(|r| matches!(r.status, RunStatus::Interrupted | RunStatus::Cancelled))
-            .ok_or_else(|| BadInput("there is no interrupted or stopped training run to resume".into()))?;
+            .ok_or_else(|| {
+                BadInput("there is no interrupted or stopped training run to resume".into())
+            })?;
         let cfg: TrainConfig = serde_json::from_value(run.config.clone())
             .context("the run's stored settings are unreadable")?;
         let run = rt.block_on(store.resume_run(run.id, Origin::Cli))?;
@@ -384,7 +395,11 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         let stop = Arc::new(AtomicBool::new(false));
         install_ctrlc(stop.clone());
         let json = a.json;
-        let pb = if json { ProgressBar::hidden() } else { bar(cfg.iterations, "training") };
+        let pb = if json {
+            ProgressBar::hidden()
+        } else {
+            bar(cfg.iterations, "training")
+        };
         let plain = !json && pb.is_hidden();
         let step_print = (cfg.iterations / 20).max(1);
         // Every event also goes to the run's log: learning curves and reports read it.
@@ -407,7 +422,13 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 }
             }
             match &e {
-                TrainEvent::Started { start_iteration, pairs, classes, parameters, .. } => {
+                TrainEvent::Started {
+                    start_iteration,
+                    pairs,
+                    classes,
+                    parameters,
+                    ..
+                } => {
                     pb.set_position(*start_iteration);
                     if !json {
                         eprintln!(
@@ -416,7 +437,14 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                         );
                     }
                 }
-                TrainEvent::Iteration { iteration, total, losses, total_loss, eta_seconds, .. } => {
+                TrainEvent::Iteration {
+                    iteration,
+                    total,
+                    losses,
+                    total_loss,
+                    eta_seconds,
+                    ..
+                } => {
                     pb.set_position(*iteration);
                     let l: Vec<String> = losses
                         .iter()
@@ -438,7 +466,16 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 _ => {}
             }
         };
-        let r = train::train(&cfg, &set, &run_dir, resume, &stop, &dev, None, &mut on_event);
+        let r = train::train(
+            &cfg,
+            &set,
+            &run_dir,
+            resume,
+            &stop,
+            &dev,
+            None,
+            &mut on_event,
+        );
         pb.finish_and_clear();
         Ok(r?)
     })();
@@ -449,11 +486,19 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             let bad = e.downcast_ref::<train::TrainError>().is_some_and(|t| {
                 matches!(t, train::TrainError::Config(_) | train::TrainError::Data(_))
             });
-            return Err(if bad { BadInput(format!("{e:#}")).into() } else { e });
+            return Err(if bad {
+                BadInput(format!("{e:#}")).into()
+            } else {
+                e
+            });
         }
     };
     if outcome.stopped {
-        rt.block_on(store.update_run_progress(run.id, outcome.iterations_done as i64, outcome.seconds))?;
+        rt.block_on(store.update_run_progress(
+            run.id,
+            outcome.iterations_done as i64,
+            outcome.seconds,
+        ))?;
         rt.block_on(store.cancel_run(run.id, Origin::Cli))?;
         bail!(Interrupted(format!(
             "stopped at iteration {} after saving a checkpoint; continue with: needle train --resume",
@@ -497,11 +542,15 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 training_run_id: Some(run.id),
             })
             .await?;
-        store.finish_run(run.id, Some(m.id), outcome.seconds, Origin::Cli).await?;
+        store
+            .finish_run(run.id, Some(m.id), outcome.seconds, Origin::Cli)
+            .await?;
         // A fresh workspace gets its first model active at once; later models wait for
         // the gate (evaluation against the active one).
         let promoted = if store.active_model().await?.is_none() {
-            store.promote(m.id, Origin::Cli, Some("first model of this workspace")).await?;
+            store
+                .promote(m.id, Origin::Cli, Some("first model of this workspace"))
+                .await?;
             true
         } else {
             false
@@ -550,7 +599,13 @@ fn load_train_set(
                 .into_iter()
                 .map(|(id, f, c)| (format!("image {id}"), f, c))
                 .collect();
-            Ok(TrainSet::from_frames(classes, &frames, &cfg.preset, cfg.channels, dev)?)
+            Ok(TrainSet::from_frames(
+                classes,
+                &frames,
+                &cfg.preset,
+                cfg.channels,
+                dev,
+            )?)
         }
     }
 }
@@ -590,7 +645,14 @@ fn status_cmd(home: &std::path::Path, a: StatusArgs) -> Result<()> {
     }
     println!("workspace {}", ws.root.display());
     println!("  images:  {images}");
-    println!("  classes: {}", classes.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "));
+    println!(
+        "  classes: {}",
+        classes
+            .iter()
+            .map(|c| c.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     println!("  models:");
     for m in &models {
         println!("    {:>4}  {:<9}  {}", m.id, m.state.as_str(), m.file);

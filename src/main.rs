@@ -16,11 +16,18 @@ fn main() -> ExitCode {
             .map(|s| s.to_string())
             .or_else(|| info.payload().downcast_ref::<String>().cloned())
             .unwrap_or_default();
-        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
         eprintln!("needle: internal error: {msg}{at} (please report this)");
     }));
     let cli = cli::Cli::parse();
-    let filter = if cli.verbose { "needle=debug,info" } else { "needle=info,warn" };
+    let filter = if cli.verbose {
+        "needle=debug,info"
+    } else {
+        "needle=info,warn"
+    };
     let _ = tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -84,8 +84,11 @@ impl Built {
     /// Both nets' weights in one safetensors buffer.
     pub fn checkpoint_bytes(&self) -> Result<Vec<u8>, crate::model::ModelError> {
         let vars = self.named_vars();
-        safetensors::serialize(vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())), None)
-            .map_err(|e| crate::model::ModelError::Invalid(format!("cannot encode weights: {e}")))
+        safetensors::serialize(
+            vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())),
+            None,
+        )
+        .map_err(|e| crate::model::ModelError::Invalid(format!("cannot encode weights: {e}")))
     }
 
     /// Restores both nets from [`Built::checkpoint_bytes`], through the strict loader of
@@ -133,7 +136,11 @@ pub fn card_path(weights: &Path) -> PathBuf {
 }
 
 /// Writes `dir/model-<sha16>.safetensors` and its card; returns the weights path.
-pub fn write(dir: &Path, weights_bytes: &[u8], mut card: ModelCard) -> Result<PathBuf, ModelFileError> {
+pub fn write(
+    dir: &Path,
+    weights_bytes: &[u8],
+    mut card: ModelCard,
+) -> Result<PathBuf, ModelFileError> {
     std::fs::create_dir_all(dir)
         .map_err(|e| ModelFileError::Io(format!("cannot create {}: {e}", dir.display())))?;
     card.sha256 = sha256_hex(weights_bytes);
@@ -166,8 +173,9 @@ pub fn read_card(path: &Path) -> Result<ModelCard, ModelFileError> {
 /// finiteness.
 pub fn load(path: &Path, device: &Device) -> Result<LoadedModel, ModelFileError> {
     let card = read_card(path)?;
-    let bytes = std::fs::read(path)
-        .map_err(|e| ModelFileError::Io(format!("cannot read the model {}: {e}", path.display())))?;
+    let bytes = std::fs::read(path).map_err(|e| {
+        ModelFileError::Io(format!("cannot read the model {}: {e}", path.display()))
+    })?;
     if sha256_hex(&bytes) != card.sha256 {
         return Err(ModelFileError::Invalid(format!(
             "the model {} is corrupt (its sha256 does not match its card)",

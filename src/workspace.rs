@@ -9,7 +9,9 @@ use crate::data::image_io::{self, DecodeLimits};
 use crate::data::import::{ImportItem, ItemResult};
 use crate::data::{sha256_hex, write_atomic, DataError, Frame};
 use crate::domain::{Circle, ClassId, ClassTable};
-use crate::store::{ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError};
+use crate::store::{
+    ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkspaceError {
@@ -43,7 +45,10 @@ impl Workspace {
         };
         for d in [ws.images_dir(), ws.models_dir(), ws.runs_dir()] {
             std::fs::create_dir_all(&d).map_err(|e| {
-                WorkspaceError::Io(format!("cannot create the workspace folder {}: {e}", d.display()))
+                WorkspaceError::Io(format!(
+                    "cannot create the workspace folder {}: {e}",
+                    d.display()
+                ))
             })?;
         }
         Ok(ws)
@@ -85,8 +90,9 @@ impl Workspace {
         let abs = self.root.join(&rel);
         if !abs.exists() {
             if let Some(p) = abs.parent() {
-                std::fs::create_dir_all(p)
-                    .map_err(|e| WorkspaceError::Io(format!("cannot create {}: {e}", p.display())))?;
+                std::fs::create_dir_all(p).map_err(|e| {
+                    WorkspaceError::Io(format!("cannot create {}: {e}", p.display()))
+                })?;
             }
             write_atomic(&abs, bytes)?;
         }
@@ -135,7 +141,13 @@ impl Workspace {
             });
         }
         store
-            .save_frame_labels(row.id, row.labels_version, &circles, LabelState::Confirmed, origin)
+            .save_frame_labels(
+                row.id,
+                row.labels_version,
+                &circles,
+                LabelState::Confirmed,
+                origin,
+            )
             .await?;
         Ok((true, circles.len()))
     }
@@ -168,10 +180,16 @@ impl Workspace {
     }
 
     /// The store's classes as a table (ordered by id) and the map from store ids.
-    pub async fn class_table(&self, store: &Store) -> Result<(ClassTable, Vec<i64>), WorkspaceError> {
+    pub async fn class_table(
+        &self,
+        store: &Store,
+    ) -> Result<(ClassTable, Vec<i64>), WorkspaceError> {
         let rows = store.classes().await?;
         let ids = rows.iter().map(|c| c.id).collect();
-        Ok((ClassTable::new(rows.into_iter().map(|c| c.name).collect()), ids))
+        Ok((
+            ClassTable::new(rows.into_iter().map(|c| c.name).collect()),
+            ids,
+        ))
     }
 
     /// Reads an image row's colour (and depth) from its files.
@@ -242,12 +260,14 @@ impl Workspace {
                 .await?
                 .into_iter()
                 .filter_map(|l| {
-                    ids.iter().position(|&i| i == l.class_id).map(|k| ExportCircle {
-                        class: k,
-                        x: l.x as f32,
-                        y: l.y as f32,
-                        radius: l.radius as f32,
-                    })
+                    ids.iter()
+                        .position(|&i| i == l.class_id)
+                        .map(|k| ExportCircle {
+                            class: k,
+                            x: l.x as f32,
+                            y: l.y as f32,
+                            radius: l.radius as f32,
+                        })
                 })
                 .collect();
             out.push(ExportImage {
@@ -271,11 +291,16 @@ mod tests {
     fn write_dataset(dir: &Path) {
         std::fs::create_dir_all(dir.join("rgb")).unwrap();
         let mut scenes = Vec::new();
-        for (i, objs) in [vec![("Axis", 10.0, 12.0)], vec![("Axis", 30.0, 20.0), ("M20", 50.0, 40.0)]]
-            .into_iter()
-            .enumerate()
+        for (i, objs) in [
+            vec![("Axis", 10.0, 12.0)],
+            vec![("Axis", 30.0, 20.0), ("M20", 50.0, 40.0)],
+        ]
+        .into_iter()
+        .enumerate()
         {
-            let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 3, y as u8 * 5, i as u8 * 90]));
+            let img = image::RgbImage::from_fn(64, 48, |x, y| {
+                image::Rgb([x as u8 * 3, y as u8 * 5, i as u8 * 90])
+            });
             let rel = format!("rgb/{i:06}.png");
             img.save(dir.join(&rel)).unwrap();
             scenes.push(SceneMeta {
@@ -287,7 +312,13 @@ mod tests {
                 height: 48,
                 objects: objs
                     .into_iter()
-                    .map(|(c, x, y)| ObjectMeta { class: c.into(), x, y, radius: 3.75, depth_mm: None })
+                    .map(|(c, x, y)| ObjectMeta {
+                        class: c.into(),
+                        x,
+                        y,
+                        radius: 3.75,
+                        depth_mm: None,
+                    })
                     .collect(),
             });
         }
@@ -309,10 +340,19 @@ mod tests {
         let ws = Workspace::open(&tmp.path().join("home")).unwrap();
         let store = ws.store().await.unwrap();
         let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
-        let s = ws.import(&store, items, ImageSource::Import, &mut |_| {}).await.unwrap();
-        assert_eq!((s.imported, s.labels, s.duplicates, s.problems.len()), (2, 3, 0, 0));
+        let s = ws
+            .import(&store, items, ImageSource::Import, &mut |_| {})
+            .await
+            .unwrap();
+        assert_eq!(
+            (s.imported, s.labels, s.duplicates, s.problems.len()),
+            (2, 3, 0, 0)
+        );
         let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
-        let s = ws.import(&store, items, ImageSource::Import, &mut |_| {}).await.unwrap();
+        let s = ws
+            .import(&store, items, ImageSource::Import, &mut |_| {})
+            .await
+            .unwrap();
         assert_eq!((s.imported, s.duplicates), (0, 2));
         assert_eq!(store.count_images().await.unwrap(), 2);
 

@@ -15,7 +15,10 @@ fn bad_arguments_give_usage_errors_not_traces() {
     let o = needle(home.path(), &["import", "/definitely/not/here"]);
     assert_clean_failure(&o, 2, "is not a folder");
 
-    let o = needle(home.path(), &["import", home.path().to_str().unwrap(), "--format", "xml"]);
+    let o = needle(
+        home.path(),
+        &["import", home.path().to_str().unwrap(), "--format", "xml"],
+    );
     assert_clean_failure(&o, 2, "unknown format");
 
     let o = needle(home.path(), &["train", "--preset", "huge"]);
@@ -54,8 +57,19 @@ fn synth_is_byte_identical_for_a_seed() {
         let out = tmp.path().join(name);
         let o = needle(
             tmp.path(),
-            &["synth", "--out", out.to_str().unwrap(), "--scenes", "6", "--seed", seed,
-              "--width", "160", "--height", "120"],
+            &[
+                "synth",
+                "--out",
+                out.to_str().unwrap(),
+                "--scenes",
+                "6",
+                "--seed",
+                seed,
+                "--width",
+                "160",
+                "--height",
+                "120",
+            ],
         );
         assert!(o.status.success(), "{}", stderr(&o));
         out
@@ -69,7 +83,10 @@ fn synth_is_byte_identical_for_a_seed() {
             let p = d.join(sub);
             for e in std::fs::read_dir(&p).unwrap().flatten() {
                 if e.file_type().unwrap().is_file() {
-                    v.push((format!("{sub}/{}", e.file_name().to_string_lossy()), sha256_file(&e.path())));
+                    v.push((
+                        format!("{sub}/{}", e.file_name().to_string_lossy()),
+                        sha256_file(&e.path()),
+                    ));
                 }
             }
         }
@@ -79,7 +96,10 @@ fn synth_is_byte_identical_for_a_seed() {
     assert_eq!(files(&a), files(&b));
     assert_ne!(files(&a), files(&c));
     // The output opens as a dataset, and a second run into the same folder is refused.
-    let o = needle(tmp.path(), &["synth", "--out", a.to_str().unwrap(), "--scenes", "2"]);
+    let o = needle(
+        tmp.path(),
+        &["synth", "--out", a.to_str().unwrap(), "--scenes", "2"],
+    );
     assert_clean_failure(&o, 2, "already holds a dataset");
 }
 
@@ -114,11 +134,18 @@ fn import_of_each_format_reports_bad_files_and_keeps_going() {
     bomb[20..24].copy_from_slice(&60_000u32.to_be_bytes());
     std::fs::write(folder.join("bomb.png"), &bomb).unwrap();
     std::fs::write(folder.join("text.jpg"), b"hello").unwrap();
-    let o = needle(&home, &["import", folder.to_str().unwrap(), "--format", "folder"]);
+    let o = needle(
+        &home,
+        &["import", folder.to_str().unwrap(), "--format", "folder"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
     for f in ["truncated.png", "bomb.png", "text.jpg"] {
-        assert_eq!(err.lines().filter(|l| l.contains(f)).count(), 1, "{f}: {err}");
+        assert_eq!(
+            err.lines().filter(|l| l.contains(f)).count(),
+            1,
+            "{f}: {err}"
+        );
     }
     assert!(!err.contains("panicked"));
     assert!(stdout(&o).contains("imported 1 images"), "{}", stdout(&o));
@@ -127,7 +154,10 @@ fn import_of_each_format_reports_bad_files_and_keeps_going() {
     let bad = tmp.path().join("bad");
     std::fs::create_dir_all(&bad).unwrap();
     std::fs::write(bad.join("x.png"), b"\x89PNG\r\n\x1a\n").unwrap();
-    let o = needle(&home, &["import", bad.to_str().unwrap(), "--format", "folder"]);
+    let o = needle(
+        &home,
+        &["import", bad.to_str().unwrap(), "--format", "folder"],
+    );
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 
     // The authors' RoboCup@Work layout.
@@ -143,17 +173,37 @@ fn import_of_each_format_reports_bad_files_and_keeps_going() {
     )
     .unwrap();
     std::fs::write(rc.join("coords/orphan.npy"), b"garbage").unwrap();
-    let o = needle(&home, &["import", rc.to_str().unwrap(), "--format", "robocup", "--json"]);
+    let o = needle(
+        &home,
+        &[
+            "import",
+            rc.to_str().unwrap(),
+            "--format",
+            "robocup",
+            "--json",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let s: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
-    assert_eq!((s["imported"].as_u64(), s["labels"].as_u64()), (Some(1), Some(2)));
+    assert_eq!(
+        (s["imported"].as_u64(), s["labels"].as_u64()),
+        (Some(1), Some(2))
+    );
 
     // The store holds it all, with classes from both sources.
     let o = needle(&home, &["status", "--json"]);
     let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     assert_eq!(st["images"].as_u64().unwrap(), n + 2);
-    let names: Vec<&str> = st["classes"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect();
-    assert!(names.contains(&"S40_40_G") && names.contains(&"Axis"), "{names:?}");
+    let names: Vec<&str> = st["classes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert!(
+        names.contains(&"S40_40_G") && names.contains(&"Axis"),
+        "{names:?}"
+    );
 }
 
 #[test]
@@ -163,7 +213,10 @@ fn export_writes_every_circle_as_polygon_and_keypoint() {
     let o = needle(&home, &["import", fixture().to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = tmp.path().join("coco.json");
-    let o = needle(&home, &["export", out.to_str().unwrap(), "--format", "coco"]);
+    let o = needle(
+        &home,
+        &["export", out.to_str().unwrap(), "--format", "coco"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
     let (classes, images) = needle::data::export::read_coco(&doc).unwrap();

@@ -16,7 +16,16 @@ fn events(out: &str) -> Vec<serde_json::Value> {
 }
 
 const TRAIN: &[&str] = &[
-    "train", "--preset", "tiny", "--iterations", "30", "--checkpoint-every", "10", "--seed", "3", "--json",
+    "train",
+    "--preset",
+    "tiny",
+    "--iterations",
+    "30",
+    "--checkpoint-every",
+    "10",
+    "--seed",
+    "3",
+    "--json",
 ];
 
 fn with_data<'a>(args: &[&'a str], data: &'a str) -> Vec<&'a str> {
@@ -33,15 +42,32 @@ fn trains_on_the_workspace_labels_and_registers_the_model() {
     assert!(o.status.success(), "{}", stderr(&o));
     let o = needle(
         &home,
-        &["train", "--preset", "tiny", "--iterations", "60", "--checkpoint-every", "30", "--json",
-          "--lr", "0.002", "--weighting", "equal", "--tasks", "1-4"],
+        &[
+            "train",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "60",
+            "--checkpoint-every",
+            "30",
+            "--json",
+            "--lr",
+            "0.002",
+            "--weighting",
+            "equal",
+            "--tasks",
+            "1-4",
+        ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     let ev = events(&stdout(&o));
     let its: Vec<&serde_json::Value> = ev.iter().filter(|e| e["event"] == "iteration").collect();
     assert_eq!(its.len(), 60);
     let mean = |xs: &[&serde_json::Value], k: usize| {
-        xs.iter().map(|e| e["losses"][k].as_f64().unwrap()).sum::<f64>() / xs.len() as f64
+        xs.iter()
+            .map(|e| e["losses"][k].as_f64().unwrap())
+            .sum::<f64>()
+            / xs.len() as f64
     };
     // Task 2 (find every part) is the easiest signal: it must fall within a few dozen steps.
     let (first, last) = (mean(&its[..10], 1), mean(&its[50..], 1));
@@ -52,11 +78,20 @@ fn trains_on_the_workspace_labels_and_registers_the_model() {
         }
     }
     assert_eq!(ev.iter().filter(|e| e["event"] == "checkpoint").count(), 2);
-    let model = ev.iter().find(|e| e["event"] == "model").expect("model event");
-    assert_eq!(model["state"], "active", "the first model of a workspace is active");
+    let model = ev
+        .iter()
+        .find(|e| e["event"] == "model")
+        .expect("model event");
+    assert_eq!(
+        model["state"], "active",
+        "the first model of a workspace is active"
+    );
     let file = home.join(model["file"].as_str().unwrap());
     assert_eq!(sha256_file(&file), model["sha256"].as_str().unwrap());
-    assert!(file.with_extension("json").exists(), "model card beside the weights");
+    assert!(
+        file.with_extension("json").exists(),
+        "model card beside the weights"
+    );
     let o = needle(&home, &["status", "--json"]);
     let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     assert_eq!(st["runs"][0]["status"], "finished");
@@ -107,7 +142,10 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_weights() {
     assert_eq!(started["start_iteration"], 20);
     assert_eq!(ev.iter().filter(|e| e["event"] == "iteration").count(), 10);
     let sha = ev.iter().find(|e| e["event"] == "model").unwrap()["sha256"].clone();
-    assert_eq!(sha, ref_sha, "resumed weights differ from the uninterrupted run's");
+    assert_eq!(
+        sha, ref_sha,
+        "resumed weights differ from the uninterrupted run's"
+    );
 
     // The losses of the last ten iterations are the reference's, exactly.
     let tail = |evs: &[serde_json::Value]| -> Vec<String> {
@@ -129,10 +167,24 @@ fn bad_training_input_is_one_clear_line() {
     let o = needle(&home, &["train", "--preset", "tiny", "--iterations", "5"]);
     assert_clean_failure(&o, 2, "no labelled images");
 
-    let o = needle(&home, &["train", "--preset", "tiny", "--data", "/no/such/dir"]);
+    let o = needle(
+        &home,
+        &["train", "--preset", "tiny", "--data", "/no/such/dir"],
+    );
     assert_clean_failure(&o, 2, "cannot read");
 
-    let o = needle(&home, &["train", "--preset", "tiny", "--data", data, "--holdout", "Gearbox"]);
+    let o = needle(
+        &home,
+        &[
+            "train",
+            "--preset",
+            "tiny",
+            "--data",
+            data,
+            "--holdout",
+            "Gearbox",
+        ],
+    );
     assert_clean_failure(&o, 2, "unknown class \"Gearbox\" in --holdout");
 
     let o = needle(&home, &["train", "--resume"]);

@@ -86,12 +86,19 @@ fn round2(v: f64) -> f64 {
 /// keypoint as centre and the radius from the area (what other tools leave intact).
 pub fn read_coco(doc: &Value) -> Result<(Vec<String>, Vec<ExportImage>), DataError> {
     let bad = |m: &str| DataError::Invalid(format!("not a COCO label file: {m}"));
-    let cats = doc["categories"].as_array().ok_or_else(|| bad("no categories"))?;
+    let cats = doc["categories"]
+        .as_array()
+        .ok_or_else(|| bad("no categories"))?;
     let mut ids = Vec::new();
     let mut names = Vec::new();
     for c in cats {
         ids.push(c["id"].as_i64().ok_or_else(|| bad("category without id"))?);
-        names.push(c["name"].as_str().ok_or_else(|| bad("category without name"))?.to_string());
+        names.push(
+            c["name"]
+                .as_str()
+                .ok_or_else(|| bad("category without name"))?
+                .to_string(),
+        );
     }
     let mut images: Vec<ExportImage> = doc["images"]
         .as_array()
@@ -107,9 +114,17 @@ pub fn read_coco(doc: &Value) -> Result<(Vec<String>, Vec<ExportImage>), DataErr
             })
         })
         .collect::<Result<_, DataError>>()?;
-    for a in doc["annotations"].as_array().ok_or_else(|| bad("no annotations"))? {
-        let cat = a["category_id"].as_i64().ok_or_else(|| bad("annotation without category"))?;
-        let class = ids.iter().position(|&i| i == cat).ok_or_else(|| bad("unknown category"))?;
+    for a in doc["annotations"]
+        .as_array()
+        .ok_or_else(|| bad("no annotations"))?
+    {
+        let cat = a["category_id"]
+            .as_i64()
+            .ok_or_else(|| bad("annotation without category"))?;
+        let class = ids
+            .iter()
+            .position(|&i| i == cat)
+            .ok_or_else(|| bad("unknown category"))?;
         let (x, y, radius) = if a["circle"].is_object() {
             (
                 a["circle"]["x"].as_f64().unwrap_or(0.0),
@@ -117,7 +132,9 @@ pub fn read_coco(doc: &Value) -> Result<(Vec<String>, Vec<ExportImage>), DataErr
                 a["circle"]["radius"].as_f64().unwrap_or(0.0),
             )
         } else {
-            let kp = a["keypoints"].as_array().ok_or_else(|| bad("annotation without keypoint"))?;
+            let kp = a["keypoints"]
+                .as_array()
+                .ok_or_else(|| bad("annotation without keypoint"))?;
             let area = a["area"].as_f64().unwrap_or(0.0);
             (
                 kp.first().and_then(Value::as_f64).unwrap_or(0.0),
@@ -125,7 +142,9 @@ pub fn read_coco(doc: &Value) -> Result<(Vec<String>, Vec<ExportImage>), DataErr
                 (area / std::f64::consts::PI).sqrt(),
             )
         };
-        let image_id = a["image_id"].as_i64().ok_or_else(|| bad("annotation without image"))?;
+        let image_id = a["image_id"]
+            .as_i64()
+            .ok_or_else(|| bad("annotation without image"))?;
         let img = images
             .iter_mut()
             .find(|i| i.id == image_id)
@@ -152,8 +171,18 @@ mod tests {
             width: 640,
             height: 480,
             circles: vec![
-                ExportCircle { class: 1, x: 100.25, y: 50.5, radius: 37.5 },
-                ExportCircle { class: 0, x: 300.0, y: 200.0, radius: 37.5 },
+                ExportCircle {
+                    class: 1,
+                    x: 100.25,
+                    y: 50.5,
+                    radius: 37.5,
+                },
+                ExportCircle {
+                    class: 0,
+                    x: 300.0,
+                    y: 200.0,
+                    radius: 37.5,
+                },
             ],
         }];
         (classes, images)

@@ -27,7 +27,9 @@ impl std::str::FromStr for Format {
             "needle" => Ok(Self::Needle),
             "robocup" => Ok(Self::Robocup),
             "folder" => Ok(Self::Folder),
-            o => Err(format!("unknown format {o:?} (expected needle, robocup or folder)")),
+            o => Err(format!(
+                "unknown format {o:?} (expected needle, robocup or folder)"
+            )),
         }
     }
 }
@@ -147,10 +149,17 @@ fn read_bytes(p: &Path, limits: &DecodeLimits) -> Result<Vec<u8>, DataError> {
 }
 
 /// Validates by decoding fully (a truncated file fails here, not later in training).
-fn validated(bytes: Vec<u8>, limits: &DecodeLimits) -> Result<(Vec<u8>, &'static str, DynamicImage), DataError> {
+fn validated(
+    bytes: Vec<u8>,
+    limits: &DecodeLimits,
+) -> Result<(Vec<u8>, &'static str, DynamicImage), DataError> {
     let fmt = image_io::sniff(&bytes)?;
     let img = image_io::decode(&bytes, limits)?;
-    let ext = if fmt == ImageFormat::Png { "png" } else { "jpg" };
+    let ext = if fmt == ImageFormat::Png {
+        "png"
+    } else {
+        "jpg"
+    };
     Ok((bytes, ext, img))
 }
 
@@ -230,7 +239,11 @@ fn robocup_dirs(dir: &Path) -> (PathBuf, PathBuf) {
 /// One RGBD PNG (alpha = the per-image stretched depth) and its coords rows
 /// (class, y, x, depth_cm) in the image's own pixels. Class 13 ("nothing") and 255
 /// ("unspecified") are not parts and are skipped.
-fn robocup_item(p: &Path, coords_dir: &Path, limits: &DecodeLimits) -> Result<ImportItem, DataError> {
+fn robocup_item(
+    p: &Path,
+    coords_dir: &Path,
+    limits: &DecodeLimits,
+) -> Result<ImportItem, DataError> {
     let bytes = read_bytes(p, limits)?;
     let img = image_io::decode(&bytes, limits)?;
     let (w, h) = (img.width(), img.height());
@@ -258,7 +271,8 @@ fn robocup_item(p: &Path, coords_dir: &Path, limits: &DecodeLimits) -> Result<Im
             continue;
         }
         let (y, x) = (row[1] as f32, row[2] as f32);
-        if !(x.is_finite() && y.is_finite()) || x < 0.0 || y < 0.0 || x >= w as f32 || y >= h as f32 {
+        if !(x.is_finite() && y.is_finite()) || x < 0.0 || y < 0.0 || x >= w as f32 || y >= h as f32
+        {
             return Err(DataError::Invalid(format!(
                 "{} row {r} puts a point at ({x}, {y}), outside the {w}x{h} image",
                 npy_path.display()
@@ -323,15 +337,24 @@ mod tests {
         std::fs::create_dir_all(dir.path().join("merged_out")).unwrap();
         std::fs::create_dir_all(dir.path().join("coords")).unwrap();
         let img = image::RgbaImage::from_fn(256, 192, |x, _| image::Rgba([x as u8, 10, 20, 200]));
-        write_png(&dir.path().join("merged_out/a.png"), DynamicImage::ImageRgba8(img));
-        let rows = [3.0, 50.0, 60.0, 45.0, 13.0, 1.0, 1.0, 200.0, 9.0, 100.5, 200.25, 40.0];
+        write_png(
+            &dir.path().join("merged_out/a.png"),
+            DynamicImage::ImageRgba8(img),
+        );
+        let rows = [
+            3.0, 50.0, 60.0, 45.0, 13.0, 1.0, 1.0, 200.0, 9.0, 100.5, 200.25, 40.0,
+        ];
         std::fs::write(dir.path().join("coords/a.npy"), npy::write_f64(3, 4, &rows)).unwrap();
         // A second image without coords, and a corrupt one.
         write_png(
             &dir.path().join("merged_out/b.png"),
             DynamicImage::ImageRgb8(image::RgbImage::new(8, 8)),
         );
-        std::fs::write(dir.path().join("merged_out/c.png"), b"\x89PNG\r\n\x1a\nbroken").unwrap();
+        std::fs::write(
+            dir.path().join("merged_out/c.png"),
+            b"\x89PNG\r\n\x1a\nbroken",
+        )
+        .unwrap();
         let items: Vec<_> = read_dir(dir.path(), Format::Robocup, &DecodeLimits::default())
             .unwrap()
             .collect();
@@ -368,6 +391,11 @@ mod tests {
         assert!(bad.reason.contains("not a PNG or JPEG"), "{}", bad.reason);
         let ok = items[1].as_ref().unwrap();
         assert_eq!((ok.width, ok.height, ok.ext), (32, 24, "png"));
-        assert!(read_dir(&dir.path().join("missing"), Format::Folder, &DecodeLimits::default()).is_err());
+        assert!(read_dir(
+            &dir.path().join("missing"),
+            Format::Folder,
+            &DecodeLimits::default()
+        )
+        .is_err());
     }
 }

@@ -52,9 +52,15 @@ pub fn parse(bytes: &[u8]) -> Result<Array2, DataError> {
     let descr = descr.trim().trim_matches(|c| c == '\'' || c == '"');
     let (size, read): (usize, fn(&[u8]) -> f64) = match descr {
         "<f8" => (8, |b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))),
-        "<f4" => (4, |b| f32::from_le_bytes(b.try_into().unwrap_or([0; 4])) as f64),
-        "<i8" => (8, |b| i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64),
-        "<i4" => (4, |b| i32::from_le_bytes(b.try_into().unwrap_or([0; 4])) as f64),
+        "<f4" => (4, |b| {
+            f32::from_le_bytes(b.try_into().unwrap_or([0; 4])) as f64
+        }),
+        "<i8" => (8, |b| {
+            i64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f64
+        }),
+        "<i4" => (4, |b| {
+            i32::from_le_bytes(b.try_into().unwrap_or([0; 4])) as f64
+        }),
         "|u1" => (1, |b| b[0] as f64),
         d => return Err(bad(&format!("unsupported dtype {d}"))),
     };
@@ -73,8 +79,12 @@ pub fn parse(bytes: &[u8]) -> Result<Array2, DataError> {
         [r, c] => (*r, *c),
         _ => return Err(bad("more than 2 dimensions")),
     };
-    let count = rows.checked_mul(cols).ok_or_else(|| bad("shape overflows"))?;
-    let need = count.checked_mul(size).ok_or_else(|| bad("shape overflows"))?;
+    let count = rows
+        .checked_mul(cols)
+        .ok_or_else(|| bad("shape overflows"))?;
+    let need = count
+        .checked_mul(size)
+        .ok_or_else(|| bad("shape overflows"))?;
     let body = &bytes[end..];
     if body.len() < need {
         return Err(bad("the data is shorter than its shape says"));
@@ -87,9 +97,10 @@ pub fn parse(bytes: &[u8]) -> Result<Array2, DataError> {
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let pat1 = format!("'{key}':");
     let pat2 = format!("\"{key}\":");
-    let i = header.find(&pat1).map(|i| i + pat1.len()).or_else(|| {
-        header.find(&pat2).map(|i| i + pat2.len())
-    })?;
+    let i = header
+        .find(&pat1)
+        .map(|i| i + pat1.len())
+        .or_else(|| header.find(&pat2).map(|i| i + pat2.len()))?;
     let rest = &header[i..];
     let rest_trim = rest.trim_start();
     if rest_trim.starts_with('(') {

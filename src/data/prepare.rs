@@ -40,7 +40,12 @@ pub fn prepare(frame: &Frame, width: usize, height: usize) -> Prepared {
     let rgb: RgbImage = if (fw as usize, fh as usize) == (width, height) {
         frame.rgb.clone()
     } else {
-        imageops::resize(&frame.rgb, width as u32, height as u32, FilterType::Triangle)
+        imageops::resize(
+            &frame.rgb,
+            width as u32,
+            height as u32,
+            FilterType::Triangle,
+        )
     };
     let depth = frame
         .depth
@@ -91,7 +96,13 @@ fn stretch(d: &[u16]) -> Vec<f32> {
     let span = (hi - lo).max(1) as f32;
     // Near is bright: the table is the farthest surface, so parts stand out above it.
     d.iter()
-        .map(|&v| if v == 0 { 0.0 } else { 255.0 * (hi - v) as f32 / span })
+        .map(|&v| {
+            if v == 0 {
+                0.0
+            } else {
+                255.0 * (hi - v) as f32 / span
+            }
+        })
         .collect()
 }
 

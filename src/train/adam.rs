@@ -122,11 +122,7 @@ impl Adam {
             match kind {
                 "m" => adam.m.insert(name.to_string(), t),
                 "v" => adam.v.insert(name.to_string(), t),
-                _ => {
-                    return Err(TrainError::Checkpoint(format!(
-                        "bad optimizer entry {k:?}"
-                    )))
-                }
+                _ => return Err(TrainError::Checkpoint(format!("bad optimizer entry {k:?}"))),
             };
         }
         Ok(adam)
@@ -162,7 +158,10 @@ mod tests {
         }
         let got = x.as_tensor().to_vec1::<f32>().unwrap();
         for i in 0..2 {
-            assert!((got[i] as f64 - expect[i]).abs() < 1e-5, "{got:?} {expect:?}");
+            assert!(
+                (got[i] as f64 - expect[i]).abs() < 1e-5,
+                "{got:?} {expect:?}"
+            );
         }
     }
 

@@ -93,7 +93,9 @@ impl TrainConfig {
             return Err(TrainError::Config("--lr must be a positive number".into()));
         }
         if self.checkpoint_every == 0 {
-            return Err(TrainError::Config("--checkpoint-every must be at least 1".into()));
+            return Err(TrainError::Config(
+                "--checkpoint-every must be at least 1".into(),
+            ));
         }
         self.tasks
             .parse::<crate::model::losses::TaskSet>()

@@ -20,8 +20,8 @@ use crate::model::losses::{self, TaskSet};
 use crate::model::net::{init_weights, OneShotNet};
 use crate::model::preset::ModelConfig;
 use crate::model::weighting::{self, LossStats, Weighting};
-use crate::modelfile::{build, Built};
 use crate::model::weights;
+use crate::modelfile::{build, Built};
 
 /// What a finished (or stopped) run leaves behind.
 pub struct TrainOutcome {
@@ -181,7 +181,9 @@ pub fn train(
         }
         let step_start = Instant::now();
         let pairs = sampler.batch(&mut rng, cfg.batch);
-        let step = step(&built, set, &pairs, tasks, &weighting, &stats, &mut rng, device)?;
+        let step = step(
+            &built, set, &pairs, tasks, &weighting, &stats, &mut rng, device,
+        )?;
         if !step.total.is_finite() {
             return Err(TrainError::NotFinite(it + 1));
         }
@@ -192,7 +194,11 @@ pub fn train(
         it += 1;
 
         let dt = step_start.elapsed().as_secs_f32().max(1e-6);
-        rate = if rate == 0.0 { 1.0 / dt } else { 0.9 * rate + 0.1 / dt };
+        rate = if rate == 0.0 {
+            1.0 / dt
+        } else {
+            0.9 * rate + 0.1 / dt
+        };
         on_event(TrainEvent::Iteration {
             iteration: it,
             total: cfg.iterations,
@@ -264,7 +270,9 @@ fn masks(
     let mut data = Vec::with_capacity(pairs.len() * w * h);
     for p in pairs {
         let (idx, class) = pick(p);
-        let m = target_mask(&set.samples[idx].circles, w, h, |c| class.is_none_or(|k| k == c));
+        let m = target_mask(&set.samples[idx].circles, w, h, |c| {
+            class.is_none_or(|k| k == c)
+        });
         data.extend_from_slice(&m.data);
     }
     Ok(Tensor::from_vec(data, (pairs.len(), 1, h, w), device)?)
@@ -315,11 +323,8 @@ fn step(
         let classes: Vec<u32> = pairs.iter().map(|p| p.class.0).collect();
         losses[3] = Some(losses::vector_spread_loss(&vector, &classes)?);
     }
-    let values: [Option<f32>; 4] = [0, 1, 2, 3].map(|k| {
-        losses[k]
-            .as_ref()
-            .and_then(|t| t.to_scalar::<f32>().ok())
-    });
+    let values: [Option<f32>; 4] =
+        [0, 1, 2, 3].map(|k| losses[k].as_ref().and_then(|t| t.to_scalar::<f32>().ok()));
     let aux = matches!(weighting, Weighting::Aux).then_some(&built.aux);
     let (total_tensor, weights) = weighting::combine(weighting, &losses, aux, stats)?;
     let total = total_tensor.to_scalar::<f32>()?;

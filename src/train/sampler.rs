@@ -136,7 +136,10 @@ mod tests {
                 assert_eq!(samples[p.needle].classes, vec![p.class]);
                 assert!(samples[p.haystack].classes.contains(&p.class));
                 for i in [p.needle, p.haystack] {
-                    assert!(!samples[i].classes.contains(&ClassId(2)), "held-out class leaked");
+                    assert!(
+                        !samples[i].classes.contains(&ClassId(2)),
+                        "held-out class leaked"
+                    );
                 }
             }
         }

@@ -48,7 +48,12 @@ impl TrainSet {
     ) -> Result<Self, TrainError> {
         let ds = Dataset::open(dir)?;
         let limits = DecodeLimits::default();
-        let jobs: Vec<(String, std::path::PathBuf, Option<std::path::PathBuf>, Vec<Circle>)> = ds
+        let jobs: Vec<(
+            String,
+            std::path::PathBuf,
+            Option<std::path::PathBuf>,
+            Vec<Circle>,
+        )> = ds
             .meta
             .scenes
             .iter()
@@ -57,7 +62,12 @@ impl TrainSet {
                     Channels::Rgbd => s.depth.as_ref().map(|d| ds.path(d)),
                     Channels::Rgb => None,
                 };
-                Ok((s.id.clone(), ds.path(&s.rgb), depth, s.circles(&ds.classes)?))
+                Ok((
+                    s.id.clone(),
+                    ds.path(&s.rgb),
+                    depth,
+                    s.circles(&ds.classes)?,
+                ))
             })
             .collect::<Result<_, TrainError>>()?;
         if channels == Channels::Rgbd && ds.meta.scenes.iter().any(|s| s.depth.is_none()) {
@@ -66,13 +76,22 @@ impl TrainSet {
                     .into(),
             ));
         }
-        let load = |(id, rgb, depth, circles): &(String, std::path::PathBuf, Option<std::path::PathBuf>, Vec<Circle>)| -> Result<Sample, TrainError> {
+        let load = |(id, rgb, depth, circles): &(
+            String,
+            std::path::PathBuf,
+            Option<std::path::PathBuf>,
+            Vec<Circle>,
+        )|
+         -> Result<Sample, TrainError> {
             let rgb = image_io::read_rgb(rgb, &limits)?;
             let depth = match depth {
                 Some(p) => {
                     let (w, h, d) = image_io::read_depth(p, &limits)?;
                     if (w, h) != rgb.dimensions() {
-                        return Err(TrainError::Data(format!("{}: depth and colour sizes differ", p.display())));
+                        return Err(TrainError::Data(format!(
+                            "{}: depth and colour sizes differ",
+                            p.display()
+                        )));
                     }
                     Some(d)
                 }
@@ -117,7 +136,9 @@ pub fn sample_from_frame(
     let p = prepare(frame, preset.input_width, preset.input_height);
     let depth = match channels {
         Channels::Rgbd => Some(p.depth.as_deref().ok_or_else(|| {
-            TrainError::Data(format!("image {id} has no depth but --channels rgbd was asked for"))
+            TrainError::Data(format!(
+                "image {id} has no depth but --channels rgbd was asked for"
+            ))
         })?),
         Channels::Rgb => None,
     };

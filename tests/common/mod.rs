@@ -31,8 +31,14 @@ pub fn stderr(o: &Output) -> String {
 pub fn assert_clean_failure(o: &Output, code: i32, needle_text: &str) {
     let err = stderr(o);
     assert_eq!(o.status.code(), Some(code), "stderr: {err}");
-    assert!(err.contains(needle_text), "expected {needle_text:?} in {err:?}");
-    assert!(!err.contains("panicked") && !err.contains("RUST_BACKTRACE"), "{err}");
+    assert!(
+        err.contains(needle_text),
+        "expected {needle_text:?} in {err:?}"
+    );
+    assert!(
+        !err.contains("panicked") && !err.contains("RUST_BACKTRACE"),
+        "{err}"
+    );
     assert!(err.trim().lines().count() <= 2, "not one clear line: {err}");
 }
 
