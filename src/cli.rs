@@ -336,11 +336,11 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
     let ws = Workspace::open(home)?;
     let rt = runtime()?;
     let store = rt.block_on(ws.store())?;
-    rt.block_on(store.mark_interrupted_runs(Origin::Cli))?;
+    rt.block_on(ws.recover_runs(&store))?;
     let dev = device()?;
 
     // The run: a new one, or the last one that did not finish.
-    let (run, mut cfg, resume) = if a.resume {
+    let (run, mut cfg, resume, _lock) = if a.resume {
         let run = rt
             .block_on(store.runs())?
             .into_iter()
@@ -350,8 +350,9 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             })?;
         let cfg: TrainConfig = serde_json::from_value(run.config.clone())
             .context("the run's stored settings are unreadable")?;
+        let lock = ws.lock_run(&run.checkpoint_dir)?;
         let run = rt.block_on(store.resume_run(run.id, Origin::Cli))?;
-        (run, cfg, true)
+        (run, cfg, true, lock)
     } else {
         let preset = Preset::by_name(&a.preset).ok_or_else(|| {
             BadInput(format!(
@@ -376,13 +377,15 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         cfg.validate().map_err(|e| BadInput(e.to_string()))?;
         // Named before the run row exists, so the row records where its checkpoints go.
         let dir = format!("runs/run-{}-{}", modelfile::now_ms(), std::process::id());
+        // Locked before the row exists: no other process may take it for a dead run.
+        let lock = ws.lock_run(&dir)?;
         let run = rt.block_on(store.start_run(
             cfg.iterations as i64,
             &serde_json::to_string(&cfg)?,
             &dir,
             Origin::Cli,
         ))?;
-        (run, cfg, false)
+        (run, cfg, false, lock)
     };
     if resume {
         if let Some(n) = a.iterations {
@@ -628,6 +631,7 @@ fn status_cmd(home: &std::path::Path, a: StatusArgs) -> Result<()> {
     let rt = runtime()?;
     let (images, classes, models, runs) = rt.block_on(async {
         let store = ws.store().await?;
+        ws.recover_runs(&store).await?;
         anyhow::Ok((
             store.count_images().await?,
             store.classes().await?,

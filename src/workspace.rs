@@ -29,6 +29,15 @@ pub struct Workspace {
     pub root: PathBuf,
 }
 
+/// The lock file in a run folder, held while a process trains there.
+pub const RUN_LOCK: &str = ".lock";
+
+/// Held for as long as a process trains in a run folder.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
 /// What an import did.
 #[derive(Debug, Default, Clone, serde::Serialize)]
 pub struct ImportSummary {
@@ -74,6 +83,55 @@ impl Workspace {
     /// Checkpoints and logs of training runs, one folder per run.
     pub fn runs_dir(&self) -> PathBuf {
         self.root.join("runs")
+    }
+
+    /// Takes the lock that says "a live process trains in this run folder". The OS drops it
+    /// when the process ends, however it ends (SIGKILL included), so a `running` row whose
+    /// lock is free belongs to a dead process.
+    pub fn lock_run(&self, run_dir_rel: &str) -> Result<RunLock, WorkspaceError> {
+        let dir = self.path(run_dir_rel)?;
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| WorkspaceError::Io(format!("cannot create {}: {e}", dir.display())))?;
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(dir.join(RUN_LOCK))
+            .map_err(|e| WorkspaceError::Io(format!("cannot open the run lock: {e}")))?;
+        match f.try_lock() {
+            Ok(()) => Ok(RunLock { _file: f }),
+            Err(_) => Err(WorkspaceError::Io(format!(
+                "another needle process is training in {}",
+                dir.display()
+            ))),
+        }
+    }
+
+    /// Marks every `running` run whose process is gone as `interrupted`; live runs (their
+    /// lock held by another process) are left alone. Returns the runs marked.
+    pub async fn recover_runs(
+        &self,
+        store: &Store,
+    ) -> Result<Vec<crate::store::RunRow>, WorkspaceError> {
+        let mut out = Vec::new();
+        for run in store.runs().await? {
+            if run.status != crate::store::RunStatus::Running {
+                continue;
+            }
+            let free = match self.lock_run(&run.checkpoint_dir) {
+                Ok(lock) => {
+                    drop(lock);
+                    true
+                }
+                Err(_) => false,
+            };
+            if free {
+                if let Some(r) = store.mark_run_interrupted(run.id, Origin::Engine).await? {
+                    out.push(r);
+                }
+            }
+        }
+        Ok(out)
     }
 
     /// A path stored in the database (relative to the home) as a file path.

@@ -81,7 +81,7 @@ fn resize_depth(d: &[u16], fw: usize, fh: usize, w: usize, h: usize) -> Vec<u16>
                     }
                 }
             }
-            out[y * w + x] = if n > 0 { (sum / n) as u16 } else { 0 };
+            out[y * w + x] = sum.checked_div(n).unwrap_or(0) as u16;
         }
     }
     out

@@ -277,6 +277,33 @@ impl Store {
         Ok(rows)
     }
 
+    /// Marks one `running` run `interrupted` (its process is known to be gone: the caller
+    /// checked the run's lock). `None` when the run was no longer running.
+    pub async fn mark_run_interrupted(&self, id: i64, origin: Origin) -> Result<Option<RunRow>> {
+        let mut tx = self.write().await?;
+        let row: Option<RunRow> = sqlx::query_as(
+            "UPDATE training_runs SET status = 'interrupted', updated_at = ?
+             WHERE id = ? AND status = 'running'
+             RETURNING *",
+        )
+        .bind(now_ms())
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some(row) = &row {
+            append_event(
+                &mut tx,
+                "train.interrupted",
+                origin,
+                &format!("run:{}", row.id),
+                &json!({ "iterations_done": row.iterations_done }),
+            )
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(row)
+    }
+
     /// Sets an interrupted or cancelled run running again (the trainer continues from its
     /// checkpoint). Refused while another run is running.
     pub async fn resume_run(&self, id: i64, origin: Origin) -> Result<RunRow> {

@@ -77,7 +77,7 @@ fn sidecars(dir: &Path) -> Vec<(u64, PathBuf)> {
             Some((n.parse::<u64>().ok()?, e.path()))
         })
         .collect();
-    out.sort_by(|a, b| b.0.cmp(&a.0));
+    out.sort_by_key(|e| std::cmp::Reverse(e.0));
     out
 }
 

@@ -210,7 +210,7 @@ pub fn train(
             eta_seconds: (cfg.iterations - it) as f32 / rate.max(1e-6),
         });
         if let Some(hook) = eval.as_mut() {
-            if hook.every > 0 && (it % hook.every == 0 || it == cfg.iterations) {
+            if hook.every > 0 && (it.is_multiple_of(hook.every) || it == cfg.iterations) {
                 let metrics = (hook.run)(it, &built.net)?;
                 on_event(TrainEvent::Eval {
                     iteration: it,
@@ -218,7 +218,7 @@ pub fn train(
                 });
             }
         }
-        if it % cfg.checkpoint_every == 0 || it == cfg.iterations {
+        if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
             let secs = seconds_before + t0.elapsed().as_secs_f64();
             let side = save(it, &rng, &stats, &adam, last_losses, secs)?;
             on_event(TrainEvent::Checkpoint {
