@@ -22,6 +22,7 @@ pub mod data;
 pub mod domain;
 pub mod model;
 pub mod modelfile;
+pub mod plot;
 pub mod store;
 pub mod train;
 pub mod workspace;

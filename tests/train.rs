@@ -220,3 +220,75 @@ fn bad_training_input_is_one_clear_line() {
     assert!(err.contains("no usable checkpoint"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn ctrl_c_saves_a_checkpoint_stops_with_130_and_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let data = fixture();
+    let data = data.to_str().unwrap();
+    let mut args = with_data(TRAIN, data);
+    args[4] = "400"; // iterations: long enough to be interrupted
+    let mut child = Command::new(bin())
+        .arg("--home")
+        .arg(&home)
+        .args(&args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut reader = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    while reader.read_line(&mut line).unwrap() > 0 {
+        if line.contains("\"iteration\":3,") {
+            break;
+        }
+        line.clear();
+    }
+    let st = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let rest: Vec<String> = reader.lines().map_while(Result::ok).collect();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("needle train --resume"), "{err}");
+    let stopped = rest
+        .iter()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|e| e["event"] == "stopped")
+        .expect("a stopped event");
+    let at = stopped["iteration"].as_u64().unwrap();
+    assert!((3..400).contains(&at));
+
+    let o = needle(&home, &["status", "--json"]);
+    let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert_eq!(st["runs"][0]["status"], "cancelled");
+
+    let o = needle(
+        &home,
+        &[
+            "train",
+            "--resume",
+            "--json",
+            "--iterations",
+            &(at + 2).to_string(),
+            "--data",
+            data,
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ev = events(&stdout(&o));
+    assert_eq!(
+        ev.iter().find(|e| e["event"] == "started").unwrap()["start_iteration"],
+        at
+    );
+    assert_eq!(ev.iter().filter(|e| e["event"] == "iteration").count(), 2);
+}
