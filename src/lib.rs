@@ -18,6 +18,7 @@
 //!   events. It never prints: front ends render its events.
 //! - `cli` (in the binary's tree): the subcommands.
 
+pub mod bench;
 pub mod data;
 pub mod domain;
 pub mod model;
