@@ -73,8 +73,156 @@ mod tests {
         let m = macs(&Preset::paper(), Channels::Rgbd);
         let g = |x: u64| x as f64 / 1e9;
         assert!((g(m.encoder) - 29.10).abs() < 0.01, "{}", g(m.encoder));
-        assert!((g(m.needle_pass()) - 29.28).abs() < 0.01, "{}", g(m.needle_pass()));
-        assert!((g(m.gated_pass()) - 31.62).abs() < 0.01, "{}", g(m.gated_pass()));
+        assert!(
+            (g(m.needle_pass()) - 29.28).abs() < 0.01,
+            "{}",
+            g(m.needle_pass())
+        );
+        assert!(
+            (g(m.gated_pass()) - 31.62).abs() < 0.01,
+            "{}",
+            g(m.gated_pass())
+        );
         assert!((g(m.decoder) - 2.517).abs() < 0.002);
     }
+}
+
+/// What `needle bench` measures for one preset.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BenchReport {
+    pub preset: String,
+    pub channels: String,
+    pub batch: usize,
+    pub input: (usize, usize),
+    pub parameters: usize,
+    /// Median seconds of one training iteration (all four tasks).
+    pub train_iteration_s: f64,
+    /// Median milliseconds of one haystack frame with a cached needle vector.
+    pub inference_ms: f64,
+    pub train_gflops: f64,
+    pub inference_gflops: f64,
+    pub macs: Macs,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Times training iterations through the real training loop (on random images with
+/// circles, so no dataset is needed) and single-frame inference with a cached needle
+/// vector.
+pub fn run(
+    preset: &Preset,
+    channels: Channels,
+    train_iters: usize,
+    infer_frames: usize,
+    device: &candle_core::Device,
+) -> Result<BenchReport, crate::train::TrainError> {
+    use crate::domain::{Circle, ClassId, ClassTable, Rng};
+    use crate::train::{Sample, TrainConfig, TrainEvent, TrainSet};
+    use candle_core::Tensor;
+
+    let (w, h) = (preset.input_width, preset.input_height);
+    let c = channels.in_channels();
+    let mut rng = Rng::new(99);
+    let rand_input = |rng: &mut Rng| -> Result<Tensor, crate::train::TrainError> {
+        let v: Vec<f32> = (0..c * w * h).map(|_| rng.normal()).collect();
+        Ok(Tensor::from_vec(v, (1, c, h, w), device)?)
+    };
+    let r = preset.circle_radius();
+    let circle = |k: u32, x: f32, y: f32| Circle {
+        class: ClassId(k),
+        x,
+        y,
+        radius: r,
+    };
+    let mut samples = Vec::new();
+    for k in 0..6u32 {
+        samples.push(Sample {
+            id: format!("n{k}"),
+            input: rand_input(&mut rng)?,
+            circles: vec![circle(k, w as f32 / 2.0, h as f32 / 2.0)],
+        });
+        samples.push(Sample {
+            id: format!("h{k}"),
+            input: rand_input(&mut rng)?,
+            circles: vec![
+                circle(k, w as f32 * 0.25, h as f32 * 0.3),
+                circle((k + 1) % 6, w as f32 * 0.7, h as f32 * 0.6),
+            ],
+        });
+    }
+    let set = TrainSet {
+        classes: ClassTable::new((0..6).map(|k| format!("c{k}")).collect()),
+        samples,
+    };
+    let mut cfg = TrainConfig::new(preset.clone(), channels);
+    cfg.iterations = train_iters as u64 + 1;
+    cfg.checkpoint_every = u64::MAX;
+    let dir = std::env::temp_dir().join(format!("needle-bench-{}", std::process::id()));
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let mut times = Vec::new();
+    let mut last = std::time::Instant::now();
+    let mut parameters = 0;
+    let result = crate::train::train(&cfg, &set, &dir, false, &stop, device, None, &mut |e| {
+        match e {
+            TrainEvent::Started { parameters: p, .. } => {
+                parameters = p;
+                last = std::time::Instant::now();
+            }
+            TrainEvent::Iteration { iteration, .. } => {
+                // The first iteration pays for allocation warm-up.
+                if iteration > 1 {
+                    times.push(last.elapsed().as_secs_f64());
+                }
+                last = std::time::Instant::now();
+            }
+            _ => {}
+        }
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    let outcome = result?;
+
+    let built = crate::modelfile::build(
+        &crate::model::preset::ModelConfig {
+            preset: preset.clone(),
+            channels,
+        },
+        device,
+    )?;
+    crate::model::weights::load_safetensors(
+        &built.varmap,
+        &crate::model::weights::to_safetensors(&outcome.varmap)?,
+    )?;
+    let needle = rand_input(&mut rng)?;
+    let vector = built.net.needle_vector(&needle, None)?;
+    let frame = rand_input(&mut rng)?;
+    let _ = built.net.segment(&frame, Some(&vector), None)?;
+    let mut infer = Vec::new();
+    for _ in 0..infer_frames.max(1) {
+        let t = std::time::Instant::now();
+        let m = built.net.segment(&frame, Some(&vector), None)?;
+        let _ = m.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        infer.push(t.elapsed().as_secs_f64());
+    }
+    let macs = macs(preset, channels);
+    let train_s = median(times);
+    let infer_s = median(infer);
+    Ok(BenchReport {
+        preset: preset.name.clone(),
+        channels: channels.to_string(),
+        batch: cfg.batch,
+        input: (w, h),
+        parameters,
+        train_iteration_s: train_s,
+        inference_ms: infer_s * 1e3,
+        train_gflops: macs.train_iteration_flops(cfg.batch) / train_s / 1e9,
+        inference_gflops: 2.0 * macs.gated_pass() as f64 / infer_s / 1e9,
+        macs,
+    })
 }

@@ -57,8 +57,27 @@ pub enum Command {
     Train(TrainArgs),
     /// What the workspace holds: images, labels, models, training runs.
     Status(StatusArgs),
+    /// Measure this machine: training iteration, inference per frame, GFLOP/s.
+    Bench(BenchArgs),
     /// Plot per-task training losses from run logs (events.jsonl or `train --json` output).
     PlotLosses(PlotLossesArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Presets to measure, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "cpu")]
+    pub preset: Vec<String>,
+    #[arg(long, default_value = "rgb")]
+    pub channels: String,
+    /// Timed training iterations (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub iterations: usize,
+    /// Timed inference frames.
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -220,6 +239,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Some(Command::Train(a)) => train_cmd(&cli.home, a),
         Some(Command::Status(a)) => status_cmd(&cli.home, a),
         Some(Command::PlotLosses(a)) => plot_losses_cmd(a),
+        Some(Command::Bench(a)) => bench_cmd(a),
     }
 }
 
@@ -733,5 +753,30 @@ fn plot_losses_cmd(a: PlotLossesArgs) -> Result<()> {
     }
     line_chart(&a.out, &a.title, "iteration", "loss", &series, (960, 600))?;
     println!("wrote {} ({} lines)", a.out.display(), series.len());
+    Ok(())
+}
+
+fn bench_cmd(a: BenchArgs) -> Result<()> {
+    let channels = parse_channels(&a.channels)?;
+    let dev = device()?;
+    for name in &a.preset {
+        let preset = Preset::by_name(name).ok_or_else(|| {
+            BadInput(format!(
+                "unknown preset {name:?} (known: {})",
+                Preset::names().join(", ")
+            ))
+        })?;
+        let r = needle::bench::run(&preset, channels, a.iterations.max(1), a.frames, &dev)?;
+        if a.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            println!(
+                "{} ({}x{}, {}, {} parameters, batch {}):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, needle vector cached)\n  4000 iterations     {:>9.1} min",
+                r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch,
+                r.train_iteration_s, r.train_gflops, r.inference_ms, r.inference_gflops,
+                r.train_iteration_s * 4000.0 / 60.0
+            );
+        }
+    }
     Ok(())
 }
