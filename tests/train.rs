@@ -34,6 +34,26 @@ fn with_data<'a>(args: &[&'a str], data: &'a str) -> Vec<&'a str> {
     v
 }
 
+/// Runs `needle` and SIGKILLs it as soon as a line of its stdout satisfies `when`.
+fn kill_when(home: &std::path::Path, args: &[&str], when: impl Fn(&str) -> bool) {
+    let mut child = Command::new(bin())
+        .arg("--home")
+        .arg(home)
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let reader = BufReader::new(child.stdout.take().unwrap());
+    for line in reader.lines().map_while(Result::ok) {
+        if when(&line) {
+            break;
+        }
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+}
+
 #[test]
 fn trains_on_the_workspace_labels_and_registers_the_model() {
     let tmp = tempfile::tempdir().unwrap();
@@ -112,23 +132,9 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_weights() {
 
     // The same run, killed after its second checkpoint.
     let home = tmp.path().join("b");
-    let mut child = Command::new(bin())
-        .arg("--home")
-        .arg(&home)
-        .args(with_data(TRAIN, data))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let reader = BufReader::new(child.stdout.take().unwrap());
-    for line in reader.lines() {
-        let line = line.unwrap();
-        if line.contains("\"checkpoint\"") && line.contains("\"iteration\":20") {
-            break;
-        }
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
+    kill_when(&home, &with_data(TRAIN, data), |l| {
+        l.contains("\"checkpoint\"") && l.contains("\"iteration\":20")
+    });
 
     let o = needle(&home, &["status", "--json"]);
     let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
@@ -191,22 +197,9 @@ fn bad_training_input_is_one_clear_line() {
     assert_clean_failure(&o, 2, "no interrupted or stopped training run");
 
     // A run whose checkpoints are all corrupt cannot resume, and says so.
-    let mut child = Command::new(bin())
-        .arg("--home")
-        .arg(&home)
-        .args(with_data(TRAIN, data))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let reader = BufReader::new(child.stdout.take().unwrap());
-    for line in reader.lines() {
-        if line.unwrap().contains("\"checkpoint\"") {
-            break;
-        }
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    kill_when(&home, &with_data(TRAIN, data), |l| {
+        l.contains("\"checkpoint\"")
+    });
     for e in std::fs::read_dir(home.join("runs")).unwrap().flatten() {
         for f in std::fs::read_dir(e.path()).unwrap().flatten() {
             if f.file_name().to_string_lossy().ends_with(".safetensors") {
