@@ -4,7 +4,9 @@
 
 pub mod class;
 pub mod geometry;
+pub mod instances;
 pub mod label;
+pub mod metrics;
 pub mod rng;
 
 pub use class::{ClassId, ClassTable, ROBOCUP_CLASSES};
