@@ -16,10 +16,12 @@
 //!   datasets into and out of the store.
 //! - [`train`]: the training loop, pair sampling, the optimizer, checkpoints and progress
 //!   events. It never prints: front ends render its events.
+//! - [`eval`]: the paper's evaluation protocol, metrics over a model's answers, reports.
 //! - `cli` (in the binary's tree): the subcommands.
 
 pub mod data;
 pub mod domain;
+pub mod eval;
 pub mod model;
 pub mod modelfile;
 pub mod store;

@@ -1,0 +1,821 @@
+//! Running a model over a protocol's queries and scoring every answer.
+//!
+//! For each query: the needle's vector (computed once per needle image), the gated map of
+//! the haystack, and the haystack's ungated map (computed once per haystack: it ignores the
+//! needle, so it is the needle-agnostic baseline). Every map is scored with the same
+//! metrics against the queried kind. The forward passes run in batches of
+//! [`EvalOptions::batch`] images. Deterministic: the same protocol, model and options give
+//! the same report.
+//!
+//! The model is a [`Segmenter`]: the network implements it, and so do the tests' doubles.
+
+use std::collections::{BTreeMap, HashMap};
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use super::protocol::{Mode, Protocol, QueryKind};
+use super::scenes::{EvalData, EvalScene};
+use super::EvalError;
+use crate::domain::geometry::{target_mask, Map};
+use crate::domain::instances::{find_instances, InstanceParams};
+use crate::domain::metrics::{
+    self, code_decision, hard_iou, mean, paper_decision, pickup_success, px_at_256, px_to_cm,
+    ratio, soft_iou, ClassMask, ClassScores, Confusion, Retrieval, SwitchTally,
+};
+use crate::domain::{ClassId, ClassTable};
+use crate::model::net::OneShotNet;
+use crate::model::preset::Channels;
+
+/// What the evaluation needs of a model.
+pub trait Segmenter {
+    /// The needle vector of each scene (the needle pass, eval mode).
+    fn vectors(&self, needles: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError>;
+    /// The belief map (values in 0..1, at the scene's size) of each scene: gated by the
+    /// vector at the same position, or ungated (all filters on) when `gates` is `None`.
+    fn maps(
+        &self,
+        haystacks: &[&EvalScene],
+        gates: Option<&[&[f32]]>,
+    ) -> Result<Vec<Map>, EvalError>;
+}
+
+fn batch_input(scenes: &[&EvalScene]) -> Result<Tensor, EvalError> {
+    let xs: Vec<&Tensor> = scenes.iter().map(|s| &s.input).collect();
+    Ok(Tensor::cat(&xs, 0)?)
+}
+
+impl Segmenter for OneShotNet {
+    fn vectors(&self, needles: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError> {
+        if needles.is_empty() {
+            return Ok(Vec::new());
+        }
+        let x = batch_input(needles)?;
+        Ok(self.needle_vector(&x, None)?.to_vec2::<f32>()?)
+    }
+
+    fn maps(
+        &self,
+        haystacks: &[&EvalScene],
+        gates: Option<&[&[f32]]>,
+    ) -> Result<Vec<Map>, EvalError> {
+        if haystacks.is_empty() {
+            return Ok(Vec::new());
+        }
+        let x = batch_input(haystacks)?;
+        let gate = match gates {
+            Some(g) => {
+                if g.len() != haystacks.len() {
+                    return Err(EvalError::Model(format!(
+                        "{} gates for {} haystacks",
+                        g.len(),
+                        haystacks.len()
+                    )));
+                }
+                let v = g.first().map(|r| r.len()).unwrap_or(0);
+                let flat: Vec<f32> = g.iter().flat_map(|r| r.iter().copied()).collect();
+                if flat.len() != v * g.len() {
+                    return Err(EvalError::Model("gates of different lengths".into()));
+                }
+                Some(Tensor::from_vec(flat, (g.len(), v), x.device())?)
+            }
+            None => None,
+        };
+        let out = self.segment(&x, gate.as_ref(), None)?;
+        let (b, _, h, w) = out.dims4()?;
+        let flat = out.flatten_all()?.to_vec1::<f32>()?;
+        Ok((0..b)
+            .map(|i| Map {
+                width: w,
+                height: h,
+                data: flat[i * h * w..(i + 1) * h * w].to_vec(),
+            })
+            .collect())
+    }
+}
+
+/// Settings of one evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalOptions {
+    /// Images per forward pass.
+    pub batch: usize,
+    /// The hard IoU's and the instances' threshold.
+    pub threshold: f32,
+    /// How many example panels to keep (maps of the first queries).
+    pub examples: usize,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            batch: 8,
+            threshold: 0.5,
+            examples: 6,
+        }
+    }
+}
+
+/// The scores of one map against one query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapScore {
+    /// The paper's decision: the class whose mask the map overlaps best (null: a tie or an
+    /// empty map).
+    pub predicted: Option<String>,
+    pub correct: bool,
+    /// The code's decision: the class of the pickup point nearest to the map's centroid.
+    pub predicted_code: Option<String>,
+    pub correct_code: bool,
+    /// Against the queried kind's circles.
+    pub soft_iou: f64,
+    pub hard_iou: f64,
+    /// Against the queried kind's true instance masks (where the data has them).
+    pub soft_iou_mask: Option<f64>,
+    pub hard_iou_mask: Option<f64>,
+    /// The map's weighted centroid (network pixels).
+    pub pickup: Option<[f32; 2]>,
+    /// Distance from the centroid to the nearest pickup point of the queried kind.
+    pub pickup_px: Option<f64>,
+    /// The same in the source image's pixels.
+    pub pickup_px_image: Option<f64>,
+    pub pickup_cm: Option<f64>,
+    /// The best point (network pixels): the top instance's pickup point, else the argmax.
+    pub best_point: Option<[f32; 2]>,
+    /// The best point lies inside a circle of the queried kind.
+    pub point_hit: bool,
+    #[serde(skip)]
+    pub predicted_id: Option<ClassId>,
+}
+
+fn no_class() -> ClassId {
+    ClassId(u32::MAX)
+}
+
+/// One query and the scores of its gated map and of the haystack's ungated map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QueryResult {
+    pub needle: String,
+    pub haystack: String,
+    pub class: String,
+    pub kind: QueryKind,
+    pub gated: MapScore,
+    /// The needle-agnostic baseline: the same scores from the ungated map.
+    pub ungated: MapScore,
+    #[serde(skip, default = "no_class")]
+    pub class_id: ClassId,
+    #[serde(skip)]
+    pub haystack_index: usize,
+}
+
+/// Precision and recall of one class, by name.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClassRow {
+    pub class: String,
+    pub precision: Option<f64>,
+    pub recall: Option<f64>,
+    pub support: u64,
+}
+
+/// The metrics of one group of queries (the held-out kinds, or the known kinds).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroupMetrics {
+    pub queries: usize,
+    /// The paper's accuracy (gated map).
+    pub accuracy: Option<f64>,
+    /// The code's nearest-point accuracy.
+    pub accuracy_code: Option<f64>,
+    /// The same two from the ungated map: the needle-agnostic baseline.
+    pub baseline_accuracy: Option<f64>,
+    pub baseline_accuracy_code: Option<f64>,
+    /// accuracy − baseline_accuracy: the one-shot ability.
+    pub gap: Option<f64>,
+    pub soft_iou: Option<f64>,
+    pub hard_iou: Option<f64>,
+    pub baseline_soft_iou: Option<f64>,
+    pub soft_iou_mask: Option<f64>,
+    pub hard_iou_mask: Option<f64>,
+    pub mask_queries: usize,
+    pub pickup_px: Option<f64>,
+    pub pickup_px_image: Option<f64>,
+    pub pickup_cm: Option<f64>,
+    /// Mean pickup error in cm over the correctly classified queries.
+    pub pickup_cm_correct: Option<f64>,
+    pub pickup_success: Option<f64>,
+    /// Share of queries whose best point lands on the queried kind (gated, ungated).
+    pub point_hit: Option<f64>,
+    pub baseline_point_hit: Option<f64>,
+    /// The paper's Table 1 layout (rows: needle class; columns: predicted, then none).
+    pub confusion: Confusion,
+    pub per_class: Vec<ClassRow>,
+}
+
+/// The switch test: every evaluation haystack queried once per part kind it contains.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SwitchReport {
+    /// Best point of the gated map on the queried kind.
+    pub gated: SwitchTally,
+    pub share: Option<f64>,
+    /// The ungated map's best point on the queried kind (it cannot follow the needle).
+    pub ungated: SwitchTally,
+    pub baseline_share: Option<f64>,
+    /// The gated share over the held-out kinds' queries alone, and the known kinds'.
+    pub held_out_share: Option<f64>,
+    pub known_share: Option<f64>,
+    /// Haystacks where every query landed on its kind.
+    pub all_hit_share: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RetrievalReport {
+    /// Queries are the needles of held-out kinds (null without hold-out).
+    pub held_out: Option<Retrieval>,
+    /// Queries are all the needles.
+    pub all: Retrieval,
+    pub needles: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Counts {
+    pub queries: usize,
+    pub held_out_queries: usize,
+    pub known_queries: usize,
+    pub haystacks: usize,
+    pub haystacks_available: usize,
+    pub needles: usize,
+    /// Kinds in evaluation haystacks that had no needle to ask with.
+    pub skipped_kinds: usize,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalSettings {
+    /// The model evaluated (store id and file, or a path).
+    pub model: String,
+    /// The data evaluated on.
+    pub data: String,
+    pub mode: String,
+    pub holdout: Vec<String>,
+    pub seed: u64,
+    pub threshold: f32,
+    pub batch: usize,
+    pub max_queries: Option<usize>,
+    pub preset: String,
+    pub channels: String,
+    pub input: [usize; 2],
+}
+
+/// Everything an evaluation measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub settings: EvalSettings,
+    pub counts: Counts,
+    /// The held-out kinds' queries (the one-shot figures); null without hold-out.
+    pub one_shot: Option<GroupMetrics>,
+    /// The known kinds' queries in the same haystacks (with hold-out), or all the queries
+    /// of the re-training split.
+    pub known: Option<GroupMetrics>,
+    pub switch: SwitchReport,
+    pub retrieval: RetrievalReport,
+    /// What every metric means.
+    pub definitions: BTreeMap<String, String>,
+    pub queries: Vec<QueryResult>,
+}
+
+impl EvalReport {
+    /// The group the headline figures come from: one-shot with hold-out, else known.
+    pub fn main(&self) -> Option<&GroupMetrics> {
+        self.one_shot.as_ref().or(self.known.as_ref())
+    }
+
+    /// The few numbers a learning curve plots (what `needle train --eval-every` records):
+    /// `accuracy`, `iou` (mean soft IoU vs circles), `hard_iou`, `baseline_accuracy`,
+    /// `switch`, `known_accuracy`, `pickup_success`, `queries`.
+    pub fn summary(&self) -> serde_json::Value {
+        let m = self.main();
+        serde_json::json!({
+            "accuracy": m.and_then(|g| g.accuracy),
+            "accuracy_code": m.and_then(|g| g.accuracy_code),
+            "iou": m.and_then(|g| g.soft_iou),
+            "hard_iou": m.and_then(|g| g.hard_iou),
+            "baseline_accuracy": m.and_then(|g| g.baseline_accuracy),
+            "switch": self.switch.share,
+            "known_accuracy": self.known.as_ref().and_then(|g| g.accuracy),
+            "pickup_success": m.and_then(|g| g.pickup_success),
+            "queries": self.counts.queries,
+        })
+    }
+}
+
+/// The definitions written into every report.
+pub fn definitions() -> BTreeMap<String, String> {
+    [
+        ("accuracy", "The paper's accuracy: a query is correct when the soft IoU of the gated belief map with the queried kind's mask (the union of its circles in the haystack) is higher than with every other object's mask (each other part's visible circle). A tie between classes, or an empty map, is not correct."),
+        ("accuracy_code", "The original code's accuracy: the predicted class is the class of the ground-truth pickup point nearest to the map's belief-weighted centroid; an exact tie or an empty map is not correct."),
+        ("baseline_accuracy", "The needle-agnostic baseline: the same accuracy computed from the haystack's ungated map (all filters on), which does not depend on the needle. The one-shot ability is the gap between accuracy and this baseline."),
+        ("soft_iou", "Soft IoU of the gated map p with the queried kind's circle mask t: sum(p*t) / sum(p + t - p*t); 0 when both are empty. The paper's 'IoU 0.45' is read as this value."),
+        ("hard_iou", "IoU after thresholding the map at the threshold (strictly above), against the same circle mask."),
+        ("soft_iou_mask", "Soft and hard IoU against the queried kind's true instance masks (pixels the data labels as those parts), where the data has masks."),
+        ("pickup_px", "Distance from the gated map's weighted centroid to the nearest pickup point of the queried kind, in network pixels (pickup_px_image: in the source image's pixels)."),
+        ("pickup_cm", "The pickup error in cm: depth_cm * tan(d * 0.00477238), d in pixels of a 256-wide image, where the part's depth is known; else the code's linear fit 0.1927323 * d - 0.114962, clamped at 0."),
+        ("pickup_success", "Estimated pickup success: the mean over the correctly classified queries of 1 / (1 + c^2), c the pickup error in cm."),
+        ("point_hit", "Share of queries whose best point lands inside a circle of the queried kind. The best point is the pickup point of the top instance of the map (regions above the threshold, see needle segment), or the map's maximum when there is no instance."),
+        ("switch", "The switch test: every evaluation haystack is queried once per part kind it contains, each time with a needle of that kind; the share of those queries whose best point lands on the queried kind (gated). Its baseline is the same share from the ungated map, which cannot follow the needle."),
+        ("retrieval", "Needle-vector retrieval: for each needle (of a held-out kind, or any), whether the nearest other needle vector of the evaluation (highest cosine) is of the same kind; chance = the mean share of same-kind vectors among the others."),
+        ("confusion", "Rows: the needle's (queried) class; columns: the class predicted by the paper's rule, and a last column for no prediction. precision = M[c,c] / column sum, recall = M[c,c] / row sum; null where the sum is 0."),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect()
+}
+
+/// One kept example: the pictures of a query (for the report's panels).
+#[derive(Debug, Clone)]
+pub struct Example {
+    /// Index into `EvalReport::queries`.
+    pub query: usize,
+    pub needle_rgb: Vec<u8>,
+    pub needle_size: (usize, usize),
+    pub haystack_rgb: Vec<u8>,
+    pub truth: Map,
+    pub map: Map,
+}
+
+pub struct EvalOutcome {
+    pub report: EvalReport,
+    pub examples: Vec<Example>,
+}
+
+/// Scores one map of `hay` against the queried `class`.
+pub fn score_map(
+    map: &Map,
+    hay: &EvalScene,
+    class: ClassId,
+    threshold: f32,
+    classes: &ClassTable,
+) -> MapScore {
+    let (w, h) = (hay.width, hay.height);
+    let name = |c: ClassId| classes.name(c).map(str::to_string);
+    let target = target_mask(&hay.circles, w, h, |c| c == class);
+    // Each other object's visible circle: the pixels where it is the last circle drawn.
+    let mut owner: Vec<Option<usize>> = vec![None; w * h];
+    for (k, c) in hay.circles.iter().enumerate() {
+        let m = crate::domain::geometry::disk_mask(c, w, h);
+        for (o, v) in owner.iter_mut().zip(&m.data) {
+            if *v > 0.0 {
+                *o = Some(k);
+            }
+        }
+    }
+    let others: Vec<(ClassId, Vec<f32>)> = hay
+        .circles
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.class != class)
+        .map(|(k, c)| {
+            let m = owner.iter().map(|o| (*o == Some(k)) as u8 as f32).collect();
+            (c.class, m)
+        })
+        .collect();
+    let mut cands = Vec::with_capacity(others.len() + 1);
+    if target.data.iter().any(|&v| v > 0.0) {
+        cands.push(ClassMask {
+            class,
+            mask: &target.data,
+        });
+    }
+    cands.extend(others.iter().map(|(c, m)| ClassMask { class: *c, mask: m }));
+    let paper = paper_decision(&map.data, &cands, class);
+    let points: Vec<(ClassId, f32, f32)> =
+        hay.circles.iter().map(|c| (c.class, c.x, c.y)).collect();
+    let code = code_decision(map, &points, class);
+
+    let (soft_iou_mask, hard_iou_mask) = match &hay.instances {
+        Some(inst) if inst.len() == w * h => {
+            let m: Vec<f32> = inst
+                .iter()
+                .map(|&k| {
+                    let hit = k > 0
+                        && hay
+                            .circles
+                            .get(k as usize - 1)
+                            .is_some_and(|c| c.class == class);
+                    hit as u8 as f32
+                })
+                .collect();
+            (
+                Some(soft_iou(&map.data, &m)),
+                Some(hard_iou(&map.data, &m, threshold)),
+            )
+        }
+        _ => (None, None),
+    };
+
+    let centroid = metrics::weighted_centroid(map);
+    let mine: Vec<(usize, &crate::domain::Circle)> = hay
+        .circles
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.class == class)
+        .collect();
+    let (mut pickup_px, mut pickup_px_image, mut pickup_cm) = (None, None, None);
+    if let Some((cx, cy)) = centroid {
+        let nearest = mine
+            .iter()
+            .map(|(k, c)| (*k, metrics::dist((cx, cy), (c.x, c.y))))
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((k, d)) = nearest {
+            pickup_px = Some(d);
+            let (sx, sy) = hay.scale;
+            let c = &hay.circles[k];
+            if sx > 0.0 && sy > 0.0 {
+                pickup_px_image = Some(metrics::dist((cx / sx, cy / sy), (c.x / sx, c.y / sy)));
+            }
+            let depth = hay.depth_cm.get(k).copied().flatten().map(|v| v as f64);
+            pickup_cm = Some(px_to_cm(px_at_256(d, w), depth));
+        }
+    }
+    let best = best_point(map, threshold);
+    let point_hit = best.is_some_and(|(x, y)| mine.iter().any(|(_, c)| c.contains(x, y)));
+    MapScore {
+        predicted: paper.predicted.and_then(name),
+        correct: paper.correct,
+        predicted_code: code.predicted.and_then(name),
+        correct_code: code.correct,
+        soft_iou: soft_iou(&map.data, &target.data),
+        hard_iou: hard_iou(&map.data, &target.data, threshold),
+        soft_iou_mask,
+        hard_iou_mask,
+        pickup: centroid.map(|(x, y)| [x, y]),
+        pickup_px,
+        pickup_px_image,
+        pickup_cm,
+        best_point: best.map(|(x, y)| [x, y]),
+        point_hit,
+        predicted_id: paper.predicted,
+    }
+}
+
+/// The best point of a map: the top instance's pickup point (threshold, default speck
+/// size), else the maximum; `None` for an empty map.
+pub fn best_point(map: &Map, threshold: f32) -> Option<(f32, f32)> {
+    let mut p = InstanceParams::for_map(map.width, map.height);
+    p.threshold = threshold;
+    find_instances(map, &p)
+        .first()
+        .map(|i| (i.x, i.y))
+        .or_else(|| metrics::argmax(map))
+}
+
+fn group(results: &[&QueryResult], classes: &ClassTable) -> Option<GroupMetrics> {
+    if results.is_empty() {
+        return None;
+    }
+    let n = results.len() as u64;
+    let count = |f: &dyn Fn(&QueryResult) -> bool| results.iter().filter(|r| f(r)).count() as u64;
+    let mut confusion = Confusion::new(classes.len());
+    for r in results {
+        confusion.add(r.class_id, r.gated.predicted_id);
+    }
+    let per_class = confusion
+        .scores()
+        .into_iter()
+        .filter(|s: &ClassScores| {
+            s.support > 0 || confusion.matrix.iter().any(|row| row[s.class.index()] > 0)
+        })
+        .map(|s| ClassRow {
+            class: classes.name(s.class).unwrap_or("?").to_string(),
+            precision: s.precision,
+            recall: s.recall,
+            support: s.support,
+        })
+        .collect();
+    let accuracy = ratio(count(&|r| r.gated.correct), n);
+    let baseline = ratio(count(&|r| r.ungated.correct), n);
+    let correct_cm: Vec<f64> = results
+        .iter()
+        .filter(|r| r.gated.correct)
+        .filter_map(|r| r.gated.pickup_cm)
+        .collect();
+    let masked: Vec<&&QueryResult> = results
+        .iter()
+        .filter(|r| r.gated.soft_iou_mask.is_some())
+        .collect();
+    Some(GroupMetrics {
+        queries: results.len(),
+        accuracy,
+        accuracy_code: ratio(count(&|r| r.gated.correct_code), n),
+        baseline_accuracy: baseline,
+        baseline_accuracy_code: ratio(count(&|r| r.ungated.correct_code), n),
+        gap: accuracy.zip(baseline).map(|(a, b)| a - b),
+        soft_iou: mean(results.iter().map(|r| r.gated.soft_iou)),
+        hard_iou: mean(results.iter().map(|r| r.gated.hard_iou)),
+        baseline_soft_iou: mean(results.iter().map(|r| r.ungated.soft_iou)),
+        soft_iou_mask: mean(masked.iter().filter_map(|r| r.gated.soft_iou_mask)),
+        hard_iou_mask: mean(masked.iter().filter_map(|r| r.gated.hard_iou_mask)),
+        mask_queries: masked.len(),
+        pickup_px: mean(results.iter().filter_map(|r| r.gated.pickup_px)),
+        pickup_px_image: mean(results.iter().filter_map(|r| r.gated.pickup_px_image)),
+        pickup_cm: mean(results.iter().filter_map(|r| r.gated.pickup_cm)),
+        pickup_cm_correct: mean(correct_cm.iter().copied()),
+        pickup_success: pickup_success(&correct_cm),
+        point_hit: ratio(count(&|r| r.gated.point_hit), n),
+        baseline_point_hit: ratio(count(&|r| r.ungated.point_hit), n),
+        confusion,
+        per_class,
+    })
+}
+
+fn switch(results: &[QueryResult]) -> SwitchReport {
+    let mut by_hay: BTreeMap<usize, Vec<&QueryResult>> = BTreeMap::new();
+    for r in results {
+        by_hay.entry(r.haystack_index).or_default().push(r);
+    }
+    let (mut gated, mut ungated) = (SwitchTally::default(), SwitchTally::default());
+    let (mut held, mut known) = (SwitchTally::default(), SwitchTally::default());
+    for qs in by_hay.values() {
+        gated.add_haystack(&qs.iter().map(|r| r.gated.point_hit).collect::<Vec<_>>());
+        ungated.add_haystack(&qs.iter().map(|r| r.ungated.point_hit).collect::<Vec<_>>());
+        let of = |k: QueryKind| {
+            qs.iter()
+                .filter(|r| r.kind == k)
+                .map(|r| r.gated.point_hit)
+                .collect::<Vec<_>>()
+        };
+        held.add_haystack(&of(QueryKind::HeldOut));
+        known.add_haystack(&of(QueryKind::Known));
+    }
+    SwitchReport {
+        share: gated.share(),
+        baseline_share: ungated.share(),
+        held_out_share: held.share(),
+        known_share: known.share(),
+        all_hit_share: gated.all_hit_share(),
+        gated,
+        ungated,
+    }
+}
+
+/// Runs `model` over the protocol's queries. `scenes` must hold every scene of
+/// [`Protocol::scenes`] (see [`EvalData::load`]).
+pub fn evaluate(
+    model: &dyn Segmenter,
+    scenes: &BTreeMap<usize, EvalScene>,
+    protocol: &Protocol,
+    classes: &ClassTable,
+    opts: &EvalOptions,
+) -> Result<EvalOutcome, EvalError> {
+    let get = |i: usize| {
+        scenes
+            .get(&i)
+            .ok_or_else(|| EvalError::Data(format!("scene {i} of the protocol was not loaded")))
+    };
+    let bs = opts.batch.max(1);
+    // Needle vectors, once per needle image.
+    let mut vectors: HashMap<usize, Vec<f32>> = HashMap::new();
+    for chunk in protocol.needles.chunks(bs) {
+        let batch: Vec<&EvalScene> = chunk.iter().map(|&i| get(i)).collect::<Result<_, _>>()?;
+        let vs = model.vectors(&batch)?;
+        if vs.len() != chunk.len() {
+            return Err(EvalError::Model(
+                "the needle pass returned the wrong count".into(),
+            ));
+        }
+        vectors.extend(chunk.iter().copied().zip(vs));
+    }
+    // Ungated maps, once per haystack.
+    let mut ungated: HashMap<usize, Map> = HashMap::new();
+    for chunk in protocol.haystacks.chunks(bs) {
+        let batch: Vec<&EvalScene> = chunk.iter().map(|&i| get(i)).collect::<Result<_, _>>()?;
+        let ms = model.maps(&batch, None)?;
+        if ms.len() != chunk.len() {
+            return Err(EvalError::Model(
+                "the haystack pass returned the wrong count".into(),
+            ));
+        }
+        ungated.extend(chunk.iter().copied().zip(ms));
+    }
+    // Gated maps, scored as they come.
+    let mut results = Vec::with_capacity(protocol.queries.len());
+    let mut kept: Vec<(usize, Map)> = Vec::new();
+    let keep_limit = (opts.examples * 6).max(opts.examples);
+    for chunk in protocol.queries.chunks(bs) {
+        let batch: Vec<&EvalScene> = chunk
+            .iter()
+            .map(|q| get(q.haystack))
+            .collect::<Result<_, _>>()?;
+        let gates: Vec<&[f32]> = chunk
+            .iter()
+            .map(|q| {
+                vectors
+                    .get(&q.needle)
+                    .map(Vec::as_slice)
+                    .ok_or_else(|| EvalError::Data(format!("needle {} has no vector", q.needle)))
+            })
+            .collect::<Result<_, _>>()?;
+        let maps = model.maps(&batch, Some(&gates))?;
+        if maps.len() != chunk.len() {
+            return Err(EvalError::Model(
+                "the gated pass returned the wrong count".into(),
+            ));
+        }
+        for (q, map) in chunk.iter().zip(maps) {
+            let hay = get(q.haystack)?;
+            let needle = get(q.needle)?;
+            let base = &ungated[&q.haystack];
+            let r = QueryResult {
+                needle: needle.id.clone(),
+                haystack: hay.id.clone(),
+                class: classes.name(q.class).unwrap_or("?").to_string(),
+                kind: q.kind,
+                gated: score_map(&map, hay, q.class, opts.threshold, classes),
+                ungated: score_map(base, hay, q.class, opts.threshold, classes),
+                class_id: q.class,
+                haystack_index: q.haystack,
+            };
+            if kept.len() < keep_limit {
+                kept.push((results.len(), map));
+            }
+            results.push(r);
+        }
+    }
+
+    let held: Vec<&QueryResult> = results
+        .iter()
+        .filter(|r| r.kind == QueryKind::HeldOut)
+        .collect();
+    let known: Vec<&QueryResult> = results
+        .iter()
+        .filter(|r| r.kind == QueryKind::Known)
+        .collect();
+    let pool: Vec<Vec<f32>> = protocol
+        .needles
+        .iter()
+        .map(|i| vectors[i].clone())
+        .collect();
+    let kinds: Vec<ClassId> = protocol
+        .needles
+        .iter()
+        .map(|&i| {
+            get(i).map(|s| {
+                s.circles
+                    .first()
+                    .map(|c| c.class)
+                    .unwrap_or(ClassId(u32::MAX))
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let retrieval = RetrievalReport {
+        held_out: (protocol.mode == Mode::Holdout)
+            .then(|| metrics::retrieval(&pool, &kinds, |c| protocol.holdout.contains(&c))),
+        all: metrics::retrieval(&pool, &kinds, |_| true),
+        needles: pool.len(),
+    };
+    let examples = pick_examples(&kept, &results, opts.examples)
+        .into_iter()
+        .map(|(qi, map)| {
+            let q = &protocol.queries[qi];
+            let hay = get(q.haystack)?;
+            let needle = get(q.needle)?;
+            Ok(Example {
+                query: qi,
+                needle_rgb: needle.rgb.clone(),
+                needle_size: (needle.width, needle.height),
+                haystack_rgb: hay.rgb.clone(),
+                truth: target_mask(&hay.circles, hay.width, hay.height, |c| c == q.class),
+                map: map.clone(),
+            })
+        })
+        .collect::<Result<Vec<_>, EvalError>>()?;
+    let (w, h) = scenes
+        .values()
+        .next()
+        .map(|s| (s.width, s.height))
+        .unwrap_or((0, 0));
+    let report = EvalReport {
+        settings: EvalSettings {
+            mode: match protocol.mode {
+                Mode::Holdout => "holdout".into(),
+                Mode::Split => "split".into(),
+            },
+            holdout: protocol
+                .holdout
+                .iter()
+                .map(|c| classes.name(*c).unwrap_or("?").to_string())
+                .collect(),
+            seed: protocol.seed,
+            threshold: opts.threshold,
+            batch: bs,
+            input: [w, h],
+            ..Default::default()
+        },
+        counts: Counts {
+            queries: results.len(),
+            held_out_queries: held.len(),
+            known_queries: known.len(),
+            haystacks: protocol.haystacks.len(),
+            haystacks_available: protocol.haystacks_available,
+            needles: protocol.needles.len(),
+            skipped_kinds: protocol.skipped,
+        },
+        one_shot: group(&held, classes),
+        known: group(&known, classes),
+        switch: switch(&results),
+        retrieval,
+        definitions: definitions(),
+        queries: results,
+    };
+    Ok(EvalOutcome { report, examples })
+}
+
+/// Up to `n` examples among the kept maps: held-out queries first, about half correct and
+/// half wrong where both exist, in query order.
+fn pick_examples<'a>(
+    kept: &'a [(usize, Map)],
+    results: &[QueryResult],
+    n: usize,
+) -> Vec<(usize, &'a Map)> {
+    let mut ordered: Vec<&(usize, Map)> = kept.iter().collect();
+    ordered.sort_by_key(|(i, _)| (results[*i].kind != QueryKind::HeldOut, *i));
+    let right: Vec<_> = ordered
+        .iter()
+        .filter(|(i, _)| results[*i].gated.correct)
+        .collect();
+    let wrong: Vec<_> = ordered
+        .iter()
+        .filter(|(i, _)| !results[*i].gated.correct)
+        .collect();
+    let mut out: Vec<(usize, &Map)> = Vec::new();
+    let (mut a, mut b) = (right.iter(), wrong.iter());
+    while out.len() < n {
+        let mut progressed = false;
+        for it in [&mut a, &mut b] {
+            if out.len() < n {
+                if let Some((i, m)) = it.next() {
+                    out.push((*i, m));
+                    progressed = true;
+                }
+            }
+        }
+        if !progressed {
+            break;
+        }
+    }
+    out.sort_by_key(|(i, _)| *i);
+    out
+}
+
+/// A small fixed validation set for learning curves during training
+/// (`needle train --eval-every N`): the scenes loaded once, the protocol fixed.
+pub struct HookState {
+    pub scenes: BTreeMap<usize, EvalScene>,
+    pub protocol: Protocol,
+    pub classes: ClassTable,
+    pub opts: EvalOptions,
+}
+
+impl HookState {
+    /// The hold-out protocol when `holdout` names two classes, else the re-training split
+    /// (whose training side, [`super::split_80_20`]'s first part, is what training should
+    /// use), capped at `max_queries` queries (24 to 64 keep it quick).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        data: &EvalData,
+        holdout: &[ClassId],
+        seed: u64,
+        max_queries: usize,
+        width: usize,
+        height: usize,
+        channels: Channels,
+        device: &candle_core::Device,
+    ) -> Result<Self, EvalError> {
+        let infos = data.scene_classes()?;
+        let opts = super::ProtocolOptions {
+            max_queries: Some(max_queries.max(1)),
+            ..Default::default()
+        };
+        let protocol = if holdout.len() >= 2 {
+            super::holdout_protocol(&infos, holdout, seed, &opts, data.classes())?
+        } else {
+            super::split_protocol(&infos, &data.ids(), seed, &opts)?
+        };
+        let scenes = data.load(&protocol.scenes(), width, height, channels, device)?;
+        Ok(Self {
+            scenes,
+            protocol,
+            classes: data.classes().clone(),
+            opts: EvalOptions {
+                examples: 0,
+                ..Default::default()
+            },
+        })
+    }
+
+    /// One evaluation: [`EvalReport::summary`] plus the iteration.
+    pub fn run(&self, iteration: u64, net: &OneShotNet) -> Result<serde_json::Value, EvalError> {
+        let out = evaluate(net, &self.scenes, &self.protocol, &self.classes, &self.opts)?;
+        let mut s = out.report.summary();
+        s["iteration"] = serde_json::json!(iteration);
+        Ok(s)
+    }
+}
+
+#[cfg(test)]
+mod tests;
