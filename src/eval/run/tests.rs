@@ -404,3 +404,46 @@ fn the_network_runs_through_the_trait_deterministically() {
     assert_eq!(a.report.counts.queries, 10);
     assert_eq!(a.examples[0].map.width, w);
 }
+
+#[test]
+fn the_report_folder_holds_every_file() {
+    let (scenes, p, classes) = setup(1);
+    let out = evaluate(&Blind, &scenes, &p, &classes, &EvalOptions::default()).unwrap();
+    let dir = std::env::var("NEEDLE_KEEP_REPORT")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|_| tempfile::tempdir().unwrap().keep());
+    let curves = vec![
+        crate::eval::report::CurvePoint {
+            iteration: 500,
+            accuracy: Some(0.3),
+            iou: Some(0.2),
+            baseline_accuracy: Some(0.25),
+            switch: Some(0.4),
+        },
+        crate::eval::report::CurvePoint {
+            iteration: 1000,
+            accuracy: Some(0.5),
+            iou: Some(0.3),
+            baseline_accuracy: Some(0.3),
+            switch: Some(0.6),
+        },
+    ];
+    let files = crate::eval::report::write_dir(&dir, &out, &classes, Some(&curves)).unwrap();
+    for f in [
+        "report.md",
+        "metrics.json",
+        "confusion.png",
+        "learning_curves.png",
+        "examples.png",
+    ] {
+        assert!(files.iter().any(|p| p.ends_with(f)), "{f}");
+        assert!(dir.join(f).exists());
+    }
+    let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(md.contains("73.1 %") && md.contains("Switch test") && md.contains("## Definitions"));
+    let back: EvalReport =
+        serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(back.counts, out.report.counts);
+    let table = crate::eval::report::text_table(&out.report);
+    assert!(table.contains("switch test") && table.contains("baseline"));
+}
