@@ -11,8 +11,8 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use needle::data::import::{self, Format};
 use needle::data::image_io::DecodeLimits;
+use needle::data::import::{self, Format};
 use needle::data::synth::{self, SynthConfig};
 use needle::model::preset::{Channels, Preset};
 use needle::modelfile::{self, ModelCard};
@@ -31,7 +31,12 @@ use needle::workspace::Workspace;
 )]
 pub struct Cli {
     /// The workspace folder: needle.db (SQLite), images, models, training runs.
-    #[arg(long, global = true, env = "NEEDLE_HOME", default_value = "./needle-home")]
+    #[arg(
+        long,
+        global = true,
+        env = "NEEDLE_HOME",
+        default_value = "./needle-home"
+    )]
     pub home: PathBuf,
     /// More log output on stderr (also RUST_LOG).
     #[arg(long, short, global = true)]
@@ -52,6 +57,44 @@ pub enum Command {
     Train(TrainArgs),
     /// What the workspace holds: images, labels, models, training runs.
     Status(StatusArgs),
+    /// Measure this machine: training iteration, inference per frame, GFLOP/s.
+    Bench(BenchArgs),
+    /// Plot per-task training losses from run logs (events.jsonl or `train --json` output).
+    PlotLosses(PlotLossesArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Presets to measure, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "cpu")]
+    pub preset: Vec<String>,
+    #[arg(long, default_value = "rgb")]
+    pub channels: String,
+    /// Timed training iterations (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub iterations: usize,
+    /// Timed inference frames.
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct PlotLossesArgs {
+    /// Training event logs; each becomes one group of lines, named by its file name.
+    #[arg(required = true)]
+    pub logs: Vec<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Moving-average window in iterations.
+    #[arg(long, default_value_t = 50)]
+    pub smooth: usize,
+    /// Only these tasks (e.g. 1 or 1,2).
+    #[arg(long, value_delimiter = ',')]
+    pub task: Vec<usize>,
+    #[arg(long, default_value = "Training loss per task")]
+    pub title: String,
 }
 
 #[derive(Args, Debug)]
@@ -195,6 +238,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Some(Command::Export(a)) => export_cmd(&cli.home, a),
         Some(Command::Train(a)) => train_cmd(&cli.home, a),
         Some(Command::Status(a)) => status_cmd(&cli.home, a),
+        Some(Command::PlotLosses(a)) => plot_losses_cmd(a),
+        Some(Command::Bench(a)) => bench_cmd(a),
     }
 }
 
@@ -203,7 +248,9 @@ fn synth_cmd(a: SynthArgs) -> Result<()> {
         bail!(BadInput("--scenes must be at least 1".into()));
     }
     if !(32..=4096).contains(&a.width) || !(24..=4096).contains(&a.height) {
-        bail!(BadInput("--width must be 32..4096 and --height 24..4096".into()));
+        bail!(BadInput(
+            "--width must be 32..4096 and --height 24..4096".into()
+        ));
     }
     if !(0.0..=1.0).contains(&a.needle_share) {
         bail!(BadInput("--needle-share must be between 0 and 1".into()));
@@ -319,7 +366,9 @@ fn parse_channels(s: &str) -> Result<Channels> {
     match s {
         "rgb" => Ok(Channels::Rgb),
         "rgbd" => Ok(Channels::Rgbd),
-        o => bail!(BadInput(format!("unknown --channels {o:?} (expected rgb or rgbd)"))),
+        o => bail!(BadInput(format!(
+            "unknown --channels {o:?} (expected rgb or rgbd)"
+        ))),
     }
 }
 
@@ -327,20 +376,23 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
     let ws = Workspace::open(home)?;
     let rt = runtime()?;
     let store = rt.block_on(ws.store())?;
-    rt.block_on(store.mark_interrupted_runs(Origin::Cli))?;
+    rt.block_on(ws.recover_runs(&store))?;
     let dev = device()?;
 
     // The run: a new one, or the last one that did not finish.
-    let (run, mut cfg, resume) = if a.resume {
+    let (run, mut cfg, resume, _lock) = if a.resume {
         let run = rt
             .block_on(store.runs())?
             .into_iter()
             .find(|r| matches!(r.status, RunStatus::Interrupted | RunStatus::Cancelled))
-            .ok_or_else(|| BadInput("there is no interrupted or stopped training run to resume".into()))?;
+            .ok_or_else(|| {
+                BadInput("there is no interrupted or stopped training run to resume".into())
+            })?;
         let cfg: TrainConfig = serde_json::from_value(run.config.clone())
             .context("the run's stored settings are unreadable")?;
+        let lock = ws.lock_run(&run.checkpoint_dir)?;
         let run = rt.block_on(store.resume_run(run.id, Origin::Cli))?;
-        (run, cfg, true)
+        (run, cfg, true, lock)
     } else {
         let preset = Preset::by_name(&a.preset).ok_or_else(|| {
             BadInput(format!(
@@ -363,27 +415,34 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             cfg.lr = lr;
         }
         cfg.validate().map_err(|e| BadInput(e.to_string()))?;
+        // Named before the run row exists, so the row records where its checkpoints go.
+        let dir = format!("runs/run-{}-{}", modelfile::now_ms(), std::process::id());
+        // Locked before the row exists: no other process may take it for a dead run.
+        let lock = ws.lock_run(&dir)?;
         let run = rt.block_on(store.start_run(
             cfg.iterations as i64,
             &serde_json::to_string(&cfg)?,
-            "runs/pending",
+            &dir,
             Origin::Cli,
         ))?;
-        (run, cfg, false)
+        (run, cfg, false, lock)
     };
     if resume {
         if let Some(n) = a.iterations {
             cfg.iterations = n;
         }
     }
-    let run_rel = format!("runs/run-{}", run.id);
-    let run_dir = ws.path(&run_rel)?;
+    let run_dir = ws.path(&run.checkpoint_dir)?;
     let outcome = (|| -> Result<train::TrainOutcome> {
         let set = load_train_set(&ws, &store, &rt, a.data.as_deref(), &cfg, &dev)?;
         let stop = Arc::new(AtomicBool::new(false));
         install_ctrlc(stop.clone());
         let json = a.json;
-        let pb = if json { ProgressBar::hidden() } else { bar(cfg.iterations, "training") };
+        let pb = if json {
+            ProgressBar::hidden()
+        } else {
+            bar(cfg.iterations, "training")
+        };
         let plain = !json && pb.is_hidden();
         let step_print = (cfg.iterations / 20).max(1);
         // Every event also goes to the run's log: learning curves and reports read it.
@@ -406,7 +465,13 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 }
             }
             match &e {
-                TrainEvent::Started { start_iteration, pairs, classes, parameters, .. } => {
+                TrainEvent::Started {
+                    start_iteration,
+                    pairs,
+                    classes,
+                    parameters,
+                    ..
+                } => {
                     pb.set_position(*start_iteration);
                     if !json {
                         eprintln!(
@@ -415,7 +480,14 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                         );
                     }
                 }
-                TrainEvent::Iteration { iteration, total, losses, total_loss, eta_seconds, .. } => {
+                TrainEvent::Iteration {
+                    iteration,
+                    total,
+                    losses,
+                    total_loss,
+                    eta_seconds,
+                    ..
+                } => {
                     pb.set_position(*iteration);
                     let l: Vec<String> = losses
                         .iter()
@@ -437,7 +509,16 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 _ => {}
             }
         };
-        let r = train::train(&cfg, &set, &run_dir, resume, &stop, &dev, None, &mut on_event);
+        let r = train::train(
+            &cfg,
+            &set,
+            &run_dir,
+            resume,
+            &stop,
+            &dev,
+            None,
+            &mut on_event,
+        );
         pb.finish_and_clear();
         Ok(r?)
     })();
@@ -448,11 +529,19 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             let bad = e.downcast_ref::<train::TrainError>().is_some_and(|t| {
                 matches!(t, train::TrainError::Config(_) | train::TrainError::Data(_))
             });
-            return Err(if bad { BadInput(format!("{e:#}")).into() } else { e });
+            return Err(if bad {
+                BadInput(format!("{e:#}")).into()
+            } else {
+                e
+            });
         }
     };
     if outcome.stopped {
-        rt.block_on(store.update_run_progress(run.id, outcome.iterations_done as i64, outcome.seconds))?;
+        rt.block_on(store.update_run_progress(
+            run.id,
+            outcome.iterations_done as i64,
+            outcome.seconds,
+        ))?;
         rt.block_on(store.cancel_run(run.id, Origin::Cli))?;
         bail!(Interrupted(format!(
             "stopped at iteration {} after saving a checkpoint; continue with: needle train --resume",
@@ -496,11 +585,15 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 training_run_id: Some(run.id),
             })
             .await?;
-        store.finish_run(run.id, Some(m.id), outcome.seconds, Origin::Cli).await?;
+        store
+            .finish_run(run.id, Some(m.id), outcome.seconds, Origin::Cli)
+            .await?;
         // A fresh workspace gets its first model active at once; later models wait for
         // the gate (evaluation against the active one).
         let promoted = if store.active_model().await?.is_none() {
-            store.promote(m.id, Origin::Cli, Some("first model of this workspace")).await?;
+            store
+                .promote(m.id, Origin::Cli, Some("first model of this workspace"))
+                .await?;
             true
         } else {
             false
@@ -549,7 +642,13 @@ fn load_train_set(
                 .into_iter()
                 .map(|(id, f, c)| (format!("image {id}"), f, c))
                 .collect();
-            Ok(TrainSet::from_frames(classes, &frames, &cfg.preset, cfg.channels, dev)?)
+            Ok(TrainSet::from_frames(
+                classes,
+                &frames,
+                &cfg.preset,
+                cfg.channels,
+                dev,
+            )?)
         }
     }
 }
@@ -572,6 +671,7 @@ fn status_cmd(home: &std::path::Path, a: StatusArgs) -> Result<()> {
     let rt = runtime()?;
     let (images, classes, models, runs) = rt.block_on(async {
         let store = ws.store().await?;
+        ws.recover_runs(&store).await?;
         anyhow::Ok((
             store.count_images().await?,
             store.classes().await?,
@@ -589,7 +689,14 @@ fn status_cmd(home: &std::path::Path, a: StatusArgs) -> Result<()> {
     }
     println!("workspace {}", ws.root.display());
     println!("  images:  {images}");
-    println!("  classes: {}", classes.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "));
+    println!(
+        "  classes: {}",
+        classes
+            .iter()
+            .map(|c| c.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     println!("  models:");
     for m in &models {
         println!("    {:>4}  {:<9}  {}", m.id, m.state.as_str(), m.file);
@@ -603,6 +710,73 @@ fn status_cmd(home: &std::path::Path, a: StatusArgs) -> Result<()> {
             r.iterations_done,
             r.iterations_total
         );
+    }
+    Ok(())
+}
+
+fn plot_losses_cmd(a: PlotLossesArgs) -> Result<()> {
+    use needle::plot::{line_chart, smooth, Series};
+    let mut series = Vec::new();
+    for log in &a.logs {
+        let text = std::fs::read_to_string(log)
+            .map_err(|e| BadInput(format!("cannot read {}: {e}", log.display())))?;
+        let name = log
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut per_task: [Vec<(f64, f64)>; 4] = Default::default();
+        for line in text.lines() {
+            let Ok(TrainEvent::Iteration {
+                iteration, losses, ..
+            }) = serde_json::from_str::<TrainEvent>(line)
+            else {
+                continue;
+            };
+            for (k, l) in losses.iter().enumerate() {
+                if let Some(l) = l {
+                    per_task[k].push((iteration as f64, *l as f64));
+                }
+            }
+        }
+        for (k, pts) in per_task.iter().enumerate() {
+            if pts.is_empty() || (!a.task.is_empty() && !a.task.contains(&(k + 1))) {
+                continue;
+            }
+            series.push(Series {
+                name: format!("{name}: T{}", k + 1),
+                points: smooth(pts, a.smooth),
+            });
+        }
+    }
+    if series.is_empty() {
+        bail!(BadInput("the logs hold no training iterations".into()));
+    }
+    line_chart(&a.out, &a.title, "iteration", "loss", &series, (960, 600))?;
+    println!("wrote {} ({} lines)", a.out.display(), series.len());
+    Ok(())
+}
+
+fn bench_cmd(a: BenchArgs) -> Result<()> {
+    let channels = parse_channels(&a.channels)?;
+    let dev = device()?;
+    for name in &a.preset {
+        let preset = Preset::by_name(name).ok_or_else(|| {
+            BadInput(format!(
+                "unknown preset {name:?} (known: {})",
+                Preset::names().join(", ")
+            ))
+        })?;
+        let r = needle::bench::run(&preset, channels, a.iterations.max(1), a.frames, &dev)?;
+        if a.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            println!(
+                "{} ({}x{}, {}, {} parameters, batch {}):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, needle vector cached)\n  4000 iterations     {:>9.1} min",
+                r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch,
+                r.train_iteration_s, r.train_gflops, r.inference_ms, r.inference_gflops,
+                r.train_iteration_s * 4000.0 / 60.0
+            );
+        }
     }
     Ok(())
 }

@@ -19,11 +19,13 @@
 //! - [`eval`]: the paper's evaluation protocol, metrics over a model's answers, reports.
 //! - `cli` (in the binary's tree): the subcommands.
 
+pub mod bench;
 pub mod data;
 pub mod domain;
 pub mod eval;
 pub mod model;
 pub mod modelfile;
+pub mod plot;
 pub mod store;
 pub mod train;
 pub mod workspace;

@@ -9,7 +9,9 @@ use crate::data::image_io::{self, DecodeLimits};
 use crate::data::import::{ImportItem, ItemResult};
 use crate::data::{sha256_hex, write_atomic, DataError, Frame};
 use crate::domain::{Circle, ClassId, ClassTable};
-use crate::store::{ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError};
+use crate::store::{
+    ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkspaceError {
@@ -25,6 +27,15 @@ pub enum WorkspaceError {
 #[derive(Debug, Clone)]
 pub struct Workspace {
     pub root: PathBuf,
+}
+
+/// The lock file in a run folder, held while a process trains there.
+pub const RUN_LOCK: &str = ".lock";
+
+/// Held for as long as a process trains in a run folder.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
 }
 
 /// What an import did.
@@ -43,7 +54,10 @@ impl Workspace {
         };
         for d in [ws.images_dir(), ws.models_dir(), ws.runs_dir()] {
             std::fs::create_dir_all(&d).map_err(|e| {
-                WorkspaceError::Io(format!("cannot create the workspace folder {}: {e}", d.display()))
+                WorkspaceError::Io(format!(
+                    "cannot create the workspace folder {}: {e}",
+                    d.display()
+                ))
             })?;
         }
         Ok(ws)
@@ -71,6 +85,55 @@ impl Workspace {
         self.root.join("runs")
     }
 
+    /// Takes the lock that says "a live process trains in this run folder". The OS drops it
+    /// when the process ends, however it ends (SIGKILL included), so a `running` row whose
+    /// lock is free belongs to a dead process.
+    pub fn lock_run(&self, run_dir_rel: &str) -> Result<RunLock, WorkspaceError> {
+        let dir = self.path(run_dir_rel)?;
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| WorkspaceError::Io(format!("cannot create {}: {e}", dir.display())))?;
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(dir.join(RUN_LOCK))
+            .map_err(|e| WorkspaceError::Io(format!("cannot open the run lock: {e}")))?;
+        match f.try_lock() {
+            Ok(()) => Ok(RunLock { _file: f }),
+            Err(_) => Err(WorkspaceError::Io(format!(
+                "another needle process is training in {}",
+                dir.display()
+            ))),
+        }
+    }
+
+    /// Marks every `running` run whose process is gone as `interrupted`; live runs (their
+    /// lock held by another process) are left alone. Returns the runs marked.
+    pub async fn recover_runs(
+        &self,
+        store: &Store,
+    ) -> Result<Vec<crate::store::RunRow>, WorkspaceError> {
+        let mut out = Vec::new();
+        for run in store.runs().await? {
+            if run.status != crate::store::RunStatus::Running {
+                continue;
+            }
+            let free = match self.lock_run(&run.checkpoint_dir) {
+                Ok(lock) => {
+                    drop(lock);
+                    true
+                }
+                Err(_) => false,
+            };
+            if free {
+                if let Some(r) = store.mark_run_interrupted(run.id, Origin::Engine).await? {
+                    out.push(r);
+                }
+            }
+        }
+        Ok(out)
+    }
+
     /// A path stored in the database (relative to the home) as a file path.
     pub fn path(&self, rel: &str) -> Result<PathBuf, WorkspaceError> {
         crate::data::dataset::check_relative(rel)?;
@@ -85,8 +148,9 @@ impl Workspace {
         let abs = self.root.join(&rel);
         if !abs.exists() {
             if let Some(p) = abs.parent() {
-                std::fs::create_dir_all(p)
-                    .map_err(|e| WorkspaceError::Io(format!("cannot create {}: {e}", p.display())))?;
+                std::fs::create_dir_all(p).map_err(|e| {
+                    WorkspaceError::Io(format!("cannot create {}: {e}", p.display()))
+                })?;
             }
             write_atomic(&abs, bytes)?;
         }
@@ -135,7 +199,13 @@ impl Workspace {
             });
         }
         store
-            .save_frame_labels(row.id, row.labels_version, &circles, LabelState::Confirmed, origin)
+            .save_frame_labels(
+                row.id,
+                row.labels_version,
+                &circles,
+                LabelState::Confirmed,
+                origin,
+            )
             .await?;
         Ok((true, circles.len()))
     }
@@ -168,10 +238,16 @@ impl Workspace {
     }
 
     /// The store's classes as a table (ordered by id) and the map from store ids.
-    pub async fn class_table(&self, store: &Store) -> Result<(ClassTable, Vec<i64>), WorkspaceError> {
+    pub async fn class_table(
+        &self,
+        store: &Store,
+    ) -> Result<(ClassTable, Vec<i64>), WorkspaceError> {
         let rows = store.classes().await?;
         let ids = rows.iter().map(|c| c.id).collect();
-        Ok((ClassTable::new(rows.into_iter().map(|c| c.name).collect()), ids))
+        Ok((
+            ClassTable::new(rows.into_iter().map(|c| c.name).collect()),
+            ids,
+        ))
     }
 
     /// Reads an image row's colour (and depth) from its files.
@@ -242,12 +318,14 @@ impl Workspace {
                 .await?
                 .into_iter()
                 .filter_map(|l| {
-                    ids.iter().position(|&i| i == l.class_id).map(|k| ExportCircle {
-                        class: k,
-                        x: l.x as f32,
-                        y: l.y as f32,
-                        radius: l.radius as f32,
-                    })
+                    ids.iter()
+                        .position(|&i| i == l.class_id)
+                        .map(|k| ExportCircle {
+                            class: k,
+                            x: l.x as f32,
+                            y: l.y as f32,
+                            radius: l.radius as f32,
+                        })
                 })
                 .collect();
             out.push(ExportImage {
@@ -271,11 +349,16 @@ mod tests {
     fn write_dataset(dir: &Path) {
         std::fs::create_dir_all(dir.join("rgb")).unwrap();
         let mut scenes = Vec::new();
-        for (i, objs) in [vec![("Axis", 10.0, 12.0)], vec![("Axis", 30.0, 20.0), ("M20", 50.0, 40.0)]]
-            .into_iter()
-            .enumerate()
+        for (i, objs) in [
+            vec![("Axis", 10.0, 12.0)],
+            vec![("Axis", 30.0, 20.0), ("M20", 50.0, 40.0)],
+        ]
+        .into_iter()
+        .enumerate()
         {
-            let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 3, y as u8 * 5, i as u8 * 90]));
+            let img = image::RgbImage::from_fn(64, 48, |x, y| {
+                image::Rgb([x as u8 * 3, y as u8 * 5, i as u8 * 90])
+            });
             let rel = format!("rgb/{i:06}.png");
             img.save(dir.join(&rel)).unwrap();
             scenes.push(SceneMeta {
@@ -287,7 +370,13 @@ mod tests {
                 height: 48,
                 objects: objs
                     .into_iter()
-                    .map(|(c, x, y)| ObjectMeta { class: c.into(), x, y, radius: 3.75, depth_mm: None })
+                    .map(|(c, x, y)| ObjectMeta {
+                        class: c.into(),
+                        x,
+                        y,
+                        radius: 3.75,
+                        depth_mm: None,
+                    })
                     .collect(),
             });
         }
@@ -309,10 +398,19 @@ mod tests {
         let ws = Workspace::open(&tmp.path().join("home")).unwrap();
         let store = ws.store().await.unwrap();
         let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
-        let s = ws.import(&store, items, ImageSource::Import, &mut |_| {}).await.unwrap();
-        assert_eq!((s.imported, s.labels, s.duplicates, s.problems.len()), (2, 3, 0, 0));
+        let s = ws
+            .import(&store, items, ImageSource::Import, &mut |_| {})
+            .await
+            .unwrap();
+        assert_eq!(
+            (s.imported, s.labels, s.duplicates, s.problems.len()),
+            (2, 3, 0, 0)
+        );
         let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
-        let s = ws.import(&store, items, ImageSource::Import, &mut |_| {}).await.unwrap();
+        let s = ws
+            .import(&store, items, ImageSource::Import, &mut |_| {})
+            .await
+            .unwrap();
         assert_eq!((s.imported, s.duplicates), (0, 2));
         assert_eq!(store.count_images().await.unwrap(), 2);
 
