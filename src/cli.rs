@@ -61,6 +61,10 @@ pub enum Command {
     Bench(BenchArgs),
     /// Plot per-task training losses from run logs (events.jsonl or `train --json` output).
     PlotLosses(PlotLossesArgs),
+    /// The paper's evaluation of a model: accuracy, IoU, pickup, controls; table, JSON, report.
+    Eval(EvalArgs),
+    /// One-shot segmentation of two files: every instance of the needle's part in the haystack.
+    Segment(SegmentArgs),
 }
 
 #[derive(Args, Debug)]
@@ -240,6 +244,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Some(Command::Status(a)) => status_cmd(&cli.home, a),
         Some(Command::PlotLosses(a)) => plot_losses_cmd(a),
         Some(Command::Bench(a)) => bench_cmd(a),
+        Some(Command::Eval(a)) => eval_cmd(&cli.home, a),
+        Some(Command::Segment(a)) => segment_cmd(&cli.home, a),
     }
 }
 
@@ -775,6 +781,699 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
                 r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch,
                 r.train_iteration_s, r.train_gflops, r.inference_ms, r.inference_gflops,
                 r.train_iteration_s * 4000.0 / 60.0
+            );
+        }
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// needle eval, needle segment
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// A model: a store id (see needle status) or a model file; default the home's active
+    /// model, then the bundled one.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Two held-out classes (A,B: the paper's one-shot protocol), or `all` (every pair's
+    /// registered model). Default: the model's own training hold-out, else the 4:1 split.
+    #[arg(long)]
+    pub holdout: Option<String>,
+    /// A needle dataset folder; default the workspace's labelled images.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Write report.md, metrics.json and pictures into this folder.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// The protocol's seed (needle draws, split, haystack order).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// At most this many queries (whole haystacks are kept together).
+    #[arg(long)]
+    pub max_queries: Option<usize>,
+    /// Needles drawn per (haystack, kind).
+    #[arg(long, default_value_t = 1)]
+    pub needles_per_query: usize,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// The hard IoU's and the instances' threshold.
+    #[arg(long, default_value_t = 0.5)]
+    pub threshold: f32,
+    /// The training run's event log for the learning curves; default the model's run
+    /// (runs/run-N/events.jsonl in the home) when the model is a registered one.
+    #[arg(long)]
+    pub run_log: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct SegmentArgs {
+    /// The example image of the part (PNG or JPEG, any size).
+    #[arg(long)]
+    pub needle: PathBuf,
+    /// The image to search (PNG or JPEG, any size).
+    #[arg(long)]
+    pub haystack: PathBuf,
+    /// 16-bit depth PNG (mm) of the needle, for RGB-D models.
+    #[arg(long)]
+    pub needle_depth: Option<PathBuf>,
+    /// 16-bit depth PNG (mm) of the haystack, for RGB-D models.
+    #[arg(long)]
+    pub haystack_depth: Option<PathBuf>,
+    /// A model: a store id or a model file; default the active model, then the bundled one.
+    #[arg(long)]
+    pub model: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+    /// Write the belief map at the haystack's size as an 8-bit grey PNG.
+    #[arg(long)]
+    pub mask_out: Option<PathBuf>,
+    /// Write the haystack with the map tinted on it and the pickup points.
+    #[arg(long)]
+    pub overlay_out: Option<PathBuf>,
+    /// Belief above which a pixel belongs to an instance.
+    #[arg(long, default_value_t = 0.5)]
+    pub threshold: f32,
+}
+
+/// The bundled model, for a fresh machine with nothing trained.
+const BUNDLED_MODEL: &str = "datasets/bundled/model.safetensors";
+
+/// A loaded model and how it was found.
+struct Resolved {
+    model: modelfile::LoadedModel,
+    /// For people and reports: "model 3 (models/model-ab12.safetensors)" or a path.
+    label: String,
+    run_id: Option<i64>,
+}
+
+/// `--model` (a store id or a path), then the home's active model, then the bundled one.
+/// The store is opened only when the home already has one (segment must not create a
+/// workspace as a side effect).
+fn resolve_model(
+    home: &std::path::Path,
+    model: Option<&str>,
+    dev: &candle_core::Device,
+) -> Result<Resolved> {
+    let load = |path: &std::path::Path| {
+        modelfile::load(path, dev).map_err(|e| anyhow::Error::from(BadInput(e.to_string())))
+    };
+    let has_store = home.join("needle.db").exists();
+    let from_row = |id: Option<i64>| -> Result<Option<Resolved>> {
+        if !has_store {
+            return Ok(None);
+        }
+        let ws = Workspace::open(home)?;
+        let rt = runtime()?;
+        let row = rt.block_on(async {
+            let store = ws.store().await?;
+            anyhow::Ok(match id {
+                Some(id) => Some(store.model(id).await.map_err(|e| BadInput(e.to_string()))?),
+                None => store.active_model().await?,
+            })
+        })?;
+        match row {
+            Some(r) => {
+                let path = ws.path(&r.file)?;
+                Ok(Some(Resolved {
+                    model: load(&path)?,
+                    label: format!("model {} ({})", r.id, r.file),
+                    run_id: r.training_run_id,
+                }))
+            }
+            None => Ok(None),
+        }
+    };
+    if let Some(m) = model {
+        let path = PathBuf::from(m);
+        if !path.exists() {
+            if let Ok(id) = m.parse::<i64>() {
+                if let Some(r) = from_row(Some(id))? {
+                    return Ok(r);
+                }
+                bail!(BadInput(format!(
+                    "there is no model {id}: the home {} has no store",
+                    home.display()
+                )));
+            }
+            bail!(BadInput(format!(
+                "the model file {} does not exist",
+                path.display()
+            )));
+        }
+        return Ok(Resolved {
+            model: load(&path)?,
+            label: path.display().to_string(),
+            run_id: None,
+        });
+    }
+    if let Some(r) = from_row(None)? {
+        return Ok(r);
+    }
+    for p in [
+        PathBuf::from(BUNDLED_MODEL),
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(BUNDLED_MODEL),
+    ] {
+        if p.exists() {
+            return Ok(Resolved {
+                model: load(&p)?,
+                label: format!("bundled ({})", p.display()),
+                run_id: None,
+            });
+        }
+    }
+    bail!(BadInput(
+        "no model: train one with needle train (or pass --model)".into()
+    ))
+}
+
+fn eval_err(e: needle::eval::EvalError) -> anyhow::Error {
+    use needle::eval::EvalError as E;
+    match e {
+        E::BadInput(m) | E::Data(m) => BadInput(m).into(),
+        e => anyhow::Error::from(e),
+    }
+}
+
+/// The evaluation data: `--data DIR` or the workspace's labelled images.
+fn eval_data(
+    home: &std::path::Path,
+    data: Option<&std::path::Path>,
+) -> Result<(needle::eval::EvalData, String)> {
+    use needle::eval::EvalData;
+    if let Some(dir) = data {
+        return Ok((
+            EvalData::open_dataset(dir).map_err(eval_err)?,
+            dir.display().to_string(),
+        ));
+    }
+    let ws = Workspace::open(home)?;
+    let rt = runtime()?;
+    let (classes, frames) = rt.block_on(async {
+        let store = ws.store().await?;
+        anyhow::Ok(ws.labeled_frames(&store, true).await?)
+    })?;
+    if frames.is_empty() {
+        bail!(BadInput(format!(
+            "the workspace {} has no labelled images: import some (needle import DIR) or pass --data DIR",
+            ws.root.display()
+        )));
+    }
+    let frames = frames
+        .into_iter()
+        .map(|(id, f, c)| (format!("image {id}"), f, c))
+        .collect();
+    Ok((
+        EvalData::Frames { classes, frames },
+        format!("workspace {}", ws.root.display()),
+    ))
+}
+
+/// The hold-out a model was trained with (its card's training settings), by name.
+fn trained_holdout(card: &ModelCard) -> Vec<String> {
+    card.training["holdout"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn eval_one(
+    resolved: &Resolved,
+    data: &needle::eval::EvalData,
+    data_label: &str,
+    spec: &needle::eval::HoldoutSpec,
+    a: &EvalArgs,
+    dev: &candle_core::Device,
+) -> Result<needle::eval::EvalOutcome> {
+    use needle::eval::{self as ev, HoldoutSpec};
+    let infos = data.scene_classes().map_err(eval_err)?;
+    let popts = ev::ProtocolOptions {
+        needles_per_query: a.needles_per_query.max(1),
+        max_queries: a.max_queries,
+        ..Default::default()
+    };
+    let protocol = match spec {
+        HoldoutSpec::Pair(x, y) => {
+            ev::holdout_protocol(&infos, &[*x, *y], a.seed, &popts, data.classes())
+        }
+        _ => ev::split_protocol(&infos, &data.ids(), a.seed, &popts),
+    }
+    .map_err(eval_err)?;
+    let cfg = resolved.model.net.config().clone();
+    let (w, h) = (cfg.preset.input_width, cfg.preset.input_height);
+    let scenes = data
+        .load(&protocol.scenes(), w, h, cfg.channels, dev)
+        .map_err(eval_err)?;
+    let opts = ev::EvalOptions {
+        batch: a.batch.max(1),
+        threshold: a.threshold,
+        examples: 6,
+    };
+    let mut out = ev::evaluate(
+        &resolved.model.net,
+        &scenes,
+        &protocol,
+        data.classes(),
+        &opts,
+    )
+    .map_err(eval_err)?;
+    let s = &mut out.report.settings;
+    s.model = resolved.label.clone();
+    s.data = data_label.to_string();
+    s.max_queries = a.max_queries;
+    s.preset = cfg.preset.name.clone();
+    s.channels = cfg.channels.to_string();
+    Ok(out)
+}
+
+fn eval_cmd(home: &std::path::Path, a: EvalArgs) -> Result<()> {
+    use needle::eval::{self as ev, HoldoutSpec};
+    if !(a.threshold.is_finite() && (0.0..1.0).contains(&a.threshold)) {
+        bail!(BadInput(
+            "--threshold must be at least 0 and below 1".into()
+        ));
+    }
+    let dev = device()?;
+    let (data, data_label) = eval_data(home, a.data.as_deref())?;
+    let mut spec = ev::parse_holdout(a.holdout.as_deref(), data.classes()).map_err(eval_err)?;
+    if spec == HoldoutSpec::All {
+        return eval_all_cmd(home, &a, &data, &data_label, &dev);
+    }
+    let resolved = resolve_model(home, a.model.as_deref(), &dev)?;
+    if spec == HoldoutSpec::None {
+        // A model trained with a hold-out is judged on it unless told otherwise.
+        let trained = trained_holdout(&resolved.model.card);
+        if trained.len() == 2 {
+            spec = ev::parse_holdout(Some(&trained.join(",")), data.classes()).map_err(eval_err)?;
+        }
+    }
+    let out = eval_one(&resolved, &data, &data_label, &spec, &a, &dev)?;
+    if let Some(dir) = &a.report {
+        let log = a.run_log.clone().or_else(|| {
+            resolved
+                .run_id
+                .map(|id| home.join(format!("runs/run-{id}")).join(train::EVENTS_FILE))
+        });
+        let curves = match log {
+            Some(p) if p.exists() => Some(ev::report::read_curves(&p).map_err(eval_err)?),
+            Some(p) if a.run_log.is_some() => {
+                bail!(BadInput(format!(
+                    "the run log {} does not exist",
+                    p.display()
+                )))
+            }
+            _ => None,
+        };
+        ev::report::write_dir(dir, &out, data.classes(), curves.as_deref()).map_err(eval_err)?;
+        if !a.json {
+            eprintln!("wrote the report to {}", dir.display());
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&out.report)?);
+    } else {
+        print!("{}", ev::report::text_table(&out.report));
+    }
+    Ok(())
+}
+
+/// `--holdout all`: every pair's newest registered model trained with that hold-out.
+fn eval_all_cmd(
+    home: &std::path::Path,
+    a: &EvalArgs,
+    data: &needle::eval::EvalData,
+    data_label: &str,
+    dev: &candle_core::Device,
+) -> Result<()> {
+    use needle::eval::{self as ev, HoldoutSpec};
+    let classes = data.classes();
+    let pairs = ev::all_pairs(classes);
+    let ws = Workspace::open(home)?;
+    let rt = runtime()?;
+    let rows = rt.block_on(async {
+        let store = ws.store().await?;
+        anyhow::Ok(store.models().await?)
+    })?;
+    let key = |names: &[String]| {
+        let mut v: Vec<String> = names.iter().map(|n| n.to_ascii_lowercase()).collect();
+        v.sort();
+        v
+    };
+    let mut evaluated = Vec::new();
+    let mut missing = Vec::new();
+    let mut pooled = needle::domain::metrics::Confusion::new(classes.len());
+    for (x, y) in pairs {
+        let names = vec![
+            classes.name(x).unwrap_or("?").to_string(),
+            classes.name(y).unwrap_or("?").to_string(),
+        ];
+        let want = key(&names);
+        let found = rows.iter().rev().find(|r| {
+            ws.path(&r.file)
+                .ok()
+                .and_then(|p| modelfile::read_card(&p).ok())
+                .is_some_and(|c| key(&trained_holdout(&c)) == want)
+        });
+        let Some(row) = found else {
+            missing.push(names);
+            continue;
+        };
+        let path = ws.path(&row.file)?;
+        let resolved = Resolved {
+            model: modelfile::load(&path, dev).map_err(|e| BadInput(e.to_string()))?,
+            label: format!("model {} ({})", row.id, row.file),
+            run_id: row.training_run_id,
+        };
+        let out = eval_one(
+            &resolved,
+            data,
+            data_label,
+            &HoldoutSpec::Pair(x, y),
+            a,
+            dev,
+        )?;
+        if let Some(g) = &out.report.one_shot {
+            for (i, r) in g.confusion.matrix.iter().enumerate() {
+                for (j, &v) in r.iter().enumerate() {
+                    pooled.matrix[i][j] += v;
+                }
+            }
+        }
+        if !a.json {
+            eprintln!(
+                "{}: accuracy {} (baseline {}), switch {}",
+                names.join(","),
+                out.report
+                    .one_shot
+                    .as_ref()
+                    .and_then(|g| g.accuracy)
+                    .map(|v| format!("{:.1} %", 100.0 * v))
+                    .unwrap_or("–".into()),
+                out.report
+                    .one_shot
+                    .as_ref()
+                    .and_then(|g| g.baseline_accuracy)
+                    .map(|v| format!("{:.1} %", 100.0 * v))
+                    .unwrap_or("–".into()),
+                out.report
+                    .switch
+                    .share
+                    .map(|v| format!("{:.1} %", 100.0 * v))
+                    .unwrap_or("–".into()),
+            );
+        }
+        evaluated.push(serde_json::json!({
+            "holdout": names,
+            "model": resolved.label,
+            "summary": out.report.summary(),
+            "report": out.report,
+        }));
+    }
+    let mean_of = |k: &str| {
+        needle::domain::metrics::mean(evaluated.iter().filter_map(|e| e["summary"][k].as_f64()))
+    };
+    let means = serde_json::json!({
+        "accuracy": mean_of("accuracy"),
+        "baseline_accuracy": mean_of("baseline_accuracy"),
+        "iou": mean_of("iou"),
+        "pickup_success": mean_of("pickup_success"),
+        "switch": mean_of("switch"),
+        "known_accuracy": mean_of("known_accuracy"),
+    });
+    let per_class: Vec<serde_json::Value> = pooled
+        .scores()
+        .into_iter()
+        .map(|s| serde_json::json!({"class": classes.name(s.class), "precision": s.precision, "recall": s.recall, "support": s.support}))
+        .collect();
+    let doc = serde_json::json!({
+        "mode": "all",
+        "pairs_total": evaluated.len() + missing.len(),
+        "evaluated": evaluated.len(),
+        "missing": missing,
+        "mean_over_pairs": means,
+        "confusion": pooled,
+        "per_class": per_class,
+        "pairs": evaluated,
+    });
+    if let Some(dir) = &a.report {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        needle::data::write_atomic(
+            &dir.join("metrics.json"),
+            serde_json::to_string_pretty(&doc)?.as_bytes(),
+        )?;
+        let mut md = format!(
+            "# needle evaluation: all hold-out pairs\n\n{} of {} pairs evaluated on {data_label}.\n\n| held out | model | accuracy | baseline | IoU | pickup success | switch |\n|---|---|---|---|---|---|---|\n",
+            evaluated.len(),
+            evaluated.len() + missing.len()
+        );
+        let f = |v: &serde_json::Value| {
+            v.as_f64()
+                .map(|x| format!("{:.3}", x))
+                .unwrap_or("–".into())
+        };
+        for e in &evaluated {
+            let s = &e["summary"];
+            md += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} |\n",
+                e["holdout"]
+                    .as_array()
+                    .map(|v| v
+                        .iter()
+                        .filter_map(|x| x.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", "))
+                    .unwrap_or_default(),
+                e["model"].as_str().unwrap_or(""),
+                f(&s["accuracy"]),
+                f(&s["baseline_accuracy"]),
+                f(&s["iou"]),
+                f(&s["pickup_success"]),
+                f(&s["switch"])
+            );
+        }
+        md += &format!(
+            "| **mean** | | {} | {} | {} | {} | {} |\n\nThe paper (mean over 78 pairs, RGB): accuracy 0.731, IoU 0.45, pickup success 0.8753.\n\n",
+            f(&means["accuracy"]), f(&means["baseline_accuracy"]), f(&means["iou"]), f(&means["pickup_success"]), f(&means["switch"])
+        );
+        if !missing.is_empty() {
+            md += "Missing (no registered model trained with this hold-out):\n\n";
+            for m in &missing {
+                md += &format!("- {}\n", m.join(", "));
+            }
+        }
+        if pooled.total() > 0 {
+            ev::report::confusion_png(
+                &dir.join("confusion.png"),
+                &pooled,
+                classes,
+                "Confusion over all pairs, held-out kinds",
+            )
+            .map_err(eval_err)?;
+            md += "\n![confusion](confusion.png)\n";
+        }
+        needle::data::write_atomic(&dir.join("report.md"), md.as_bytes())?;
+    }
+    if a.json {
+        println!("{doc}");
+    } else {
+        println!(
+            "{} of {} hold-out pairs evaluated; mean accuracy {}, baseline {}, IoU {}, switch {}",
+            evaluated.len(),
+            evaluated.len() + missing.len(),
+            means["accuracy"],
+            means["baseline_accuracy"],
+            means["iou"],
+            means["switch"]
+        );
+        if !missing.is_empty() {
+            println!(
+                "missing ({}): {}",
+                missing.len(),
+                missing
+                    .iter()
+                    .map(|m| m.join("+"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+    }
+    if evaluated.is_empty() {
+        bail!(BadInput(
+            "no registered model was trained with any of the hold-out pairs: train them with needle train --holdout A,B".into()
+        ));
+    }
+    Ok(())
+}
+
+/// A frame from a colour file and an optional 16-bit depth file of the same size.
+fn read_frame_files(
+    rgb: &std::path::Path,
+    depth: Option<&std::path::Path>,
+) -> Result<needle::data::Frame> {
+    use needle::data::image_io;
+    let limits = DecodeLimits::default();
+    let img = image_io::read_rgb(rgb, &limits).map_err(|e| BadInput(e.to_string()))?;
+    let depth = match depth {
+        Some(p) => {
+            let (w, h, d) =
+                image_io::read_depth(p, &limits).map_err(|e| BadInput(e.to_string()))?;
+            if (w, h) != img.dimensions() {
+                bail!(BadInput(format!(
+                    "{} is {w}x{h} but {} is {}x{}: depth and colour must be the same size",
+                    p.display(),
+                    rgb.display(),
+                    img.width(),
+                    img.height()
+                )));
+            }
+            Some(d)
+        }
+        None => None,
+    };
+    Ok(needle::data::Frame { rgb: img, depth })
+}
+
+fn png_bytes(img: &image::DynamicImage) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .context("cannot encode the PNG")?;
+    Ok(out)
+}
+
+/// An f32 as the nearest f64 with a few decimals (0.3, not 0.30000001192092896).
+fn round_to(v: f32, per_unit: f64) -> f64 {
+    (v as f64 * per_unit).round() / per_unit
+}
+
+fn segment_cmd(home: &std::path::Path, a: SegmentArgs) -> Result<()> {
+    use needle::data::prepare::prepare;
+    use needle::domain::geometry::Map;
+    use needle::domain::instances::{find_instances, InstanceParams};
+    if !(a.threshold.is_finite() && (0.0..1.0).contains(&a.threshold)) {
+        bail!(BadInput(
+            "--threshold must be at least 0 and below 1".into()
+        ));
+    }
+    // Inputs first: a bad file is reported before a model is looked for.
+    let needle_frame = read_frame_files(&a.needle, a.needle_depth.as_deref())?;
+    let hay_frame = read_frame_files(&a.haystack, a.haystack_depth.as_deref())?;
+    let dev = device()?;
+    let resolved = resolve_model(home, a.model.as_deref(), &dev)?;
+    let net = &resolved.model.net;
+    let cfg = net.config().clone();
+    let (w, h) = (cfg.preset.input_width, cfg.preset.input_height);
+    if cfg.channels == Channels::Rgbd && (needle_frame.depth.is_none() || hay_frame.depth.is_none())
+    {
+        bail!(BadInput(
+            "this model needs depth: pass --needle-depth and --haystack-depth (16-bit PNG, mm)"
+                .into()
+        ));
+    }
+    let tensor = |f: &needle::data::Frame| -> Result<(candle_core::Tensor, needle::data::prepare::Prepared)> {
+        let p = prepare(f, w, h);
+        let depth = if cfg.channels == Channels::Rgbd { p.depth.as_deref() } else { None };
+        let t = needle::model::net::input_tensor(&p.rgb, depth, p.width, p.height, cfg.channels, &dev)?;
+        Ok((t, p))
+    };
+    let (nx, _) = tensor(&needle_frame)?;
+    let (hx, hp) = tensor(&hay_frame)?;
+    let gate = net.needle_vector(&nx, None)?;
+    let out = net.segment(&hx, Some(&gate), None)?;
+    let data = out.flatten_all()?.to_vec1::<f32>()?;
+    let map = Map {
+        width: w,
+        height: h,
+        data,
+    };
+    let mut params = InstanceParams::for_map(w, h);
+    params.threshold = a.threshold;
+    let found = find_instances(&map, &params);
+    let (fw, fh) = (hay_frame.width(), hay_frame.height());
+    let instances: Vec<serde_json::Value> = found
+        .iter()
+        .map(|i| {
+            let (x, y) = hp.to_frame(i.x, i.y);
+            let area = i.area as f64 / (hp.sx as f64 * hp.sy as f64);
+            serde_json::json!({
+                "x": round_to(x.clamp(0.0, fw as f32 - 1.0), 100.0),
+                "y": round_to(y.clamp(0.0, fh as f32 - 1.0), 100.0),
+                "area": area.round(),
+                "score": round_to(i.score, 1000.0),
+                "peak": round_to(i.peak, 1000.0),
+            })
+        })
+        .collect();
+    // The belief map at the haystack's size.
+    let small = image::GrayImage::from_raw(
+        w as u32,
+        h as u32,
+        map.data
+            .iter()
+            .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect(),
+    )
+    .context("belief map buffer")?;
+    let big = image::imageops::resize(&small, fw, fh, image::imageops::FilterType::Triangle);
+    if let Some(p) = &a.mask_out {
+        needle::data::write_atomic(
+            p,
+            &png_bytes(&image::DynamicImage::ImageLuma8(big.clone()))?,
+        )?;
+    }
+    if let Some(p) = &a.overlay_out {
+        let big_map = Map {
+            width: fw as usize,
+            height: fh as usize,
+            data: big.as_raw().iter().map(|&v| v as f32 / 255.0).collect(),
+        };
+        let mut img = needle::eval::report::tinted(&hay_frame.rgb, &big_map, [255, 0, 0]);
+        let pts: Vec<(f32, f32)> = instances
+            .iter()
+            .filter_map(|i| Some((i["x"].as_f64()? as f32, i["y"].as_f64()? as f32)))
+            .collect();
+        let size = ((fw.max(fh) as f32 / 60.0).round() as i32).clamp(4, 40);
+        needle::eval::report::draw_points(&mut img, &pts, size)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        needle::data::write_atomic(p, &png_bytes(&image::DynamicImage::ImageRgb8(img))?)?;
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "model": resolved.label,
+                "width": fw,
+                "height": fh,
+                "threshold": round_to(a.threshold, 1000.0),
+                "instances": instances,
+            })
+        );
+    } else if instances.is_empty() {
+        println!(
+            "no instance of the part found in {} ({fw}x{fh})",
+            a.haystack.display()
+        );
+    } else {
+        println!(
+            "{} instance(s) in {} ({fw}x{fh}), best first:",
+            instances.len(),
+            a.haystack.display()
+        );
+        for (k, i) in instances.iter().enumerate() {
+            println!(
+                "  {:>2}. pickup at ({}, {}), area {} px, score {}",
+                k + 1,
+                i["x"],
+                i["y"],
+                i["area"],
+                i["score"]
             );
         }
     }
