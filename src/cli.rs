@@ -175,6 +175,15 @@ pub struct TrainArgs {
     /// Continue the last interrupted or stopped run from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Without --holdout, the seed of the 4:1 split: training uses the 4/5, evaluation the 1/5.
+    #[arg(long, default_value_t = 1)]
+    pub split_seed: u64,
+    /// Train on every image (no 1/5 kept back for evaluation).
+    #[arg(long)]
+    pub all_data: bool,
+    /// Evaluate every N iterations on a small fixed validation set (learning curves).
+    #[arg(long, default_value_t = 0)]
+    pub eval_every: u64,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -414,6 +423,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         cfg.weighting = a.weighting.clone();
         cfg.seed = a.seed;
         cfg.checkpoint_every = a.checkpoint_every;
+        cfg.split_seed = (!a.all_data).then_some(a.split_seed);
         if let Some(b) = a.batch {
             cfg.batch = b;
         }
@@ -515,6 +525,47 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 _ => {}
             }
         };
+        let mut hook_state = None;
+        if a.eval_every > 0 {
+            let data = match a.data.as_deref() {
+                Some(dir) => needle::eval::EvalData::open_dataset(dir)?,
+                None => needle::eval::EvalData::Frames {
+                    classes: set.classes.clone(),
+                    frames: rt
+                        .block_on(ws.labeled_frames(&store, cfg.channels == Channels::Rgbd))?
+                        .1
+                        .into_iter()
+                        .map(|(id, f, c)| (format!("image {id}"), f, c))
+                        .collect(),
+                },
+            };
+            let holdout: Vec<_> = cfg
+                .holdout
+                .iter()
+                .filter_map(|n| set.classes.id(n))
+                .collect();
+            hook_state = Some(needle::eval::HookState::new(
+                &data,
+                &holdout,
+                cfg.split_seed.unwrap_or(1),
+                48,
+                cfg.preset.input_width,
+                cfg.preset.input_height,
+                cfg.channels,
+                &dev,
+            )?);
+        }
+        let mut hook_fn = |it: u64, net: &needle::model::net::OneShotNet| {
+            hook_state
+                .as_ref()
+                .map(|h| h.run(it, net))
+                .unwrap_or(Ok(serde_json::Value::Null))
+                .map_err(|e| train::TrainError::Data(e.to_string()))
+        };
+        let hook = (a.eval_every > 0).then_some(train::EvalHook {
+            every: a.eval_every,
+            run: &mut hook_fn,
+        });
         let r = train::train(
             &cfg,
             &set,
@@ -522,7 +573,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             resume,
             &stop,
             &dev,
-            None,
+            hook,
             &mut on_event,
         );
         pb.finish_and_clear();

@@ -8,6 +8,7 @@ pub mod instances;
 pub mod label;
 pub mod metrics;
 pub mod rng;
+pub mod split;
 
 pub use class::{ClassId, ClassTable, ROBOCUP_CLASSES};
 pub use label::{Circle, DEFAULT_RADIUS_AT_NET, NET_HEIGHT, NET_WIDTH};

@@ -63,6 +63,14 @@ pub struct TrainConfig {
     pub seed: u64,
     pub checkpoint_every: u64,
     pub keep_checkpoints: usize,
+    /// Without a hold-out, train only on the 4/5 side of the fixed-seed 4:1 split (the
+    /// 1/5 is what `needle eval` and the swap gate judge on); `None` trains on everything.
+    #[serde(default = "default_split_seed")]
+    pub split_seed: Option<u64>,
+}
+
+fn default_split_seed() -> Option<u64> {
+    Some(1)
 }
 
 impl TrainConfig {
@@ -79,6 +87,7 @@ impl TrainConfig {
             seed: 1,
             checkpoint_every: 500,
             keep_checkpoints: 2,
+            split_seed: default_split_seed(),
         }
     }
 

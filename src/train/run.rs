@@ -76,7 +76,15 @@ pub fn train(
             })
         })
         .collect::<Result<_, _>>()?;
-    let sampler = PairSampler::new(&set.sample_classes(), &holdout)?;
+    let mut per_sample = set.sample_classes();
+    if let (true, Some(seed)) = (holdout.is_empty(), cfg.split_seed) {
+        let ids: Vec<&str> = set.samples.iter().map(|s| s.id.as_str()).collect();
+        let (_, held) = crate::domain::split::split_80_20(&ids, seed);
+        for i in held {
+            per_sample[i].classes.clear();
+        }
+    }
+    let sampler = PairSampler::new(&per_sample, &holdout)?;
     let mcfg = ModelConfig {
         preset: cfg.preset.clone(),
         channels: cfg.channels,
