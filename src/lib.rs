@@ -21,6 +21,7 @@
 pub mod bench;
 pub mod data;
 pub mod domain;
+pub mod engine;
 pub mod model;
 pub mod modelfile;
 pub mod plot;

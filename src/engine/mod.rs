@@ -1,0 +1,446 @@
+//! The live engine: the one object that the terminal app, the web page and the robot API
+//! share. It owns the workspace and its store, the device, the active model behind a
+//! lock-free swap, the needle vectors of the prototypes (computed once per model), the live
+//! frame sources, the one background training job, the gate that decides whether a freshly
+//! trained model replaces the active one, and a broadcast of [`EngineEvent`]s that every
+//! front end renders.
+//!
+//! What it must not do:
+//! - run heavy work (inference, training, image decoding, model loading) on the async
+//!   executor: that work runs on dedicated threads or `spawn_blocking`, and store calls made
+//!   from those threads go through the runtime handle captured at [`Engine::open`];
+//! - make a model active that has not loaded: every swap loads (sha256, shapes, NaN) first,
+//!   then changes the store, then swaps the in-memory pointer;
+//! - block readers: a request takes one snapshot of the active model ([`ModelHandle`]) and
+//!   finishes on it, whatever swaps happen meanwhile;
+//! - hold front-end logic, SQL (that is `store`'s) or copies of the training loop (it calls
+//!   [`crate::train::train`]).
+//!
+//! Threads, channels and locks:
+//! - the active model: `ArcSwapOption<ModelHandle>`; readers `load_full()` once per request;
+//! - prototypes: `ArcSwap` of an immutable table; captures replace the table;
+//! - needle vectors: a small mutex-guarded map inside each [`ModelHandle`] (a new model
+//!   starts with an empty cache, so vectors are recomputed when the model changes);
+//! - state changes of the active model (promote, rollback, fallback) are serialised by one
+//!   async mutex, so the store's order and the pointer's order agree;
+//! - the training job: one `std::thread`, its stop flag an `AtomicBool`, its end a `watch`;
+//! - live inference: a frame-source thread feeding a single-slot mailbox (the latest frame
+//!   wins) and an inference thread publishing the newest result on a `watch` ([`live`]).
+
+mod instances;
+pub mod job;
+pub mod live;
+mod registry;
+mod segment;
+pub mod source;
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicU64;
+use std::sync::{Arc, Mutex};
+use std::time::{Instant, SystemTime};
+
+use arc_swap::{ArcSwap, ArcSwapOption};
+use candle_core::Device;
+use serde::Serialize;
+use tokio::runtime::Handle;
+use tokio::sync::broadcast;
+
+use crate::data::{DataError, Frame};
+use crate::modelfile::ModelFileError;
+use crate::store::{Origin, Store, StoreError};
+use crate::train::{TrainError, TrainEvent};
+use crate::workspace::{Workspace, WorkspaceError};
+
+pub use job::{
+    execute_run, prepare_new_run, prepare_resume, register_file, GateDecision, JobEnd, Judge,
+    RunEnd, SoftIouJudge, TrainData, TrainOptions, ValidationSet,
+};
+pub use live::{LiveHandle, LiveResult};
+pub use registry::{ActiveRecord, ModelHandle};
+pub use segment::{CropBox, Detection, Instance, PrototypeImage, PrototypeInfo, Segmentation};
+pub use source::{FolderSource, FrameSource, SequenceSource, SourceFrame, SynthSource};
+
+/// The engine's errors: one clear sentence each.
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error("no model yet: train one (needle train) or add the bundled model")]
+    NoModel,
+    #[error("{0}")]
+    NoPrototype(String),
+    #[error("a training job is already running (run {0}); cancel it or wait for it to finish")]
+    Busy(i64),
+    #[error("no training job is running")]
+    NoJob,
+    #[error("{0}")]
+    Invalid(String),
+    #[error("{0}")]
+    Model(String),
+    #[error("{0}")]
+    Store(#[from] StoreError),
+    #[error("{0}")]
+    Workspace(#[from] WorkspaceError),
+    #[error("{0}")]
+    Data(#[from] DataError),
+    #[error("{0}")]
+    Train(#[from] TrainError),
+    #[error("{0}")]
+    Io(String),
+    /// A test hook stopped the operation where a crash would have.
+    #[error("simulated crash: {0}")]
+    Injected(&'static str),
+}
+
+impl From<ModelFileError> for EngineError {
+    fn from(e: ModelFileError) -> Self {
+        EngineError::Model(e.to_string())
+    }
+}
+
+impl From<crate::model::ModelError> for EngineError {
+    fn from(e: crate::model::ModelError) -> Self {
+        EngineError::Model(e.to_string())
+    }
+}
+
+impl From<candle_core::Error> for EngineError {
+    fn from(e: candle_core::Error) -> Self {
+        EngineError::Model(format!("tensor error: {e}"))
+    }
+}
+
+pub type Result<T, E = EngineError> = std::result::Result<T, E>;
+
+/// What the engine tells every subscriber. Serialised with an `event` tag (JSON lines for
+/// the log and the web page).
+#[derive(Debug, Clone, Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum EngineEvent {
+    /// The engine opened: which model serves (None: none) and what recovery found.
+    Ready {
+        model_id: Option<i64>,
+        bundled: bool,
+        interrupted_runs: Vec<i64>,
+    },
+    /// The engine runs without a model; inference answers "no model yet".
+    NoModel {
+        message: String,
+    },
+    /// A model file could not be loaded (missing, corrupt, wrong shapes, NaN).
+    ModelLoadFailed {
+        model_id: Option<i64>,
+        file: String,
+        error: String,
+    },
+    /// After a load failure at start, another model serves.
+    FellBack {
+        from: Option<i64>,
+        to: Option<i64>,
+        bundled: bool,
+        reason: String,
+    },
+    /// One training progress event of the running job.
+    Training {
+        run_id: i64,
+        progress: TrainEvent,
+    },
+    JobStarted {
+        run_id: i64,
+        iterations: u64,
+        resumed: bool,
+        origin: Origin,
+    },
+    JobFinished {
+        run_id: i64,
+        model_id: i64,
+        seconds: f64,
+    },
+    JobCancelled {
+        run_id: i64,
+        iteration: u64,
+    },
+    JobFailed {
+        run_id: i64,
+        error: String,
+    },
+    /// The gate's scores (candidate and active model on the same validation split).
+    Judged {
+        model_id: i64,
+        candidate_score: Option<f64>,
+        active_score: Option<f64>,
+        validation_frames: usize,
+    },
+    Promoted {
+        model_id: i64,
+        previous: Option<i64>,
+        reason: String,
+        origin: Origin,
+    },
+    Rejected {
+        model_id: i64,
+        reason: String,
+    },
+    RolledBack {
+        model_id: i64,
+        previous: Option<i64>,
+        origin: Origin,
+    },
+    Pruned {
+        model_id: i64,
+        file: String,
+    },
+    PrototypeCaptured {
+        class_id: i64,
+        class_name: String,
+        image_id: i64,
+        origin: Origin,
+    },
+    FrameKept {
+        image_id: i64,
+        model_id: Option<i64>,
+        instances: usize,
+        draft_written: bool,
+    },
+    LabelChanged {
+        image_id: i64,
+        labels_version: i64,
+        origin: Origin,
+    },
+}
+
+/// Test hooks: where to stop as if the process had died.
+#[doc(hidden)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum CrashPoint {
+    #[default]
+    Never,
+    /// After the store made a model active, before the in-memory swap.
+    AfterStorePromote,
+}
+
+/// How the engine behaves. `EngineOptions::default()` is the embedded default.
+#[derive(Debug, Clone)]
+pub struct EngineOptions {
+    pub device: Device,
+    /// The model that serves when the workspace has none that loads.
+    pub bundled_model: Option<PathBuf>,
+    /// Models kept on disk: the active one and the newest retired ones up to this count;
+    /// older retired and rejected files are pruned.
+    pub keep_models: usize,
+    /// A candidate is promoted when its score is at least the active one's minus this.
+    pub gate_margin: f64,
+    /// Validation split: 1 in `validation_every` labelled frames (by a fixed seed).
+    pub validation_every: u64,
+    pub validation_seed: u64,
+    /// At most this many (haystack, needle) pairs per evaluation.
+    pub max_validation_pairs: usize,
+    /// Belief above this is part of an instance.
+    pub threshold: f32,
+    /// The preset a training job uses when none is given and no model is active.
+    pub default_preset: String,
+    #[doc(hidden)]
+    pub crash_point: CrashPoint,
+}
+
+/// Where the bundled model lives in the source tree (relative to the working folder).
+pub const BUNDLED_MODEL: &str = "datasets/bundled/model.safetensors";
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self {
+            device: Device::Cpu,
+            bundled_model: Some(PathBuf::from(BUNDLED_MODEL)),
+            keep_models: 3,
+            gate_margin: 0.01,
+            validation_every: 5,
+            validation_seed: 5,
+            max_validation_pairs: 64,
+            threshold: 0.5,
+            default_preset: "cpu".into(),
+            crash_point: CrashPoint::Never,
+        }
+    }
+}
+
+const EVENT_CAPACITY: usize = 4096;
+
+/// The live engine. Cheap to clone (an `Arc`); `Send + Sync`.
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    ws: Workspace,
+    store: Store,
+    rt: Handle,
+    opts: EngineOptions,
+    model: ArcSwapOption<ModelHandle>,
+    generation: AtomicU64,
+    history: Mutex<Vec<ActiveRecord>>,
+    prototypes: ArcSwap<HashMap<i64, Arc<segment::Prototype>>>,
+    prototypes_write: tokio::sync::Mutex<()>,
+    swap_lock: tokio::sync::Mutex<()>,
+    job: Mutex<Option<job::Job>>,
+    judge: Arc<dyn Judge>,
+    events: broadcast::Sender<EngineEvent>,
+    started: Instant,
+}
+
+impl Engine {
+    /// Opens the home: the store, recovery of runs whose process died (they become
+    /// interrupted and resumable), the prototypes, and the active model (with fallback:
+    /// see [`registry`]). Never fails because of a bad model file: it says so and serves
+    /// another, or none.
+    pub async fn open(home: &Path, opts: EngineOptions) -> Result<Engine> {
+        Self::open_with_judge(home, opts, Arc::new(SoftIouJudge)).await
+    }
+
+    /// [`Engine::open`] with another [`Judge`] for the gate.
+    pub async fn open_with_judge(
+        home: &Path,
+        opts: EngineOptions,
+        judge: Arc<dyn Judge>,
+    ) -> Result<Engine> {
+        let ws = Workspace::open(home)?;
+        let store = ws.store().await?;
+        let interrupted = ws.recover_runs(&store).await?;
+        let (events, _) = broadcast::channel(EVENT_CAPACITY);
+        let engine = Engine {
+            inner: Arc::new(Inner {
+                ws,
+                store,
+                rt: Handle::current(),
+                opts,
+                model: ArcSwapOption::empty(),
+                generation: AtomicU64::new(0),
+                history: Mutex::new(Vec::new()),
+                prototypes: ArcSwap::from_pointee(HashMap::new()),
+                prototypes_write: tokio::sync::Mutex::new(()),
+                swap_lock: tokio::sync::Mutex::new(()),
+                job: Mutex::new(None),
+                judge,
+                events,
+                started: Instant::now(),
+            }),
+        };
+        engine.load_prototypes().await?;
+        engine.choose_startup_model().await?;
+        let active = engine.active();
+        engine.emit(EngineEvent::Ready {
+            model_id: active.as_ref().and_then(|m| m.id),
+            bundled: active.as_ref().is_some_and(|m| m.id.is_none()),
+            interrupted_runs: interrupted.iter().map(|r| r.id).collect(),
+        });
+        Ok(engine)
+    }
+
+    pub fn workspace(&self) -> &Workspace {
+        &self.inner.ws
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.inner.store
+    }
+
+    pub fn options(&self) -> &EngineOptions {
+        &self.inner.opts
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.inner.opts.device
+    }
+
+    /// A new subscriber to the engine's events (from now on).
+    pub fn subscribe(&self) -> broadcast::Receiver<EngineEvent> {
+        self.inner.events.subscribe()
+    }
+
+    fn emit(&self, e: EngineEvent) {
+        tracing::debug!(?e, "engine event");
+        let _ = self.inner.events.send(e);
+    }
+
+    /// Appends an engine-level audit event; a failure to log is reported, not fatal.
+    async fn audit(&self, kind: &str, origin: Origin, subject: &str, detail: serde_json::Value) {
+        if let Err(e) = self
+            .inner
+            .store
+            .append_event(kind, origin, subject, detail)
+            .await
+        {
+            tracing::warn!("could not write the audit event {kind}: {e}");
+        }
+    }
+
+    /// Runs blocking work off the executor.
+    async fn blocking<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(Engine) -> Result<T> + Send + 'static,
+    ) -> Result<T> {
+        let this = self.clone();
+        tokio::task::spawn_blocking(move || f(this))
+            .await
+            .map_err(|e| EngineError::Io(format!("a worker thread failed: {e}")))?
+    }
+
+    /// Saves a frame's labels (the editors' whole-frame save) and tells every subscriber.
+    pub async fn save_frame_labels(
+        &self,
+        image_id: i64,
+        expected_version: i64,
+        circles: &[crate::store::NewCircle],
+        state: crate::store::LabelState,
+        origin: Origin,
+    ) -> Result<crate::store::FrameLabels> {
+        let f = self
+            .inner
+            .store
+            .save_frame_labels(image_id, expected_version, circles, state, origin)
+            .await?;
+        self.emit(EngineEvent::LabelChanged {
+            image_id,
+            labels_version: f.labels_version,
+            origin,
+        });
+        Ok(f)
+    }
+
+    /// Seconds since the engine opened.
+    pub fn uptime_s(&self) -> f64 {
+        self.inner.started.elapsed().as_secs_f64()
+    }
+}
+
+fn unix_ms(t: SystemTime) -> i64 {
+    t.duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// A frame as PNG bytes (and its depth as a 16-bit PNG when it has one).
+pub(crate) fn encode_frame(frame: &Frame) -> Result<(Vec<u8>, Option<Vec<u8>>)> {
+    use image::codecs::png::PngEncoder;
+    use image::{ExtendedColorType, ImageEncoder};
+    let (w, h) = (frame.width(), frame.height());
+    let mut rgb = Vec::new();
+    PngEncoder::new(&mut rgb)
+        .write_image(frame.rgb.as_raw(), w, h, ExtendedColorType::Rgb8)
+        .map_err(|e| EngineError::Io(format!("cannot encode the frame as PNG: {e}")))?;
+    let depth = match &frame.depth {
+        Some(d) if d.len() == (w * h) as usize => {
+            let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, d.clone())
+                .ok_or_else(|| EngineError::Io("the depth buffer has the wrong length".into()))?;
+            let mut out = std::io::Cursor::new(Vec::new());
+            image::DynamicImage::ImageLuma16(img)
+                .write_to(&mut out, image::ImageFormat::Png)
+                .map_err(|e| EngineError::Io(format!("cannot encode the depth as PNG: {e}")))?;
+            Some(out.into_inner())
+        }
+        _ => None,
+    };
+    Ok((rgb, depth))
+}

@@ -1,0 +1,380 @@
+//! The model registry side of the engine: the active model behind the lock-free swap, the
+//! choice of a model at start (with fallback when a file is missing or corrupt), promote,
+//! rollback and pruning of old files.
+//!
+//! Every change of the active model goes: load the file (sha256, shapes, NaN: through
+//! [`modelfile::load`]) → change the store (one transaction, audit-logged) → swap the
+//! pointer. A broken file therefore never becomes active, and a crash between the store and
+//! the swap leaves a store whose active model loads.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Instant, SystemTime};
+
+use candle_core::Tensor;
+use serde::Serialize;
+use serde_json::json;
+
+use super::{unix_ms, CrashPoint, Engine, EngineError, EngineEvent, Result};
+use crate::modelfile::{self, LoadedModel};
+use crate::store::{ModelRow, ModelState, Origin};
+
+/// One loaded model as requests see it: the network, its store id (None for the bundled
+/// model), and the needle vectors computed with it.
+pub struct ModelHandle {
+    pub model: LoadedModel,
+    /// The store's id; `None` for the bundled model.
+    pub id: Option<i64>,
+    pub sha256: String,
+    /// Counts swaps: every model made active gets the next number.
+    pub generation: u64,
+    /// Needle vectors `[1, V]` by prototype image sha256, computed with this model.
+    pub(super) vectors: Mutex<HashMap<String, Tensor>>,
+    pub(super) vectors_computed: AtomicUsize,
+}
+
+impl ModelHandle {
+    fn new(model: LoadedModel, id: Option<i64>, generation: u64) -> Self {
+        Self {
+            sha256: model.card.sha256.clone(),
+            model,
+            id,
+            generation,
+            vectors: Mutex::new(HashMap::new()),
+            vectors_computed: AtomicUsize::new(0),
+        }
+    }
+
+    /// How many needle vectors this model has computed (each prototype once).
+    pub fn vectors_computed(&self) -> usize {
+        self.vectors_computed.load(Ordering::Relaxed)
+    }
+}
+
+/// One entry of the active-model history: which model became active, when.
+#[derive(Debug, Clone, Serialize)]
+pub struct ActiveRecord {
+    pub generation: u64,
+    pub model_id: Option<i64>,
+    #[serde(skip)]
+    pub at: Instant,
+    pub at_ms: i64,
+}
+
+const HISTORY_LEN: usize = 10_000;
+
+impl Engine {
+    /// The active model now (one atomic load; keep the `Arc` for the whole request).
+    pub fn active(&self) -> Option<Arc<ModelHandle>> {
+        self.inner.model.load_full()
+    }
+
+    /// The store id of the active model (None: the bundled model, or none).
+    pub fn active_model_id(&self) -> Option<i64> {
+        self.inner.model.load().as_ref().and_then(|m| m.id)
+    }
+
+    /// Which models were active, in order (the newest `HISTORY_LEN`).
+    pub fn active_history(&self) -> Vec<ActiveRecord> {
+        self.inner
+            .history
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Loads a model file off the executor.
+    async fn load_file(&self, path: std::path::PathBuf) -> Result<LoadedModel> {
+        self.blocking(move |e| Ok(modelfile::load(&path, e.device())?))
+            .await
+    }
+
+    /// Loads a store row's file.
+    pub(super) async fn load_row(&self, row: &ModelRow) -> Result<LoadedModel> {
+        let path = self.inner.ws.path(&row.file)?;
+        let m = self.load_file(path).await?;
+        if m.card.sha256 != row.sha256 {
+            return Err(EngineError::Model(format!(
+                "the model file of model {} has sha256 {} but the workspace recorded {}",
+                row.id, m.card.sha256, row.sha256
+            )));
+        }
+        Ok(m)
+    }
+
+    /// Points readers at `model`. Requests in flight keep the model they started with.
+    fn swap_in(&self, model: LoadedModel, id: Option<i64>) {
+        let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
+        let handle = Arc::new(ModelHandle::new(model, id, generation));
+        let mut h = self.inner.history.lock().unwrap_or_else(|p| p.into_inner());
+        self.inner.model.store(Some(handle));
+        h.push(ActiveRecord {
+            generation,
+            model_id: id,
+            at: Instant::now(),
+            at_ms: unix_ms(SystemTime::now()),
+        });
+        if h.len() > HISTORY_LEN {
+            let cut = h.len() - HISTORY_LEN;
+            h.drain(..cut);
+        }
+    }
+
+    /// Makes a candidate or retired model active: load, store, swap.
+    pub async fn promote(&self, model_id: i64, origin: Origin, reason: &str) -> Result<ModelRow> {
+        let row = self.inner.store.model(model_id).await?;
+        let model = self.load_row(&row).await?;
+        self.promote_loaded(model_id, model, origin, reason).await
+    }
+
+    /// Promote with the model already loaded (the gate's path: it loaded it to judge it).
+    pub(super) async fn promote_loaded(
+        &self,
+        model_id: i64,
+        model: LoadedModel,
+        origin: Origin,
+        reason: &str,
+    ) -> Result<ModelRow> {
+        let _g = self.inner.swap_lock.lock().await;
+        let previous = self.inner.store.active_model().await?.map(|m| m.id);
+        let row = self
+            .inner
+            .store
+            .promote(model_id, origin, Some(reason))
+            .await?;
+        if self.inner.opts.crash_point == CrashPoint::AfterStorePromote {
+            return Err(EngineError::Injected(
+                "after the store promoted, before the swap",
+            ));
+        }
+        self.swap_in(model, Some(model_id));
+        drop(_g);
+        self.emit(EngineEvent::Promoted {
+            model_id,
+            previous,
+            reason: reason.to_string(),
+            origin,
+        });
+        self.prune().await;
+        Ok(row)
+    }
+
+    /// Makes a previously active (retired) model active again: load, store, swap.
+    pub async fn rollback(&self, to_model_id: i64, origin: Origin) -> Result<ModelRow> {
+        let row = self.inner.store.model(to_model_id).await?;
+        if row.state != ModelState::Retired {
+            return Err(EngineError::Invalid(format!(
+                "model {to_model_id} is {}; only a retired (previously active) model can be rolled back to",
+                row.state
+            )));
+        }
+        let model = self.load_row(&row).await?;
+        let _g = self.inner.swap_lock.lock().await;
+        let previous = self.inner.store.active_model().await?.map(|m| m.id);
+        let row = self.inner.store.rollback(to_model_id, origin).await?;
+        self.swap_in(model, Some(to_model_id));
+        drop(_g);
+        self.emit(EngineEvent::RolledBack {
+            model_id: to_model_id,
+            previous,
+            origin,
+        });
+        Ok(row)
+    }
+
+    /// At start: the store's active model; if its file is missing or corrupt, the newest
+    /// retired model that loads (the store rolls back to it and the broken one is
+    /// rejected, so the next start does not try it again); then the bundled model; then
+    /// none. Each step is an event and an audit entry.
+    pub(super) async fn choose_startup_model(&self) -> Result<()> {
+        let _g = self.inner.swap_lock.lock().await;
+        let store = &self.inner.store;
+        let active = store.active_model().await?;
+        let mut failed: Option<(i64, String)> = None;
+        if let Some(row) = &active {
+            match self.load_row(row).await {
+                Ok(m) => {
+                    self.swap_in(m, Some(row.id));
+                    return Ok(());
+                }
+                Err(e) => {
+                    let msg = e.to_string();
+                    self.load_failed(Some(row.id), &row.file, &msg).await;
+                    failed = Some((row.id, msg));
+                }
+            }
+        }
+        if let Some((broken, why)) = &failed {
+            let retired: Vec<ModelRow> = store
+                .models()
+                .await?
+                .into_iter()
+                .filter(|m| m.state == ModelState::Retired)
+                .collect();
+            for row in retired {
+                match self.load_row(&row).await {
+                    Ok(m) => {
+                        store.rollback(row.id, Origin::Engine).await?;
+                        let reason = format!(
+                            "the active model {broken} could not be loaded ({why}); fell back to model {}",
+                            row.id
+                        );
+                        store
+                            .reject(
+                                *broken,
+                                &format!("its file could not be loaded: {why}"),
+                                Origin::Engine,
+                            )
+                            .await?;
+                        self.swap_in(m, Some(row.id));
+                        self.audit(
+                            "model.fallback",
+                            Origin::Engine,
+                            &format!("model:{}", row.id),
+                            json!({ "from": broken, "to": row.id, "reason": reason }),
+                        )
+                        .await;
+                        self.emit(EngineEvent::FellBack {
+                            from: Some(*broken),
+                            to: Some(row.id),
+                            bundled: false,
+                            reason,
+                        });
+                        return Ok(());
+                    }
+                    Err(e) => {
+                        self.load_failed(Some(row.id), &row.file, &e.to_string())
+                            .await
+                    }
+                }
+            }
+        }
+        if let Some(path) = self.inner.opts.bundled_model.clone() {
+            if path.exists() {
+                match self.load_file(path.clone()).await {
+                    Ok(m) => {
+                        self.swap_in(m, None);
+                        if let Some((broken, why)) = failed {
+                            let reason = format!(
+                                "the active model {broken} could not be loaded ({why}) and no earlier model loads; serving the bundled model"
+                            );
+                            self.audit(
+                                "model.fallback",
+                                Origin::Engine,
+                                &format!("model:{broken}"),
+                                json!({ "from": broken, "to": "bundled", "reason": reason }),
+                            )
+                            .await;
+                            self.emit(EngineEvent::FellBack {
+                                from: Some(broken),
+                                to: None,
+                                bundled: true,
+                                reason,
+                            });
+                        }
+                        return Ok(());
+                    }
+                    Err(e) => {
+                        self.load_failed(None, &path.display().to_string(), &e.to_string())
+                            .await
+                    }
+                }
+            }
+        }
+        let message = match failed {
+            Some((broken, why)) => format!(
+                "no model loads: the active model {broken} failed ({why}) and there is no earlier or bundled model; inference is off until a model is trained"
+            ),
+            None => "no model yet: inference is off until a model is trained (needle train) or bundled".into(),
+        };
+        self.audit(
+            "engine.no_model",
+            Origin::Engine,
+            "engine:0",
+            json!({ "message": message }),
+        )
+        .await;
+        self.emit(EngineEvent::NoModel { message });
+        Ok(())
+    }
+
+    async fn load_failed(&self, model_id: Option<i64>, file: &str, error: &str) {
+        tracing::warn!("model {model_id:?} ({file}) could not be loaded: {error}");
+        self.audit(
+            "model.load_failed",
+            Origin::Engine,
+            &model_id.map_or("model:bundled".to_string(), |i| format!("model:{i}")),
+            json!({ "file": file, "error": error }),
+        )
+        .await;
+        self.emit(EngineEvent::ModelLoadFailed {
+            model_id,
+            file: file.to_string(),
+            error: error.to_string(),
+        });
+    }
+
+    /// Deletes old model files: keeps the active model and the newest retired ones up to
+    /// `keep_models` in all, and the newest `keep_models` rejected ones (for inspection);
+    /// never a candidate (a gate may be judging it). Failures are logged, not raised.
+    pub async fn prune(&self) {
+        if let Err(e) = self.prune_inner().await {
+            tracing::warn!("pruning old models failed: {e}");
+        }
+    }
+
+    async fn prune_inner(&self) -> Result<()> {
+        let keep = self.inner.opts.keep_models.max(1);
+        let models = self.inner.store.models().await?; // newest first
+        let retired: Vec<&ModelRow> = models
+            .iter()
+            .filter(|m| m.state == ModelState::Retired)
+            .collect();
+        let rejected: Vec<&ModelRow> = models
+            .iter()
+            .filter(|m| m.state == ModelState::Rejected)
+            .collect();
+        let doomed: Vec<&ModelRow> = retired
+            .iter()
+            .skip(keep - 1)
+            .chain(rejected.iter().skip(keep))
+            .copied()
+            .collect();
+        let serving = self.active_model_id();
+        for row in doomed {
+            if Some(row.id) == serving {
+                continue;
+            }
+            self.inner.store.delete_model_row(row.id).await?;
+            let shared = self
+                .inner
+                .store
+                .models()
+                .await?
+                .iter()
+                .any(|m| m.file == row.file);
+            if !shared {
+                if let Ok(path) = self.inner.ws.path(&row.file) {
+                    remove_model_files(&path);
+                }
+            }
+            self.emit(EngineEvent::Pruned {
+                model_id: row.id,
+                file: row.file.clone(),
+            });
+        }
+        Ok(())
+    }
+}
+
+fn remove_model_files(weights: &Path) {
+    for p in [modelfile::card_path(weights), weights.to_path_buf()] {
+        if let Err(e) = std::fs::remove_file(&p) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!("cannot remove {}: {e}", p.display());
+            }
+        }
+    }
+}

@@ -1,0 +1,310 @@
+//! Frame sources behind one trait: a folder that a camera program writes into, a looping
+//! image sequence, and the synthetic scene stream (the demo default). A source answers
+//! "the newest frame you have not given me yet"; the live loop ([`super::live`]) polls it
+//! on its own thread and keeps only the latest frame.
+
+use std::collections::{HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+
+use super::{EngineError, Result};
+use crate::data::image_io::{self, DecodeLimits};
+use crate::data::synth::{self, SynthConfig};
+use crate::data::Frame;
+
+/// One frame from a source, with a name that says where it came from.
+#[derive(Debug, Clone)]
+pub struct SourceFrame {
+    pub id: String,
+    pub frame: Arc<Frame>,
+}
+
+/// A camera, or something that stands in for one.
+pub trait FrameSource: Send {
+    /// The newest frame not returned before; `None` when there is nothing new. Decoding
+    /// happens here, on the caller's (source) thread.
+    fn latest(&mut self) -> Result<Option<SourceFrame>>;
+    /// How long the caller waits between calls (the frame rate or the poll interval).
+    fn interval(&self) -> Duration;
+    /// A few words for the status line ("folder /srv/cam", "synthetic scenes, seed 7").
+    fn describe(&self) -> String;
+}
+
+fn is_image_name(p: &Path) -> bool {
+    let name = p
+        .file_name()
+        .map(|n| n.to_string_lossy())
+        .unwrap_or_default();
+    if name.starts_with('.') {
+        return false;
+    }
+    matches!(
+        p.extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .as_deref(),
+        Some("png" | "jpg" | "jpeg")
+    )
+}
+
+fn decode_file(path: &Path, limits: &DecodeLimits) -> Result<Frame> {
+    Ok(Frame {
+        rgb: image_io::read_rgb(path, limits)?,
+        depth: None,
+    })
+}
+
+/// A folder a camera program writes into. A file is read once, when it is complete: its
+/// size and modification time were the same on two polls in a row and it decodes fully
+/// (a file that fails to decode is retried when it changes). Hidden files (`.name`) and
+/// other extensions (`.part`, `.tmp`) are ignored, so a writer that renames a finished
+/// file into place is picked up exactly once. When several files complete at once only
+/// the newest is returned: the others are stale.
+pub struct FolderSource {
+    dir: PathBuf,
+    poll: Duration,
+    limits: DecodeLimits,
+    /// Size and mtime at the last poll, for files not yet read.
+    pending: HashMap<PathBuf, (u64, Option<SystemTime>)>,
+    /// Files read (or skipped as stale).
+    done: HashSet<PathBuf>,
+    /// Files that were stable but did not decode, at that (size, mtime).
+    bad: HashMap<PathBuf, (u64, Option<SystemTime>)>,
+}
+
+impl FolderSource {
+    /// Watches `dir` for new files; files already there are ignored.
+    pub fn new(dir: &Path, poll: Duration) -> Result<Self> {
+        let mut s = Self::including_existing(dir, poll)?;
+        for p in s.list()? {
+            s.done.insert(p.0);
+        }
+        Ok(s)
+    }
+
+    /// Like [`FolderSource::new`], but files already in the folder count as new.
+    pub fn including_existing(dir: &Path, poll: Duration) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(EngineError::Io(format!(
+                "the camera folder {} does not exist",
+                dir.display()
+            )));
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            poll,
+            limits: DecodeLimits::default(),
+            pending: HashMap::new(),
+            done: HashSet::new(),
+            bad: HashMap::new(),
+        })
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn list(&self) -> Result<Vec<(PathBuf, u64, Option<SystemTime>)>> {
+        let rd = std::fs::read_dir(&self.dir).map_err(|e| {
+            EngineError::Io(format!(
+                "cannot read the camera folder {}: {e}",
+                self.dir.display()
+            ))
+        })?;
+        let mut out = Vec::new();
+        for entry in rd.flatten() {
+            let path = entry.path();
+            if !is_image_name(&path) {
+                continue;
+            }
+            let Ok(meta) = entry.metadata() else { continue };
+            if !meta.is_file() {
+                continue;
+            }
+            out.push((path, meta.len(), meta.modified().ok()));
+        }
+        Ok(out)
+    }
+}
+
+impl FrameSource for FolderSource {
+    fn latest(&mut self) -> Result<Option<SourceFrame>> {
+        let files = self.list()?;
+        let present: HashSet<&PathBuf> = files.iter().map(|f| &f.0).collect();
+        self.done.retain(|p| present.contains(p));
+        self.bad.retain(|p, _| present.contains(p));
+        self.pending.retain(|p, _| present.contains(p));
+        let mut stable = Vec::new();
+        for (path, size, mtime) in &files {
+            if self.done.contains(path) {
+                continue;
+            }
+            let now = (*size, *mtime);
+            let prev = self.pending.insert(path.clone(), now);
+            if prev == Some(now) && *size > 0 && self.bad.get(path) != Some(&now) {
+                stable.push((mtime.unwrap_or(SystemTime::UNIX_EPOCH), path.clone(), now));
+            }
+        }
+        // Newest first; the rest are stale once a newer one reads.
+        stable.sort_by(|a, b| b.0.cmp(&a.0).then(b.1.cmp(&a.1)));
+        for (i, (_, path, state)) in stable.iter().enumerate() {
+            match decode_file(path, &self.limits) {
+                Ok(frame) => {
+                    for (_, older, _) in &stable[i..] {
+                        self.done.insert(older.clone());
+                        self.pending.remove(older);
+                    }
+                    let id = path
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default();
+                    return Ok(Some(SourceFrame {
+                        id,
+                        frame: Arc::new(frame),
+                    }));
+                }
+                Err(e) => {
+                    tracing::debug!("{} is not readable yet: {e}", path.display());
+                    self.bad.insert(path.clone(), *state);
+                }
+            }
+        }
+        Ok(None)
+    }
+
+    fn interval(&self) -> Duration {
+        self.poll
+    }
+
+    fn describe(&self) -> String {
+        format!("camera folder {}", self.dir.display())
+    }
+}
+
+/// A fixed list of image files played in a loop.
+pub struct SequenceSource {
+    files: Vec<PathBuf>,
+    next: usize,
+    interval: Duration,
+    limits: DecodeLimits,
+}
+
+impl SequenceSource {
+    pub fn new(files: Vec<PathBuf>, fps: f64) -> Result<Self> {
+        if files.is_empty() {
+            return Err(EngineError::Invalid(
+                "an image sequence needs at least one file".into(),
+            ));
+        }
+        Ok(Self {
+            files,
+            next: 0,
+            interval: fps_interval(fps),
+            limits: DecodeLimits::default(),
+        })
+    }
+
+    /// The PNG and JPEG files of a folder, by name.
+    pub fn from_dir(dir: &Path, fps: f64) -> Result<Self> {
+        let rd = std::fs::read_dir(dir)
+            .map_err(|e| EngineError::Io(format!("cannot read {}: {e}", dir.display())))?;
+        let mut files: Vec<PathBuf> = rd
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_file() && is_image_name(p))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(EngineError::Invalid(format!(
+                "{} holds no PNG or JPEG images",
+                dir.display()
+            )));
+        }
+        Self::new(files, fps)
+    }
+}
+
+fn fps_interval(fps: f64) -> Duration {
+    let fps = if fps.is_finite() {
+        fps.clamp(0.1, 240.0)
+    } else {
+        10.0
+    };
+    Duration::from_secs_f64(1.0 / fps)
+}
+
+impl FrameSource for SequenceSource {
+    fn latest(&mut self) -> Result<Option<SourceFrame>> {
+        let path = &self.files[self.next % self.files.len()];
+        self.next = (self.next + 1) % self.files.len();
+        let frame = decode_file(path, &self.limits)?;
+        Ok(Some(SourceFrame {
+            id: path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            frame: Arc::new(frame),
+        }))
+    }
+
+    fn interval(&self) -> Duration {
+        self.interval
+    }
+
+    fn describe(&self) -> String {
+        format!("image sequence of {} files", self.files.len())
+    }
+}
+
+/// The synthetic camera: scene after scene of `synth::render_scene`, with depth.
+pub struct SynthSource {
+    cfg: SynthConfig,
+    seed: u64,
+    index: u64,
+    interval: Duration,
+}
+
+impl SynthSource {
+    pub fn new(cfg: SynthConfig, seed: u64, fps: f64) -> Self {
+        Self {
+            cfg,
+            seed,
+            index: 0,
+            interval: fps_interval(fps),
+        }
+    }
+
+    /// The demo default: 320x240 scenes (haystacks mostly) at 10 frames per second.
+    pub fn demo() -> Self {
+        Self::new(
+            SynthConfig {
+                width: 320,
+                height: 240,
+                needle_share: 0.2,
+                depth: true,
+            },
+            2019,
+            10.0,
+        )
+    }
+}
+
+impl FrameSource for SynthSource {
+    fn latest(&mut self) -> Result<Option<SourceFrame>> {
+        let scene = synth::render_scene(&self.cfg, self.seed, self.index);
+        let id = format!("synth-{}-{}", self.seed, self.index);
+        self.index = self.index.wrapping_add(1);
+        Ok(Some(SourceFrame {
+            id,
+            frame: Arc::new(Frame {
+                rgb: scene.rgb,
+                depth: scene.depth,
+            }),
+        }))
+    }
+
+    fn interval(&self) -> Duration {
+        self.interval
+    }
+
+    fn describe(&self) -> String {
+        format!("synthetic scenes, seed {}", self.seed)
+    }
+}
