@@ -316,9 +316,11 @@ impl Engine {
         });
     }
 
-    /// Deletes old model files: keeps the active model and the newest retired ones up to
-    /// `keep_models` in all, and the newest `keep_models` rejected ones (for inspection);
-    /// never a candidate (a gate may be judging it). Failures are logged, not raised.
+    /// Deletes old models: keeps the active model and the newest retired ones up to
+    /// `keep_models` in all (older retired ones lose their row and file), and the files of
+    /// the newest `keep_models` rejected ones (older rejected rows keep their reason, not
+    /// their file). Never a candidate (a gate may be judging it), never the serving model.
+    /// Failures are logged, not raised.
     pub async fn prune(&self) {
         if let Err(e) = self.prune_inner().await {
             tracing::warn!("pruning old models failed: {e}");
@@ -336,36 +338,52 @@ impl Engine {
             .iter()
             .filter(|m| m.state == ModelState::Rejected)
             .collect();
-        let doomed: Vec<&ModelRow> = retired
-            .iter()
-            .skip(keep - 1)
-            .chain(rejected.iter().skip(keep))
-            .copied()
-            .collect();
         let serving = self.active_model_id();
-        for row in doomed {
+        // Retired beyond the count: row and file go (a rollback to them could not load).
+        for row in retired.iter().skip(keep - 1) {
             if Some(row.id) == serving {
                 continue;
             }
             self.inner.store.delete_model_row(row.id).await?;
-            let shared = self
-                .inner
-                .store
-                .models()
-                .await?
-                .iter()
-                .any(|m| m.file == row.file);
-            if !shared {
-                if let Ok(path) = self.inner.ws.path(&row.file) {
-                    remove_model_files(&path);
-                }
-            }
+            self.remove_unshared(&row.file).await?;
             self.emit(EngineEvent::Pruned {
                 model_id: row.id,
                 file: row.file.clone(),
             });
         }
+        // Rejected beyond the count: the file goes, the row stays with its reason.
+        for row in rejected.iter().skip(keep) {
+            if self.remove_unshared(&row.file).await? {
+                self.emit(EngineEvent::Pruned {
+                    model_id: row.id,
+                    file: row.file.clone(),
+                });
+            }
+        }
         Ok(())
+    }
+}
+
+impl Engine {
+    /// Deletes a model file unless a live (not rejected) row still names it. True when
+    /// the file was there.
+    async fn remove_unshared(&self, file: &str) -> Result<bool> {
+        let shared = self
+            .inner
+            .store
+            .models()
+            .await?
+            .iter()
+            .any(|m| m.file == file && m.state != ModelState::Rejected);
+        if shared {
+            return Ok(false);
+        }
+        let Ok(path) = self.inner.ws.path(file) else {
+            return Ok(false);
+        };
+        let existed = path.exists();
+        remove_model_files(&path);
+        Ok(existed)
     }
 }
 

@@ -1,1 +1,495 @@
-//! Unit tests of the engine.
+//! Unit tests of the engine on a real SQLite file in a temp dir, with `tiny` model files
+//! made by `modelfile::write` (He init, zeros, NaN, another preset).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use super::*;
+use crate::data::import::{read_dir, Format};
+use crate::data::synth::{render_scene, SynthConfig};
+use crate::data::DecodeLimits;
+use crate::model::net::init_weights;
+use crate::model::preset::{Channels, ModelConfig, Preset};
+use crate::modelfile::{self, ModelCard};
+use crate::store::{ImageSource, LabelState, ModelState};
+
+/// What a model file's weights are.
+#[derive(Clone, Copy)]
+pub(super) enum Weights {
+    He(u64),
+    Zeros,
+    Nan,
+}
+
+pub(super) fn write_model(dir: &Path, preset: Preset, w: Weights) -> PathBuf {
+    let cfg = ModelConfig {
+        preset,
+        channels: Channels::Rgb,
+    };
+    let built = modelfile::build(&cfg, &Device::Cpu).unwrap();
+    match w {
+        Weights::He(seed) => init_weights(&built.varmap, seed).unwrap(),
+        Weights::Zeros => {}
+        Weights::Nan => {
+            init_weights(&built.varmap, 9).unwrap();
+            let data = built.varmap.data().lock().unwrap();
+            let var = data.values().next().unwrap();
+            var.set(&Tensor::full(f32::NAN, var.shape(), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
+    let bytes = crate::model::weights::to_safetensors(&built.varmap).unwrap();
+    let card = ModelCard {
+        format: modelfile::CARD_FORMAT.into(),
+        version: 1,
+        config: cfg,
+        classes: vec!["Axis".into(), "M20".into()],
+        iterations: 0,
+        training: serde_json::Value::Null,
+        metrics: serde_json::Value::Null,
+        sha256: String::new(),
+        created_ms: modelfile::now_ms(),
+    };
+    modelfile::write(dir, &bytes, card).unwrap()
+}
+
+fn opts() -> EngineOptions {
+    EngineOptions {
+        bundled_model: None,
+        default_preset: "tiny".into(),
+        ..Default::default()
+    }
+}
+
+pub(super) async fn add_model(e: &Engine, w: Weights) -> i64 {
+    add_model_preset(e, Preset::tiny(), w).await
+}
+
+async fn add_model_preset(e: &Engine, p: Preset, w: Weights) -> i64 {
+    let path = write_model(&e.workspace().models_dir(), p, w);
+    register_file(
+        e.workspace(),
+        e.store(),
+        &path,
+        &serde_json::json!({}),
+        None,
+    )
+    .await
+    .unwrap()
+    .id
+}
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/fixture")
+}
+
+async fn import_fixture(e: &Engine) {
+    let items = read_dir(&fixture(), Format::Needle, &DecodeLimits::default()).unwrap();
+    let s = e
+        .workspace()
+        .import(e.store(), items, ImageSource::Import, &mut |_| {})
+        .await
+        .unwrap();
+    assert_eq!(s.imported, 30);
+}
+
+fn scene(index: u64) -> crate::data::Frame {
+    let cfg = SynthConfig {
+        width: 160,
+        height: 120,
+        needle_share: 0.0,
+        depth: true,
+    };
+    let s = render_scene(&cfg, 7, index);
+    crate::data::Frame {
+        rgb: s.rgb,
+        depth: s.depth,
+    }
+}
+
+fn drain(rx: &mut tokio::sync::broadcast::Receiver<EngineEvent>) -> Vec<EngineEvent> {
+    let mut v = Vec::new();
+    while let Ok(e) = rx.try_recv() {
+        v.push(e);
+    }
+    v
+}
+
+#[test]
+fn engine_is_send_sync_and_clone() {
+    fn ok<T: Send + Sync + Clone + 'static>() {}
+    ok::<Engine>();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_model_inference_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    assert!(e.active().is_none());
+    let err = e.segment(&scene(0), &[]).unwrap_err();
+    assert!(matches!(err, EngineError::NoModel));
+    assert_eq!(
+        err.to_string(),
+        "no model yet: train one (needle train) or add the bundled model"
+    );
+    let ev = e.store().events(10, None).await.unwrap();
+    assert!(ev.iter().any(|r| r.kind == "engine.no_model"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn prototypes_segment_and_vectors_are_cached_per_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    let mut rx = e.subscribe();
+    let a = add_model(&e, Weights::He(1)).await;
+    e.promote(a, Origin::Tui, "test").await.unwrap();
+    assert_eq!(e.active_model_id(), Some(a));
+
+    // Capture a prototype from a frame crop, and one from uploaded bytes.
+    let frame = scene(1);
+    let crop = CropBox {
+        x: 20,
+        y: 10,
+        width: 80,
+        height: 60,
+    };
+    let p = e
+        .capture_prototype(
+            "Widget",
+            PrototypeImage::Frame {
+                frame: frame.clone(),
+                crop: Some(crop),
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap();
+    assert_eq!(p.class_name, "Widget");
+    let row = e.store().image(p.image_id).await.unwrap();
+    assert_eq!((row.width, row.height, row.has_depth), (80, 60, true));
+    assert_eq!(
+        e.store()
+            .class(p.class_id)
+            .await
+            .unwrap()
+            .prototype_image_id,
+        Some(p.image_id)
+    );
+    let (png, _) = encode_frame(&scene(2)).unwrap();
+    let q = e
+        .capture_prototype("Gadget", PrototypeImage::Bytes(png), Origin::Web)
+        .await
+        .unwrap();
+    assert_eq!(e.prototypes().len(), 2);
+    // A crop outside the frame and a non-image are one clear error each.
+    let bad = e
+        .capture_prototype(
+            "X",
+            PrototypeImage::Frame {
+                frame: frame.clone(),
+                crop: Some(CropBox {
+                    x: 150,
+                    y: 0,
+                    width: 20,
+                    height: 10,
+                }),
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap_err();
+    assert!(bad.to_string().contains("does not lie inside"), "{bad}");
+    assert!(e
+        .capture_prototype("X", PrototypeImage::Bytes(b"hello".to_vec()), Origin::Web)
+        .await
+        .is_err());
+
+    let s = e.segment(&scene(3), &[p.class_id]).unwrap();
+    assert_eq!(s.model_id, Some(a));
+    assert_eq!(s.detections.len(), 1);
+    assert_eq!(s.detections[0].model_id, Some(a));
+    for i in &s.detections[0].instances {
+        assert!(
+            i.x >= 0.0 && i.x <= 160.0 && i.y >= 0.0 && i.y <= 120.0,
+            "{i:?}"
+        );
+        assert!(i.score > 0.0 && i.score <= 1.0 && i.area > 0.0);
+    }
+    let all = e.segment(&scene(4), &[]).unwrap();
+    assert_eq!(all.detections.len(), 2);
+    let _ = e.segment(&scene(5), &[q.class_id]).unwrap();
+    assert_eq!(
+        e.active().unwrap().vectors_computed(),
+        2,
+        "once per prototype"
+    );
+    assert!(matches!(
+        e.segment(&scene(5), &[999]).unwrap_err(),
+        EngineError::NoPrototype(_)
+    ));
+
+    // A new model starts with an empty cache: the vectors are recomputed with it.
+    let b = add_model(&e, Weights::He(2)).await;
+    e.promote(b, Origin::Tui, "test").await.unwrap();
+    assert_eq!(e.active().unwrap().vectors_computed(), 0);
+    let s = e.segment(&scene(3), &[p.class_id]).unwrap();
+    assert_eq!(s.model_id, Some(b));
+    assert_eq!(e.active().unwrap().vectors_computed(), 1);
+
+    // The prototypes survive a restart.
+    drop(e);
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    assert_eq!(e.prototypes().len(), 2);
+    assert_eq!(e.active_model_id(), Some(b));
+
+    let ev = drain(&mut rx);
+    assert!(ev.iter().any(
+        |x| matches!(x, EngineEvent::PrototypeCaptured { class_name, .. } if class_name == "Widget")
+    ));
+    let audit = e.store().events(200, None).await.unwrap();
+    assert!(audit
+        .iter()
+        .any(|r| r.kind == "prototype.capture" && r.origin == Origin::Tui));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn kept_frames_carry_the_model_answer_as_draft_labels() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    let a = add_model(&e, Weights::He(1)).await;
+    e.promote(a, Origin::Tui, "test").await.unwrap();
+    let p = e
+        .capture_prototype(
+            "Widget",
+            PrototypeImage::Frame {
+                frame: scene(1),
+                crop: None,
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap();
+    let frame = Arc::new(scene(6));
+    let mut s = e.segment(&frame, &[p.class_id]).unwrap();
+    if s.detections[0].instances.is_empty() {
+        // A random-init net may find nothing above the threshold: give it one answer.
+        s.detections[0].instances.push(Instance {
+            x: 40.0,
+            y: 30.0,
+            area: 50.0,
+            score: 0.7,
+        });
+    }
+    let n = s.detections[0].instances.len();
+    let id = e.keep_frame(frame.clone(), &s, Origin::Tui).await.unwrap();
+    let row = e.store().image(id).await.unwrap();
+    assert_eq!(row.label_state, LabelState::Draft);
+    assert_eq!(row.draft_model_id, Some(a));
+    assert!(row.confidence.is_some());
+    assert!(row.has_depth);
+    let labels = e.store().labels_for_image(id).await.unwrap();
+    assert_eq!(labels.len(), n);
+    assert!(labels.iter().all(|l| l.class_id == p.class_id));
+    // The same frame again is the same image (content-addressed).
+    let again = e.keep_frame(frame, &s, Origin::Tui).await.unwrap();
+    assert_eq!(again, id);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_gate_rejects_worse_nan_and_wrong_shape_models_and_keeps_the_active_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    import_fixture(&e).await;
+    let mut rx = e.subscribe();
+
+    // The first model passes the gate on its own.
+    let good = add_model(&e, Weights::He(1)).await;
+    let d = e.gate(good, Origin::Engine).await.unwrap();
+    assert!(d.promoted, "{d:?}");
+    assert!(d.reason.starts_with("first model"), "{}", d.reason);
+    let good_score = d.candidate_score.unwrap();
+    assert!(good_score > 0.0);
+
+    // Worse: zero weights give an empty belief map.
+    let zeros = add_model(&e, Weights::Zeros).await;
+    let d = e.gate(zeros, Origin::Engine).await.unwrap();
+    assert!(!d.promoted);
+    assert!(d.reason.contains("below the active model"), "{}", d.reason);
+    assert!(d.candidate_score.unwrap() < d.active_score.unwrap());
+
+    // NaN weights with a valid card and sha: the load refuses them.
+    let nan = add_model(&e, Weights::Nan).await;
+    let d = e.gate(nan, Origin::Engine).await.unwrap();
+    assert!(!d.promoted);
+    assert!(
+        d.reason.contains("does not load") && d.reason.contains("NaN"),
+        "{}",
+        d.reason
+    );
+
+    // Another preset's model (it loads, but is not the expected network).
+    let wrong = add_model_preset(
+        &e,
+        Preset::scaled("small", 1.0 / 16.0, 64, 48),
+        Weights::He(3),
+    )
+    .await;
+    let d = e.gate(wrong, Origin::Engine).await.unwrap();
+    assert!(!d.promoted);
+    assert!(d.reason.contains("preset small"), "{}", d.reason);
+
+    // A card whose weights are another preset's shapes: the load refuses them.
+    let path = write_model(
+        &e.workspace().models_dir(),
+        Preset::scaled("tiny", 1.0 / 16.0, 64, 48),
+        Weights::He(4),
+    );
+    let lying = register_file(
+        e.workspace(),
+        e.store(),
+        &path,
+        &serde_json::json!({}),
+        None,
+    )
+    .await
+    .unwrap()
+    .id;
+    let d = e.gate(lying, Origin::Engine).await.unwrap();
+    assert!(!d.promoted);
+    assert!(d.reason.contains("layer table"), "{}", d.reason);
+
+    assert_eq!(e.active_model_id(), Some(good));
+    assert_eq!(e.store().active_model().await.unwrap().unwrap().id, good);
+    for id in [zeros, nan, wrong, lying] {
+        let m = e.store().model(id).await.unwrap();
+        assert_eq!(m.state, ModelState::Rejected);
+        assert!(m.reason.is_some_and(|r| !r.is_empty()));
+    }
+    let ev = drain(&mut rx);
+    assert_eq!(
+        ev.iter()
+            .filter(|x| matches!(x, EngineEvent::Rejected { .. }))
+            .count(),
+        4
+    );
+    assert!(ev
+        .iter()
+        .any(|x| matches!(x, EngineEvent::Promoted { model_id, .. } if *model_id == good)));
+
+    // A better candidate than the zero model is promoted over it.
+    let better = add_model(&e, Weights::He(5)).await;
+    let d = e.gate(better, Origin::Engine).await.unwrap();
+    // Two random inits score alike: within the margin either way is fine, but the
+    // decision must be consistent with the scores.
+    let (c, a) = (d.candidate_score.unwrap(), d.active_score.unwrap());
+    assert_eq!(d.promoted, c >= a - e.options().gate_margin, "{d:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rollback_restores_the_previous_model_quickly_and_old_files_are_pruned() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(
+        tmp.path(),
+        EngineOptions {
+            keep_models: 3,
+            ..opts()
+        },
+    )
+    .await
+    .unwrap();
+    let mut ids = Vec::new();
+    for k in 0..5 {
+        let id = add_model(&e, Weights::He(10 + k)).await;
+        e.promote(id, Origin::Tui, "test").await.unwrap();
+        ids.push(id);
+    }
+    assert_eq!(e.active_model_id(), Some(ids[4]));
+    let t = Instant::now();
+    e.rollback(ids[3], Origin::Tui).await.unwrap();
+    assert!(t.elapsed().as_secs_f64() < 1.0, "{:?}", t.elapsed());
+    assert_eq!(e.active_model_id(), Some(ids[3]));
+    assert_eq!(e.store().active_model().await.unwrap().unwrap().id, ids[3]);
+    // Only a retired model can be rolled back to.
+    assert!(e.rollback(ids[3], Origin::Tui).await.is_err());
+    // Kept: the active one and the two newest retired; older ones pruned (rows and files).
+    let models = e.store().models().await.unwrap();
+    let left: Vec<i64> = models.iter().map(|m| m.id).collect();
+    assert_eq!(left, vec![ids[4], ids[3], ids[2]], "{left:?}");
+    for m in &models {
+        assert!(e.workspace().path(&m.file).unwrap().exists());
+    }
+    let history: Vec<Option<i64>> = e.active_history().iter().map(|h| h.model_id).collect();
+    assert_eq!(history.last(), Some(&Some(ids[3])));
+    let audit = e.store().events(500, None).await.unwrap();
+    assert!(audit
+        .iter()
+        .any(|r| r.kind == "model.rollback" && r.origin == Origin::Tui));
+    assert!(audit.iter().any(|r| r.kind == "model.delete"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_missing_or_corrupt_active_model_falls_back_without_a_crash_loop() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = {
+        let e = Engine::open(tmp.path(), opts()).await.unwrap();
+        let a = add_model(&e, Weights::He(1)).await;
+        e.promote(a, Origin::Tui, "test").await.unwrap();
+        let b = add_model(&e, Weights::He(2)).await;
+        e.promote(b, Origin::Tui, "test").await.unwrap();
+        let file = e
+            .workspace()
+            .path(&e.store().model(b).await.unwrap().file)
+            .unwrap();
+        let mut bytes = std::fs::read(&file).unwrap();
+        let n = bytes.len();
+        bytes[n - 3] ^= 0xFF;
+        std::fs::write(&file, bytes).unwrap();
+        (a, b)
+    };
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    assert_eq!(e.active_model_id(), Some(a));
+    assert_eq!(e.store().active_model().await.unwrap().unwrap().id, a);
+    let broken = e.store().model(b).await.unwrap();
+    assert_eq!(broken.state, ModelState::Rejected);
+    assert!(broken.reason.unwrap().contains("corrupt"));
+    let audit = e.store().events(100, None).await.unwrap();
+    assert!(audit.iter().any(|r| r.kind == "model.load_failed"));
+    assert!(audit.iter().any(|r| r.kind == "model.fallback"));
+    drop(e);
+
+    // Again: no loop, the fallback holds. Then A's file goes missing too: no model.
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    assert_eq!(e.active_model_id(), Some(a));
+    std::fs::remove_file(
+        e.workspace()
+            .path(&e.store().model(a).await.unwrap().file)
+            .unwrap(),
+    )
+    .unwrap();
+    drop(e);
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    assert!(e.active().is_none());
+    assert!(matches!(
+        e.segment(&scene(0), &[]),
+        Err(EngineError::NoModel)
+    ));
+    drop(e);
+
+    // With a bundled model, it serves instead.
+    let bundled = write_model(&tmp.path().join("bundled"), Preset::tiny(), Weights::He(7));
+    let e = Engine::open(
+        tmp.path(),
+        EngineOptions {
+            bundled_model: Some(bundled),
+            ..opts()
+        },
+    )
+    .await
+    .unwrap();
+    let m = e.active().unwrap();
+    assert_eq!(m.id, None);
+    assert!(e.active_model_id().is_none());
+}
