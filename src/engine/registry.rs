@@ -58,8 +58,12 @@ impl ModelHandle {
 pub struct ActiveRecord {
     pub generation: u64,
     pub model_id: Option<i64>,
+    /// Just before the pointer changed.
     #[serde(skip)]
     pub at: Instant,
+    /// Just after it changed.
+    #[serde(skip)]
+    pub settled: Instant,
     pub at_ms: i64,
 }
 
@@ -109,11 +113,13 @@ impl Engine {
         let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
         let handle = Arc::new(ModelHandle::new(model, id, generation));
         let mut h = self.inner.history.lock().unwrap_or_else(|p| p.into_inner());
+        let at = Instant::now();
         self.inner.model.store(Some(handle));
         h.push(ActiveRecord {
             generation,
             model_id: id,
-            at: Instant::now(),
+            at,
+            settled: Instant::now(),
             at_ms: unix_ms(SystemTime::now()),
         });
         if h.len() > HISTORY_LEN {
