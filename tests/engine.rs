@@ -163,7 +163,7 @@ async fn swaps_under_concurrent_inference_never_fail_and_tag_the_model_active_at
     }
 
     let history = e.active_history();
-    let results = results.lock().unwrap();
+    let results = std::mem::take(&mut *results.lock().unwrap());
     let failures: Vec<&String> = results.iter().filter_map(|r| r.2.as_ref().err()).collect();
     assert!(
         failures.is_empty(),
@@ -278,7 +278,7 @@ async fn a_training_job_broadcasts_progress_can_be_cancelled_resumed_and_gated()
     let JobEnd::Cancelled { iteration, .. } = end else {
         panic!("{end:?}")
     };
-    assert!(iteration >= 1 && iteration < 400);
+    assert!((1..400).contains(&iteration));
     let r = e.store().run(run2.id).await.unwrap();
     assert_eq!(r.status, RunStatus::Cancelled);
     assert_eq!(

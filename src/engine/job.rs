@@ -132,7 +132,7 @@ pub(super) struct Job {
 pub enum RunEnd {
     /// The model file written and registered as a candidate (the run is finished).
     Model {
-        row: ModelRow,
+        row: Box<ModelRow>,
         iterations: u64,
         seconds: f64,
         classes: Vec<String>,
@@ -332,7 +332,7 @@ fn execute_inner(
     let row = rt.block_on(register_file(ws, store, &path, &metrics, Some(run.id)))?;
     rt.block_on(store.finish_run(run.id, Some(row.id), outcome.seconds, origin))?;
     Ok(RunEnd::Model {
-        row,
+        row: Box::new(row),
         iterations: outcome.iterations_done,
         seconds: outcome.seconds,
         classes: outcome.classes,
@@ -615,10 +615,7 @@ impl Engine {
                 }
                 let judge = e.inner.judge.clone();
                 let c = judge.score(&cand, &val);
-                let a = match &active {
-                    Some(a) => Some(judge.score(&a.model, &val)),
-                    None => None,
-                };
+                let a = active.as_ref().map(|a| judge.score(&a.model, &val));
                 let c = match c {
                     Ok(s) => Some(s),
                     Err(err) => {
@@ -851,7 +848,15 @@ impl Engine {
         let spawned = std::thread::Builder::new()
             .name(format!("needle-train-{}", run.id))
             .spawn(move || {
-                let end = this.job_body(&run, &cfg, resume, &stop, &cancel_origin, origin);
+                let end = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    this.job_body(&run, &cfg, resume, &stop, &cancel_origin, origin)
+                }))
+                .unwrap_or_else(|_| {
+                    let error = "the training thread failed unexpectedly (a panic inside training); start a new run".to_string();
+                    let _ = this.inner.rt.block_on(this.inner.store.fail_run(run.id, &error, origin));
+                    this.emit(EngineEvent::JobFailed { run_id: run.id, error: error.clone() });
+                    JobEnd::Failed { run_id: run.id, error }
+                });
                 drop(lock);
                 this.inner
                     .job

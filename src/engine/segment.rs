@@ -105,7 +105,8 @@ fn check_crop(frame: &Frame, c: &CropBox) -> Result<()> {
 
 fn crop_frame(frame: &Frame, c: &CropBox) -> Frame {
     let rgb = image::imageops::crop_imm(&frame.rgb, c.x, c.y, c.width, c.height).to_image();
-    let depth = frame.depth.as_ref().map(|d| {
+    let full = (frame.width() * frame.height()) as usize;
+    let depth = frame.depth.as_ref().filter(|d| d.len() == full).map(|d| {
         let w = frame.width() as usize;
         let mut out = Vec::with_capacity((c.width * c.height) as usize);
         for y in c.y..c.y + c.height {
@@ -321,6 +322,18 @@ impl Engine {
     /// one) on the model active when the call starts. Blocking CPU work: call it from a
     /// thread of your own, or use [`Engine::segment_async`] from async code.
     pub fn segment(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
+        // A panic inside the tensor code must not take a front end's thread down with it.
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            self.segment_inner(frame, class_ids)
+        }))
+        .unwrap_or_else(|_| {
+            Err(EngineError::Model(
+                "inference failed inside the tensor code; the frame was skipped".into(),
+            ))
+        })
+    }
+
+    fn segment_inner(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
         let t0 = Instant::now();
         // One load per request: a swap meanwhile does not change what this call uses.
         let handle = self.active().ok_or(EngineError::NoModel)?;
