@@ -287,6 +287,10 @@ struct Inner {
     job: Mutex<Option<job::Job>>,
     judge: Arc<dyn Judge>,
     events: broadcast::Sender<EngineEvent>,
+    /// What happened while opening (before anyone could subscribe): load failures,
+    /// fallbacks, "no model", recovery.
+    startup: Mutex<Vec<EngineEvent>>,
+    opening: std::sync::atomic::AtomicBool,
     started: Instant,
 }
 
@@ -324,6 +328,8 @@ impl Engine {
                 job: Mutex::new(None),
                 judge,
                 events,
+                startup: Mutex::new(Vec::new()),
+                opening: std::sync::atomic::AtomicBool::new(true),
                 started: Instant::now(),
             }),
         };
@@ -335,6 +341,10 @@ impl Engine {
             bundled: active.as_ref().is_some_and(|m| m.id.is_none()),
             interrupted_runs: interrupted.iter().map(|r| r.id).collect(),
         });
+        engine
+            .inner
+            .opening
+            .store(false, std::sync::atomic::Ordering::SeqCst);
         Ok(engine)
     }
 
@@ -359,8 +369,26 @@ impl Engine {
         self.inner.events.subscribe()
     }
 
+    /// What happened while the engine opened, before anyone could subscribe (model load
+    /// failures, the fallback, "no model", runs found interrupted), ending with `Ready`:
+    /// front ends show these first.
+    pub fn startup_events(&self) -> Vec<EngineEvent> {
+        self.inner
+            .startup
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
     fn emit(&self, e: EngineEvent) {
         tracing::debug!(?e, "engine event");
+        if self.inner.opening.load(std::sync::atomic::Ordering::SeqCst) {
+            self.inner
+                .startup
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(e.clone());
+        }
         let _ = self.inner.events.send(e);
     }
 

@@ -452,6 +452,16 @@ async fn a_missing_or_corrupt_active_model_falls_back_without_a_crash_loop() {
     let e = Engine::open(tmp.path(), opts()).await.unwrap();
     assert_eq!(e.active_model_id(), Some(a));
     assert_eq!(e.store().active_model().await.unwrap().unwrap().id, a);
+    let notices = e.startup_events();
+    assert!(notices.iter().any(
+        |n| matches!(n, EngineEvent::ModelLoadFailed { model_id, error, .. } if *model_id == Some(b) && error.contains("corrupt"))
+    ), "{notices:?}");
+    assert!(notices
+        .iter()
+        .any(|n| matches!(n, EngineEvent::FellBack { from, to, .. } if *from == Some(b) && *to == Some(a))));
+    assert!(
+        matches!(notices.last(), Some(EngineEvent::Ready { model_id, .. }) if *model_id == Some(a))
+    );
     let broken = e.store().model(b).await.unwrap();
     assert_eq!(broken.state, ModelState::Rejected);
     assert!(broken.reason.unwrap().contains("corrupt"));
