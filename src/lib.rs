@@ -17,11 +17,16 @@
 //! - [`train`]: the training loop, pair sampling, the optimizer, checkpoints and progress
 //!   events. It never prints: front ends render its events.
 //! - [`eval`]: the paper's evaluation protocol, metrics over a model's answers, reports.
+//! - [`engine`]: the live engine every front end shares: the active model behind a
+//!   lock-free swap, prototypes and their cached needle vectors, frame sources, the one
+//!   background training job, the gate that decides a swap.
+//! - [`bench`], [`plot`]: the network's arithmetic for benchmarks; charts as PNG.
 //! - `cli` (in the binary's tree): the subcommands.
 
 pub mod bench;
 pub mod data;
 pub mod domain;
+pub mod engine;
 pub mod eval;
 pub mod model;
 pub mod modelfile;
