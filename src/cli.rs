@@ -16,8 +16,8 @@ use needle::data::import::{self, Format};
 use needle::data::synth::{self, SynthConfig};
 use needle::model::preset::{Channels, Preset};
 use needle::modelfile::{self, ModelCard};
-use needle::store::{ImageSource, NewModel, Origin, RunStatus, Store};
-use needle::train::{self, TrainConfig, TrainEvent, TrainSet};
+use needle::store::{ImageSource, Origin};
+use needle::train::{self, TrainConfig, TrainEvent};
 use needle::workspace::Workspace;
 
 #[derive(Parser, Debug)]
@@ -388,25 +388,29 @@ fn parse_channels(s: &str) -> Result<Channels> {
 }
 
 fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
+    use needle::engine::job::{execute_run, prepare_new_run, prepare_resume, RunEnd, TrainData};
+    use needle::engine::EngineError;
+
     let ws = Workspace::open(home)?;
     let rt = runtime()?;
     let store = rt.block_on(ws.store())?;
     rt.block_on(ws.recover_runs(&store))?;
     let dev = device()?;
+    // Input errors (a bad flag, no data, an unknown class) exit 2; the rest exit 1.
+    let bad = |e: EngineError| -> anyhow::Error {
+        match e {
+            EngineError::Invalid(m)
+            | EngineError::Train(train::TrainError::Config(m))
+            | EngineError::Train(train::TrainError::Data(m)) => BadInput(m).into(),
+            e => e.into(),
+        }
+    };
 
     // The run: a new one, or the last one that did not finish.
-    let (run, mut cfg, resume, _lock) = if a.resume {
-        let run = rt
-            .block_on(store.runs())?
-            .into_iter()
-            .find(|r| matches!(r.status, RunStatus::Interrupted | RunStatus::Cancelled))
-            .ok_or_else(|| {
-                BadInput("there is no interrupted or stopped training run to resume".into())
-            })?;
-        let cfg: TrainConfig = serde_json::from_value(run.config.clone())
-            .context("the run's stored settings are unreadable")?;
-        let lock = ws.lock_run(&run.checkpoint_dir)?;
-        let run = rt.block_on(store.resume_run(run.id, Origin::Cli))?;
+    let (run, cfg, resume, _lock) = if a.resume {
+        let (run, cfg, lock) = rt
+            .block_on(prepare_resume(&ws, &store, None, a.iterations, Origin::Cli))
+            .map_err(bad)?;
         (run, cfg, true, lock)
     } else {
         let preset = Preset::by_name(&a.preset).ok_or_else(|| {
@@ -431,120 +435,100 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             cfg.lr = lr;
         }
         cfg.validate().map_err(|e| BadInput(e.to_string()))?;
-        // Named before the run row exists, so the row records where its checkpoints go.
-        let dir = format!("runs/run-{}-{}", modelfile::now_ms(), std::process::id());
-        // Locked before the row exists: no other process may take it for a dead run.
-        let lock = ws.lock_run(&dir)?;
-        let run = rt.block_on(store.start_run(
-            cfg.iterations as i64,
-            &serde_json::to_string(&cfg)?,
-            &dir,
-            Origin::Cli,
-        ))?;
+        let (run, lock) = rt
+            .block_on(prepare_new_run(&ws, &store, &cfg, Origin::Cli))
+            .map_err(bad)?;
         (run, cfg, false, lock)
     };
-    if resume {
-        if let Some(n) = a.iterations {
-            cfg.iterations = n;
-        }
-    }
-    let run_dir = ws.path(&run.checkpoint_dir)?;
-    let outcome = (|| -> Result<train::TrainOutcome> {
-        let set = load_train_set(&ws, &store, &rt, a.data.as_deref(), &cfg, &dev)?;
-        let stop = Arc::new(AtomicBool::new(false));
-        install_ctrlc(stop.clone());
-        let json = a.json;
-        let pb = if json {
-            ProgressBar::hidden()
-        } else {
-            bar(cfg.iterations, "training")
-        };
-        let plain = !json && pb.is_hidden();
-        let step_print = (cfg.iterations / 20).max(1);
-        // Every event also goes to the run's log: learning curves and reports read it.
-        std::fs::create_dir_all(&run_dir)
-            .with_context(|| format!("cannot create {}", run_dir.display()))?;
-        let log_path = run_dir.join(train::EVENTS_FILE);
-        let mut log = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log_path)
-            .with_context(|| format!("cannot open {}", log_path.display()))?;
-        let mut on_event = |e: TrainEvent| {
+
+    let stop = Arc::new(AtomicBool::new(false));
+    install_ctrlc(stop.clone());
+    let json = a.json;
+    let pb = if json {
+        ProgressBar::hidden()
+    } else {
+        bar(cfg.iterations, "training")
+    };
+    let plain = !json && pb.is_hidden();
+    let step_print = (cfg.iterations / 20).max(1);
+    let mut on_event = |e: TrainEvent| {
+        if json {
             if let Ok(s) = serde_json::to_string(&e) {
-                use std::io::Write;
-                let _ = writeln!(log, "{s}");
+                println!("{s}");
             }
-            if json {
-                if let Ok(s) = serde_json::to_string(&e) {
-                    println!("{s}");
+        }
+        match &e {
+            TrainEvent::Started {
+                start_iteration,
+                pairs,
+                classes,
+                parameters,
+                ..
+            } => {
+                pb.set_position(*start_iteration);
+                if !json {
+                    eprintln!(
+                        "training {} ({} parameters) on {} pairs of {} classes, from iteration {}",
+                        cfg.preset.name,
+                        parameters,
+                        pairs,
+                        classes.len(),
+                        start_iteration
+                    );
                 }
             }
-            match &e {
-                TrainEvent::Started {
-                    start_iteration,
-                    pairs,
+            TrainEvent::Iteration {
+                iteration,
+                total,
+                losses,
+                total_loss,
+                eta_seconds,
+                ..
+            } => {
+                pb.set_position(*iteration);
+                let l: Vec<String> = losses
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, v)| v.map(|v| format!("T{} {v:.3}", k + 1)))
+                    .collect();
+                pb.set_message(format!("loss {total_loss:.3} ({})", l.join(" ")));
+                if plain && (iteration % step_print == 0 || iteration == total) {
+                    eprintln!(
+                        "iteration {iteration}/{total}: loss {total_loss:.4} ({}), ETA {:.0} s",
+                        l.join(", "),
+                        eta_seconds
+                    );
+                }
+            }
+            TrainEvent::Eval { iteration, metrics } if !json => {
+                pb.println(format!("evaluation at iteration {iteration}: {metrics}"));
+            }
+            _ => {}
+        }
+    };
+
+    let hook_state = if a.eval_every > 0 {
+        let data = match a.data.as_deref() {
+            Some(dir) => needle::eval::EvalData::open_dataset(dir)?,
+            None => {
+                let (classes, frames) =
+                    rt.block_on(ws.labeled_frames(&store, cfg.channels == Channels::Rgbd))?;
+                needle::eval::EvalData::Frames {
                     classes,
-                    parameters,
-                    ..
-                } => {
-                    pb.set_position(*start_iteration);
-                    if !json {
-                        eprintln!(
-                            "training {} ({} parameters) on {} pairs of {} classes, from iteration {}",
-                            cfg.preset.name, parameters, pairs, classes.len(), start_iteration
-                        );
-                    }
-                }
-                TrainEvent::Iteration {
-                    iteration,
-                    total,
-                    losses,
-                    total_loss,
-                    eta_seconds,
-                    ..
-                } => {
-                    pb.set_position(*iteration);
-                    let l: Vec<String> = losses
-                        .iter()
-                        .enumerate()
-                        .filter_map(|(k, v)| v.map(|v| format!("T{} {v:.3}", k + 1)))
-                        .collect();
-                    pb.set_message(format!("loss {total_loss:.3} ({})", l.join(" ")));
-                    if plain && (iteration % step_print == 0 || iteration == total) {
-                        eprintln!(
-                            "iteration {iteration}/{total}: loss {total_loss:.4} ({}), ETA {:.0} s",
-                            l.join(", "),
-                            eta_seconds
-                        );
-                    }
-                }
-                TrainEvent::Checkpoint { iteration, .. } => {
-                    let _ = rt.block_on(store.update_run_progress(run.id, *iteration as i64, 0.0));
-                }
-                _ => {}
-            }
-        };
-        let mut hook_state = None;
-        if a.eval_every > 0 {
-            let data = match a.data.as_deref() {
-                Some(dir) => needle::eval::EvalData::open_dataset(dir)?,
-                None => needle::eval::EvalData::Frames {
-                    classes: set.classes.clone(),
-                    frames: rt
-                        .block_on(ws.labeled_frames(&store, cfg.channels == Channels::Rgbd))?
-                        .1
+                    frames: frames
                         .into_iter()
                         .map(|(id, f, c)| (format!("image {id}"), f, c))
                         .collect(),
-                },
-            };
-            let holdout: Vec<_> = cfg
-                .holdout
-                .iter()
-                .filter_map(|n| set.classes.id(n))
-                .collect();
-            hook_state = Some(needle::eval::HookState::new(
+                }
+            }
+        };
+        let holdout: Vec<_> = cfg
+            .holdout
+            .iter()
+            .filter_map(|n| data.classes().id(n))
+            .collect();
+        Some(
+            needle::eval::HookState::new(
                 &data,
                 &holdout,
                 cfg.split_seed.unwrap_or(1),
@@ -553,161 +537,82 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 cfg.preset.input_height,
                 cfg.channels,
                 &dev,
-            )?);
-        }
-        let mut hook_fn = |it: u64, net: &needle::model::net::OneShotNet| {
-            hook_state
-                .as_ref()
-                .map(|h| h.run(it, net))
-                .unwrap_or(Ok(serde_json::Value::Null))
-                .map_err(|e| train::TrainError::Data(e.to_string()))
-        };
-        let hook = (a.eval_every > 0).then_some(train::EvalHook {
-            every: a.eval_every,
-            run: &mut hook_fn,
-        });
-        let r = train::train(
-            &cfg,
-            &set,
-            &run_dir,
-            resume,
-            &stop,
-            &dev,
-            hook,
-            &mut on_event,
-        );
-        pb.finish_and_clear();
-        Ok(r?)
-    })();
-    let outcome = match outcome {
-        Ok(o) => o,
-        Err(e) => {
-            let _ = rt.block_on(store.fail_run(run.id, &format!("{e:#}"), Origin::Cli));
-            let bad = e.downcast_ref::<train::TrainError>().is_some_and(|t| {
-                matches!(t, train::TrainError::Config(_) | train::TrainError::Data(_))
-            });
-            return Err(if bad {
-                BadInput(format!("{e:#}")).into()
-            } else {
-                e
-            });
-        }
+            )
+            .map_err(|e| BadInput(format!("--eval-every: {e}")))?,
+        )
+    } else {
+        None
     };
-    if outcome.stopped {
-        rt.block_on(store.update_run_progress(
-            run.id,
-            outcome.iterations_done as i64,
-            outcome.seconds,
-        ))?;
-        rt.block_on(store.cancel_run(run.id, Origin::Cli))?;
-        bail!(Interrupted(format!(
-            "stopped at iteration {} after saving a checkpoint; continue with: needle train --resume",
-            outcome.iterations_done
-        )));
-    }
-    let weights = needle::model::weights::to_safetensors(&outcome.varmap)?;
-    let metrics = serde_json::json!({
-        "final_losses": outcome.last_losses,
-        "iterations": outcome.iterations_done,
-        "train_seconds": outcome.seconds,
+    let mut hook_fn = |it: u64, net: &needle::model::net::OneShotNet| {
+        hook_state
+            .as_ref()
+            .map(|h| h.run(it, net))
+            .unwrap_or(Ok(serde_json::Value::Null))
+            .map_err(|e| train::TrainError::Data(e.to_string()))
+    };
+    let hook = hook_state.is_some().then_some(train::EvalHook {
+        every: a.eval_every,
+        run: &mut hook_fn,
     });
-    let card = ModelCard {
-        format: modelfile::CARD_FORMAT.into(),
-        version: 1,
-        config: needle::model::preset::ModelConfig {
-            preset: cfg.preset.clone(),
-            channels: cfg.channels,
-        },
-        classes: outcome.classes.clone(),
-        iterations: outcome.iterations_done,
-        training: serde_json::to_value(&cfg)?,
-        metrics: metrics.clone(),
-        sha256: String::new(),
-        created_ms: modelfile::now_ms(),
+    let data = match a.data.as_deref() {
+        Some(dir) => TrainData::Dataset(dir),
+        None => TrainData::Store { exclude: &[] },
     };
-    let path = modelfile::write(&ws.models_dir(), &weights, card)?;
-    let rel = path
-        .strip_prefix(&ws.root)
-        .map(|p| p.to_string_lossy().into_owned())
-        .unwrap_or_else(|_| path.display().to_string());
-    let card = modelfile::read_card(&path)?;
-    let (model, promoted) = rt.block_on(async {
-        let m = store
-            .register_model(NewModel {
-                file: rel.clone(),
-                sha256: card.sha256.clone(),
-                preset_json: serde_json::to_string(&card.config)?,
-                classes_json: serde_json::to_string(&card.classes)?,
-                metrics_json: metrics.to_string(),
-                training_run_id: Some(run.id),
-            })
-            .await?;
-        store
-            .finish_run(run.id, Some(m.id), outcome.seconds, Origin::Cli)
-            .await?;
-        // A fresh workspace gets its first model active at once; later models wait for
-        // the gate (evaluation against the active one).
-        let promoted = if store.active_model().await?.is_none() {
+    let end = execute_run(
+        rt.handle(),
+        &ws,
+        &store,
+        &run,
+        &cfg,
+        resume,
+        data,
+        &stop,
+        &dev,
+        Origin::Cli,
+        hook,
+        &mut on_event,
+    );
+    pb.finish_and_clear();
+    let (row, iterations, seconds) = match end.map_err(bad)? {
+        RunEnd::Stopped { iteration } => {
+            rt.block_on(store.cancel_run(run.id, Origin::Cli))?;
+            bail!(Interrupted(format!(
+                "stopped at iteration {iteration} after saving a checkpoint; continue with: needle train --resume"
+            )));
+        }
+        RunEnd::Model {
+            row,
+            iterations,
+            seconds,
+            ..
+        } => (row, iterations, seconds),
+    };
+    // A fresh workspace gets its first model active at once; later models wait for the
+    // gate (the engine's comparison against the active one).
+    let promoted = rt.block_on(async {
+        if store.active_model().await?.is_none() {
             store
-                .promote(m.id, Origin::Cli, Some("first model of this workspace"))
+                .promote(row.id, Origin::Cli, Some("first model of this workspace"))
                 .await?;
-            true
+            anyhow::Ok(true)
         } else {
-            false
-        };
-        anyhow::Ok((m, promoted))
+            anyhow::Ok(false)
+        }
     })?;
     let state = if promoted { "active" } else { "candidate" };
-    if a.json {
+    if json {
         println!(
             "{}",
-            serde_json::json!({"event": "model", "id": model.id, "file": rel, "sha256": card.sha256, "state": state})
+            serde_json::json!({"event": "model", "id": row.id, "file": row.file, "sha256": row.sha256, "state": state})
         );
     } else {
         println!(
-            "trained {} iterations in {:.0} s; model {} ({state}) saved as {}",
-            outcome.iterations_done,
-            outcome.seconds,
-            model.id,
-            path.display()
+            "trained {iterations} iterations in {seconds:.0} s; model {} ({state}) saved as {}",
+            row.id,
+            ws.root.join(&row.file).display()
         );
     }
     Ok(())
-}
-
-fn load_train_set(
-    ws: &Workspace,
-    store: &Store,
-    rt: &tokio::runtime::Runtime,
-    data: Option<&std::path::Path>,
-    cfg: &TrainConfig,
-    dev: &candle_core::Device,
-) -> Result<TrainSet> {
-    let with_depth = cfg.channels == Channels::Rgbd;
-    match data {
-        Some(dir) => TrainSet::from_dataset(dir, &cfg.preset, cfg.channels, dev)
-            .map_err(|e| BadInput(e.to_string()).into()),
-        None => {
-            let (classes, frames) = rt.block_on(ws.labeled_frames(store, with_depth))?;
-            if frames.is_empty() {
-                bail!(BadInput(format!(
-                    "the workspace {} has no labelled images: import some (needle import DIR) or pass --data DIR",
-                    ws.root.display()
-                )));
-            }
-            let frames: Vec<_> = frames
-                .into_iter()
-                .map(|(id, f, c)| (format!("image {id}"), f, c))
-                .collect();
-            Ok(TrainSet::from_frames(
-                classes,
-                &frames,
-                &cfg.preset,
-                cfg.channels,
-                dev,
-            )?)
-        }
-    }
 }
 
 /// The first Ctrl-C asks the loop to stop at the next iteration and save; a second one

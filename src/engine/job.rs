@@ -28,7 +28,7 @@ use super::{Engine, EngineError, EngineEvent, Result};
 use crate::data::prepare::prepare;
 use crate::data::Frame;
 use crate::domain::geometry::target_mask;
-use crate::domain::{Circle, ClassId, ClassTable, Rng};
+use crate::domain::{Circle, ClassId, ClassTable};
 use crate::model::net::input_tensor;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::modelfile::{self, LoadedModel, ModelCard};
@@ -234,10 +234,11 @@ pub fn execute_run(
     stop: &AtomicBool,
     device: &Device,
     origin: Origin,
+    eval: Option<train::EvalHook<'_>>,
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<RunEnd> {
     let r = execute_inner(
-        rt, ws, store, run, cfg, resume, data, stop, device, origin, on_event,
+        rt, ws, store, run, cfg, resume, data, stop, device, origin, eval, on_event,
     );
     if let Err(e) = &r {
         let _ = rt.block_on(store.fail_run(run.id, &e.to_string(), origin));
@@ -257,6 +258,7 @@ fn execute_inner(
     stop: &AtomicBool,
     device: &Device,
     origin: Origin,
+    eval: Option<train::EvalHook<'_>>,
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<RunEnd> {
     let set = match data {
@@ -297,7 +299,7 @@ fn execute_inner(
         }
         on_event(e);
     };
-    let outcome = train::train(cfg, &set, &run_dir, resume, stop, device, None, &mut events)?;
+    let outcome = train::train(cfg, &set, &run_dir, resume, stop, device, eval, &mut events)?;
     if outcome.stopped {
         rt.block_on(store.update_run_progress(
             run.id,
@@ -415,12 +417,6 @@ impl ValidationSet {
     }
 }
 
-/// Whether a labelled image belongs to the validation split: 1 in `every`, by a fixed
-/// seed, so the split is the same for every model and across restarts.
-pub fn is_validation(image_id: i64, seed: u64, every: u64) -> bool {
-    every <= 1 || Rng::derive(seed, image_id as u64).below(every as usize) == 0
-}
-
 /// Scores a model on a validation split; higher is better.
 pub trait Judge: Send + Sync {
     fn score(&self, model: &LoadedModel, split: &ValidationSet) -> Result<f64>;
@@ -506,10 +502,12 @@ impl Engine {
             .inner
             .rt
             .block_on(self.inner.ws.labeled_frames(&self.inner.store, true))?;
+        let ids: Vec<String> = frames.iter().map(|f| format!("image {}", f.0)).collect();
+        let (_, held) = crate::domain::split::split_80_20(&ids, o.validation_seed);
         let mut val = Vec::new();
         let mut rest = Vec::new();
-        for f in frames {
-            if is_validation(f.0, o.validation_seed, o.validation_every) {
+        for (i, f) in frames.into_iter().enumerate() {
+            if held.binary_search(&i).is_ok() {
                 val.push(f);
             } else {
                 rest.push(f);
@@ -751,7 +749,8 @@ impl Engine {
                 Preset::names().join(", ")
             ))
         })?;
-        let cfg = opts.config(preset)?;
+        let mut cfg = opts.config(preset)?;
+        cfg.split_seed = Some(self.inner.opts.validation_seed);
         let (run, lock) = prepare_new_run(&self.inner.ws, &self.inner.store, &cfg, origin).await?;
         self.spawn_job(run.clone(), cfg, false, lock, origin)?;
         Ok(run)
@@ -888,26 +887,9 @@ impl Engine {
         origin: Origin,
     ) -> JobEnd {
         let rt = self.inner.rt.clone();
-        // The validation split is left out of training, unless that would leave nothing.
-        let exclude = match self.validation_set_blocking() {
-            Ok((_, ids)) => ids,
-            Err(e) => {
-                tracing::warn!("no validation split: {e}");
-                Vec::new()
-            }
-        };
-        let total_frames = rt
-            .block_on(self.inner.store.list_images(&crate::store::ImageFilter {
-                label_state: Some(crate::store::LabelState::Confirmed),
-                ..Default::default()
-            }))
-            .map(|v| v.len())
-            .unwrap_or(0);
-        let exclude = if total_frames.saturating_sub(exclude.len()) < 2 {
-            Vec::new()
-        } else {
-            exclude
-        };
+        // The validation fifth is left out by the training loop itself (the run's
+        // `split_seed`, set to the gate's seed when the job starts).
+        let exclude: Vec<i64> = Vec::new();
         let run_id = run.id;
         let events = self.inner.events.clone();
         let mut on_event = |e: TrainEvent| {
@@ -927,6 +909,7 @@ impl Engine {
             stop,
             self.device(),
             origin,
+            None,
             &mut on_event,
         );
         match r {

@@ -232,8 +232,8 @@ pub struct EngineOptions {
     pub keep_models: usize,
     /// A candidate is promoted when its score is at least the active one's minus this.
     pub gate_margin: f64,
-    /// Validation split: 1 in `validation_every` labelled frames (by a fixed seed).
-    pub validation_every: u64,
+    /// The seed of the fixed 4:1 split (`domain::split`): training jobs train on the 4/5,
+    /// the gate judges on the 1/5, the same cut `needle train` and `needle eval` make.
     pub validation_seed: u64,
     /// At most this many (haystack, needle) pairs per evaluation.
     pub max_validation_pairs: usize,
@@ -255,8 +255,7 @@ impl Default for EngineOptions {
             bundled_model: Some(PathBuf::from(BUNDLED_MODEL)),
             keep_models: 3,
             gate_margin: 0.01,
-            validation_every: 5,
-            validation_seed: 5,
+            validation_seed: 1,
             max_validation_pairs: 64,
             threshold: 0.5,
             default_preset: "cpu".into(),
