@@ -1,0 +1,521 @@
+//! The direct 3x3 convolution (stride 1, SAME) with AVX-512: forward, input gradient and
+//! weight gradient, as one candle custom op.
+//!
+//! Layout and algorithm (chosen by measurement, `bench/KERNELS.md`): tensors stay NCHW (no
+//! layout conversion passes); each input is copied once into a zero-padded
+//! [C, H+2, W+2] buffer so that the kernels have no border cases. Output pixels are taken 16
+//! at a time along W (one zmm vector, masked at the row end); a *tile* is CB output channels
+//! x XB such vectors (8 x 3 = 24 accumulators): per input channel and tap it does XB vector
+//! loads and CB weight broadcasts for CB·XB FMAs, so it is FMA-bound, not memory-bound like
+//! im2col (whose column matrix is 9x the input) at the network's small channel counts.
+//! Rows are processed in chunks sized to stay in L2; chunks are shared out across threads.
+//!
+//! - input gradient = the same forward kernel on the padded output gradient with the kernel
+//!   flipped and transposed (w'[ci][co][t] = w[co][ci][8 − t]);
+//! - weight gradient: per (3 output channels, 1 input channel) all 9 taps in 27 registers,
+//!   summed over the pixels of a chunk, so each loaded input vector feeds 3·9 FMAs;
+//! - bias gradient: summed while the output gradient is padded; with the fused leaky ReLU
+//!   the activation mask (read off the output) is applied in that same pass.
+
+use super::elementwise::{pad_planes, split_ranges};
+use super::{cpu_slice, tensor_from, threads, with_data, SyncPtr};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Whether the CPU has AVX-512F (checked once by std's cached detection).
+pub fn avx512_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Floats of input+output rows one work chunk should touch (≈1 MiB, half a core's L2).
+const CHUNK_FLOATS: usize = 1 << 18;
+
+/// One vector position: offset of its first pixel in the padded plane (`pin`, row y at
+/// y·wp + x) and in the unpadded output plane (`pout`), and its lane mask.
+#[derive(Clone, Copy, Default)]
+struct Pos {
+    pin: usize,
+    pout: usize,
+    mask: u16,
+}
+
+/// The vector positions of rows `rows` of an h x w image (padded row stride wp).
+fn positions(w: usize, wp: usize, rows: std::ops::Range<usize>) -> Vec<Pos> {
+    let nxv = w.div_ceil(16);
+    let mut v = Vec::with_capacity(rows.len() * nxv);
+    for y in rows {
+        for xv in 0..nxv {
+            let x0 = xv * 16;
+            let lanes = (w - x0).min(16);
+            v.push(Pos {
+                pin: y * wp + x0,
+                pout: y * w + x0,
+                mask: if lanes == 16 {
+                    u16::MAX
+                } else {
+                    (1u16 << lanes) - 1
+                },
+            });
+        }
+    }
+    v
+}
+
+/// Work chunks: (image, row range), rows sized to `CHUNK_FLOATS`, and at least 4 per thread.
+fn chunks(b: usize, h: usize, per_row: usize) -> Vec<(usize, std::ops::Range<usize>)> {
+    let mut rows = (CHUNK_FLOATS / per_row.max(1)).clamp(1, h.max(1));
+    let want = 4 * threads();
+    while rows > 1 && b * h.div_ceil(rows) < want {
+        rows = rows.div_ceil(2);
+    }
+    let mut v = Vec::new();
+    for bi in 0..b {
+        let mut y = 0;
+        while y < h {
+            let e = (y + rows).min(h);
+            v.push((bi, y..e));
+            y = e;
+        }
+    }
+    v
+}
+
+/// The output-channel blocks of the forward kernel: (first channel, channels, kernel CB).
+fn fwd_blocks(co: usize) -> Vec<(usize, usize, usize)> {
+    let mut v = Vec::new();
+    let mut c0 = 0;
+    while c0 < co {
+        let n = (co - c0).min(8);
+        let cb = match n {
+            5..=8 => 8,
+            3 | 4 => 4,
+            2 => 2,
+            _ => 1,
+        };
+        v.push((c0, n, cb));
+        c0 += n;
+    }
+    v
+}
+
+/// Weights `wt` [co][ci][9] of block (c0, n, cb) packed as [ci][9][cb] (zero beyond n).
+fn pack_block(wt: &[f32], ci: usize, c0: usize, n: usize, cb: usize) -> Vec<f32> {
+    let mut p = vec![0f32; ci * 9 * cb];
+    for c in 0..ci {
+        for t in 0..9 {
+            for o in 0..n {
+                p[(c * 9 + t) * cb + o] = wt[((c0 + o) * ci + c) * 9 + t];
+            }
+        }
+    }
+    p
+}
+
+/// Shapes of one direct convolution: `b` images, `ci` → `co` channels, h x w.
+#[derive(Clone, Copy)]
+struct Dims {
+    b: usize,
+    ci: usize,
+    co: usize,
+    h: usize,
+    w: usize,
+}
+
+impl Dims {
+    fn wp(&self) -> usize {
+        self.w + 2
+    }
+    fn plane_in(&self) -> usize {
+        (self.h + 2) * self.wp()
+    }
+}
+
+/// out[b][co] = conv3x3(xp[b], wt) (+ bias, + leaky ReLU). `xp` is the padded input
+/// [b·ci][h+2][w+2]; `wt` is [co][ci][9]; `out` is [b][co][h][w].
+fn fwd_driver(
+    xp: &[f32],
+    d: Dims,
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    alpha: Option<f32>,
+    out: &mut [f32],
+) -> Result<()> {
+    if xp.len() < d.b * d.ci * d.plane_in()
+        || wt.len() != d.co * d.ci * 9
+        || out.len() != d.b * d.co * d.h * d.w
+        || bias.is_some_and(|b| b.len() != d.co)
+    {
+        bail!("conv3x3 direct: buffer sizes do not fit the shapes");
+    }
+    if !avx512_available() {
+        bail!("conv3x3 direct: this CPU has no AVX-512");
+    }
+    let blocks: Vec<(usize, usize, usize, Vec<f32>)> = fwd_blocks(d.co)
+        .into_iter()
+        .map(|(c0, n, cb)| (c0, n, cb, pack_block(wt, d.ci, c0, n, cb)))
+        .collect();
+    let work = chunks(d.b, d.h, d.ci * d.wp() + d.co * d.w);
+    let optr = SyncPtr(out.as_mut_ptr());
+    let (wp, plane_in, plane_out) = (d.wp(), d.plane_in(), d.h * d.w);
+    work.par_iter().for_each(|(bi, rows)| {
+        let pos = positions(d.w, wp, rows.clone());
+        // SAFETY: `xin` points at image bi of xp, whose length was checked above.
+        let xin = unsafe { xp.as_ptr().add(bi * d.ci * plane_in) };
+        for (c0, n, cb, packed) in &blocks {
+            let mut bv = [0f32; 8];
+            if let Some(b) = bias {
+                bv[..*n].copy_from_slice(&b[*c0..c0 + n]);
+            }
+            // SAFETY: the output planes c0..c0+n of image bi, rows `rows`, are written by this
+            // task only (chunks are disjoint) and `out` outlives the parallel loop.
+            let obase = unsafe { optr.get().add((bi * d.co + c0) * plane_out) };
+            let args = TileArgs {
+                xin,
+                plane_in,
+                wp,
+                ci: d.ci,
+                wpk: packed.as_ptr(),
+                out: obase,
+                plane_out,
+                n_co: *n,
+                alpha,
+            };
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AVX-512F was detected above; every position in `pos` lies in rows
+            // `rows` of an h x w image, so its padded reads (≤ 2 rows and 2 columns on, lanes
+            // masked at w) stay inside image bi of xp and its masked writes inside the
+            // output planes; `packed` holds ci·9·cb weights.
+            unsafe {
+                match cb {
+                    8 => run_tiles::<8, 3>(&args, &pos, &bv),
+                    4 => run_tiles::<4, 6>(&args, &pos, &bv),
+                    2 => run_tiles::<2, 8>(&args, &pos, &bv),
+                    _ => run_tiles::<1, 8>(&args, &pos, &bv),
+                }
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = (args, cb);
+        }
+    });
+    Ok(())
+}
+
+/// The pointers and sizes one forward tile needs.
+struct TileArgs {
+    xin: *const f32,
+    plane_in: usize,
+    wp: usize,
+    ci: usize,
+    wpk: *const f32,
+    out: *mut f32,
+    plane_out: usize,
+    n_co: usize,
+    alpha: Option<f32>,
+}
+
+/// Runs the forward tiles over `pos`, XB positions at a time.
+///
+/// SAFETY (for callers): AVX-512F present; the pointers in `a` valid for every position.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_tiles<const CB: usize, const XB: usize>(a: &TileArgs, pos: &[Pos], bias: &[f32; 8]) {
+    let mut b = [0f32; CB];
+    b.copy_from_slice(&bias[..CB]);
+    for grp in pos.chunks(XB) {
+        let mut pin = [0usize; XB];
+        let mut pout = [0usize; XB];
+        let mut masks = [0u16; XB];
+        for (j, p) in grp.iter().enumerate() {
+            pin[j] = p.pin;
+            pout[j] = p.pout;
+            masks[j] = p.mask;
+        }
+        // SAFETY: forwarded from the caller; unused slots have mask 0 (no access).
+        unsafe { simd::fwd_tile::<CB, XB>(a, &pin, &pout, &masks, &b) };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use super::TileArgs;
+    use std::arch::x86_64::*;
+
+    /// CB output channels x XB vectors of 16 output pixels: accumulate over all input
+    /// channels and the 9 taps in registers, then add the bias, apply the activation and
+    /// store (masked).
+    ///
+    /// SAFETY (for callers): AVX-512F present; for each j with masks[j] != 0, the lanes set in
+    /// masks[j] of `xin + c·plane_in + pin[j] + ky·wp + kx` (c < ci, ky, kx < 3) are readable,
+    /// and those of `out + o·plane_out + pout[j]` (o < n_co) writable; `wpk` holds ci·9·CB.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn fwd_tile<const CB: usize, const XB: usize>(
+        a: &TileArgs,
+        pin: &[usize; XB],
+        pout: &[usize; XB],
+        masks: &[u16; XB],
+        bias: &[f32; CB],
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); XB]; CB];
+        let wp = a.wp;
+        for c in 0..a.ci {
+            // SAFETY: within image's padded planes by the caller's contract.
+            let base = unsafe { a.xin.add(c * a.plane_in) };
+            // SAFETY: c < ci, so c·9·CB + 9·CB ≤ len(wpk).
+            let wc = unsafe { a.wpk.add(c * 9 * CB) };
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let t = ky * 3 + kx;
+                    let off = ky * wp + kx;
+                    let mut v = [_mm512_setzero_ps(); XB];
+                    for j in 0..XB {
+                        // SAFETY: masked load of lanes the caller guarantees readable.
+                        v[j] = unsafe { _mm512_maskz_loadu_ps(masks[j], base.add(pin[j] + off)) };
+                    }
+                    for (o, acc_o) in acc.iter_mut().enumerate() {
+                        // SAFETY: t·CB + o < 9·CB.
+                        let wv = _mm512_set1_ps(unsafe { *wc.add(t * CB + o) });
+                        for j in 0..XB {
+                            acc_o[j] = _mm512_fmadd_ps(wv, v[j], acc_o[j]);
+                        }
+                    }
+                }
+            }
+        }
+        for (o, acc_o) in acc.iter().enumerate().take(a.n_co) {
+            let bv = _mm512_set1_ps(bias[o]);
+            for j in 0..XB {
+                let mut r = _mm512_add_ps(acc_o[j], bv);
+                if let Some(al) = a.alpha {
+                    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(r, _mm512_setzero_ps());
+                    r = _mm512_mask_mul_ps(r, neg, r, _mm512_set1_ps(al));
+                }
+                // SAFETY: masked store to lanes the caller guarantees writable.
+                unsafe { _mm512_mask_storeu_ps(a.out.add(o * a.plane_out + pout[j]), masks[j], r) };
+            }
+        }
+    }
+
+    /// Weight-gradient tile: CB output channels x 9 taps of one input channel, summed over
+    /// `pos`; adds the 9·CB sums into `acc_out` ([o][t]).
+    ///
+    /// SAFETY (for callers): AVX-512F present; for each position, the masked lanes of
+    /// `xin + pin + ky·wp + kx` and of `dz + o·dz_plane + pin` (o < n_co) are readable.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn dw_tile<const CB: usize>(
+        xin: *const f32,
+        wp: usize,
+        dz: *const f32,
+        dz_plane: usize,
+        n_co: usize,
+        pos: &[super::Pos],
+        acc_out: &mut [f32],
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); 9]; CB];
+        for p in pos {
+            let mut d = [_mm512_setzero_ps(); CB];
+            for (o, d_o) in d.iter_mut().enumerate() {
+                if o < n_co {
+                    // SAFETY: masked load, readable by the caller's contract.
+                    *d_o = unsafe { _mm512_maskz_loadu_ps(p.mask, dz.add(o * dz_plane + p.pin)) };
+                }
+            }
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    // SAFETY: masked load, readable by the caller's contract.
+                    let v = unsafe { _mm512_maskz_loadu_ps(p.mask, xin.add(p.pin + ky * wp + kx)) };
+                    for o in 0..CB {
+                        acc[o][ky * 3 + kx] = _mm512_fmadd_ps(d[o], v, acc[o][ky * 3 + kx]);
+                    }
+                }
+            }
+        }
+        for o in 0..CB.min(n_co) {
+            for t in 0..9 {
+                acc_out[o * 9 + t] += _mm512_reduce_add_ps(acc[o][t]);
+            }
+        }
+    }
+}
+
+/// Output channels per weight-gradient tile (3 x 9 taps = 27 accumulators).
+const DW_CB: usize = 3;
+
+/// dw[co][ci][t] = Σ_{b,y,x} dz[b][co][y][x] · xp[b][ci][y + t/3][x + t%3], with `xp` and `dzp`
+/// both padded [b·c][h+2][w+2].
+fn dw_driver(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
+    let plane_in = d.plane_in();
+    if xp.len() < d.b * d.ci * plane_in || dzp.len() < d.b * d.co * plane_in {
+        bail!("conv3x3 direct: buffer sizes do not fit the shapes");
+    }
+    if !avx512_available() {
+        bail!("conv3x3 direct: this CPU has no AVX-512");
+    }
+    let wp = d.wp();
+    let work = chunks(d.b, d.h, (d.ci + d.co) * wp);
+    let groups = split_ranges(work.len(), threads());
+    let parts: Vec<Vec<f32>> = groups
+        .into_par_iter()
+        .map(|g| {
+            let mut acc = vec![0f32; d.co * d.ci * 9];
+            let mut tile = [0f32; DW_CB * 9];
+            for (bi, rows) in &work[g] {
+                let pos = positions(d.w, wp, rows.clone());
+                let mut c0 = 0;
+                while c0 < d.co {
+                    let n = (d.co - c0).min(DW_CB);
+                    // The output pixel (y, x) of dz sits at (y+1)·wp + x+1 of its padded plane.
+                    let dz_off = (bi * d.co + c0) * plane_in + wp + 1;
+                    for c in 0..d.ci {
+                        tile.fill(0.0);
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: AVX-512F was detected; positions lie in rows `rows` of an
+                        // h x w image, so reads at pin + (≤2)·wp + (≤2) stay inside plane c of
+                        // image bi of xp, and dz reads at pin (+ wp + 1) inside the padded
+                        // planes c0..c0+n of image bi; the lengths were checked above.
+                        unsafe {
+                            simd::dw_tile::<DW_CB>(
+                                xp.as_ptr().add((bi * d.ci + c) * plane_in),
+                                wp,
+                                dzp.as_ptr().add(dz_off),
+                                plane_in,
+                                n,
+                                &pos,
+                                &mut tile,
+                            );
+                        }
+                        for o in 0..n {
+                            let dst = &mut acc[((c0 + o) * d.ci + c) * 9..][..9];
+                            for (a, v) in dst.iter_mut().zip(&tile[o * 9..o * 9 + 9]) {
+                                *a += v;
+                            }
+                        }
+                    }
+                    c0 += n;
+                }
+            }
+            acc
+        })
+        .collect();
+    let mut total = vec![0f32; d.co * d.ci * 9];
+    for p in parts {
+        for (t, v) in total.iter_mut().zip(p) {
+            *t += v;
+        }
+    }
+    Ok(total)
+}
+
+/// The direct 3x3 convolution op (x, w, b) with optional fused leaky ReLU.
+pub struct Conv3x3 {
+    pub alpha: Option<f32>,
+}
+
+fn dims_of(x: &[usize], w: &[usize]) -> Result<Dims> {
+    let (&[b, ci, h, wd], &[co, wci, 3, 3]) = (x, w) else {
+        bail!("conv3x3: expected NCHW input and [Cout, Cin, 3, 3] weight");
+    };
+    if wci != ci {
+        bail!("conv3x3: weight {w:?} does not fit input {x:?}");
+    }
+    Ok(Dims {
+        b,
+        ci,
+        co,
+        h,
+        w: wd,
+    })
+}
+
+impl CustomOp3 for Conv3x3 {
+    fn name(&self) -> &'static str {
+        "needle-conv3x3-direct"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_slice(s1, l1, "conv3x3")?;
+        let w = cpu_slice(s2, l2, "conv3x3")?;
+        let bias = cpu_slice(s3, l3, "conv3x3")?;
+        let d = dims_of(l1.shape().dims(), l2.shape().dims())?;
+        let (xp, _) = pad_planes(x, d.b * d.ci, d.h, d.w, None, false);
+        let mut out = vec![0f32; d.b * d.co * d.h * d.w];
+        fwd_driver(&xp, d, w, Some(bias), self.alpha, &mut out)?;
+        Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, d.h, d.w))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = dims_of(x.dims(), w.dims())?;
+        let (need_x, need_w, need_b) = (x.track_op(), w.track_op(), b.track_op());
+        let (dzp, sums) = with_data(grad, "conv3x3 bwd", |g| match self.alpha {
+            Some(a) => with_data(res, "conv3x3 bwd", |y| {
+                Ok(pad_planes(g, d.b * d.co, d.h, d.w, Some((y, a)), need_b))
+            }),
+            None => Ok(pad_planes(g, d.b * d.co, d.h, d.w, None, need_b)),
+        })?;
+        let db = if need_b {
+            let mut v = vec![0f32; d.co];
+            for (i, s) in sums.iter().enumerate() {
+                v[i % d.co] += s;
+            }
+            Some(tensor_from(v, &[d.co])?)
+        } else {
+            None
+        };
+        let dw = if need_w {
+            let xp = with_data(x, "conv3x3 bwd", |xs| {
+                Ok(pad_planes(xs, d.b * d.ci, d.h, d.w, None, false).0)
+            })?;
+            Some(tensor_from(dw_driver(&xp, &dzp, d)?, w.dims())?)
+        } else {
+            None
+        };
+        let dx = if need_x {
+            let v = with_data(w, "conv3x3 bwd", |ws| {
+                // w'[ci][co][t] = w[co][ci][8 − t]: the input gradient is a SAME conv of dz.
+                let mut wt = vec![0f32; d.ci * d.co * 9];
+                for co in 0..d.co {
+                    for ci in 0..d.ci {
+                        for t in 0..9 {
+                            wt[(ci * d.co + co) * 9 + t] = ws[(co * d.ci + ci) * 9 + 8 - t];
+                        }
+                    }
+                }
+                let dd = Dims {
+                    b: d.b,
+                    ci: d.co,
+                    co: d.ci,
+                    h: d.h,
+                    w: d.w,
+                };
+                let mut dx = vec![0f32; d.b * d.ci * d.h * d.w];
+                fwd_driver(&dzp, dd, &wt, None, None, &mut dx)?;
+                Ok(dx)
+            })?;
+            Some(tensor_from(v, x.dims())?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+}

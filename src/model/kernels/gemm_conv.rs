@@ -1,0 +1,625 @@
+//! Convolutions as im2col / col2im plus the `gemm` crate (the one candle's matmul uses):
+//! the general stride-1 convolution (1x1, the head's VALID kxk, and the 3x3 convs on small
+//! images with many channels, where the column matrix is small and the products are big
+//! enough for gemm's packed micro-kernels), and the decoder's transposed convolutions.
+//!
+//! A transposed convolution is the adjoint of a strided convolution, so both directions share
+//! one `im2col` / `col2im` pair: forward = gemm (Wᵀ·x) then col2im; its input gradient =
+//! im2col of the output gradient then gemm (W·col), its weight gradient = x·colᵀ. This
+//! replaces candle's transposed conv, a naive loop (stack-notes: ~3x slower than a conv).
+//!
+//! Threads: images are shared out across the worker threads (one single-threaded gemm per
+//! image, no synchronisation inside); a batch smaller than the thread count lets gemm split
+//! each product instead.
+
+use super::elementwise::channel_sums;
+use super::{cpu_slice, tensor_from, threads, with_data};
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// A row-major matrix view: `data[r * rs + c * cs]`.
+#[derive(Clone, Copy)]
+pub(crate) struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    pub(crate) fn new(data: &'a [f32], rs: usize, cs: usize) -> Self {
+        Mat { data, rs, cs }
+    }
+}
+
+/// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]`, `dst` row-major with row stride `n`.
+/// Checks that every index the product touches is inside the slices.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: Mat,
+    rhs: Mat,
+    parallel: bool,
+) -> Result<()> {
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(0.0);
+        }
+        return Ok(());
+    }
+    let last = |r: usize, c: usize, rs: usize, cs: usize| (r - 1) * rs + (c - 1) * cs;
+    if dst.len() < m * n
+        || lhs.data.len() <= last(m, k, lhs.rs, lhs.cs)
+        || rhs.data.len() <= last(k, n, rhs.rs, rhs.cs)
+    {
+        bail!("matmul: operand slices are too small for {m}x{k}x{n}");
+    }
+    let par = if parallel && threads() > 1 {
+        Parallelism::Rayon(threads())
+    } else {
+        Parallelism::None
+    };
+    // SAFETY: every index gemm reads or writes, (i * rs + j * cs) for i < rows and j < cols,
+    // is at most the `last` offset checked above, so all accesses stay inside the slices; dst
+    // does not alias lhs or rhs (it is a distinct &mut).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+    Ok(())
+}
+
+/// Geometry of a (possibly strided) window gather: image [c, h, w], kernel kh x kw, stride s,
+/// zero padding p, `ho x wo` window positions.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Geom {
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub s: usize,
+    pub p: usize,
+    pub ho: usize,
+    pub wo: usize,
+}
+
+impl Geom {
+    fn rows(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+    fn cols(&self) -> usize {
+        self.ho * self.wo
+    }
+    /// For kernel column kx: the window columns ox whose image column ox·s + kx − p is inside
+    /// [0, w), as a range.
+    fn valid_ox(&self, kx: usize) -> std::ops::Range<usize> {
+        let lo = (self.p.saturating_sub(kx)).div_ceil(self.s);
+        // ox·s + kx − p < w  ⇔  ox·s < w + p − kx
+        let lim = self.w + self.p;
+        let hi = if lim <= kx {
+            0
+        } else {
+            (lim - kx).div_ceil(self.s)
+        };
+        lo.min(self.wo)..hi.min(self.wo).max(lo.min(self.wo))
+    }
+    fn iy(&self, oy: usize, ky: usize) -> Option<usize> {
+        let v = (oy * self.s + ky).checked_sub(self.p)?;
+        (v < self.h).then_some(v)
+    }
+}
+
+/// col[(ci·kh + ky)·kw + kx][oy·wo + ox] = img[ci][oy·s + ky − p][ox·s + kx − p] (0 outside).
+pub(crate) fn im2col(img: &[f32], g: &Geom, col: &mut [f32]) {
+    let cols = g.cols();
+    for ci in 0..g.c {
+        let plane = &img[ci * g.h * g.w..(ci + 1) * g.h * g.w];
+        for ky in 0..g.kh {
+            for kx in 0..g.kw {
+                let row = (ci * g.kh + ky) * g.kw + kx;
+                let dst = &mut col[row * cols..(row + 1) * cols];
+                let vx = g.valid_ox(kx);
+                for oy in 0..g.ho {
+                    let d = &mut dst[oy * g.wo..(oy + 1) * g.wo];
+                    let Some(iy) = g.iy(oy, ky) else {
+                        d.fill(0.0);
+                        continue;
+                    };
+                    let src = &plane[iy * g.w..(iy + 1) * g.w];
+                    d[..vx.start].fill(0.0);
+                    d[vx.end..].fill(0.0);
+                    if g.s == 1 {
+                        let x0 = vx.start + kx - g.p;
+                        d[vx.clone()].copy_from_slice(&src[x0..x0 + vx.len()]);
+                    } else {
+                        for ox in vx.clone() {
+                            d[ox] = src[ox * g.s + kx - g.p];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col`]: img[..] += col[..] over every window position.
+pub(crate) fn col2im(col: &[f32], g: &Geom, img: &mut [f32]) {
+    let cols = g.cols();
+    for ci in 0..g.c {
+        let plane = &mut img[ci * g.h * g.w..(ci + 1) * g.h * g.w];
+        for ky in 0..g.kh {
+            for kx in 0..g.kw {
+                let row = (ci * g.kh + ky) * g.kw + kx;
+                let src = &col[row * cols..(row + 1) * cols];
+                let vx = g.valid_ox(kx);
+                for oy in 0..g.ho {
+                    let Some(iy) = g.iy(oy, ky) else { continue };
+                    let s = &src[oy * g.wo..(oy + 1) * g.wo];
+                    let d = &mut plane[iy * g.w..(iy + 1) * g.w];
+                    if g.s == 1 {
+                        let x0 = vx.start + kx - g.p;
+                        for (d, &v) in d[x0..x0 + vx.len()].iter_mut().zip(&s[vx.clone()]) {
+                            *d += v;
+                        }
+                    } else {
+                        for ox in vx.clone() {
+                            d[ox * g.s + kx - g.p] += s[ox];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds the bias per channel plane, then applies leaky ReLU if `alpha` is set.
+fn bias_act(out: &mut [f32], bias: &[f32], plane: usize, alpha: Option<f32>) {
+    for (co, o) in out.chunks_mut(plane.max(1)).enumerate() {
+        let bv = bias[co % bias.len().max(1)];
+        match alpha {
+            Some(a) => {
+                for v in o.iter_mut() {
+                    let z = *v + bv;
+                    *v = if z > 0.0 { z } else { z * a };
+                }
+            }
+            None => o.iter_mut().for_each(|v| *v += bv),
+        }
+    }
+}
+
+/// Stride-1 convolution with zero padding `pad`, bias, optional fused leaky ReLU.
+pub struct Conv2d {
+    pub pad: usize,
+    pub alpha: Option<f32>,
+}
+
+struct ConvDims {
+    b: usize,
+    ci: usize,
+    co: usize,
+    geom: Geom,
+}
+
+fn conv_dims(x: &[usize], w: &[usize], pad: usize) -> Result<ConvDims> {
+    let (&[b, ci, h, wd], &[co, wci, kh, kw]) = (x, w) else {
+        bail!("conv: expected NCHW input and [Cout, Cin, kh, kw] weight");
+    };
+    if wci != ci || h + 2 * pad < kh || wd + 2 * pad < kw {
+        bail!("conv: weight {w:?} does not fit input {x:?}");
+    }
+    let geom = Geom {
+        c: ci,
+        h,
+        w: wd,
+        kh,
+        kw,
+        s: 1,
+        p: pad,
+        ho: h + 2 * pad - kh + 1,
+        wo: wd + 2 * pad - kw + 1,
+    };
+    Ok(ConvDims { b, ci, co, geom })
+}
+
+impl CustomOp3 for Conv2d {
+    fn name(&self) -> &'static str {
+        "needle-conv2d-gemm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_slice(s1, l1, "conv")?;
+        let w = cpu_slice(s2, l2, "conv")?;
+        let bias = cpu_slice(s3, l3, "conv")?;
+        let d = conv_dims(l1.shape().dims(), l2.shape().dims(), self.pad)?;
+        if bias.len() != d.co {
+            bail!("conv: bias length {} is not {}", bias.len(), d.co);
+        }
+        let g = d.geom;
+        let (k, p) = (g.rows(), g.cols());
+        let direct_cols = g.kh == 1 && g.kw == 1 && g.p == 0;
+        let in_img = d.ci * g.h * g.w;
+        let mut out = vec![0f32; d.b * d.co * p];
+        let inner_par = d.b < threads();
+        let res: Result<()> = out
+            .par_chunks_mut((d.co * p).max(1))
+            .enumerate()
+            .try_for_each_init(
+                || vec![0f32; if direct_cols { 0 } else { k * p }],
+                |col, (bi, o)| {
+                    let img = &x[bi * in_img..(bi + 1) * in_img];
+                    let cm = if direct_cols {
+                        img
+                    } else {
+                        im2col(img, &g, col);
+                        col.as_slice()
+                    };
+                    matmul(
+                        d.co,
+                        p,
+                        k,
+                        o,
+                        false,
+                        Mat::new(w, k, 1),
+                        Mat::new(cm, p, 1),
+                        inner_par,
+                    )?;
+                    bias_act(o, bias, p, self.alpha);
+                    Ok(())
+                },
+            );
+        res?;
+        Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, g.ho, g.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = conv_dims(x.dims(), w.dims(), self.pad)?;
+        let g = d.geom;
+        let (k, p) = (g.rows(), g.cols());
+        // The gradient before the activation.
+        let dz: Vec<f32> = with_data(grad, "conv bwd", |gr| match self.alpha {
+            Some(a) => with_data(res, "conv bwd", |y| {
+                let mut dz = vec![0f32; gr.len()];
+                dz.par_chunks_mut(1 << 15)
+                    .zip(gr.par_chunks(1 << 15).zip(y.par_chunks(1 << 15)))
+                    .for_each(|(o, (gr, y))| {
+                        for ((o, &v), &m) in o.iter_mut().zip(gr).zip(y) {
+                            *o = if m > 0.0 { v } else { v * a };
+                        }
+                    });
+                Ok(dz)
+            }),
+            None => Ok(gr.to_vec()),
+        })?;
+        if dz.len() != d.b * d.co * p {
+            bail!("conv bwd: gradient size mismatch");
+        }
+        let db = if b.track_op() {
+            Some(tensor_from(channel_sums(&dz, d.b, d.co, p), &[d.co])?)
+        } else {
+            None
+        };
+        let direct_cols = g.kh == 1 && g.kw == 1 && g.p == 0;
+        let in_img = d.ci * g.h * g.w;
+        let inner_par = d.b < threads();
+        let dw = if w.track_op() {
+            let v = with_data(x, "conv bwd", |xs| {
+                let parts: Vec<Result<Vec<f32>>> = super::elementwise::split_ranges(d.b, threads())
+                    .into_par_iter()
+                    .map(|r| {
+                        let mut acc = vec![0f32; d.co * k];
+                        let mut col = vec![0f32; if direct_cols { 0 } else { k * p }];
+                        for (n, bi) in r.enumerate() {
+                            let img = &xs[bi * in_img..(bi + 1) * in_img];
+                            let cm = if direct_cols {
+                                img
+                            } else {
+                                im2col(img, &g, &mut col);
+                                col.as_slice()
+                            };
+                            // acc[co][k] += dz[co][p] · col[k][p]ᵀ
+                            matmul(
+                                d.co,
+                                k,
+                                p,
+                                &mut acc,
+                                n > 0,
+                                Mat::new(&dz[bi * d.co * p..(bi + 1) * d.co * p], p, 1),
+                                Mat::new(cm, 1, p),
+                                inner_par,
+                            )?;
+                        }
+                        Ok(acc)
+                    })
+                    .collect();
+                let mut total = vec![0f32; d.co * k];
+                for part in parts {
+                    for (t, v) in total.iter_mut().zip(part?) {
+                        *t += v;
+                    }
+                }
+                Ok(total)
+            })?;
+            Some(tensor_from(v, w.dims())?)
+        } else {
+            None
+        };
+        let dx = if x.track_op() {
+            let v = with_data(w, "conv bwd", |ws| {
+                let mut dx = vec![0f32; d.b * in_img];
+                let r: Result<()> = dx
+                    .par_chunks_mut(in_img.max(1))
+                    .enumerate()
+                    .try_for_each_init(
+                        || vec![0f32; if direct_cols { 0 } else { k * p }],
+                        |col, (bi, dxi)| {
+                            let dzi = &dz[bi * d.co * p..(bi + 1) * d.co * p];
+                            // col[k][p] = W[co][k]ᵀ · dz[co][p]
+                            let dst: &mut [f32] = if direct_cols { dxi } else { col };
+                            matmul(
+                                k,
+                                p,
+                                d.co,
+                                dst,
+                                false,
+                                Mat::new(ws, 1, k),
+                                Mat::new(dzi, p, 1),
+                                inner_par,
+                            )?;
+                            if !direct_cols {
+                                col2im(col, &g, dxi);
+                            }
+                            Ok(())
+                        },
+                    );
+                r?;
+                Ok(dx)
+            })?;
+            Some(tensor_from(v, x.dims())?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// Transposed convolution, square kernel, with bias. Weight [Cin, Cout, k, k].
+pub struct ConvTranspose2d {
+    pub stride: usize,
+    pub pad: usize,
+}
+
+struct TDims {
+    b: usize,
+    ci: usize,
+    co: usize,
+    hi: usize,
+    wi: usize,
+    /// The gather over the (large) output image whose window positions are the input pixels.
+    geom: Geom,
+}
+
+fn tdims(x: &[usize], w: &[usize], s: usize, p: usize) -> Result<TDims> {
+    let (&[b, ci, hi, wi], &[wci, co, kh, kw]) = (x, w) else {
+        bail!("conv_transpose: expected NCHW input and [Cin, Cout, k, k] weight");
+    };
+    if wci != ci || kh != kw || s == 0 || hi == 0 || wi == 0 {
+        bail!("conv_transpose: weight {w:?} does not fit input {x:?}");
+    }
+    let (ho, wo) = ((hi - 1) * s + kh, (wi - 1) * s + kw);
+    if ho <= 2 * p || wo <= 2 * p {
+        bail!("conv_transpose: padding {p} leaves an empty output");
+    }
+    let geom = Geom {
+        c: co,
+        h: ho - 2 * p,
+        w: wo - 2 * p,
+        kh,
+        kw,
+        s,
+        p,
+        ho: hi,
+        wo: wi,
+    };
+    Ok(TDims {
+        b,
+        ci,
+        co,
+        hi,
+        wi,
+        geom,
+    })
+}
+
+impl CustomOp3 for ConvTranspose2d {
+    fn name(&self) -> &'static str {
+        "needle-conv-transpose2d-gemm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_slice(s1, l1, "conv_transpose")?;
+        let w = cpu_slice(s2, l2, "conv_transpose")?;
+        let bias = cpu_slice(s3, l3, "conv_transpose")?;
+        let d = tdims(l1.shape().dims(), l2.shape().dims(), self.stride, self.pad)?;
+        if bias.len() != d.co {
+            bail!("conv_transpose: bias length {} is not {}", bias.len(), d.co);
+        }
+        let g = d.geom;
+        let (kt, pi) = (g.rows(), g.cols());
+        let out_img = d.co * g.h * g.w;
+        let in_img = d.ci * d.hi * d.wi;
+        let inner_par = d.b < threads();
+        let mut out = vec![0f32; d.b * out_img];
+        let r: Result<()> = out.par_chunks_mut(out_img).enumerate().try_for_each_init(
+            || vec![0f32; kt * pi],
+            |col, (bi, o)| {
+                // col[r][p] = W[ci][r]ᵀ · x[ci][p]
+                matmul(
+                    kt,
+                    pi,
+                    d.ci,
+                    col,
+                    false,
+                    Mat::new(w, 1, kt),
+                    Mat::new(&x[bi * in_img..(bi + 1) * in_img], pi, 1),
+                    inner_par,
+                )?;
+                col2im(col, &g, o);
+                bias_act(o, bias, g.h * g.w, None);
+                Ok(())
+            },
+        );
+        r?;
+        Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, g.h, g.w))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = tdims(x.dims(), w.dims(), self.stride, self.pad)?;
+        let g = d.geom;
+        let (kt, pi) = (g.rows(), g.cols());
+        let out_img = d.co * g.h * g.w;
+        let in_img = d.ci * d.hi * d.wi;
+        let inner_par = d.b < threads();
+        let (need_x, need_w) = (x.track_op(), w.track_op());
+        let db = if b.track_op() {
+            let v = with_data(grad, "conv_transpose bwd", |gr| {
+                Ok(channel_sums(gr, d.b, d.co, g.h * g.w))
+            })?;
+            Some(tensor_from(v, &[d.co])?)
+        } else {
+            None
+        };
+        if !need_x && !need_w {
+            return Ok((None, None, db));
+        }
+        let (dxv, dwv) = with_data(grad, "conv_transpose bwd", |gr| {
+            with_data(x, "conv_transpose bwd", |xs| {
+                with_data(w, "conv_transpose bwd", |ws| {
+                    let mut dx = vec![0f32; if need_x { d.b * in_img } else { 0 }];
+                    let dxp = super::SyncPtr(dx.as_mut_ptr());
+                    let parts: Vec<Result<Vec<f32>>> =
+                        super::elementwise::split_ranges(d.b, threads())
+                            .into_par_iter()
+                            .map(|r| {
+                                let mut acc = vec![0f32; if need_w { d.ci * kt } else { 0 }];
+                                let mut col = vec![0f32; kt * pi];
+                                for (n, bi) in r.enumerate() {
+                                    im2col(&gr[bi * out_img..(bi + 1) * out_img], &g, &mut col);
+                                    if need_x {
+                                        // SAFETY: image bi of dx is written by this task only
+                                        // (the ranges are disjoint) and dx outlives the loop.
+                                        let dxi = unsafe {
+                                            std::slice::from_raw_parts_mut(
+                                                dxp.get().add(bi * in_img),
+                                                in_img,
+                                            )
+                                        };
+                                        // dx[ci][p] = W[ci][r] · col[r][p]
+                                        matmul(
+                                            d.ci,
+                                            pi,
+                                            kt,
+                                            dxi,
+                                            false,
+                                            Mat::new(ws, kt, 1),
+                                            Mat::new(&col, pi, 1),
+                                            inner_par,
+                                        )?;
+                                    }
+                                    if need_w {
+                                        // dW[ci][r] += x[ci][p] · col[r][p]ᵀ
+                                        matmul(
+                                            d.ci,
+                                            kt,
+                                            pi,
+                                            &mut acc,
+                                            n > 0,
+                                            Mat::new(&xs[bi * in_img..(bi + 1) * in_img], pi, 1),
+                                            Mat::new(&col, 1, pi),
+                                            inner_par,
+                                        )?;
+                                    }
+                                }
+                                Ok(acc)
+                            })
+                            .collect();
+                    let mut dw = vec![0f32; if need_w { d.ci * kt } else { 0 }];
+                    for part in parts {
+                        for (t, v) in dw.iter_mut().zip(part?) {
+                            *t += v;
+                        }
+                    }
+                    Ok((dx, dw))
+                })
+            })
+        })?;
+        let dx = if need_x {
+            Some(tensor_from(dxv, x.dims())?)
+        } else {
+            None
+        };
+        let dw = if need_w {
+            Some(tensor_from(dwv, w.dims())?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+}

@@ -1,0 +1,302 @@
+//! Fast CPU kernels for the layers the network spends its time in, as candle custom ops with
+//! their own backward passes (so they are differentiable through candle's autograd).
+//!
+//! What this module owns: the public op functions below (the contract `src/model/ops.rs`
+//! dispatches to), their fall-back to candle's stock ops on non-CPU devices and non-f32
+//! dtypes, and the benchmark of the network's layer stack (`bench`). It owns no model
+//! structure, no parameters and no IO.
+//!
+//! Submodules:
+//! - [`elementwise`]: leaky ReLU, the per-sample-per-channel gate, 2x2 max pooling (TF SAME,
+//!   gradient to the argmax: candle's `max_pool2d` backward wrongly scales it by 1/4).
+//! - [`gemm_conv`]: im2col / col2im + the `gemm` crate: any small kernel (1x1, the head's
+//!   VALID kxk), the 3x3 convs on small images with many channels, and the transposed convs.
+//! - [`direct`]: the AVX-512 direct 3x3 convolution (forward, input gradient, weight
+//!   gradient), NCHW, vectorised along W, register-blocked over output channels: at the
+//!   network's small channel counts on big images im2col+GEMM is memory bound (the column
+//!   matrix is 9x the input), while this kernel reads each input vector once per 8 outputs.
+//! - [`reference`]: the same ops built from candle's stock ops (the baseline and test oracle).
+//! - [`bench`]: `bench_stack` and `matmul_ceiling_gflops`.
+//!
+//! Algorithm choices and the measurements behind them are in `bench/KERNELS.md`.
+
+pub mod bench;
+pub mod direct;
+pub mod elementwise;
+pub mod gemm_conv;
+pub mod reference;
+#[cfg(test)]
+mod tests;
+
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Storage, Tensor};
+
+/// Whether the fast kernels can run here: on x86_64 (the direct 3x3 conv additionally needs
+/// AVX-512 at run time and otherwise uses the portable GEMM path). Each op also falls back to
+/// candle's stock op for non-CPU tensors or non-f32 dtypes, so calling them is always safe.
+pub fn is_available() -> bool {
+    cfg!(target_arch = "x86_64")
+}
+
+/// True when `t` can take a fast path: f32 on the CPU.
+fn fast_ok(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == DType::F32
+}
+
+/// Which implementation a 3x3 convolution uses (exposed so tests and benches can force one).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvPath {
+    /// Choose by the measured heuristic ([`choose_conv3x3_path`]).
+    Auto,
+    /// The AVX-512 direct kernel (falls back to `Gemm` where AVX-512 is missing).
+    Direct,
+    /// im2col + gemm.
+    Gemm,
+}
+
+/// The image width from which the direct kernel beats im2col+GEMM (measured, see
+/// `bench/KERNELS.md`): below it a 16-lane vector along W is mostly masked off.
+pub const DIRECT_MIN_W: usize = 16;
+
+/// The path `ConvPath::Auto` takes for an input of width `w`.
+pub fn choose_conv3x3_path(w: usize) -> ConvPath {
+    if direct::avx512_available() && w >= DIRECT_MIN_W {
+        ConvPath::Direct
+    } else {
+        ConvPath::Gemm
+    }
+}
+
+/// 3x3 convolution, stride 1, padding 1 (SAME), with bias.
+/// `x`: [B, Cin, H, W], `w`: [Cout, Cin, 3, 3], `b`: [Cout] → [B, Cout, H, W].
+pub fn conv3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    conv3x3_with(x, w, b, None, ConvPath::Auto)
+}
+
+/// [`conv3x3`] followed by leaky ReLU `max(z, alpha z)` in one pass; the backward is fused too
+/// (the activation's mask is applied while the output gradient is padded). `alpha` in [0, 1].
+pub fn conv3x3_lrelu(x: &Tensor, w: &Tensor, b: &Tensor, alpha: f64) -> Result<Tensor> {
+    conv3x3_with(x, w, b, Some(alpha), ConvPath::Auto)
+}
+
+/// [`conv3x3`] / [`conv3x3_lrelu`] with the implementation chosen by the caller.
+pub fn conv3x3_with(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    alpha: Option<f64>,
+    path: ConvPath,
+) -> Result<Tensor> {
+    let (_, cin, _, width) = dims4(x, "conv3x3 input")?;
+    let (cout, wcin, kh, kw) = dims4(w, "conv3x3 weight")?;
+    if (kh, kw) != (3, 3) || wcin != cin {
+        bail!(
+            "conv3x3: weight {:?} does not fit input {:?}",
+            w.dims(),
+            x.dims()
+        );
+    }
+    if b.dims() != [cout] {
+        bail!("conv3x3: bias {:?} is not [{cout}]", b.dims());
+    }
+    if let Some(a) = alpha {
+        if !(0.0..=1.0).contains(&a) {
+            bail!("conv3x3_lrelu: alpha {a} is outside [0, 1]");
+        }
+    }
+    if !(fast_ok(x) && fast_ok(w) && fast_ok(b)) {
+        let z = reference::conv3x3(x, w, b)?;
+        return match alpha {
+            Some(a) => reference::leaky_relu(&z, a),
+            None => Ok(z),
+        };
+    }
+    let path = match path {
+        ConvPath::Auto => choose_conv3x3_path(width),
+        ConvPath::Direct if !direct::avx512_available() => ConvPath::Gemm,
+        p => p,
+    };
+    let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
+    match path {
+        ConvPath::Direct => x.apply_op3(
+            &w,
+            &b,
+            direct::Conv3x3 {
+                alpha: alpha.map(|a| a as f32),
+            },
+        ),
+        _ => {
+            let z = x.apply_op3(
+                &w,
+                &b,
+                gemm_conv::Conv2d {
+                    pad: 1,
+                    alpha: alpha.map(|a| a as f32),
+                },
+            )?;
+            Ok(z)
+        }
+    }
+}
+
+/// General convolution, stride 1, zero padding `padding` on each side, with bias: small
+/// kernels (1x1, the head's VALID kh x kw). `w`: [Cout, Cin, kh, kw].
+pub fn conv(x: &Tensor, w: &Tensor, b: &Tensor, padding: usize) -> Result<Tensor> {
+    let (_, cin, h, wd) = dims4(x, "conv input")?;
+    let (cout, wcin, kh, kw) = dims4(w, "conv weight")?;
+    if wcin != cin || h + 2 * padding < kh || wd + 2 * padding < kw {
+        bail!(
+            "conv: weight {:?} does not fit input {:?} with padding {padding}",
+            w.dims(),
+            x.dims()
+        );
+    }
+    if b.dims() != [cout] {
+        bail!("conv: bias {:?} is not [{cout}]", b.dims());
+    }
+    if !(fast_ok(x) && fast_ok(w) && fast_ok(b)) {
+        return reference::conv(x, w, b, padding);
+    }
+    let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
+    x.apply_op3(
+        &w,
+        &b,
+        gemm_conv::Conv2d {
+            pad: padding,
+            alpha: None,
+        },
+    )
+}
+
+/// Transposed convolution with bias: `x` [B, Cin, H, W], `w` [Cin, Cout, k, k] →
+/// [B, Cout, (H−1)·s − 2p + k, (W−1)·s − 2p + k].
+pub fn conv_transpose(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    let (_, cin, h, wd) = dims4(x, "conv_transpose input")?;
+    let (wcin, cout, kh, kw) = dims4(w, "conv_transpose weight")?;
+    if wcin != cin || kh != kw || stride == 0 {
+        bail!(
+            "conv_transpose: weight {:?} does not fit input {:?}",
+            w.dims(),
+            x.dims()
+        );
+    }
+    if (h.max(1) - 1) * stride + kh < 2 * padding + 1
+        || (wd.max(1) - 1) * stride + kw < 2 * padding + 1
+    {
+        bail!("conv_transpose: padding {padding} leaves an empty output");
+    }
+    if b.dims() != [cout] {
+        bail!("conv_transpose: bias {:?} is not [{cout}]", b.dims());
+    }
+    if !(fast_ok(x) && fast_ok(w) && fast_ok(b)) {
+        return reference::conv_transpose(x, w, b, stride, padding);
+    }
+    let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
+    x.apply_op3(
+        &w,
+        &b,
+        gemm_conv::ConvTranspose2d {
+            stride,
+            pad: padding,
+        },
+    )
+}
+
+/// 2x2 max pooling, stride 2, TF SAME: odd sizes are padded at the bottom/right with −inf
+/// (output ceil(H/2) x ceil(W/2)); the gradient goes, whole, to the first maximum of each
+/// window (row-major order).
+pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    dims4(x, "max_pool2x2 input")?;
+    if !fast_ok(x) {
+        return reference::max_pool2x2(x);
+    }
+    x.contiguous()?.apply_op1(elementwise::MaxPool2x2)
+}
+
+/// Leaky ReLU: `x` where `x > 0`, else `alpha · x`.
+pub fn leaky_relu(x: &Tensor, alpha: f64) -> Result<Tensor> {
+    if !fast_ok(x) {
+        return reference::leaky_relu(x, alpha);
+    }
+    x.contiguous()?.apply_op1(elementwise::LeakyRelu {
+        alpha: alpha as f32,
+    })
+}
+
+/// The selector gate: `x` [B, C, H, W] times `g` [B, C] broadcast over H x W.
+pub fn gate(x: &Tensor, g: &Tensor) -> Result<Tensor> {
+    let (b, c, _, _) = dims4(x, "gate input")?;
+    if g.dims() != [b, c] {
+        bail!("gate: g {:?} is not [{b}, {c}]", g.dims());
+    }
+    if !(fast_ok(x) && fast_ok(g)) {
+        return reference::gate(x, g);
+    }
+    x.contiguous()?
+        .apply_op2(&g.contiguous()?, elementwise::Gate)
+}
+
+// ---------------------------------------------------------------------------------------
+// Helpers shared by the submodules.
+
+/// The four dims of an NCHW tensor, or an error naming `what`.
+fn dims4(t: &Tensor, what: &str) -> Result<(usize, usize, usize, usize)> {
+    match t.dims() {
+        &[a, b, c, d] => Ok((a, b, c, d)),
+        d => bail!("{what}: expected 4 dims (NCHW), got {d:?}"),
+    }
+}
+
+/// The contiguous f32 data a custom op's storage + layout describe.
+fn cpu_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        _ => bail!("{what}: the fast kernels take f32 only"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{what}: the fast kernels take contiguous tensors only"),
+    }
+}
+
+/// Runs `f` on the contiguous f32 CPU data of `t` (made contiguous first if needed).
+fn with_data<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(cs) => f(cpu_slice(cs, l, what)?),
+        _ => bail!("{what}: not a CPU tensor"),
+    }
+}
+
+/// An f32 CPU tensor from a vector.
+fn tensor_from(v: Vec<f32>, dims: &[usize]) -> Result<Tensor> {
+    Tensor::from_vec(v, dims, &candle_core::Device::Cpu)
+}
+
+/// A raw pointer that may be shared between the threads of a parallel loop, each writing a
+/// disjoint part of the buffer it points into.
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut f32);
+// SAFETY: only used for buffers whose parts written by different threads are disjoint, and
+// which outlive the parallel loop (rayon joins all tasks before returning).
+unsafe impl Send for SyncPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SyncPtr {}
+
+impl SyncPtr {
+    /// The pointer (a method, so closures capture the whole `Sync` wrapper).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The number of worker threads (rayon's global pool, like candle's own CPU ops).
+fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
