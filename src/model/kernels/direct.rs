@@ -17,10 +17,9 @@
 //! - bias gradient: summed while the output gradient is padded; with the fused leaky ReLU
 //!   the activation mask (read off the output) is applied in that same pass.
 
-use super::elementwise::{pad_planes, split_ranges};
-use super::{cpu_slice, tensor_from, threads, with_data, SyncPtr};
+use super::elementwise::pad_planes;
+use super::{cpu_slice, par_for, par_parts, tensor_from, threads, with_data, SyncPtr};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// Whether the CPU has AVX-512F (checked once by std's cached detection).
 pub fn avx512_available() -> bool {
@@ -164,7 +163,8 @@ fn fwd_driver(
     let work = chunks(d.b, d.h, d.ci * d.wp() + d.co * d.w);
     let optr = SyncPtr(out.as_mut_ptr());
     let (wp, plane_in, plane_out) = (d.wp(), d.plane_in(), d.h * d.w);
-    work.par_iter().for_each(|(bi, rows)| {
+    par_for(work.len(), |wi| {
+        let (bi, rows) = &work[wi];
         let pos = positions(d.w, wp, rows.clone());
         // SAFETY: `xin` points at image bi of xp, whose length was checked above.
         let xin = unsafe { xp.as_ptr().add(bi * d.ci * plane_in) };
@@ -359,50 +359,46 @@ fn dw_driver(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
     }
     let wp = d.wp();
     let work = chunks(d.b, d.h, (d.ci + d.co) * wp);
-    let groups = split_ranges(work.len(), threads());
-    let parts: Vec<Vec<f32>> = groups
-        .into_par_iter()
-        .map(|g| {
-            let mut acc = vec![0f32; d.co * d.ci * 9];
-            let mut tile = [0f32; DW_CB * 9];
-            for (bi, rows) in &work[g] {
-                let pos = positions(d.w, wp, rows.clone());
-                let mut c0 = 0;
-                while c0 < d.co {
-                    let n = (d.co - c0).min(DW_CB);
-                    // The output pixel (y, x) of dz sits at (y+1)·wp + x+1 of its padded plane.
-                    let dz_off = (bi * d.co + c0) * plane_in + wp + 1;
-                    for c in 0..d.ci {
-                        tile.fill(0.0);
-                        #[cfg(target_arch = "x86_64")]
-                        // SAFETY: AVX-512F was detected; positions lie in rows `rows` of an
-                        // h x w image, so reads at pin + (≤2)·wp + (≤2) stay inside plane c of
-                        // image bi of xp, and dz reads at pin (+ wp + 1) inside the padded
-                        // planes c0..c0+n of image bi; the lengths were checked above.
-                        unsafe {
-                            simd::dw_tile::<DW_CB>(
-                                xp.as_ptr().add((bi * d.ci + c) * plane_in),
-                                wp,
-                                dzp.as_ptr().add(dz_off),
-                                plane_in,
-                                n,
-                                &pos,
-                                &mut tile,
-                            );
-                        }
-                        for o in 0..n {
-                            let dst = &mut acc[((c0 + o) * d.ci + c) * 9..][..9];
-                            for (a, v) in dst.iter_mut().zip(&tile[o * 9..o * 9 + 9]) {
-                                *a += v;
-                            }
+    let parts: Vec<Vec<f32>> = par_parts(work.len(), |g| {
+        let mut acc = vec![0f32; d.co * d.ci * 9];
+        let mut tile = [0f32; DW_CB * 9];
+        for (bi, rows) in &work[g] {
+            let pos = positions(d.w, wp, rows.clone());
+            let mut c0 = 0;
+            while c0 < d.co {
+                let n = (d.co - c0).min(DW_CB);
+                // The output pixel (y, x) of dz sits at (y+1)·wp + x+1 of its padded plane.
+                let dz_off = (bi * d.co + c0) * plane_in + wp + 1;
+                for c in 0..d.ci {
+                    tile.fill(0.0);
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: AVX-512F was detected; positions lie in rows `rows` of an
+                    // h x w image, so reads at pin + (≤2)·wp + (≤2) stay inside plane c of
+                    // image bi of xp, and dz reads at pin (+ wp + 1) inside the padded
+                    // planes c0..c0+n of image bi; the lengths were checked above.
+                    unsafe {
+                        simd::dw_tile::<DW_CB>(
+                            xp.as_ptr().add((bi * d.ci + c) * plane_in),
+                            wp,
+                            dzp.as_ptr().add(dz_off),
+                            plane_in,
+                            n,
+                            &pos,
+                            &mut tile,
+                        );
+                    }
+                    for o in 0..n {
+                        let dst = &mut acc[((c0 + o) * d.ci + c) * 9..][..9];
+                        for (a, v) in dst.iter_mut().zip(&tile[o * 9..o * 9 + 9]) {
+                            *a += v;
                         }
                     }
-                    c0 += n;
                 }
+                c0 += n;
             }
-            acc
-        })
-        .collect();
+        }
+        Ok(acc)
+    })?;
     let mut total = vec![0f32; d.co * d.ci * 9];
     for p in parts {
         for (t, v) in total.iter_mut().zip(p) {

@@ -6,9 +6,8 @@
 //! `max_pool2d` backward scales the gradient by 1/4; ours gives the whole gradient to the
 //! first maximum of each window, and pads odd sizes with −inf (TF SAME).
 
-use super::{cpu_slice, tensor_from, threads, with_data, SyncPtr};
+use super::{cpu_slice, par_chunks_mut, par_for, tensor_from, threads, with_data, SyncPtr};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// Elements per parallel task of the flat elementwise loops.
 const CHUNK: usize = 1 << 15;
@@ -27,13 +26,12 @@ impl CustomOp1 for LeakyRelu {
         let x = cpu_slice(s, l, "leaky_relu")?;
         let a = self.alpha;
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks(CHUNK))
-            .for_each(|(o, x)| {
-                for (o, &v) in o.iter_mut().zip(x) {
-                    *o = if v > 0.0 { v } else { v * a };
-                }
-            });
+        par_chunks_mut(&mut out, CHUNK, |i, o| {
+            for (o, &v) in o.iter_mut().zip(&x[i * CHUNK..]) {
+                *o = if v > 0.0 { v } else { v * a };
+            }
+            Ok(())
+        })?;
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -69,13 +67,13 @@ impl CustomOp2 for LeakyReluBwd {
         }
         let a = self.alpha;
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK)))
-            .for_each(|(o, (x, g))| {
-                for ((o, &v), &d) in o.iter_mut().zip(x).zip(g) {
-                    *o = if v > 0.0 { d } else { d * a };
-                }
-            });
+        par_chunks_mut(&mut out, CHUNK, |i, o| {
+            let (x, g) = (&x[i * CHUNK..], &g[i * CHUNK..]);
+            for ((o, &v), &d) in o.iter_mut().zip(x).zip(g) {
+                *o = if v > 0.0 { d } else { d * a };
+            }
+            Ok(())
+        })?;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -84,20 +82,22 @@ impl CustomOp2 for LeakyReluBwd {
 pub struct Gate;
 
 /// `x · g` per plane, into a new buffer (shared by the forward and the input gradient).
-fn gate_planes(x: &[f32], g: &[f32], plane: usize) -> Vec<f32> {
+fn gate_planes(x: &[f32], g: &[f32], plane: usize) -> Result<Vec<f32>> {
     let mut out = vec![0f32; x.len()];
     if plane == 0 {
-        return out;
+        return Ok(out);
     }
-    out.par_chunks_mut(plane)
-        .zip(x.par_chunks(plane))
-        .zip(g.par_iter())
-        .for_each(|((o, x), &s)| {
-            for (o, &v) in o.iter_mut().zip(x) {
-                *o = v * s;
-            }
-        });
-    out
+    if g.len() * plane != x.len() {
+        bail!("gate: sizes do not fit");
+    }
+    par_chunks_mut(&mut out, plane, |i, o| {
+        let s = g[i];
+        for (o, &v) in o.iter_mut().zip(&x[i * plane..]) {
+            *o = v * s;
+        }
+        Ok(())
+    })?;
+    Ok(out)
 }
 
 impl CustomOp2 for Gate {
@@ -122,7 +122,7 @@ impl CustomOp2 for Gate {
                 l2.shape().dims()
             );
         }
-        let out = gate_planes(x, g, dims[2] * dims[3]);
+        let out = gate_planes(x, g, dims[2] * dims[3])?;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -138,7 +138,7 @@ impl CustomOp2 for Gate {
         let plane = dims[2] * dims[3];
         let dx = if x.track_op() {
             let v = with_data(&grad, "gate bwd", |d| {
-                with_data(g, "gate bwd", |g| Ok(gate_planes(d, g, plane)))
+                with_data(g, "gate bwd", |g| gate_planes(d, g, plane))
             })?;
             Some(tensor_from(v, &dims)?)
         } else {
@@ -149,9 +149,11 @@ impl CustomOp2 for Gate {
                 with_data(x, "gate bwd", |x| {
                     let mut dg = vec![0f32; dims[0] * dims[1]];
                     if plane > 0 {
-                        dg.par_iter_mut()
-                            .zip(d.par_chunks(plane).zip(x.par_chunks(plane)))
-                            .for_each(|(o, (d, x))| *o = dot(d, x));
+                        par_chunks_mut(&mut dg, 1, |i, o| {
+                            let r = i * plane..(i + 1) * plane;
+                            o[0] = dot(&d[r.clone()], &x[r]);
+                            Ok(())
+                        })?;
                     }
                     Ok(dg)
                 })
@@ -197,9 +199,10 @@ impl CustomOp1 for MaxPool2x2 {
         let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
         let mut out = vec![0f32; b * c * ho * wo];
         if ho * wo > 0 {
-            out.par_chunks_mut(ho * wo)
-                .zip(x.par_chunks(h * w))
-                .for_each(|(o, x)| pool_plane(x, h, w, o));
+            par_chunks_mut(&mut out, ho * wo, |i, o| {
+                pool_plane(&x[i * h * w..(i + 1) * h * w], h, w, o);
+                Ok(())
+            })?;
         }
         Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
     }
@@ -259,9 +262,10 @@ impl CustomOp2 for MaxPool2x2Bwd {
         }
         let mut dx = vec![0f32; x.len()];
         if h * w > 0 {
-            dx.par_chunks_mut(h * w)
-                .zip(x.par_chunks(h * w).zip(g.par_chunks(ho * wo)))
-                .for_each(|(dx, (x, g))| {
+            par_chunks_mut(&mut dx, h * w, |i, dx| {
+                let x = &x[i * h * w..(i + 1) * h * w];
+                let g = &g[i * ho * wo..(i + 1) * ho * wo];
+                {
                     for oy in 0..ho {
                         for ox in 0..wo {
                             let mut best = 2 * oy * w + 2 * ox;
@@ -274,7 +278,9 @@ impl CustomOp2 for MaxPool2x2Bwd {
                             dx[best] += g[oy * wo + ox];
                         }
                     }
-                });
+                }
+                Ok(())
+            })?;
         }
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
@@ -282,13 +288,13 @@ impl CustomOp2 for MaxPool2x2Bwd {
 
 /// Per-channel sums of a [B, C, plane] buffer, summed over B: the bias gradient.
 pub(crate) fn channel_sums(d: &[f32], b: usize, c: usize, plane: usize) -> Vec<f32> {
-    let per: Vec<f32> = if plane == 0 {
-        vec![0f32; b * c]
-    } else {
-        d.par_chunks(plane)
-            .map(|p| p.iter().copied().sum::<f32>())
-            .collect()
-    };
+    let mut per = vec![0f32; b * c];
+    if plane > 0 && d.len() >= b * c * plane {
+        let _ = par_chunks_mut(&mut per, 1, |i, o| {
+            o[0] = d[i * plane..(i + 1) * plane].iter().sum::<f32>();
+            Ok(())
+        });
+    }
     let mut out = vec![0f32; c];
     for (i, v) in per.iter().enumerate() {
         out[i % c] += v;
@@ -324,8 +330,8 @@ pub(crate) fn pad_planes(
     let optr = SyncPtr(out.as_mut_ptr());
     let sptr = SyncPtr(psum.as_mut_ptr());
     let ranges = split_ranges(planes, 4 * threads());
-    ranges.into_par_iter().for_each(|r| {
-        for p in r {
+    par_for(ranges.len(), |ri| {
+        for p in ranges[ri].clone() {
             // SAFETY: plane `p` of `out` ([p*hp*wp, (p+1)*hp*wp)) and `psum[p]` are written
             // by this task only; both buffers outlive the parallel loop.
             let o = unsafe { std::slice::from_raw_parts_mut(optr.get().add(p * hp * wp), hp * wp) };

@@ -13,10 +13,9 @@
 //! each product instead.
 
 use super::elementwise::channel_sums;
-use super::{cpu_slice, tensor_from, threads, with_data};
+use super::{cpu_slice, par_chunks_mut, par_parts, tensor_from, threads, with_data, SyncPtr};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
-use rayon::prelude::*;
 
 /// A row-major matrix view: `data[r * rs + c * cs]`.
 #[derive(Clone, Copy)]
@@ -276,17 +275,21 @@ impl CustomOp3 for Conv2d {
         let in_img = d.ci * g.h * g.w;
         let mut out = vec![0f32; d.b * d.co * p];
         let inner_par = d.b < threads();
-        let res: Result<()> = out
-            .par_chunks_mut((d.co * p).max(1))
-            .enumerate()
-            .try_for_each_init(
-                || vec![0f32; if direct_cols { 0 } else { k * p }],
-                |col, (bi, o)| {
+        let optr = SyncPtr(out.as_mut_ptr());
+        par_parts(d.b, |images| {
+            let mut col = vec![0f32; if direct_cols { 0 } else { k * p }];
+            for bi in images {
+                // SAFETY: image bi of `out` is written by this part only (parts are disjoint)
+                // and `out` outlives the parallel loop.
+                let o = unsafe {
+                    std::slice::from_raw_parts_mut(optr.get().add(bi * d.co * p), d.co * p)
+                };
+                {
                     let img = &x[bi * in_img..(bi + 1) * in_img];
                     let cm = if direct_cols {
                         img
                     } else {
-                        im2col(img, &g, col);
+                        im2col(img, &g, &mut col);
                         col.as_slice()
                     };
                     matmul(
@@ -300,10 +303,10 @@ impl CustomOp3 for Conv2d {
                         inner_par,
                     )?;
                     bias_act(o, bias, p, self.alpha);
-                    Ok(())
-                },
-            );
-        res?;
+                }
+            }
+            Ok(())
+        })?;
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, g.ho, g.wo))))
     }
 
@@ -322,13 +325,13 @@ impl CustomOp3 for Conv2d {
         let dz: Vec<f32> = with_data(grad, "conv bwd", |gr| match self.alpha {
             Some(a) => with_data(res, "conv bwd", |y| {
                 let mut dz = vec![0f32; gr.len()];
-                dz.par_chunks_mut(1 << 15)
-                    .zip(gr.par_chunks(1 << 15).zip(y.par_chunks(1 << 15)))
-                    .for_each(|(o, (gr, y))| {
-                        for ((o, &v), &m) in o.iter_mut().zip(gr).zip(y) {
-                            *o = if m > 0.0 { v } else { v * a };
-                        }
-                    });
+                const C: usize = 1 << 15;
+                par_chunks_mut(&mut dz, C, |i, o| {
+                    for ((o, &v), &m) in o.iter_mut().zip(&gr[i * C..]).zip(&y[i * C..]) {
+                        *o = if m > 0.0 { v } else { v * a };
+                    }
+                    Ok(())
+                })?;
                 Ok(dz)
             }),
             None => Ok(gr.to_vec()),
@@ -346,37 +349,34 @@ impl CustomOp3 for Conv2d {
         let inner_par = d.b < threads();
         let dw = if w.track_op() {
             let v = with_data(x, "conv bwd", |xs| {
-                let parts: Vec<Result<Vec<f32>>> = super::elementwise::split_ranges(d.b, threads())
-                    .into_par_iter()
-                    .map(|r| {
-                        let mut acc = vec![0f32; d.co * k];
-                        let mut col = vec![0f32; if direct_cols { 0 } else { k * p }];
-                        for (n, bi) in r.enumerate() {
-                            let img = &xs[bi * in_img..(bi + 1) * in_img];
-                            let cm = if direct_cols {
-                                img
-                            } else {
-                                im2col(img, &g, &mut col);
-                                col.as_slice()
-                            };
-                            // acc[co][k] += dz[co][p] · col[k][p]ᵀ
-                            matmul(
-                                d.co,
-                                k,
-                                p,
-                                &mut acc,
-                                n > 0,
-                                Mat::new(&dz[bi * d.co * p..(bi + 1) * d.co * p], p, 1),
-                                Mat::new(cm, 1, p),
-                                inner_par,
-                            )?;
-                        }
-                        Ok(acc)
-                    })
-                    .collect();
+                let parts: Vec<Vec<f32>> = par_parts(d.b, |r| {
+                    let mut acc = vec![0f32; d.co * k];
+                    let mut col = vec![0f32; if direct_cols { 0 } else { k * p }];
+                    for (n, bi) in r.enumerate() {
+                        let img = &xs[bi * in_img..(bi + 1) * in_img];
+                        let cm = if direct_cols {
+                            img
+                        } else {
+                            im2col(img, &g, &mut col);
+                            col.as_slice()
+                        };
+                        // acc[co][k] += dz[co][p] · col[k][p]ᵀ
+                        matmul(
+                            d.co,
+                            k,
+                            p,
+                            &mut acc,
+                            n > 0,
+                            Mat::new(&dz[bi * d.co * p..(bi + 1) * d.co * p], p, 1),
+                            Mat::new(cm, 1, p),
+                            inner_par,
+                        )?;
+                    }
+                    Ok(acc)
+                })?;
                 let mut total = vec![0f32; d.co * k];
                 for part in parts {
-                    for (t, v) in total.iter_mut().zip(part?) {
+                    for (t, v) in total.iter_mut().zip(part) {
                         *t += v;
                     }
                 }
@@ -389,32 +389,34 @@ impl CustomOp3 for Conv2d {
         let dx = if x.track_op() {
             let v = with_data(w, "conv bwd", |ws| {
                 let mut dx = vec![0f32; d.b * in_img];
-                let r: Result<()> = dx
-                    .par_chunks_mut(in_img.max(1))
-                    .enumerate()
-                    .try_for_each_init(
-                        || vec![0f32; if direct_cols { 0 } else { k * p }],
-                        |col, (bi, dxi)| {
-                            let dzi = &dz[bi * d.co * p..(bi + 1) * d.co * p];
-                            // col[k][p] = W[co][k]ᵀ · dz[co][p]
-                            let dst: &mut [f32] = if direct_cols { dxi } else { col };
-                            matmul(
-                                k,
-                                p,
-                                d.co,
-                                dst,
-                                false,
-                                Mat::new(ws, 1, k),
-                                Mat::new(dzi, p, 1),
-                                inner_par,
-                            )?;
-                            if !direct_cols {
-                                col2im(col, &g, dxi);
-                            }
-                            Ok(())
-                        },
-                    );
-                r?;
+                let dxp = SyncPtr(dx.as_mut_ptr());
+                par_parts(d.b, |images| {
+                    let mut col = vec![0f32; if direct_cols { 0 } else { k * p }];
+                    for bi in images {
+                        // SAFETY: image bi of dx is written by this part only (the parts are
+                        // disjoint) and dx outlives the parallel loop.
+                        let dxi = unsafe {
+                            std::slice::from_raw_parts_mut(dxp.get().add(bi * in_img), in_img)
+                        };
+                        let dzi = &dz[bi * d.co * p..(bi + 1) * d.co * p];
+                        // col[k][p] = W[co][k]ᵀ · dz[co][p]
+                        let dst: &mut [f32] = if direct_cols { dxi } else { &mut col };
+                        matmul(
+                            k,
+                            p,
+                            d.co,
+                            dst,
+                            false,
+                            Mat::new(ws, 1, k),
+                            Mat::new(dzi, p, 1),
+                            inner_par,
+                        )?;
+                        if !direct_cols {
+                            col2im(&col, &g, dxi);
+                        }
+                    }
+                    Ok(())
+                })?;
                 Ok(dx)
             })?;
             Some(tensor_from(v, x.dims())?)
@@ -500,26 +502,31 @@ impl CustomOp3 for ConvTranspose2d {
         let in_img = d.ci * d.hi * d.wi;
         let inner_par = d.b < threads();
         let mut out = vec![0f32; d.b * out_img];
-        let r: Result<()> = out.par_chunks_mut(out_img).enumerate().try_for_each_init(
-            || vec![0f32; kt * pi],
-            |col, (bi, o)| {
+        let optr = SyncPtr(out.as_mut_ptr());
+        par_parts(d.b, |images| {
+            let mut col = vec![0f32; kt * pi];
+            for bi in images {
+                // SAFETY: image bi of `out` is written by this part only (the parts are
+                // disjoint) and `out` outlives the parallel loop.
+                let o = unsafe {
+                    std::slice::from_raw_parts_mut(optr.get().add(bi * out_img), out_img)
+                };
                 // col[r][p] = W[ci][r]ᵀ · x[ci][p]
                 matmul(
                     kt,
                     pi,
                     d.ci,
-                    col,
+                    &mut col,
                     false,
                     Mat::new(w, 1, kt),
                     Mat::new(&x[bi * in_img..(bi + 1) * in_img], pi, 1),
                     inner_par,
                 )?;
-                col2im(col, &g, o);
+                col2im(&col, &g, o);
                 bias_act(o, bias, g.h * g.w, None);
-                Ok(())
-            },
-        );
-        r?;
+            }
+            Ok(())
+        })?;
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, g.h, g.w))))
     }
 
@@ -553,56 +560,52 @@ impl CustomOp3 for ConvTranspose2d {
             with_data(x, "conv_transpose bwd", |xs| {
                 with_data(w, "conv_transpose bwd", |ws| {
                     let mut dx = vec![0f32; if need_x { d.b * in_img } else { 0 }];
-                    let dxp = super::SyncPtr(dx.as_mut_ptr());
-                    let parts: Vec<Result<Vec<f32>>> =
-                        super::elementwise::split_ranges(d.b, threads())
-                            .into_par_iter()
-                            .map(|r| {
-                                let mut acc = vec![0f32; if need_w { d.ci * kt } else { 0 }];
-                                let mut col = vec![0f32; kt * pi];
-                                for (n, bi) in r.enumerate() {
-                                    im2col(&gr[bi * out_img..(bi + 1) * out_img], &g, &mut col);
-                                    if need_x {
-                                        // SAFETY: image bi of dx is written by this task only
-                                        // (the ranges are disjoint) and dx outlives the loop.
-                                        let dxi = unsafe {
-                                            std::slice::from_raw_parts_mut(
-                                                dxp.get().add(bi * in_img),
-                                                in_img,
-                                            )
-                                        };
-                                        // dx[ci][p] = W[ci][r] · col[r][p]
-                                        matmul(
-                                            d.ci,
-                                            pi,
-                                            kt,
-                                            dxi,
-                                            false,
-                                            Mat::new(ws, kt, 1),
-                                            Mat::new(&col, pi, 1),
-                                            inner_par,
-                                        )?;
-                                    }
-                                    if need_w {
-                                        // dW[ci][r] += x[ci][p] · col[r][p]ᵀ
-                                        matmul(
-                                            d.ci,
-                                            kt,
-                                            pi,
-                                            &mut acc,
-                                            n > 0,
-                                            Mat::new(&xs[bi * in_img..(bi + 1) * in_img], pi, 1),
-                                            Mat::new(&col, 1, pi),
-                                            inner_par,
-                                        )?;
-                                    }
-                                }
-                                Ok(acc)
-                            })
-                            .collect();
+                    let dxp = SyncPtr(dx.as_mut_ptr());
+                    let parts: Vec<Vec<f32>> = par_parts(d.b, |r| {
+                        let mut acc = vec![0f32; if need_w { d.ci * kt } else { 0 }];
+                        let mut col = vec![0f32; kt * pi];
+                        for (n, bi) in r.enumerate() {
+                            im2col(&gr[bi * out_img..(bi + 1) * out_img], &g, &mut col);
+                            if need_x {
+                                // SAFETY: image bi of dx is written by this task only
+                                // (the ranges are disjoint) and dx outlives the loop.
+                                let dxi = unsafe {
+                                    std::slice::from_raw_parts_mut(
+                                        dxp.get().add(bi * in_img),
+                                        in_img,
+                                    )
+                                };
+                                // dx[ci][p] = W[ci][r] · col[r][p]
+                                matmul(
+                                    d.ci,
+                                    pi,
+                                    kt,
+                                    dxi,
+                                    false,
+                                    Mat::new(ws, kt, 1),
+                                    Mat::new(&col, pi, 1),
+                                    inner_par,
+                                )?;
+                            }
+                            if need_w {
+                                // dW[ci][r] += x[ci][p] · col[r][p]ᵀ
+                                matmul(
+                                    d.ci,
+                                    kt,
+                                    pi,
+                                    &mut acc,
+                                    n > 0,
+                                    Mat::new(&xs[bi * in_img..(bi + 1) * in_img], pi, 1),
+                                    Mat::new(&col, 1, pi),
+                                    inner_par,
+                                )?;
+                            }
+                        }
+                        Ok(acc)
+                    })?;
                     let mut dw = vec![0f32; if need_w { d.ci * kt } else { 0 }];
                     for part in parts {
-                        for (t, v) in dw.iter_mut().zip(part?) {
+                        for (t, v) in dw.iter_mut().zip(part) {
                             *t += v;
                         }
                     }

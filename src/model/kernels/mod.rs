@@ -284,7 +284,7 @@ fn tensor_from(v: Vec<f32>, dims: &[usize]) -> Result<Tensor> {
 #[derive(Clone, Copy)]
 struct SyncPtr(*mut f32);
 // SAFETY: only used for buffers whose parts written by different threads are disjoint, and
-// which outlive the parallel loop (rayon joins all tasks before returning).
+// which outlive the parallel loop (the pool joins all tasks before returning).
 unsafe impl Send for SyncPtr {}
 // SAFETY: as above.
 unsafe impl Sync for SyncPtr {}
@@ -296,7 +296,76 @@ impl SyncPtr {
     }
 }
 
-/// The number of worker threads (rayon's global pool, like candle's own CPU ops).
+/// The number of worker threads: candle's CPU barrier pool (its workers + the calling
+/// thread). The kernels run on that pool rather than on rayon's, so that one set of threads
+/// serves candle's elementwise ops and ours: with two pools on 2 cores, candle's workers
+/// spin (25k pauses, about a millisecond) after each of its ops while ours want the cores.
 fn threads() -> usize {
-    rayon::current_num_threads().max(1)
+    candle_core::utils::barrier_pool().n_workers() + 1
+}
+
+/// Calls `f(i)` for every i in 0..n, in dynamically grabbed chunks on candle's pool.
+fn par_for(n: usize, f: impl Fn(usize) + Sync) {
+    if n <= 1 {
+        (0..n).for_each(f);
+        return;
+    }
+    candle_core::utils::barrier_pool().execute_chunked(n, |r| r.for_each(&f));
+}
+
+/// Splits 0..n into one contiguous part per worker, runs `f` on each in parallel and
+/// returns the results in order (the first error, if any).
+fn par_parts<R: Send>(
+    n: usize,
+    f: impl Fn(std::ops::Range<usize>) -> Result<R> + Sync,
+) -> Result<Vec<R>> {
+    let parts = elementwise::split_ranges(n, threads());
+    let slots: Vec<std::sync::Mutex<Option<Result<R>>>> =
+        parts.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    par_for(parts.len(), |i| {
+        let r = f(parts[i].clone());
+        if let Ok(mut s) = slots[i].lock() {
+            *s = Some(r);
+        }
+    });
+    slots
+        .into_iter()
+        .map(|s| match s.into_inner() {
+            Ok(Some(r)) => r,
+            _ => bail!("kernels: a worker task did not finish"),
+        })
+        .collect()
+}
+
+/// Calls `f(i, chunk)` for the consecutive `chunk`-long pieces of `out` (the last may be
+/// shorter), in parallel; returns the first error.
+fn par_chunks_mut(
+    out: &mut [f32],
+    chunk: usize,
+    f: impl Fn(usize, &mut [f32]) -> Result<()> + Sync,
+) -> Result<()> {
+    if out.is_empty() {
+        return Ok(());
+    }
+    let chunk = chunk.max(1);
+    let n = out.len().div_ceil(chunk);
+    let len = out.len();
+    let ptr = SyncPtr(out.as_mut_ptr());
+    let err = std::sync::Mutex::new(None);
+    par_for(n, |i| {
+        let start = i * chunk;
+        let end = (start + chunk).min(len);
+        // SAFETY: the pieces [i·chunk, min((i+1)·chunk, len)) are disjoint for distinct i and
+        // inside `out`, which is mutably borrowed for the whole (joined) parallel loop.
+        let piece = unsafe { std::slice::from_raw_parts_mut(ptr.get().add(start), end - start) };
+        if let Err(e) = f(i, piece) {
+            if let Ok(mut slot) = err.lock() {
+                slot.get_or_insert(e);
+            }
+        }
+    });
+    match err.into_inner() {
+        Ok(Some(e)) => Err(e),
+        _ => Ok(()),
+    }
 }

@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Runs the benchmark stack side by side in one run: needle's kernels, candle's stock ops
+# (unless STOCK=0) and PyTorch (bench/peer_pytorch.py), same net, sizes, batch and threads,
+# then prints the ratios (needle / PyTorch; <= 1.0 means needle is at least as fast).
+#
+# Usage: bench/compare.sh [WIDTH [H W [BATCH [ITERS]]]]    (defaults 0.125 192 256 6 5)
+# Env: THREADS (2), STOCK (1: also time candle's stock ops; slow), ROUNDS (1: alternate the
+# implementations this many times, to see the noise of a shared machine).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WIDTH=${1:-0.125}; H=${2:-192}; W=${3:-256}; BATCH=${4:-6}; ITERS=${5:-5}
+THREADS=${THREADS:-2}; STOCK=${STOCK:-1}; ROUNDS=${ROUNDS:-1}
+export RAYON_NUM_THREADS=$THREADS OMP_NUM_THREADS=$THREADS
+export NEEDLE_BENCH_WIDTH=$WIDTH NEEDLE_BENCH_H=$H NEEDLE_BENCH_W=$W
+export NEEDLE_BENCH_BATCH=$BATCH NEEDLE_BENCH_ITERS=$ITERS
+cargo test --release --lib --no-run -q 2>/dev/null
+out=$(mktemp); trap 'rm -f "$out"' EXIT
+echo "# $(date -u +%FT%TZ) $(uname -n), $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
+echo "# width $WIDTH, ${W}x${H}, batch $BATCH, $ITERS iterations (median), $THREADS threads"
+cargo test --release --lib kernels::bench::runs::ceiling -- --ignored --nocapture 2>/dev/null \
+  | grep -o 'CEILING.*' | tee -a "$out"
+for _ in $(seq "$ROUNDS"); do
+  NEEDLE_BENCH_IMPL=fast cargo test --release --lib kernels::bench::runs::stack -- --ignored \
+    --nocapture 2>/dev/null | grep -o 'BENCH.*' | tee -a "$out"
+  python3 bench/peer_pytorch.py --width "$WIDTH" --h "$H" --w "$W" --batch "$BATCH" \
+    --iters "$ITERS" --threads "$THREADS" 2>/dev/null | grep '^PEER' | tee -a "$out"
+  if [ "$STOCK" = 1 ]; then
+    NEEDLE_BENCH_IMPL=stock NEEDLE_BENCH_ITERS=$(( ITERS < 3 ? ITERS : 3 )) cargo test --release \
+      --lib kernels::bench::runs::stack -- --ignored --nocapture 2>/dev/null \
+      | grep -o 'BENCH.*' | tee -a "$out"
+  fi
+done
+python3 - "$out" <<'PY'
+import json, statistics, sys
+rows = {}
+ceiling = None
+for line in open(sys.argv[1]):
+    tag, _, body = line.partition(" ")
+    d = json.loads(body)
+    if tag == "CEILING":
+        ceiling = d["matmul_f32_gflops"]
+        continue
+    rows.setdefault(d["implementation"].split("+")[0], []).append(d)
+med = {k: (statistics.median(r["train_s"] for r in v), statistics.median(r["forward_s"] for r in v),
+           statistics.median(r["train_gflops"] for r in v)) for k, v in rows.items()}
+print(f"{'implementation':<22} {'train s':>9} {'forward s':>10} {'train GFLOP/s':>14}")
+for k, (t, f, g) in med.items():
+    print(f"{k:<22} {t:>9.3f} {f:>10.3f} {g:>14.1f}")
+n = med.get("needle-kernels")
+p = next((v for k, v in med.items() if k.startswith("pytorch")), None)
+if n and p:
+    print(f"ratio needle/pytorch: train {n[0] / p[0]:.2f}, forward {n[1] / p[1]:.2f}  (<= 1.0: needle at least as fast)")
+s = med.get("candle-stock")
+if n and s:
+    print(f"speed-up over candle stock: train {s[0] / n[0]:.1f}x, forward {s[1] / n[1]:.1f}x")
+if n and ceiling:
+    print(f"needle train throughput {n[2]:.1f} GFLOP/s = {n[2] / ceiling:.2f} of the matmul ceiling {ceiling:.1f}")
+PY
