@@ -41,18 +41,28 @@ for line in open(sys.argv[1]):
         ceiling = d["matmul_f32_gflops"]
         continue
     rows.setdefault(d["implementation"].split("+")[0], []).append(d)
-med = {k: (statistics.median(r["train_s"] for r in v), statistics.median(r["forward_s"] for r in v),
-           statistics.median(r["train_gflops"] for r in v)) for k, v in rows.items()}
-print(f"{'implementation':<22} {'train s':>9} {'forward s':>10} {'train GFLOP/s':>14}")
-for k, (t, f, g) in med.items():
-    print(f"{k:<22} {t:>9.3f} {f:>10.3f} {g:>14.1f}")
+# Per implementation: the median over rounds of each run's median, and the minimum over
+# rounds of each run's fastest iteration (the least disturbed by other load).
+med = {k: dict(train=statistics.median(r["train_s"] for r in v),
+               fwd=statistics.median(r["forward_s"] for r in v),
+               train_min=min(r["train_min_s"] for r in v),
+               fwd_min=min(r["forward_min_s"] for r in v),
+               gf=statistics.median(r["train_gflops"] for r in v),
+               flop=v[0]["forward_gflop"]) for k, v in rows.items()}
+print(f"{'implementation':<22} {'train s':>8} {'(min)':>7} {'forward s':>10} {'(min)':>7}")
+for k, m in med.items():
+    print(f"{k:<22} {m['train']:>8.3f} {m['train_min']:>7.3f} {m['fwd']:>10.3f} {m['fwd_min']:>7.3f}")
 n = med.get("needle-kernels")
 p = next((v for k, v in med.items() if k.startswith("pytorch")), None)
 if n and p:
-    print(f"ratio needle/pytorch: train {n[0] / p[0]:.2f}, forward {n[1] / p[1]:.2f}  (<= 1.0: needle at least as fast)")
+    print(f"ratio needle/pytorch (<= 1.0: needle at least as fast): train {n['train'] / p['train']:.2f} "
+          f"(min {n['train_min'] / p['train_min']:.2f}), forward {n['fwd'] / p['fwd']:.2f} "
+          f"(min {n['fwd_min'] / p['fwd_min']:.2f})")
 s = med.get("candle-stock")
 if n and s:
-    print(f"speed-up over candle stock: train {s[0] / n[0]:.1f}x, forward {s[1] / n[1]:.1f}x")
+    print(f"speed-up over candle stock: train {s['train'] / n['train']:.1f}x, forward {s['fwd'] / n['fwd']:.1f}x")
 if n and ceiling:
-    print(f"needle train throughput {n[2]:.1f} GFLOP/s = {n[2] / ceiling:.2f} of the matmul ceiling {ceiling:.1f}")
+    best = 3 * n["flop"] / n["train_min"]
+    print(f"needle train throughput {n['gf']:.1f} GFLOP/s median, {best:.1f} best "
+          f"= {n['gf'] / ceiling:.2f} / {best / ceiling:.2f} of the matmul ceiling {ceiling:.1f}")
 PY

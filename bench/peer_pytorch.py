@@ -8,7 +8,7 @@ extent and four 1x1 convs (leaky ReLU between); decoder = ConvTranspose 4x4/2 p1
 4x4/2 p1 (+pool3), 16x16/8 p4 to 2 channels. RGB input, no dropout. Loss = sum(out*R) +
 sum(head*R'). A train iteration = forward + backward (grads of all weights, biases, gates; no
 optimiser step; grads reset to None between iterations). Forward = torch.no_grad().
-Median of --iters runs after one warm-up. Prints one JSON line prefixed with "PEER ".
+Median (and min) of --iters runs after one warm-up. Prints one JSON line prefixed with "PEER ".
 
 Usage: python3 bench/peer_pytorch.py [--width 0.125] [--h 192] [--w 256] [--batch 6]
                                       [--iters 5] [--threads 2]
@@ -130,9 +130,10 @@ def main():
         return time.perf_counter() - t0
 
     fwd()
-    fw = statistics.median([fwd() for _ in range(a.iters)])
+    fws = [fwd() for _ in range(a.iters)]
     train()
-    tr = statistics.median([train() for _ in range(a.iters)])
+    trs = [train() for _ in range(a.iters)]
+    fw, tr = statistics.median(fws), statistics.median(trs)
     # FLOPs counted as in bench.rs: 2 x MACs of convs, head and transposed convs.
     convs, gates, head, dec, mac3 = net
     mac = mac3
@@ -147,7 +148,8 @@ def main():
         "width_mult": a.width, "h": a.h, "w": a.w, "batch": a.batch, "iters": a.iters,
         "threads": torch.get_num_threads(),
         "params": sum(t.numel() for t in params_of(net)),
-        "forward_s": fw, "train_s": tr, "forward_gflop": gf,
+        "forward_s": fw, "train_s": tr, "forward_min_s": min(fws), "train_min_s": min(trs),
+        "forward_gflop": gf,
         "conv3x3_gflop": 2.0 * mac3 * a.batch / 1e9,
         "train_gflops": 3 * gf / tr, "forward_gflops": gf / fw,
     }

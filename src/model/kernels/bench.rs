@@ -67,6 +67,12 @@ impl Imp {
             Imp::Stock => reference::gate(x, g),
         }
     }
+    fn gate_pool(self, x: &Tensor, g: &Tensor) -> Result<Tensor> {
+        match self {
+            Imp::Fast => super::gate_max_pool2x2(x, g),
+            Imp::Stock => reference::max_pool2x2(&reference::gate(x, g)?),
+        }
+    }
     fn pool(self, x: &Tensor) -> Result<Tensor> {
         match self {
             Imp::Fast => max_pool2x2(x),
@@ -210,10 +216,11 @@ impl Stack {
             for l in layers {
                 h = imp.conv3x3_lrelu(&h, &t(&l.w), &t(&l.b))?;
             }
-            h = imp.gate(&h, &t(&self.gates[s]))?;
             if s < 5 {
-                h = imp.pool(&h)?;
+                h = imp.gate_pool(&h, &t(&self.gates[s]))?;
                 pools.push(h.clone());
+            } else {
+                h = imp.gate(&h, &t(&self.gates[s]))?;
             }
         }
         let s6 = h;
@@ -248,6 +255,10 @@ pub struct BenchReport {
     pub forward_s: f64,
     /// Median seconds of one training iteration (forward + backward).
     pub train_s: f64,
+    /// The fastest forward pass and training iteration (the least disturbed by other load on
+    /// a shared machine).
+    pub forward_min_s: f64,
+    pub train_min_s: f64,
     /// GFLOP of one forward pass (2 x MACs, whole batch; all convs, transposed convs, head).
     pub forward_gflop: f64,
     /// The 3x3 convs' share of `forward_gflop`.
@@ -321,9 +332,12 @@ pub fn bench_stack(
     };
     let iters = iters.max(1);
     fwd()?;
-    let fw = median((0..iters).map(|_| fwd()).collect::<Result<Vec<_>>>()?);
+    let fws = (0..iters).map(|_| fwd()).collect::<Result<Vec<_>>>()?;
     train()?;
-    let tr = median((0..iters).map(|_| train()).collect::<Result<Vec<_>>>()?);
+    let trs = (0..iters).map(|_| train()).collect::<Result<Vec<_>>>()?;
+    let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let (fw_min, tr_min) = (min(&fws), min(&trs));
+    let (fw, tr) = (median(fws), median(trs));
     let gf = 2.0 * net.macs.1 * batch as f64 / 1e9;
     Ok(BenchReport {
         implementation: if use_fast {
@@ -341,6 +355,8 @@ pub fn bench_stack(
         params: net.params(),
         forward_s: fw,
         train_s: tr,
+        forward_min_s: fw_min,
+        train_min_s: tr_min,
         forward_gflop: gf,
         conv3x3_gflop: 2.0 * net.macs.0 * batch as f64 / 1e9,
         train_gflops: 3.0 * gf / tr,

@@ -218,6 +218,20 @@ pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(elementwise::MaxPool2x2)
 }
 
+/// The gate then 2x2 max pooling in one op: `max_pool2x2(gate(x, g))`, without the full-size
+/// gated tensor. `x` [B, C, H, W], `g` [B, C] → [B, C, ceil(H/2), ceil(W/2)].
+pub fn gate_max_pool2x2(x: &Tensor, g: &Tensor) -> Result<Tensor> {
+    let (b, c, _, _) = dims4(x, "gate_max_pool2x2 input")?;
+    if g.dims() != [b, c] {
+        bail!("gate_max_pool2x2: g {:?} is not [{b}, {c}]", g.dims());
+    }
+    if !(fast_ok(x) && fast_ok(g)) {
+        return reference::max_pool2x2(&reference::gate(x, g)?);
+    }
+    x.contiguous()?
+        .apply_op2(&g.contiguous()?, elementwise::GatePool2x2)
+}
+
 /// Leaky ReLU: `x` where `x > 0`, else `alpha · x`.
 pub fn leaky_relu(x: &Tensor, alpha: f64) -> Result<Tensor> {
     if !fast_ok(x) {

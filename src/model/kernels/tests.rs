@@ -261,6 +261,29 @@ fn max_pool_matches_a_direct_loop() {
 }
 
 #[test]
+fn gate_max_pool_matches_gate_then_pool() {
+    let mut rng = Rng::fresh();
+    for &(b, c, h, w) in &[(1, 3, 7, 9), (6, 13, 13, 11), (6, 5, 8, 6)] {
+        // Gates of both signs: a negative gate turns the window's max into its min.
+        let vars = [rng.var(&[b, c, h, w]), rng.var(&[b, c])];
+        check(
+            &format!("gate_max_pool2x2 {:?}", (b, c, h, w)),
+            &mut rng,
+            &vars,
+            |t| gate_max_pool2x2(&t[0], &t[1]),
+            |t| max_pool2x2(&gate(&t[0], &t[1])?),
+        );
+        check(
+            &format!("gate_max_pool2x2 vs candle {:?}", (b, c, h, w)),
+            &mut rng,
+            &vars,
+            |t| gate_max_pool2x2(&t[0], &t[1]),
+            |t| reference::max_pool2x2(&reference::gate(&t[0], &t[1])?),
+        );
+    }
+}
+
+#[test]
 fn bad_shapes_are_errors_not_panics() {
     let mut rng = Rng::fresh();
     let x = rng.tensor(&[1, 3, 5, 5]);
