@@ -490,7 +490,8 @@ mod runs {
     //! `cargo test --release --lib kernels::bench -- --ignored --nocapture` prints JSON lines
     //! (bench/compare.sh parses them). Settings from the environment: NEEDLE_BENCH_WIDTH
     //! (0.125), NEEDLE_BENCH_H (192), NEEDLE_BENCH_W (256), NEEDLE_BENCH_BATCH (6),
-    //! NEEDLE_BENCH_ITERS (5), NEEDLE_BENCH_IMPL (fast | stock | both; fast).
+    //! NEEDLE_BENCH_ITERS (5), NEEDLE_BENCH_IMPL (fast | stock | both; fast), NEEDLE_BENCH_MALLOC
+    //! (`default` to skip [`tune_allocator`](super::super::tune_allocator)).
     use super::*;
 
     fn env<T: std::str::FromStr>(k: &str, d: T) -> T {
@@ -521,6 +522,9 @@ mod runs {
     #[test]
     #[ignore]
     fn stack() {
+        if std::env::var("NEEDLE_BENCH_MALLOC").as_deref() != Ok("default") {
+            crate::model::kernels::tune_allocator();
+        }
         let (m, h, w, b, it) = settings();
         for fast in impls() {
             let r = bench_stack(m, h, w, b, it, fast).unwrap();
@@ -531,12 +535,64 @@ mod runs {
     #[test]
     #[ignore]
     fn layers() {
+        if std::env::var("NEEDLE_BENCH_MALLOC").as_deref() != Ok("default") {
+            crate::model::kernels::tune_allocator();
+        }
         let (m, h, w, b, it) = settings();
         for fast in impls() {
             for r in bench_conv_layers(m, h, w, b, it, fast).unwrap() {
                 println!("LAYER {}", serde_json::to_string(&r).unwrap_or_default());
             }
         }
+    }
+
+    /// Where a training iteration's time goes: per kernel (NEEDLE_KERNELS_PROFILE=1 must be
+    /// set, else only the total is printed), the rest being candle's own ops and autograd.
+    #[test]
+    #[ignore]
+    fn profile() {
+        if std::env::var("NEEDLE_BENCH_MALLOC").as_deref() != Ok("default") {
+            crate::model::kernels::tune_allocator();
+        }
+        let (m, h, w, b, it) = settings();
+        let net = Stack::new(m, h, w, b).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (b, 3, h, w), &Device::Cpu).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (b, 2, h, w), &Device::Cpu).unwrap();
+        let step = || {
+            let (out, v) = net.forward(Imp::Fast, &x, true).unwrap();
+            let loss = ((&out * &r).unwrap().sum_all().unwrap() + v.sum_all().unwrap()).unwrap();
+            loss.backward().unwrap();
+        };
+        step();
+        crate::model::kernels::profile::take();
+        let t0 = Instant::now();
+        for _ in 0..it {
+            step();
+        }
+        let total = t0.elapsed().as_secs_f64() / it as f64;
+        let table = crate::model::kernels::profile::take();
+        let mut inside = 0.0;
+        for (name, calls, secs) in &table {
+            let per = secs / it as f64;
+            inside += per;
+            println!(
+                "PROFILE {name:<24} {:>5} calls {:>8.2} ms",
+                calls / it as u64,
+                per * 1e3
+            );
+        }
+        println!(
+            "PROFILE {:<24} {:>5}       {:>8.2} ms",
+            "kernels total",
+            "",
+            inside * 1e3
+        );
+        println!(
+            "PROFILE {:<24} {:>5}       {:>8.2} ms",
+            "iteration",
+            "",
+            total * 1e3
+        );
     }
 
     #[test]

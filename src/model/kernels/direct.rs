@@ -443,6 +443,7 @@ impl CustomOp3 for Conv3x3 {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("conv3x3.direct.fwd");
         let x = cpu_slice(s1, l1, "conv3x3")?;
         let w = cpu_slice(s2, l2, "conv3x3")?;
         let bias = cpu_slice(s3, l3, "conv3x3")?;
@@ -461,6 +462,7 @@ impl CustomOp3 for Conv3x3 {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _prof = super::profile::scope("conv3x3.direct.bwd");
         let d = dims_of(x.dims(), w.dims())?;
         let (need_x, need_w, need_b) = (x.track_op(), w.track_op(), b.track_op());
         let (dzp, sums) = with_data(grad, "conv3x3 bwd", |g| match self.alpha {

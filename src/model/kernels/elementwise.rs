@@ -23,6 +23,7 @@ impl CustomOp1 for LeakyRelu {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("leaky_relu.fwd");
         let x = cpu_slice(s, l, "leaky_relu")?;
         let a = self.alpha;
         let mut out = vec![0f32; x.len()];
@@ -36,6 +37,7 @@ impl CustomOp1 for LeakyRelu {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let _prof = super::profile::scope("leaky_relu.bwd");
         Ok(Some(arg.apply_op2_no_bwd(
             &grad.contiguous()?,
             &LeakyReluBwd { alpha: self.alpha },
@@ -112,6 +114,7 @@ impl CustomOp2 for Gate {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("gate.fwd");
         let x = cpu_slice(s1, l1, "gate")?;
         let g = cpu_slice(s2, l2, "gate")?;
         let dims = l1.shape().dims();
@@ -133,6 +136,7 @@ impl CustomOp2 for Gate {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let _prof = super::profile::scope("gate.bwd");
         let grad = grad.contiguous()?;
         let dims = x.dims().to_vec();
         let plane = dims[2] * dims[3];
@@ -183,8 +187,170 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-/// 2x2/2 max pooling, TF SAME.
-pub struct MaxPool2x2;
+/// Pools one plane of `x · s` (2x2/2, TF SAME: missing elements of the last row/column are
+/// −inf), writing each window's maximum and the position of its first maximum (0..4 for
+/// (0,0), (0,1), (1,0), (1,1)).
+fn pool_plane(x: &[f32], h: usize, w: usize, s: f32, out: &mut [f32], idx: &mut [u8]) {
+    let wo = w.div_ceil(2);
+    let w2 = w / 2;
+    for oy in 0..h.div_ceil(2) {
+        let r0 = &x[2 * oy * w..2 * oy * w + w];
+        let (orow, irow) = (
+            &mut out[oy * wo..(oy + 1) * wo],
+            &mut idx[oy * wo..(oy + 1) * wo],
+        );
+        if 2 * oy + 1 < h {
+            let r1 = &x[(2 * oy + 1) * w..(2 * oy + 2) * w];
+            for ox in 0..w2 {
+                let (a0, a1) = (r0[2 * ox] * s, r0[2 * ox + 1] * s);
+                let (b0, b1) = (r1[2 * ox] * s, r1[2 * ox + 1] * s);
+                let (mut m, mut k) = (a0, 0u8);
+                if a1 > m {
+                    (m, k) = (a1, 1);
+                }
+                if b0 > m {
+                    (m, k) = (b0, 2);
+                }
+                if b1 > m {
+                    (m, k) = (b1, 3);
+                }
+                orow[ox] = m;
+                irow[ox] = k;
+            }
+            if w % 2 == 1 {
+                let (a0, b0) = (r0[w - 1] * s, r1[w - 1] * s);
+                (orow[w2], irow[w2]) = if b0 > a0 { (b0, 2) } else { (a0, 0) };
+            }
+        } else {
+            for ox in 0..w2 {
+                let (a0, a1) = (r0[2 * ox] * s, r0[2 * ox + 1] * s);
+                (orow[ox], irow[ox]) = if a1 > a0 { (a1, 1) } else { (a0, 0) };
+            }
+            if w % 2 == 1 {
+                (orow[w2], irow[w2]) = (r0[w - 1] * s, 0);
+            }
+        }
+    }
+}
+
+/// The pooled planes and argmax positions of `x` ([planes, h, w]), each plane scaled by
+/// `scales[plane]` (the gate) when given.
+fn pool_fwd(
+    x: &[f32],
+    planes: usize,
+    h: usize,
+    w: usize,
+    scales: Option<&[f32]>,
+) -> Result<(Vec<f32>, Vec<u8>)> {
+    let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+    let op = ho * wo;
+    let mut out = vec![0f32; planes * op];
+    let mut idx = vec![0u8; planes * op];
+    if op == 0 {
+        return Ok((out, idx));
+    }
+    if x.len() != planes * h * w || scales.is_some_and(|g| g.len() != planes) {
+        bail!("max_pool2x2: sizes do not fit");
+    }
+    let iptr = SyncBytes(idx.as_mut_ptr());
+    par_chunks_mut(&mut out, op, |i, o| {
+        // SAFETY: plane i of `idx` is written by this task only; idx outlives the loop.
+        let ix = unsafe { std::slice::from_raw_parts_mut(iptr.get().add(i * op), op) };
+        let s = scales.map_or(1.0, |g| g[i]);
+        pool_plane(&x[i * h * w..(i + 1) * h * w], h, w, s, o, ix);
+        Ok(())
+    })?;
+    Ok((out, idx))
+}
+
+/// The backward of [`pool_fwd`]: dx (each window's gradient, times the plane's scale, to its
+/// first maximum; written densely, no scatter) and, with scales, d scale per plane
+/// (Σ grad · x at the argmax).
+#[allow(clippy::too_many_arguments)]
+fn pool_bwd(
+    x: &[f32],
+    idx: &[u8],
+    grad: &[f32],
+    planes: usize,
+    h: usize,
+    w: usize,
+    scales: Option<&[f32]>,
+    need_dx: bool,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+    let op = ho * wo;
+    if x.len() != planes * h * w || idx.len() != planes * op || grad.len() != planes * op {
+        bail!("max_pool2x2 bwd: sizes do not fit");
+    }
+    let mut dx = vec![0f32; if need_dx { planes * h * w } else { 0 }];
+    let mut ds = vec![0f32; if scales.is_some() { planes } else { 0 }];
+    if op == 0 {
+        return Ok((dx, ds));
+    }
+    let dxp = SyncPtr(dx.as_mut_ptr());
+    let dsp = SyncPtr(ds.as_mut_ptr());
+    par_for(planes, |i| {
+        let s = scales.map_or(1.0, |g| g[i]);
+        let (xp, ip, gp) = (
+            &x[i * h * w..(i + 1) * h * w],
+            &idx[i * op..(i + 1) * op],
+            &grad[i * op..(i + 1) * op],
+        );
+        let mut acc = 0f32;
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let (k, g) = (ip[oy * wo + ox], gp[oy * wo + ox]);
+                let (y, xx) = (2 * oy + (k as usize >> 1), 2 * ox + (k as usize & 1));
+                acc += g * xp[y * w + xx];
+            }
+            if need_dx {
+                // SAFETY: rows 2·oy and 2·oy+1 of plane i of dx are written by this task only;
+                // dx outlives the parallel loop.
+                let d = unsafe { std::slice::from_raw_parts_mut(dxp.get().add(i * h * w), h * w) };
+                let (r0, r1) = (2 * oy * w, (2 * oy + 1) * w);
+                for ox in 0..wo {
+                    let (k, g) = (ip[oy * wo + ox], gp[oy * wo + ox] * s);
+                    let x0 = 2 * ox;
+                    d[r0 + x0] = if k == 0 { g } else { 0.0 };
+                    if x0 + 1 < w {
+                        d[r0 + x0 + 1] = if k == 1 { g } else { 0.0 };
+                    }
+                    if 2 * oy + 1 < h {
+                        d[r1 + x0] = if k == 2 { g } else { 0.0 };
+                        if x0 + 1 < w {
+                            d[r1 + x0 + 1] = if k == 3 { g } else { 0.0 };
+                        }
+                    }
+                }
+            }
+        }
+        if scales.is_some() {
+            // SAFETY: element i of ds is this task's alone; ds outlives the loop.
+            unsafe { *dsp.get().add(i) = acc };
+        }
+    });
+    Ok((dx, ds))
+}
+
+/// A raw byte pointer shared by the tasks of a parallel loop that write disjoint parts.
+#[derive(Clone, Copy)]
+struct SyncBytes(*mut u8);
+// SAFETY: used only for disjoint writes into a buffer that outlives the (joined) loop.
+unsafe impl Send for SyncBytes {}
+// SAFETY: as above.
+unsafe impl Sync for SyncBytes {}
+impl SyncBytes {
+    fn get(self) -> *mut u8 {
+        self.0
+    }
+}
+
+/// 2x2/2 max pooling, TF SAME. The forward keeps each window's argmax (1 byte per output)
+/// for the backward.
+#[derive(Default)]
+pub struct MaxPool2x2 {
+    idx: std::sync::Mutex<Vec<u8>>,
+}
 
 impl CustomOp1 for MaxPool2x2 {
     fn name(&self) -> &'static str {
@@ -192,120 +358,44 @@ impl CustomOp1 for MaxPool2x2 {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("max_pool.fwd");
         let x = cpu_slice(s, l, "max_pool2x2")?;
         let &[b, c, h, w] = l.shape().dims() else {
             bail!("max_pool2x2: expected NCHW");
         };
-        let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
-        let mut out = vec![0f32; b * c * ho * wo];
-        if ho * wo > 0 {
-            par_chunks_mut(&mut out, ho * wo, |i, o| {
-                pool_plane(&x[i * h * w..(i + 1) * h * w], h, w, o);
-                Ok(())
-            })?;
+        let (out, idx) = pool_fwd(x, b * c, h, w, None)?;
+        if let Ok(mut m) = self.idx.lock() {
+            *m = idx;
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((b, c, h.div_ceil(2), w.div_ceil(2))),
+        ))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            arg.apply_op2_no_bwd(&grad.contiguous()?, &MaxPool2x2Bwd)?,
-        ))
-    }
-}
-
-/// Pools one plane; a row pair at a time so the inner loop over output columns vectorises.
-fn pool_plane(x: &[f32], h: usize, w: usize, out: &mut [f32]) {
-    let wo = w.div_ceil(2);
-    let w2 = w / 2;
-    for (oy, orow) in out.chunks_mut(wo).enumerate() {
-        let r0 = &x[2 * oy * w..2 * oy * w + w];
-        let r1 = if 2 * oy + 1 < h {
-            &x[(2 * oy + 1) * w..(2 * oy + 2) * w]
-        } else {
-            r0
-        };
-        for ox in 0..w2 {
-            let a = r0[2 * ox].max(r0[2 * ox + 1]);
-            let b = r1[2 * ox].max(r1[2 * ox + 1]);
-            orow[ox] = a.max(b);
-        }
-        if w % 2 == 1 {
-            orow[w2] = r0[w - 1].max(r1[w - 1]);
-        }
-    }
-}
-
-/// Max-pool backward from (x, grad): the gradient of each window goes to its first maximum.
-struct MaxPool2x2Bwd;
-
-impl CustomOp2 for MaxPool2x2Bwd {
-    fn name(&self) -> &'static str {
-        "needle-max-pool-2x2-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = cpu_slice(s1, l1, "max_pool2x2 bwd")?;
-        let g = cpu_slice(s2, l2, "max_pool2x2 bwd")?;
-        let &[b, c, h, w] = l1.shape().dims() else {
+        let _prof = super::profile::scope("max_pool.bwd");
+        let dims = arg.dims().to_vec();
+        let &[b, c, h, w] = dims.as_slice() else {
             bail!("max_pool2x2 bwd: expected NCHW");
         };
-        let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
-        if g.len() != b * c * ho * wo {
-            bail!("max_pool2x2 bwd: gradient size mismatch");
-        }
-        let mut dx = vec![0f32; x.len()];
-        if h * w > 0 {
-            par_chunks_mut(&mut dx, h * w, |i, dx| {
-                let x = &x[i * h * w..(i + 1) * h * w];
-                let g = &g[i * ho * wo..(i + 1) * ho * wo];
-                {
-                    for oy in 0..ho {
-                        for ox in 0..wo {
-                            let mut best = 2 * oy * w + 2 * ox;
-                            for (dy, dxo) in [(0, 1), (1, 0), (1, 1)] {
-                                let (y, xx) = (2 * oy + dy, 2 * ox + dxo);
-                                if y < h && xx < w && x[y * w + xx] > x[best] {
-                                    best = y * w + xx;
-                                }
-                            }
-                            dx[best] += g[oy * wo + ox];
-                        }
-                    }
-                }
-                Ok(())
-            })?;
-        }
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        let Ok(idx) = self.idx.lock() else {
+            bail!("max_pool2x2 bwd: argmax lost");
+        };
+        let dx = with_data(grad, "max_pool2x2 bwd", |g| {
+            with_data(arg, "max_pool2x2 bwd", |x| {
+                Ok(pool_bwd(x, &idx, g, b * c, h, w, None, true)?.0)
+            })
+        })?;
+        Ok(Some(tensor_from(dx, &dims)?))
     }
 }
 
 /// The gate followed by 2x2 max pooling, fused: `max_pool2x2(x · g[:, :, None, None])` without
 /// the full-size gated tensor (nor its gradient, nor candle's accumulation of that gradient).
-pub struct GatePool2x2;
-
-/// Index (in the plane) of the first maximum of `x · s` in output window (oy, ox).
-#[inline]
-fn argmax_scaled(x: &[f32], h: usize, w: usize, s: f32, oy: usize, ox: usize) -> usize {
-    let mut best = 2 * oy * w + 2 * ox;
-    let mut bv = x[best] * s;
-    for (dy, dx) in [(0, 1), (1, 0), (1, 1)] {
-        let (y, xx) = (2 * oy + dy, 2 * ox + dx);
-        if y < h && xx < w {
-            let v = x[y * w + xx] * s;
-            if v > bv {
-                best = y * w + xx;
-                bv = v;
-            }
-        }
-    }
-    best
+#[derive(Default)]
+pub struct GatePool2x2 {
+    idx: std::sync::Mutex<Vec<u8>>,
 }
 
 impl CustomOp2 for GatePool2x2 {
@@ -320,39 +410,20 @@ impl CustomOp2 for GatePool2x2 {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("gate_max_pool.fwd");
         let x = cpu_slice(s1, l1, "gate_max_pool2x2")?;
         let g = cpu_slice(s2, l2, "gate_max_pool2x2")?;
         let &[b, c, h, w] = l1.shape().dims() else {
             bail!("gate_max_pool2x2: expected NCHW");
         };
-        if g.len() != b * c {
-            bail!(
-                "gate_max_pool2x2: g has {} elements, not {}",
-                g.len(),
-                b * c
-            );
+        let (out, idx) = pool_fwd(x, b * c, h, w, Some(g))?;
+        if let Ok(mut m) = self.idx.lock() {
+            *m = idx;
         }
-        let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
-        let mut out = vec![0f32; b * c * ho * wo];
-        if ho * wo > 0 {
-            par_chunks_mut(&mut out, ho * wo, |i, o| {
-                let s = g[i];
-                let xs = &x[i * h * w..(i + 1) * h * w];
-                if s >= 0.0 {
-                    // max(x·s) = max(x)·s for s ≥ 0 (rounding is monotonic).
-                    pool_plane(xs, h, w, o);
-                    o.iter_mut().for_each(|v| *v *= s);
-                } else {
-                    for oy in 0..ho {
-                        for ox in 0..wo {
-                            o[oy * wo + ox] = xs[argmax_scaled(xs, h, w, s, oy, ox)] * s;
-                        }
-                    }
-                }
-                Ok(())
-            })?;
-        }
-        Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((b, c, h.div_ceil(2), w.div_ceil(2))),
+        ))
     }
 
     fn bwd(
@@ -362,42 +433,19 @@ impl CustomOp2 for GatePool2x2 {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let _prof = super::profile::scope("gate_max_pool.bwd");
         let dims = x.dims().to_vec();
         let &[b, c, h, w] = dims.as_slice() else {
             bail!("gate_max_pool2x2 bwd: expected NCHW");
         };
-        let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
         let (need_x, need_g) = (x.track_op(), g.track_op());
+        let Ok(idx) = self.idx.lock() else {
+            bail!("gate_max_pool2x2 bwd: argmax lost");
+        };
         let (dx, dg) = with_data(grad, "gate_max_pool2x2 bwd", |d| {
             with_data(x, "gate_max_pool2x2 bwd", |xs| {
                 with_data(g, "gate_max_pool2x2 bwd", |gs| {
-                    if d.len() != b * c * ho * wo || gs.len() != b * c {
-                        bail!("gate_max_pool2x2 bwd: gradient size mismatch");
-                    }
-                    let mut dx = vec![0f32; if need_x { xs.len() } else { 0 }];
-                    let mut dg = vec![0f32; b * c];
-                    let dxp = SyncPtr(dx.as_mut_ptr());
-                    par_chunks_mut(&mut dg, 1, |i, dgi| {
-                        let s = gs[i];
-                        let xp = &xs[i * h * w..(i + 1) * h * w];
-                        let dp = &d[i * ho * wo..(i + 1) * ho * wo];
-                        let mut acc = 0f32;
-                        for oy in 0..ho {
-                            for ox in 0..wo {
-                                let best = argmax_scaled(xp, h, w, s, oy, ox);
-                                let gv = dp[oy * wo + ox];
-                                acc += gv * xp[best];
-                                if need_x {
-                                    // SAFETY: plane i of dx is written by this task only, and
-                                    // dx outlives the parallel loop.
-                                    unsafe { *dxp.get().add(i * h * w + best) += gv * s };
-                                }
-                            }
-                        }
-                        dgi[0] = acc;
-                        Ok(())
-                    })?;
-                    Ok((dx, dg))
+                    pool_bwd(xs, &idx, d, b * c, h, w, Some(gs), need_x)
                 })
             })
         })?;

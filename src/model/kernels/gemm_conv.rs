@@ -262,6 +262,7 @@ impl CustomOp3 for Conv2d {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("conv.gemm.fwd");
         let x = cpu_slice(s1, l1, "conv")?;
         let w = cpu_slice(s2, l2, "conv")?;
         let bias = cpu_slice(s3, l3, "conv")?;
@@ -318,6 +319,7 @@ impl CustomOp3 for Conv2d {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _prof = super::profile::scope("conv.gemm.bwd");
         let d = conv_dims(x.dims(), w.dims(), self.pad)?;
         let g = d.geom;
         let (k, p) = (g.rows(), g.cols());
@@ -489,6 +491,7 @@ impl CustomOp3 for ConvTranspose2d {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let _prof = super::profile::scope("conv_transpose.fwd");
         let x = cpu_slice(s1, l1, "conv_transpose")?;
         let w = cpu_slice(s2, l2, "conv_transpose")?;
         let bias = cpu_slice(s3, l3, "conv_transpose")?;
@@ -538,6 +541,7 @@ impl CustomOp3 for ConvTranspose2d {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _prof = super::profile::scope("conv_transpose.bwd");
         let d = tdims(x.dims(), w.dims(), self.stride, self.pad)?;
         let g = d.geom;
         let (kt, pi) = (g.rows(), g.cols());

@@ -37,6 +37,24 @@ pub fn is_available() -> bool {
     cfg!(target_arch = "x86_64")
 }
 
+/// Keeps freed tensor memory in the process heap for reuse (glibc only; a no-op elsewhere).
+///
+/// A training iteration allocates and frees the same large activation and gradient buffers
+/// each time. By default glibc serves buffers above its (adaptive) mmap threshold with fresh
+/// mappings and trims the heap top, so each iteration pays a page fault and a page clear for
+/// every 4 KiB of them (measured: `bench/KERNELS.md`). This raises the mmap threshold to
+/// 32 MiB (glibc's maximum) and the trim threshold to 1 GiB. Call it once at start-up of a
+/// process that trains or benchmarks; the cost is that the process keeps its peak heap.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is thread-safe in glibc.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 /// True when `t` can take a fast path: f32 on the CPU.
 fn fast_ok(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32
@@ -215,7 +233,8 @@ pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
     if !fast_ok(x) {
         return reference::max_pool2x2(x);
     }
-    x.contiguous()?.apply_op1(elementwise::MaxPool2x2)
+    x.contiguous()?
+        .apply_op1(elementwise::MaxPool2x2::default())
 }
 
 /// The gate then 2x2 max pooling in one op: `max_pool2x2(gate(x, g))`, without the full-size
@@ -229,7 +248,7 @@ pub fn gate_max_pool2x2(x: &Tensor, g: &Tensor) -> Result<Tensor> {
         return reference::max_pool2x2(&reference::gate(x, g)?);
     }
     x.contiguous()?
-        .apply_op2(&g.contiguous()?, elementwise::GatePool2x2)
+        .apply_op2(&g.contiguous()?, elementwise::GatePool2x2::default())
 }
 
 /// Leaky ReLU: `x` where `x > 0`, else `alpha · x`.
@@ -253,6 +272,53 @@ pub fn gate(x: &Tensor, g: &Tensor) -> Result<Tensor> {
     }
     x.contiguous()?
         .apply_op2(&g.contiguous()?, elementwise::Gate)
+}
+
+/// Opt-in timing of each kernel (set `NEEDLE_KERNELS_PROFILE=1`): seconds and calls per op
+/// name, so a benchmark can say how much of an iteration is spent in these kernels and how
+/// much in candle's own ops. Off, it costs one load of a cached flag per op.
+pub mod profile {
+    use std::collections::BTreeMap;
+    use std::sync::{Mutex, OnceLock};
+    use std::time::Instant;
+
+    static ON: OnceLock<bool> = OnceLock::new();
+    static TABLE: Mutex<BTreeMap<&'static str, (u64, f64)>> = Mutex::new(BTreeMap::new());
+
+    /// Whether profiling is on (read once from the environment).
+    pub fn enabled() -> bool {
+        *ON.get_or_init(|| std::env::var("NEEDLE_KERNELS_PROFILE").as_deref() == Ok("1"))
+    }
+
+    /// Times the rest of the enclosing scope under `name` (when enabled).
+    pub struct Scope(Option<(&'static str, Instant)>);
+
+    pub fn scope(name: &'static str) -> Scope {
+        Scope(enabled().then(|| (name, Instant::now())))
+    }
+
+    impl Drop for Scope {
+        fn drop(&mut self) {
+            if let Some((name, t0)) = self.0.take() {
+                if let Ok(mut t) = TABLE.lock() {
+                    let e = t.entry(name).or_insert((0, 0.0));
+                    e.0 += 1;
+                    e.1 += t0.elapsed().as_secs_f64();
+                }
+            }
+        }
+    }
+
+    /// The table so far, (name, calls, seconds), and clears it.
+    pub fn take() -> Vec<(&'static str, u64, f64)> {
+        match TABLE.lock() {
+            Ok(mut t) => std::mem::take(&mut *t)
+                .into_iter()
+                .map(|(k, (n, s))| (k, n, s))
+                .collect(),
+            Err(_) => Vec::new(),
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------
