@@ -242,7 +242,10 @@ unsafe fn run_tiles<const CB: usize, const XB: usize>(a: &TileArgs, pos: &[Pos],
     }
 }
 
+// The AVX-512 intrinsics are stable since Rust 1.89; the crate's declared rust-version (1.85)
+// is below what its dependencies already need (sqlx 0.9.1: 1.94), so this is no new limit.
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::incompatible_msrv)]
 mod simd {
     use super::TileArgs;
     use std::arch::x86_64::*;
