@@ -374,16 +374,18 @@ pub struct LayerReport {
     pub w: usize,
     pub batch: usize,
     pub path: String,
-    /// Median seconds, forward.
+    /// Fastest of the runs, seconds, forward.
     pub forward_s: f64,
-    /// Median seconds, backward only (gradients of x, w, b).
+    /// Fastest of the runs, seconds, backward only (gradients of x, w, b; includes candle's
+    /// backward of the test loss Σ y·R and its gradient accumulation).
     pub backward_s: f64,
     pub forward_gflops: f64,
     /// 2 x forward FLOPs (input + weight gradient) / backward_s.
     pub backward_gflops: f64,
 }
 
-/// Times every distinct 3x3 conv layer of the benchmark stack on its own.
+/// Times every distinct 3x3 conv layer of the benchmark stack on its own (on the fast side,
+/// both the direct and the GEMM path).
 pub fn bench_conv_layers(
     width_mult: f64,
     h: usize,
@@ -397,6 +399,11 @@ pub fn bench_conv_layers(
     let mut shapes = net.conv_shapes.clone();
     shapes.dedup();
     let mut out = Vec::new();
+    let paths: &[ConvPath] = if use_fast {
+        &[ConvPath::Direct, ConvPath::Gemm]
+    } else {
+        &[ConvPath::Auto]
+    };
     for (ci, co, hh, ww) in shapes {
         let x = Var::from_tensor(&Tensor::randn(
             0f32,
@@ -407,49 +414,64 @@ pub fn bench_conv_layers(
         let l = Layer::new(&[co, ci, 3, 3], 9 * ci, co)?;
         l.b.set(&Tensor::randn(0f32, 0.1, co, &Device::Cpu)?)?;
         let r = Tensor::randn(0f32, 1.0, (batch, co, hh, ww), &Device::Cpu)?;
-        let mut f = Vec::new();
-        let mut bw = Vec::new();
-        for i in 0..=iters.max(1) {
-            let t0 = Instant::now();
-            let y = imp.conv3x3_lrelu(x.as_tensor(), l.w.as_tensor(), l.b.as_tensor())?;
-            let t1 = Instant::now();
-            let loss = (&y * &r)?.sum_all()?;
-            let t2 = Instant::now();
-            let g = loss.backward()?;
-            let t3 = Instant::now();
-            if g.get(&l.w).is_none() {
-                candle_core::bail!("bench: no weight gradient");
+        for &path in paths {
+            let mut f = Vec::new();
+            let mut bw = Vec::new();
+            for i in 0..=iters.max(1) {
+                let t0 = Instant::now();
+                let y = match imp {
+                    Imp::Fast => conv3x3_with(
+                        x.as_tensor(),
+                        l.w.as_tensor(),
+                        l.b.as_tensor(),
+                        Some(ALPHA),
+                        path,
+                    )?,
+                    Imp::Stock => {
+                        imp.conv3x3_lrelu(x.as_tensor(), l.w.as_tensor(), l.b.as_tensor())?
+                    }
+                };
+                let t1 = Instant::now();
+                let loss = (&y * &r)?.sum_all()?;
+                let t2 = Instant::now();
+                let g = loss.backward()?;
+                let t3 = Instant::now();
+                if g.get(&l.w).is_none() {
+                    candle_core::bail!("bench: no weight gradient");
+                }
+                if i > 0 {
+                    f.push((t1 - t0).as_secs_f64());
+                    bw.push((t3 - t2).as_secs_f64());
+                }
             }
-            if i > 0 {
-                f.push((t1 - t0).as_secs_f64());
-                bw.push((t3 - t2).as_secs_f64());
-            }
+            let gf = 2.0 * (batch * hh * ww * 9 * ci * co) as f64 / 1e9;
+            // The fastest run: the least disturbed by other load.
+            let min = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+            let (fs, bs) = (min(&f), min(&bw));
+            let path = match (imp, path) {
+                (Imp::Stock, _) => "candle",
+                (_, ConvPath::Direct) => "direct",
+                _ => "gemm",
+            };
+            out.push(LayerReport {
+                implementation: if use_fast {
+                    "needle-kernels"
+                } else {
+                    "candle-stock"
+                }
+                .into(),
+                cin: ci,
+                cout: co,
+                h: hh,
+                w: ww,
+                batch,
+                path: path.into(),
+                forward_s: fs,
+                backward_s: bs,
+                forward_gflops: gf / fs,
+                backward_gflops: 2.0 * gf / bs,
+            });
         }
-        let gf = 2.0 * (batch * hh * ww * 9 * ci * co) as f64 / 1e9;
-        let (fs, bs) = (median(f), median(bw));
-        let path = match (imp, super::choose_conv3x3_path(ww)) {
-            (Imp::Stock, _) => "candle",
-            (_, ConvPath::Direct) => "direct",
-            _ => "gemm",
-        };
-        out.push(LayerReport {
-            implementation: if use_fast {
-                "needle-kernels"
-            } else {
-                "candle-stock"
-            }
-            .into(),
-            cin: ci,
-            cout: co,
-            h: hh,
-            w: ww,
-            batch,
-            path: path.into(),
-            forward_s: fs,
-            backward_s: bs,
-            forward_gflops: gf / fs,
-            backward_gflops: 2.0 * gf / bs,
-        });
     }
     Ok(out)
 }
@@ -574,7 +596,10 @@ mod runs {
         let mut inside = 0.0;
         for (name, calls, secs) in &table {
             let per = secs / it as f64;
-            inside += per;
+            if name.matches('.').count() < 3 {
+                // Sub-scopes (a.b.c.d) are parts of their op's scope.
+                inside += per;
+            }
             println!(
                 "PROFILE {name:<24} {:>5} calls {:>8.2} ms",
                 calls / it as u64,

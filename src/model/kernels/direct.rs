@@ -137,18 +137,19 @@ impl Dims {
 }
 
 /// out[b][co] = conv3x3(xp[b], wt) (+ bias, + leaky ReLU). `xp` is the padded input
-/// [b·ci][h+2][w+2]; `wt` is [co][ci][9]; `out` is [b][co][h][w].
+/// [b·ci][h+2][w+2]; `wt` is [co][ci][9]; returns `out` [b][co][h][w]. The output is not
+/// zeroed first (every element is written once by the tiles): no memset of a buffer that
+/// is as large as the activations.
 fn fwd_driver(
     xp: &[f32],
     d: Dims,
     wt: &[f32],
     bias: Option<&[f32]>,
     alpha: Option<f32>,
-    out: &mut [f32],
-) -> Result<()> {
+) -> Result<Vec<f32>> {
+    let n_out = d.b * d.co * d.h * d.w;
     if xp.len() < d.b * d.ci * d.plane_in()
         || wt.len() != d.co * d.ci * 9
-        || out.len() != d.b * d.co * d.h * d.w
         || bias.is_some_and(|b| b.len() != d.co)
     {
         bail!("conv3x3 direct: buffer sizes do not fit the shapes");
@@ -161,7 +162,10 @@ fn fwd_driver(
         .map(|(c0, n, cb)| (c0, n, cb, pack_block(wt, d.ci, c0, n, cb)))
         .collect();
     let work = chunks(d.b, d.h, d.ci * d.wp() + d.co * d.w);
-    let optr = SyncPtr(out.as_mut_ptr());
+    let mut out: Vec<std::mem::MaybeUninit<f32>> = Vec::with_capacity(n_out);
+    // SAFETY: MaybeUninit<f32> needs no initialisation.
+    unsafe { out.set_len(n_out) };
+    let optr = SyncPtr(out.as_mut_ptr().cast::<f32>());
     let (wp, plane_in, plane_out) = (d.wp(), d.plane_in(), d.h * d.w);
     par_for(work.len(), |wi| {
         let (bi, rows) = &work[wi];
@@ -204,7 +208,12 @@ fn fwd_driver(
             let _ = (args, cb);
         }
     });
-    Ok(())
+    let mut out = std::mem::ManuallyDrop::new(out);
+    let (ptr, len, cap) = (out.as_mut_ptr().cast::<f32>(), out.len(), out.capacity());
+    // SAFETY: every element was written: the blocks cover channels 0..co, the chunks rows
+    // 0..h of every image, and each row's vector positions lanes 0..w exactly; MaybeUninit<f32>
+    // and f32 have the same layout, so the allocation is reused as is.
+    Ok(unsafe { Vec::from_raw_parts(ptr, len, cap) })
 }
 
 /// The pointers and sizes one forward tile needs.
@@ -309,7 +318,7 @@ mod simd {
     /// `pos`; adds the 9·CB sums into `acc_out` ([o][t]).
     ///
     /// SAFETY (for callers): AVX-512F present; for each position, the masked lanes of
-    /// `xin + pin + ky·wp + kx` and of `dz + o·dz_plane + pin` (o < n_co) are readable.
+    /// `xin + pin + ky·wp + kx` and of `dz + o·dz_plane + pout` (o < n_co) are readable.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn dw_tile<const CB: usize>(
         xin: *const f32,
@@ -326,7 +335,7 @@ mod simd {
             for (o, d_o) in d.iter_mut().enumerate() {
                 if o < n_co {
                     // SAFETY: masked load, readable by the caller's contract.
-                    *d_o = unsafe { _mm512_maskz_loadu_ps(p.mask, dz.add(o * dz_plane + p.pin)) };
+                    *d_o = unsafe { _mm512_maskz_loadu_ps(p.mask, dz.add(o * dz_plane + p.pout)) };
                 }
             }
             for ky in 0..3 {
@@ -361,32 +370,44 @@ fn dw_driver(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
         bail!("conv3x3 direct: this CPU has no AVX-512");
     }
     let wp = d.wp();
-    let work = chunks(d.b, d.h, (d.ci + d.co) * wp);
-    let parts: Vec<Vec<f32>> = par_parts(work.len(), |g| {
+    // Every vector position of every image, as absolute offsets: `pin` into xp (channel 0 of
+    // its image), `pout` into dzp (channel 0 of its image, at the output pixel). Each thread
+    // takes a contiguous share, then sweeps it in L2-sized runs, so on small images one
+    // register tile sums over many images before its horizontal reduction.
+    let mut pos = Vec::with_capacity(d.b * d.h * d.w.div_ceil(16));
+    for bi in 0..d.b {
+        for p in positions(d.w, wp, 0..d.h) {
+            pos.push(Pos {
+                pin: bi * d.ci * plane_in + p.pin,
+                pout: bi * d.co * plane_in + p.pin + wp + 1,
+                mask: p.mask,
+            });
+        }
+    }
+    let run = (CHUNK_FLOATS / (16 * (d.ci + d.co))).max(64);
+    let parts: Vec<Vec<f32>> = par_parts(pos.len(), |share| {
         let mut acc = vec![0f32; d.co * d.ci * 9];
         let mut tile = [0f32; DW_CB * 9];
-        for (bi, rows) in &work[g] {
-            let pos = positions(d.w, wp, rows.clone());
+        for run_pos in pos[share].chunks(run) {
             let mut c0 = 0;
             while c0 < d.co {
                 let n = (d.co - c0).min(DW_CB);
-                // The output pixel (y, x) of dz sits at (y+1)·wp + x+1 of its padded plane.
-                let dz_off = (bi * d.co + c0) * plane_in + wp + 1;
                 for c in 0..d.ci {
                     tile.fill(0.0);
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: AVX-512F was detected; positions lie in rows `rows` of an
-                    // h x w image, so reads at pin + (≤2)·wp + (≤2) stay inside plane c of
-                    // image bi of xp, and dz reads at pin (+ wp + 1) inside the padded
-                    // planes c0..c0+n of image bi; the lengths were checked above.
+                    // SAFETY: AVX-512F was detected; every position is a row segment of an
+                    // h x w image, so x reads at pin + c·plane + (≤2)·wp + (≤2) (lanes masked
+                    // at w) stay inside plane c of its image in xp, and dz reads at
+                    // pout + (c0 + o)·plane (o < n) inside the padded planes of its image in
+                    // dzp; the lengths were checked above.
                     unsafe {
                         simd::dw_tile::<DW_CB>(
-                            xp.as_ptr().add((bi * d.ci + c) * plane_in),
+                            xp.as_ptr().add(c * plane_in),
                             wp,
-                            dzp.as_ptr().add(dz_off),
+                            dzp.as_ptr().add(c0 * plane_in),
                             plane_in,
                             n,
-                            &pos,
+                            run_pos,
                             &mut tile,
                         );
                     }
@@ -452,8 +473,7 @@ impl CustomOp3 for Conv3x3 {
         let bias = cpu_slice(s3, l3, "conv3x3")?;
         let d = dims_of(l1.shape().dims(), l2.shape().dims())?;
         let (xp, _) = pad_planes(x, d.b * d.ci, d.h, d.w, None, false);
-        let mut out = vec![0f32; d.b * d.co * d.h * d.w];
-        fwd_driver(&xp, d, w, Some(bias), self.alpha, &mut out)?;
+        let out = fwd_driver(&xp, d, w, Some(bias), self.alpha)?;
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, d.h, d.w))))
     }
 
@@ -468,12 +488,14 @@ impl CustomOp3 for Conv3x3 {
         let _prof = super::profile::scope("conv3x3.direct.bwd");
         let d = dims_of(x.dims(), w.dims())?;
         let (need_x, need_w, need_b) = (x.track_op(), w.track_op(), b.track_op());
+        let prof = super::profile::scope("conv3x3.direct.bwd.pad_dz");
         let (dzp, sums) = with_data(grad, "conv3x3 bwd", |g| match self.alpha {
             Some(a) => with_data(res, "conv3x3 bwd", |y| {
                 Ok(pad_planes(g, d.b * d.co, d.h, d.w, Some((y, a)), need_b))
             }),
             None => Ok(pad_planes(g, d.b * d.co, d.h, d.w, None, need_b)),
         })?;
+        drop(prof);
         let db = if need_b {
             let mut v = vec![0f32; d.co];
             for (i, s) in sums.iter().enumerate() {
@@ -484,14 +506,18 @@ impl CustomOp3 for Conv3x3 {
             None
         };
         let dw = if need_w {
+            let prof = super::profile::scope("conv3x3.direct.bwd.pad_x");
             let xp = with_data(x, "conv3x3 bwd", |xs| {
                 Ok(pad_planes(xs, d.b * d.ci, d.h, d.w, None, false).0)
             })?;
+            drop(prof);
+            let _prof = super::profile::scope("conv3x3.direct.bwd.dw");
             Some(tensor_from(dw_driver(&xp, &dzp, d)?, w.dims())?)
         } else {
             None
         };
         let dx = if need_x {
+            let _prof = super::profile::scope("conv3x3.direct.bwd.dx");
             let v = with_data(w, "conv3x3 bwd", |ws| {
                 // w'[ci][co][t] = w[co][ci][8 − t]: the input gradient is a SAME conv of dz.
                 let mut wt = vec![0f32; d.ci * d.co * 9];
@@ -509,9 +535,7 @@ impl CustomOp3 for Conv3x3 {
                     h: d.h,
                     w: d.w,
                 };
-                let mut dx = vec![0f32; d.b * d.ci * d.h * d.w];
-                fwd_driver(&dzp, dd, &wt, None, None, &mut dx)?;
-                Ok(dx)
+                fwd_driver(&dzp, dd, &wt, None, None)
             })?;
             Some(tensor_from(v, x.dims())?)
         } else {
