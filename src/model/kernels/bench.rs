@@ -588,36 +588,39 @@ mod runs {
         step();
         crate::model::kernels::profile::take();
         let t0 = Instant::now();
+        let c0 = crate::model::kernels::profile::thread_cpu_s();
         for _ in 0..it {
             step();
         }
-        let total = t0.elapsed().as_secs_f64() / it as f64;
+        let n = it as f64;
+        let total = t0.elapsed().as_secs_f64() / n;
+        let total_cpu = (crate::model::kernels::profile::thread_cpu_s() - c0) / n;
         let table = crate::model::kernels::profile::take();
-        let mut inside = 0.0;
-        for (name, calls, secs) in &table {
-            let per = secs / it as f64;
+        let (mut inside, mut inside_cpu) = (0.0, 0.0);
+        println!(
+            "PROFILE {:<28} {:>5} {:>9} {:>9}",
+            "per iteration", "calls", "wall ms", "cpu ms"
+        );
+        for (name, calls, secs, cpu) in &table {
             if name.matches('.').count() < 3 {
                 // Sub-scopes (a.b.c.d) are parts of their op's scope.
-                inside += per;
+                inside += secs / n;
+                inside_cpu += cpu / n;
             }
+            let c = calls / it as u64;
             println!(
-                "PROFILE {name:<24} {:>5} calls {:>8.2} ms",
-                calls / it as u64,
-                per * 1e3
+                "PROFILE {name:<28} {c:>5} {:>9.2} {:>9.2}",
+                secs / n * 1e3,
+                cpu / n * 1e3
             );
         }
+        let (a, b) = (inside * 1e3, inside_cpu * 1e3);
         println!(
-            "PROFILE {:<24} {:>5}       {:>8.2} ms",
-            "kernels total",
-            "",
-            inside * 1e3
+            "PROFILE {:<28} {:>5} {a:>9.2} {b:>9.2}",
+            "kernels total", ""
         );
-        println!(
-            "PROFILE {:<24} {:>5}       {:>8.2} ms",
-            "iteration",
-            "",
-            total * 1e3
-        );
+        let (a, b) = (total * 1e3, total_cpu * 1e3);
+        println!("PROFILE {:<28} {:>5} {a:>9.2} {b:>9.2}", "iteration", "");
     }
 
     #[test]

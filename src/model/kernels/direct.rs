@@ -358,6 +358,8 @@ mod simd {
 
 /// Output channels per weight-gradient tile (3 x 9 taps = 27 accumulators).
 const DW_CB: usize = 3;
+/// Vector positions per weight-gradient run (measured: 128 beat 1024, `bench/KERNELS.md`).
+const DW_RUN: usize = 128;
 
 /// dw[co][ci][t] = Σ_{b,y,x} dz[b][co][y][x] · xp[b][ci][y + t/3][x + t%3], with `xp` and `dzp`
 /// both padded [b·c][h+2][w+2].
@@ -384,7 +386,9 @@ fn dw_driver(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
             });
         }
     }
-    let run = (CHUNK_FLOATS / (16 * (d.ci + d.co))).max(64);
+    // Runs of DW_RUN positions: one tile's working set (DW_CB dz rows + 1 x row-triple, 16
+    // floats per position) then stays in L1 while it is reused across the input channels.
+    let run = DW_RUN;
     let parts: Vec<Vec<f32>> = par_parts(pos.len(), |share| {
         let mut acc = vec![0f32; d.co * d.ci * 9];
         let mut tile = [0f32; DW_CB * 9];
@@ -542,5 +546,63 @@ impl CustomOp3 for Conv3x3 {
             None
         };
         Ok((dx, dw, db))
+    }
+}
+
+#[cfg(test)]
+mod micro {
+    //! `cargo test --release --lib kernels::direct::micro -- --ignored --nocapture`: the raw
+    //! drivers (no candle) on the benchmark stack's shapes, best of 10, GFLOP/s.
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn drivers() {
+        let shapes = [
+            (3, 8, 192, 256),
+            (8, 8, 192, 256),
+            (8, 16, 96, 128),
+            (16, 16, 96, 128),
+            (32, 32, 48, 64),
+            (64, 64, 24, 32),
+            (128, 128, 12, 16),
+        ];
+        let b = 6;
+        for (ci, co, h, w) in shapes {
+            let d = Dims { b, ci, co, h, w };
+            let x: Vec<f32> = (0..b * ci * h * w).map(|i| (i % 13) as f32 * 0.1).collect();
+            let dz: Vec<f32> = (0..b * co * h * w).map(|i| (i % 7) as f32 * 0.1).collect();
+            let wt: Vec<f32> = (0..co * ci * 9).map(|i| (i % 5) as f32 * 0.1).collect();
+            let bias = vec![0.1f32; co];
+            let best = |f: &dyn Fn()| {
+                (0..10)
+                    .map(|_| {
+                        let t0 = std::time::Instant::now();
+                        f();
+                        t0.elapsed().as_secs_f64()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            };
+            let tp = best(&|| {
+                let _ = pad_planes(&x, b * ci, h, w, None, false);
+            });
+            let (xp, _) = pad_planes(&x, b * ci, h, w, None, false);
+            let (dzp, _) = pad_planes(&dz, b * co, h, w, None, false);
+            let tf = best(&|| {
+                fwd_driver(&xp, d, &wt, Some(&bias), Some(0.02)).unwrap();
+            });
+            let tw = best(&|| {
+                dw_driver(&xp, &dzp, d).unwrap();
+            });
+            let gf = 2.0 * (b * h * w * 9 * ci * co) as f64 / 1e9;
+            println!(
+                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s",
+                tp * 1e3,
+                tf * 1e3,
+                gf / tf,
+                tw * 1e3,
+                gf / tw
+            );
+        }
     }
 }

@@ -8,9 +8,12 @@
 //! im2col of the output gradient then gemm (W·col), its weight gradient = x·colᵀ. This
 //! replaces candle's transposed conv, a naive loop (stack-notes: ~3x slower than a conv).
 //!
-//! Threads: images are shared out across the worker threads (one single-threaded gemm per
-//! image, no synchronisation inside); a batch smaller than the thread count lets gemm split
-//! each product instead.
+//! Batching: up to `BATCH_MAX_P` pixels per image, all images go into one product (columns
+//! = B·P), whose output rows are split across the worker threads (one single-threaded gemm
+//! each, on candle's pool). On the network's small maps this reads each weight matrix once
+//! per call instead of once per image (the head's 1x1 maps made per-image products
+//! matrix-vector products). Larger images (only the portable fall-back of the 3x3 conv)
+//! take one product per image, images shared out across the threads.
 
 use super::elementwise::channel_sums;
 use super::{cpu_slice, par_chunks_mut, par_parts, tensor_from, threads, with_data, SyncPtr};
@@ -214,6 +217,148 @@ fn bias_act(out: &mut [f32], bias: &[f32], plane: usize, alpha: Option<f32>) {
     }
 }
 
+/// Per-image pixel counts up to this batch all images into one product (columns = B·P):
+/// on the network's small feature maps (and the head's 1x1 maps, where a per-image product
+/// is a matrix-vector product that re-reads the weights once per image) this is the fast
+/// form; above it the batched column matrix would be too large.
+pub(crate) const BATCH_MAX_P: usize = 4096;
+
+/// One row (ci, ky, kx) of the column matrix for one image: dst[oy·wo + ox] =
+/// plane[oy·s + ky − p][ox·s + kx − p] (0 outside).
+fn im2col_row(plane: &[f32], g: &Geom, ky: usize, kx: usize, dst: &mut [f32]) {
+    let vx = g.valid_ox(kx);
+    for oy in 0..g.ho {
+        let d = &mut dst[oy * g.wo..(oy + 1) * g.wo];
+        let Some(iy) = g.iy(oy, ky) else {
+            d.fill(0.0);
+            continue;
+        };
+        let src = &plane[iy * g.w..(iy + 1) * g.w];
+        d[..vx.start].fill(0.0);
+        d[vx.end..].fill(0.0);
+        if g.s == 1 {
+            let x0 = vx.start + kx - g.p;
+            d[vx.clone()].copy_from_slice(&src[x0..x0 + vx.len()]);
+        } else {
+            for ox in vx.clone() {
+                d[ox] = src[ox * g.s + kx - g.p];
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col_row`]: plane[..] += src[..].
+fn col2im_row(src: &[f32], g: &Geom, ky: usize, kx: usize, plane: &mut [f32]) {
+    let vx = g.valid_ox(kx);
+    for oy in 0..g.ho {
+        let Some(iy) = g.iy(oy, ky) else { continue };
+        let s = &src[oy * g.wo..(oy + 1) * g.wo];
+        let d = &mut plane[iy * g.w..(iy + 1) * g.w];
+        if g.s == 1 {
+            let x0 = vx.start + kx - g.p;
+            for (d, &v) in d[x0..x0 + vx.len()].iter_mut().zip(&s[vx.clone()]) {
+                *d += v;
+            }
+        } else {
+            for ox in vx.clone() {
+                d[ox * g.s + kx - g.p] += s[ox];
+            }
+        }
+    }
+}
+
+/// The batched column matrix [c·kh·kw][b·P] of `b` images (stride `img` floats apart),
+/// image i in columns i·P..(i+1)·P; rows filled in parallel.
+fn im2col_batched(x: &[f32], b: usize, img: usize, g: &Geom) -> Result<Vec<f32>> {
+    let (p, n) = (g.cols(), b * g.cols());
+    let mut col = vec![0f32; g.rows() * n];
+    let khw = g.kh * g.kw;
+    par_chunks_mut(&mut col, n, |r, row| {
+        let (ci, ky, kx) = (r / khw, (r / g.kw) % g.kh, r % g.kw);
+        for bi in 0..b {
+            let plane = &x[bi * img + ci * g.h * g.w..][..g.h * g.w];
+            im2col_row(plane, g, ky, kx, &mut row[bi * p..(bi + 1) * p]);
+        }
+        Ok(())
+    })?;
+    Ok(col)
+}
+
+/// The adjoint of [`im2col_batched`]: images [b][c][h][w] from a batched column matrix,
+/// planes filled in parallel.
+fn col2im_batched(col: &[f32], b: usize, g: &Geom) -> Result<Vec<f32>> {
+    let (p, n, hw) = (g.cols(), b * g.cols(), g.h * g.w);
+    let mut out = vec![0f32; b * g.c * hw];
+    par_chunks_mut(&mut out, hw, |i, plane| {
+        let (bi, ci) = (i / g.c, i % g.c);
+        for ky in 0..g.kh {
+            for kx in 0..g.kw {
+                let r = (ci * g.kh + ky) * g.kw + kx;
+                col2im_row(&col[r * n + bi * p..r * n + (bi + 1) * p], g, ky, kx, plane);
+            }
+        }
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// [b][c][p] → [c][b·p] (channel-major, images side by side).
+fn to_channel_major(x: &[f32], b: usize, c: usize, p: usize) -> Result<Vec<f32>> {
+    let mut out = vec![0f32; b * c * p];
+    par_chunks_mut(&mut out, b * p, |ci, row| {
+        for bi in 0..b {
+            row[bi * p..(bi + 1) * p].copy_from_slice(&x[(bi * c + ci) * p..][..p]);
+        }
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// [c][b·p] → [b][c][p], adding `bias[c]` and applying leaky ReLU if `alpha` is set.
+fn from_channel_major(
+    x: &[f32],
+    b: usize,
+    c: usize,
+    p: usize,
+    bias: Option<&[f32]>,
+    alpha: Option<f32>,
+) -> Result<Vec<f32>> {
+    let mut out = vec![0f32; b * c * p];
+    par_chunks_mut(&mut out, p.max(1), |i, row| {
+        let (bi, ci) = (i / c, i % c);
+        row.copy_from_slice(&x[ci * b * p + bi * p..][..p]);
+        if let Some(bs) = bias {
+            bias_act(row, &bs[ci..ci + 1], p, alpha);
+        }
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// dst[m x n] = lhs · rhs, the rows of dst split across the worker threads (each part one
+/// single-threaded gemm on candle's pool).
+fn par_matmul(m: usize, n: usize, k: usize, dst: &mut [f32], lhs: Mat, rhs: Mat) -> Result<()> {
+    if dst.len() < m * n {
+        bail!("matmul: destination too small");
+    }
+    let parts = if m * n * k < (1 << 20) { 1 } else { threads() };
+    let rows = m.div_ceil(parts).max(1);
+    par_chunks_mut(&mut dst[..m * n], rows * n.max(1), |i, d| {
+        let r0 = i * rows;
+        let mr = d.len() / n.max(1);
+        matmul(
+            mr,
+            n,
+            k,
+            d,
+            false,
+            Mat::new(&lhs.data[r0 * lhs.rs..], lhs.rs, lhs.cs),
+            rhs,
+            false,
+        )
+    })
+}
+
 /// Stride-1 convolution with zero padding `pad`, bias, optional fused leaky ReLU.
 pub struct Conv2d {
     pub pad: usize,
@@ -274,6 +419,22 @@ impl CustomOp3 for Conv2d {
         let (k, p) = (g.rows(), g.cols());
         let direct_cols = g.kh == 1 && g.kw == 1 && g.p == 0;
         let in_img = d.ci * g.h * g.w;
+        let shape = Shape::from((d.b, d.co, g.ho, g.wo));
+        if p <= BATCH_MAX_P {
+            let n = d.b * p;
+            let col = im2col_batched(x, d.b, in_img, &g)?;
+            let mut all = vec![0f32; d.co * n];
+            par_matmul(
+                d.co,
+                n,
+                k,
+                &mut all,
+                Mat::new(w, k, 1),
+                Mat::new(&col, n, 1),
+            )?;
+            let out = from_channel_major(&all, d.b, d.co, p, Some(bias), self.alpha)?;
+            return Ok((CpuStorage::F32(out), shape));
+        }
         let mut out = vec![0f32; d.b * d.co * p];
         let inner_par = d.b < threads();
         let optr = SyncPtr(out.as_mut_ptr());
@@ -348,6 +509,46 @@ impl CustomOp3 for Conv2d {
         };
         let direct_cols = g.kh == 1 && g.kw == 1 && g.p == 0;
         let in_img = d.ci * g.h * g.w;
+        if p <= BATCH_MAX_P {
+            let n = d.b * p;
+            let dza = to_channel_major(&dz, d.b, d.co, p)?;
+            let dw = if w.track_op() {
+                let v = with_data(x, "conv bwd", |xs| {
+                    let col = im2col_batched(xs, d.b, in_img, &g)?;
+                    let mut dw = vec![0f32; d.co * k];
+                    par_matmul(
+                        d.co,
+                        k,
+                        n,
+                        &mut dw,
+                        Mat::new(&dza, n, 1),
+                        Mat::new(&col, 1, n),
+                    )?;
+                    Ok(dw)
+                })?;
+                Some(tensor_from(v, w.dims())?)
+            } else {
+                None
+            };
+            let dx = if x.track_op() {
+                let v = with_data(w, "conv bwd", |ws| {
+                    let mut colg = vec![0f32; k * n];
+                    par_matmul(
+                        k,
+                        n,
+                        d.co,
+                        &mut colg,
+                        Mat::new(ws, 1, k),
+                        Mat::new(&dza, n, 1),
+                    )?;
+                    col2im_batched(&colg, d.b, &g)
+                })?;
+                Some(tensor_from(v, x.dims())?)
+            } else {
+                None
+            };
+            return Ok((dx, dw, db));
+        }
         let inner_par = d.b < threads();
         let dw = if w.track_op() {
             let v = with_data(x, "conv bwd", |xs| {
@@ -439,8 +640,6 @@ struct TDims {
     b: usize,
     ci: usize,
     co: usize,
-    hi: usize,
-    wi: usize,
     /// The gather over the (large) output image whose window positions are the input pixels.
     geom: Geom,
 }
@@ -467,14 +666,7 @@ fn tdims(x: &[usize], w: &[usize], s: usize, p: usize) -> Result<TDims> {
         ho: hi,
         wo: wi,
     };
-    Ok(TDims {
-        b,
-        ci,
-        co,
-        hi,
-        wi,
-        geom,
-    })
+    Ok(TDims { b, ci, co, geom })
 }
 
 impl CustomOp3 for ConvTranspose2d {
@@ -501,33 +693,23 @@ impl CustomOp3 for ConvTranspose2d {
         }
         let g = d.geom;
         let (kt, pi) = (g.rows(), g.cols());
-        let out_img = d.co * g.h * g.w;
-        let in_img = d.ci * d.hi * d.wi;
-        let inner_par = d.b < threads();
-        let mut out = vec![0f32; d.b * out_img];
-        let optr = SyncPtr(out.as_mut_ptr());
-        par_parts(d.b, |images| {
-            let mut col = vec![0f32; kt * pi];
-            for bi in images {
-                // SAFETY: image bi of `out` is written by this part only (the parts are
-                // disjoint) and `out` outlives the parallel loop.
-                let o = unsafe {
-                    std::slice::from_raw_parts_mut(optr.get().add(bi * out_img), out_img)
-                };
-                // col[r][p] = W[ci][r]ᵀ · x[ci][p]
-                matmul(
-                    kt,
-                    pi,
-                    d.ci,
-                    &mut col,
-                    false,
-                    Mat::new(w, 1, kt),
-                    Mat::new(&x[bi * in_img..(bi + 1) * in_img], pi, 1),
-                    inner_par,
-                )?;
-                col2im(&col, &g, o);
-                bias_act(o, bias, g.h * g.w, None);
-            }
+        let n = d.b * pi;
+        let xa = to_channel_major(x, d.b, d.ci, pi)?;
+        // col[r][n] = W[ci][r]ᵀ · x[ci][n], then the overlapping windows are summed.
+        let mut col = vec![0f32; kt * n];
+        par_matmul(
+            kt,
+            n,
+            d.ci,
+            &mut col,
+            Mat::new(w, 1, kt),
+            Mat::new(&xa, n, 1),
+        )?;
+        let mut out = col2im_batched(&col, d.b, &g)?;
+        let hw = g.h * g.w;
+        par_chunks_mut(&mut out, hw.max(1), |i, plane| {
+            let bv = bias[i % d.co];
+            plane.iter_mut().for_each(|v| *v += bv);
             Ok(())
         })?;
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, g.h, g.w))))
@@ -546,8 +728,6 @@ impl CustomOp3 for ConvTranspose2d {
         let g = d.geom;
         let (kt, pi) = (g.rows(), g.cols());
         let out_img = d.co * g.h * g.w;
-        let in_img = d.ci * d.hi * d.wi;
-        let inner_par = d.b < threads();
         let (need_x, need_w) = (x.track_op(), w.track_op());
         let db = if b.track_op() {
             let v = with_data(grad, "conv_transpose bwd", |gr| {
@@ -560,62 +740,46 @@ impl CustomOp3 for ConvTranspose2d {
         if !need_x && !need_w {
             return Ok((None, None, db));
         }
+        let n = d.b * pi;
         let (dxv, dwv) = with_data(grad, "conv_transpose bwd", |gr| {
-            with_data(x, "conv_transpose bwd", |xs| {
+            // The gradient's windows, one column per input pixel of every image.
+            let dcol = im2col_batched(gr, d.b, out_img, &g)?;
+            let dx = if need_x {
                 with_data(w, "conv_transpose bwd", |ws| {
-                    let mut dx = vec![0f32; if need_x { d.b * in_img } else { 0 }];
-                    let dxp = SyncPtr(dx.as_mut_ptr());
-                    let parts: Vec<Vec<f32>> = par_parts(d.b, |r| {
-                        let mut acc = vec![0f32; if need_w { d.ci * kt } else { 0 }];
-                        let mut col = vec![0f32; kt * pi];
-                        for (n, bi) in r.enumerate() {
-                            im2col(&gr[bi * out_img..(bi + 1) * out_img], &g, &mut col);
-                            if need_x {
-                                // SAFETY: image bi of dx is written by this task only
-                                // (the ranges are disjoint) and dx outlives the loop.
-                                let dxi = unsafe {
-                                    std::slice::from_raw_parts_mut(
-                                        dxp.get().add(bi * in_img),
-                                        in_img,
-                                    )
-                                };
-                                // dx[ci][p] = W[ci][r] · col[r][p]
-                                matmul(
-                                    d.ci,
-                                    pi,
-                                    kt,
-                                    dxi,
-                                    false,
-                                    Mat::new(ws, kt, 1),
-                                    Mat::new(&col, pi, 1),
-                                    inner_par,
-                                )?;
-                            }
-                            if need_w {
-                                // dW[ci][r] += x[ci][p] · col[r][p]ᵀ
-                                matmul(
-                                    d.ci,
-                                    kt,
-                                    pi,
-                                    &mut acc,
-                                    n > 0,
-                                    Mat::new(&xs[bi * in_img..(bi + 1) * in_img], pi, 1),
-                                    Mat::new(&col, 1, pi),
-                                    inner_par,
-                                )?;
-                            }
-                        }
-                        Ok(acc)
-                    })?;
-                    let mut dw = vec![0f32; if need_w { d.ci * kt } else { 0 }];
-                    for part in parts {
-                        for (t, v) in dw.iter_mut().zip(part) {
-                            *t += v;
-                        }
-                    }
-                    Ok((dx, dw))
-                })
-            })
+                    // dx[ci][n] = W[ci][r] · dcol[r][n]
+                    let mut dxa = vec![0f32; d.ci * n];
+                    par_matmul(
+                        d.ci,
+                        n,
+                        kt,
+                        &mut dxa,
+                        Mat::new(ws, kt, 1),
+                        Mat::new(&dcol, n, 1),
+                    )?;
+                    from_channel_major(&dxa, d.b, d.ci, pi, None, None)
+                })?
+            } else {
+                Vec::new()
+            };
+            let dw = if need_w {
+                with_data(x, "conv_transpose bwd", |xs| {
+                    // dW[ci][r] = x[ci][n] · dcol[r][n]ᵀ
+                    let xa = to_channel_major(xs, d.b, d.ci, pi)?;
+                    let mut dw = vec![0f32; d.ci * kt];
+                    par_matmul(
+                        d.ci,
+                        kt,
+                        n,
+                        &mut dw,
+                        Mat::new(&xa, n, 1),
+                        Mat::new(&dcol, 1, n),
+                    )?;
+                    Ok(dw)
+                })?
+            } else {
+                Vec::new()
+            };
+            Ok((dx, dw))
         })?;
         let dx = if need_x {
             Some(tensor_from(dxv, x.dims())?)

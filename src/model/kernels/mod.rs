@@ -283,38 +283,59 @@ pub mod profile {
     use std::time::Instant;
 
     static ON: OnceLock<bool> = OnceLock::new();
-    static TABLE: Mutex<BTreeMap<&'static str, (u64, f64)>> = Mutex::new(BTreeMap::new());
+    /// name → (calls, wall seconds, calling thread's CPU seconds).
+    static TABLE: Mutex<BTreeMap<&'static str, (u64, f64, f64)>> = Mutex::new(BTreeMap::new());
 
     /// Whether profiling is on (read once from the environment).
     pub fn enabled() -> bool {
         *ON.get_or_init(|| std::env::var("NEEDLE_KERNELS_PROFILE").as_deref() == Ok("1"))
     }
 
+    /// CPU seconds of the calling thread (0 where unsupported). Single-threaded
+    /// (RAYON_NUM_THREADS=1) it measures the work itself, unaffected by other load on a
+    /// shared machine, unlike wall time.
+    pub fn thread_cpu_s() -> f64 {
+        #[cfg(target_os = "linux")]
+        {
+            let mut ts = libc::timespec {
+                tv_sec: 0,
+                tv_nsec: 0,
+            };
+            // SAFETY: clock_gettime writes only into `ts`, a valid timespec.
+            if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } == 0 {
+                return ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9;
+            }
+        }
+        0.0
+    }
+
     /// Times the rest of the enclosing scope under `name` (when enabled).
-    pub struct Scope(Option<(&'static str, Instant)>);
+    pub struct Scope(Option<(&'static str, Instant, f64)>);
 
     pub fn scope(name: &'static str) -> Scope {
-        Scope(enabled().then(|| (name, Instant::now())))
+        Scope(enabled().then(|| (name, Instant::now(), thread_cpu_s())))
     }
 
     impl Drop for Scope {
         fn drop(&mut self) {
-            if let Some((name, t0)) = self.0.take() {
+            if let Some((name, t0, c0)) = self.0.take() {
+                let cpu = thread_cpu_s() - c0;
                 if let Ok(mut t) = TABLE.lock() {
-                    let e = t.entry(name).or_insert((0, 0.0));
+                    let e = t.entry(name).or_insert((0, 0.0, 0.0));
                     e.0 += 1;
                     e.1 += t0.elapsed().as_secs_f64();
+                    e.2 += cpu;
                 }
             }
         }
     }
 
-    /// The table so far, (name, calls, seconds), and clears it.
-    pub fn take() -> Vec<(&'static str, u64, f64)> {
+    /// The table so far, (name, calls, wall seconds, thread CPU seconds), and clears it.
+    pub fn take() -> Vec<(&'static str, u64, f64, f64)> {
         match TABLE.lock() {
             Ok(mut t) => std::mem::take(&mut *t)
                 .into_iter()
-                .map(|(k, (n, s))| (k, n, s))
+                .map(|(k, (n, s, c))| (k, n, s, c))
                 .collect(),
             Err(_) => Vec::new(),
         }

@@ -140,6 +140,9 @@ fn conv_general_matches_candle() {
         (2, 3, 7, 2, 2, 2, 2, 0),
         (1, 5, 3, 5, 7, 3, 3, 2),
         (6, 7, 9, 1, 1, 1, 1, 0),
+        // Above gemm_conv::BATCH_MAX_P pixels per image: the per-image products.
+        (2, 3, 5, 67, 63, 3, 3, 1),
+        (2, 5, 3, 65, 65, 1, 1, 0),
     ] {
         let vars = [
             rng.var(&[b, ci, h, w]),
