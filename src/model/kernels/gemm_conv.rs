@@ -222,6 +222,10 @@ fn bias_act(out: &mut [f32], bias: &[f32], plane: usize, alpha: Option<f32>) {
 /// is a matrix-vector product that re-reads the weights once per image) this is the fast
 /// form; above it the batched column matrix would be too large.
 pub(crate) const BATCH_MAX_P: usize = 4096;
+/// For transposed convs (whose column matrix is Cout·k² rows per input pixel): batch up to
+/// this many input pixels per image; above it (the 16x16/8 layer) a per-image column matrix
+/// stays in L2 while a batched one does not (measured: per image 9.4 vs batched 11.8 ms).
+pub(crate) const TBATCH_MAX_P: usize = 256;
 
 /// One row (ci, ky, kx) of the column matrix for one image: dst[oy·wo + ox] =
 /// plane[oy·s + ky − p][ox·s + kx − p] (0 outside).
@@ -693,25 +697,59 @@ impl CustomOp3 for ConvTranspose2d {
         }
         let g = d.geom;
         let (kt, pi) = (g.rows(), g.cols());
-        let n = d.b * pi;
-        let xa = to_channel_major(x, d.b, d.ci, pi)?;
-        // col[r][n] = W[ci][r]ᵀ · x[ci][n], then the overlapping windows are summed.
-        let mut col = vec![0f32; kt * n];
-        par_matmul(
-            kt,
-            n,
-            d.ci,
-            &mut col,
-            Mat::new(w, 1, kt),
-            Mat::new(&xa, n, 1),
-        )?;
-        let mut out = col2im_batched(&col, d.b, &g)?;
-        let hw = g.h * g.w;
-        par_chunks_mut(&mut out, hw.max(1), |i, plane| {
-            let bv = bias[i % d.co];
-            plane.iter_mut().for_each(|v| *v += bv);
-            Ok(())
-        })?;
+        let out_img = d.co * g.h * g.w;
+        let in_img = d.ci * g.ho * g.wo;
+        let out = if pi <= TBATCH_MAX_P {
+            let n = d.b * pi;
+            let xa = to_channel_major(x, d.b, d.ci, pi)?;
+            // col[r][n] = W[ci][r]ᵀ · x[ci][n], then the overlapping windows are summed.
+            let mut col = vec![0f32; kt * n];
+            par_matmul(
+                kt,
+                n,
+                d.ci,
+                &mut col,
+                Mat::new(w, 1, kt),
+                Mat::new(&xa, n, 1),
+            )?;
+            let mut out = col2im_batched(&col, d.b, &g)?;
+            let hw = g.h * g.w;
+            par_chunks_mut(&mut out, hw.max(1), |i, plane| {
+                let bv = bias[i % d.co];
+                plane.iter_mut().for_each(|v| *v += bv);
+                Ok(())
+            })?;
+            out
+        } else {
+            let inner_par = d.b < threads();
+            let mut out = vec![0f32; d.b * out_img];
+            let optr = SyncPtr(out.as_mut_ptr());
+            par_parts(d.b, |images| {
+                let mut col = vec![0f32; kt * pi];
+                for bi in images {
+                    // SAFETY: image bi of `out` is written by this part only (the parts are
+                    // disjoint) and `out` outlives the parallel loop.
+                    let o = unsafe {
+                        std::slice::from_raw_parts_mut(optr.get().add(bi * out_img), out_img)
+                    };
+                    // col[r][p] = W[ci][r]ᵀ · x[ci][p]
+                    matmul(
+                        kt,
+                        pi,
+                        d.ci,
+                        &mut col,
+                        false,
+                        Mat::new(w, 1, kt),
+                        Mat::new(&x[bi * in_img..(bi + 1) * in_img], pi, 1),
+                        inner_par,
+                    )?;
+                    col2im(&col, &g, o);
+                    bias_act(o, bias, g.h * g.w, None);
+                }
+                Ok(())
+            })?;
+            out
+        };
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, g.h, g.w))))
     }
 
@@ -740,47 +778,111 @@ impl CustomOp3 for ConvTranspose2d {
         if !need_x && !need_w {
             return Ok((None, None, db));
         }
-        let n = d.b * pi;
-        let (dxv, dwv) = with_data(grad, "conv_transpose bwd", |gr| {
-            // The gradient's windows, one column per input pixel of every image.
-            let dcol = im2col_batched(gr, d.b, out_img, &g)?;
-            let dx = if need_x {
-                with_data(w, "conv_transpose bwd", |ws| {
-                    // dx[ci][n] = W[ci][r] · dcol[r][n]
-                    let mut dxa = vec![0f32; d.ci * n];
-                    par_matmul(
-                        d.ci,
-                        n,
-                        kt,
-                        &mut dxa,
-                        Mat::new(ws, kt, 1),
-                        Mat::new(&dcol, n, 1),
-                    )?;
-                    from_channel_major(&dxa, d.b, d.ci, pi, None, None)
-                })?
-            } else {
-                Vec::new()
-            };
-            let dw = if need_w {
+        let in_img = d.ci * g.ho * g.wo;
+        let inner_par = d.b < threads();
+        let (dxv, dwv) = if pi <= TBATCH_MAX_P {
+            let n = d.b * pi;
+            let r = with_data(grad, "conv_transpose bwd", |gr| {
+                // The gradient's windows, one column per input pixel of every image.
+                let dcol = im2col_batched(gr, d.b, out_img, &g)?;
+                let dx = if need_x {
+                    with_data(w, "conv_transpose bwd", |ws| {
+                        // dx[ci][n] = W[ci][r] · dcol[r][n]
+                        let mut dxa = vec![0f32; d.ci * n];
+                        par_matmul(
+                            d.ci,
+                            n,
+                            kt,
+                            &mut dxa,
+                            Mat::new(ws, kt, 1),
+                            Mat::new(&dcol, n, 1),
+                        )?;
+                        from_channel_major(&dxa, d.b, d.ci, pi, None, None)
+                    })?
+                } else {
+                    Vec::new()
+                };
+                let dw = if need_w {
+                    with_data(x, "conv_transpose bwd", |xs| {
+                        // dW[ci][r] = x[ci][n] · dcol[r][n]ᵀ
+                        let xa = to_channel_major(xs, d.b, d.ci, pi)?;
+                        let mut dw = vec![0f32; d.ci * kt];
+                        par_matmul(
+                            d.ci,
+                            kt,
+                            n,
+                            &mut dw,
+                            Mat::new(&xa, n, 1),
+                            Mat::new(&dcol, 1, n),
+                        )?;
+                        Ok(dw)
+                    })?
+                } else {
+                    Vec::new()
+                };
+                Ok((dx, dw))
+            })?;
+            r
+        } else {
+            let r = with_data(grad, "conv_transpose bwd", |gr| {
                 with_data(x, "conv_transpose bwd", |xs| {
-                    // dW[ci][r] = x[ci][n] · dcol[r][n]ᵀ
-                    let xa = to_channel_major(xs, d.b, d.ci, pi)?;
-                    let mut dw = vec![0f32; d.ci * kt];
-                    par_matmul(
-                        d.ci,
-                        kt,
-                        n,
-                        &mut dw,
-                        Mat::new(&xa, n, 1),
-                        Mat::new(&dcol, 1, n),
-                    )?;
-                    Ok(dw)
-                })?
-            } else {
-                Vec::new()
-            };
-            Ok((dx, dw))
-        })?;
+                    with_data(w, "conv_transpose bwd", |ws| {
+                        let mut dx = vec![0f32; if need_x { d.b * in_img } else { 0 }];
+                        let dxp = SyncPtr(dx.as_mut_ptr());
+                        let parts: Vec<Vec<f32>> = par_parts(d.b, |r| {
+                            let mut acc = vec![0f32; if need_w { d.ci * kt } else { 0 }];
+                            let mut col = vec![0f32; kt * pi];
+                            for (n, bi) in r.enumerate() {
+                                im2col(&gr[bi * out_img..(bi + 1) * out_img], &g, &mut col);
+                                if need_x {
+                                    // SAFETY: image bi of dx is written by this task only
+                                    // (the ranges are disjoint) and dx outlives the loop.
+                                    let dxi = unsafe {
+                                        std::slice::from_raw_parts_mut(
+                                            dxp.get().add(bi * in_img),
+                                            in_img,
+                                        )
+                                    };
+                                    // dx[ci][p] = W[ci][r] · col[r][p]
+                                    matmul(
+                                        d.ci,
+                                        pi,
+                                        kt,
+                                        dxi,
+                                        false,
+                                        Mat::new(ws, kt, 1),
+                                        Mat::new(&col, pi, 1),
+                                        inner_par,
+                                    )?;
+                                }
+                                if need_w {
+                                    // dW[ci][r] += x[ci][p] · col[r][p]ᵀ
+                                    matmul(
+                                        d.ci,
+                                        kt,
+                                        pi,
+                                        &mut acc,
+                                        n > 0,
+                                        Mat::new(&xs[bi * in_img..(bi + 1) * in_img], pi, 1),
+                                        Mat::new(&col, 1, pi),
+                                        inner_par,
+                                    )?;
+                                }
+                            }
+                            Ok(acc)
+                        })?;
+                        let mut dw = vec![0f32; if need_w { d.ci * kt } else { 0 }];
+                        for part in parts {
+                            for (t, v) in dw.iter_mut().zip(part) {
+                                *t += v;
+                            }
+                        }
+                        Ok((dx, dw))
+                    })
+                })
+            })?;
+            r
+        };
         let dx = if need_x {
             Some(tensor_from(dxv, x.dims())?)
         } else {

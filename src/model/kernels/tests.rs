@@ -168,6 +168,9 @@ fn conv_transpose_matches_candle() {
         (6, 13, 7, 5, 3, 4, 2, 1),
         (2, 5, 2, 3, 4, 16, 8, 4),
         (6, 3, 2, 1, 3, 16, 8, 4),
+        // Above gemm_conv::TBATCH_MAX_P input pixels: the per-image products.
+        (1, 3, 5, 17, 16, 4, 2, 1),
+        (2, 3, 2, 16, 17, 16, 8, 4),
     ] {
         let vars = [
             rng.var(&[b, ci, h, w]),
