@@ -580,10 +580,14 @@ mod runs {
         let net = Stack::new(m, h, w, b).unwrap();
         let x = Tensor::randn(0f32, 1.0, (b, 3, h, w), &Device::Cpu).unwrap();
         let r = Tensor::randn(0f32, 1.0, (b, 2, h, w), &Device::Cpu).unwrap();
+        // NEEDLE_BENCH_FWD=1: the inference forward pass only.
+        let fwd_only = std::env::var("NEEDLE_BENCH_FWD").as_deref() == Ok("1");
         let step = || {
-            let (out, v) = net.forward(Imp::Fast, &x, true).unwrap();
+            let (out, v) = net.forward(Imp::Fast, &x, !fwd_only).unwrap();
             let loss = ((&out * &r).unwrap().sum_all().unwrap() + v.sum_all().unwrap()).unwrap();
-            loss.backward().unwrap();
+            if !fwd_only {
+                loss.backward().unwrap();
+            }
         };
         step();
         crate::model::kernels::profile::take();

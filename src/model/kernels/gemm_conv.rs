@@ -345,7 +345,12 @@ fn par_matmul(m: usize, n: usize, k: usize, dst: &mut [f32], lhs: Mat, rhs: Mat)
     if dst.len() < m * n {
         bail!("matmul: destination too small");
     }
-    let parts = if m * n * k < (1 << 20) { 1 } else { threads() };
+    // About 2 parts per worker (grabbed dynamically), unless the product is small.
+    let parts = if m * n * k < (1 << 20) {
+        1
+    } else {
+        2 * threads()
+    };
     let rows = m.div_ceil(parts).max(1);
     par_chunks_mut(&mut dst[..m * n], rows * n.max(1), |i, d| {
         let r0 = i * rows;

@@ -414,13 +414,14 @@ fn par_for(n: usize, f: impl Fn(usize) + Sync) {
     candle_core::utils::barrier_pool().execute_chunked(n, |r| r.for_each(&f));
 }
 
-/// Splits 0..n into one contiguous part per worker, runs `f` on each in parallel and
-/// returns the results in order (the first error, if any).
+/// Splits 0..n into contiguous parts (about 4 per worker, grabbed dynamically, so that on a
+/// shared machine a descheduled worker's share is taken over instead of waited for), runs
+/// `f` on each in parallel and returns the results in order (the first error, if any).
 fn par_parts<R: Send>(
     n: usize,
     f: impl Fn(std::ops::Range<usize>) -> Result<R> + Sync,
 ) -> Result<Vec<R>> {
-    let parts = elementwise::split_ranges(n, threads());
+    let parts = elementwise::split_ranges(n, 4 * threads());
     let slots: Vec<std::sync::Mutex<Option<Result<R>>>> =
         parts.iter().map(|_| std::sync::Mutex::new(None)).collect();
     par_for(parts.len(), |i| {
