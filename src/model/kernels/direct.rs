@@ -439,6 +439,20 @@ fn dw_driver(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
 /// The direct 3x3 convolution op (x, w, b) with optional fused leaky ReLU.
 pub struct Conv3x3 {
     pub alpha: Option<f32>,
+    /// Keep the padded input for the backward (training: saves re-padding it there, at the
+    /// cost of holding one padded copy of the input until the graph is dropped).
+    pub keep_padded: bool,
+    padded: std::sync::Mutex<Option<super::elementwise::Scratch>>,
+}
+
+impl Conv3x3 {
+    pub fn new(alpha: Option<f32>, keep_padded: bool) -> Self {
+        Conv3x3 {
+            alpha,
+            keep_padded,
+            padded: std::sync::Mutex::new(None),
+        }
+    }
 }
 
 fn dims_of(x: &[usize], w: &[usize]) -> Result<Dims> {
@@ -478,6 +492,11 @@ impl CustomOp3 for Conv3x3 {
         let d = dims_of(l1.shape().dims(), l2.shape().dims())?;
         let (xp, _) = pad_planes(x, d.b * d.ci, d.h, d.w, None, false);
         let out = fwd_driver(&xp, d, w, Some(bias), self.alpha)?;
+        if self.keep_padded {
+            if let Ok(mut slot) = self.padded.lock() {
+                *slot = Some(xp);
+            }
+        }
         Ok((CpuStorage::F32(out), Shape::from((d.b, d.co, d.h, d.w))))
     }
 
@@ -511,9 +530,13 @@ impl CustomOp3 for Conv3x3 {
         };
         let dw = if need_w {
             let prof = super::profile::scope("conv3x3.direct.bwd.pad_x");
-            let xp = with_data(x, "conv3x3 bwd", |xs| {
-                Ok(pad_planes(xs, d.b * d.ci, d.h, d.w, None, false).0)
-            })?;
+            let kept = self.padded.lock().ok().and_then(|mut s| s.take());
+            let xp = match kept {
+                Some(xp) if xp.len() == d.b * d.ci * d.plane_in() => xp,
+                _ => with_data(x, "conv3x3 bwd", |xs| {
+                    Ok(pad_planes(xs, d.b * d.ci, d.h, d.w, None, false).0)
+                })?,
+            };
             drop(prof);
             let _prof = super::profile::scope("conv3x3.direct.bwd.dw");
             Some(tensor_from(dw_driver(&xp, &dzp, d)?, w.dims())?)

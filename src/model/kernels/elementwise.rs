@@ -297,28 +297,44 @@ fn pool_bwd(
             &grad[i * op..(i + 1) * op],
         );
         let mut acc = 0f32;
+        let d: &mut [f32] = if need_dx {
+            // SAFETY: plane i of dx is written by this task only; dx outlives the loop.
+            unsafe { std::slice::from_raw_parts_mut(dxp.get().add(i * h * w), h * w) }
+        } else {
+            &mut []
+        };
+        let w2 = w / 2;
         for oy in 0..ho {
+            let (r0, r1) = (2 * oy * w, (2 * oy + 1) * w);
+            let (irow, grow) = (&ip[oy * wo..(oy + 1) * wo], &gp[oy * wo..(oy + 1) * wo]);
+            let full_rows = 2 * oy + 1 < h;
             for ox in 0..wo {
-                let (k, g) = (ip[oy * wo + ox], gp[oy * wo + ox]);
-                let (y, xx) = (2 * oy + (k as usize >> 1), 2 * ox + (k as usize & 1));
+                let (k, g) = (irow[ox] as usize, grow[ox]);
+                let (y, xx) = (2 * oy + (k >> 1), 2 * ox + (k & 1));
                 acc += g * xp[y * w + xx];
-            }
-            if need_dx {
-                // SAFETY: rows 2·oy and 2·oy+1 of plane i of dx are written by this task only;
-                // dx outlives the parallel loop.
-                let d = unsafe { std::slice::from_raw_parts_mut(dxp.get().add(i * h * w), h * w) };
-                let (r0, r1) = (2 * oy * w, (2 * oy + 1) * w);
-                for ox in 0..wo {
-                    let (k, g) = (ip[oy * wo + ox], gp[oy * wo + ox] * s);
-                    let x0 = 2 * ox;
-                    d[r0 + x0] = if k == 0 { g } else { 0.0 };
+                if !need_dx {
+                    continue;
+                }
+                let gs = g * s;
+                let x0 = 2 * ox;
+                if full_rows && ox < w2 {
+                    // The common case, branch-free: all four cells of the window.
+                    let mut v = [0f32; 4];
+                    v[k] = gs;
+                    d[r0 + x0] = v[0];
+                    d[r0 + x0 + 1] = v[1];
+                    d[r1 + x0] = v[2];
+                    d[r1 + x0 + 1] = v[3];
+                } else {
+                    // A window cut by the last row or column (odd sizes).
+                    d[r0 + x0] = if k == 0 { gs } else { 0.0 };
                     if x0 + 1 < w {
-                        d[r0 + x0 + 1] = if k == 1 { g } else { 0.0 };
+                        d[r0 + x0 + 1] = if k == 1 { gs } else { 0.0 };
                     }
-                    if 2 * oy + 1 < h {
-                        d[r1 + x0] = if k == 2 { g } else { 0.0 };
+                    if full_rows {
+                        d[r1 + x0] = if k == 2 { gs } else { 0.0 };
                         if x0 + 1 < w {
-                            d[r1 + x0 + 1] = if k == 3 { g } else { 0.0 };
+                            d[r1 + x0 + 1] = if k == 3 { gs } else { 0.0 };
                         }
                     }
                 }

@@ -138,9 +138,7 @@ pub fn conv3x3_with(
         ConvPath::Direct => x.apply_op3(
             &w,
             &b,
-            direct::Conv3x3 {
-                alpha: alpha.map(|a| a as f32),
-            },
+            direct::Conv3x3::new(alpha.map(|a| a as f32), w.track_op()),
         ),
         _ => {
             let z = x.apply_op3(
