@@ -102,6 +102,8 @@ pub struct BenchReport {
     pub train_gflops: f64,
     pub inference_gflops: f64,
     pub macs: Macs,
+    /// Which ops ran: "fast" (needle's kernels) or "candle" (stock; NEEDLE_KERNELS=candle).
+    pub kernels: String,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -224,5 +226,6 @@ pub fn run(
         train_gflops: macs.train_iteration_flops(cfg.batch) / train_s / 1e9,
         inference_gflops: 2.0 * macs.gated_pass() as f64 / infer_s / 1e9,
         macs,
+        kernels: format!("{:?}", crate::model::ops::backend()).to_lowercase(),
     })
 }

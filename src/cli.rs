@@ -74,6 +74,10 @@ pub struct BenchArgs {
     pub preset: Vec<String>,
     #[arg(long, default_value = "rgb")]
     pub channels: String,
+    /// Also scaled variants of the paper's table, as WIDTH@WxH (e.g. 0.125@128x96), to choose
+    /// a preset by measurement.
+    #[arg(long, value_delimiter = ',')]
+    pub scaled: Vec<String>,
     /// Timed training iterations (after one warm-up).
     #[arg(long, default_value_t = 5)]
     pub iterations: usize,
@@ -396,6 +400,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
     let store = rt.block_on(ws.store())?;
     rt.block_on(ws.recover_runs(&store))?;
     let dev = device()?;
+    needle::model::kernels::tune_allocator();
     // Input errors (a bad flag, no data, an unknown class) exit 2; the rest exit 1.
     let bad = |e: EngineError| -> anyhow::Error {
         match e {
@@ -721,20 +726,43 @@ fn plot_losses_cmd(a: PlotLossesArgs) -> Result<()> {
 fn bench_cmd(a: BenchArgs) -> Result<()> {
     let channels = parse_channels(&a.channels)?;
     let dev = device()?;
+    needle::model::kernels::tune_allocator();
+    let mut presets = Vec::new();
     for name in &a.preset {
-        let preset = Preset::by_name(name).ok_or_else(|| {
+        presets.push(Preset::by_name(name).ok_or_else(|| {
             BadInput(format!(
                 "unknown preset {name:?} (known: {})",
                 Preset::names().join(", ")
             ))
-        })?;
+        })?);
+    }
+    for spec in &a.scaled {
+        let bad = || {
+            BadInput(format!(
+                "--scaled {spec:?}: expected WIDTH@WxH, e.g. 0.125@128x96"
+            ))
+        };
+        let (m, size) = spec.split_once('@').ok_or_else(bad)?;
+        let (w, h) = size.split_once('x').ok_or_else(bad)?;
+        let (m, w, h): (f64, usize, usize) = (
+            m.parse().map_err(|_| bad())?,
+            w.parse().map_err(|_| bad())?,
+            h.parse().map_err(|_| bad())?,
+        );
+        let mut p = Preset::scaled(&format!("scaled-{spec}"), m, w, h);
+        p.lr = Preset::cpu().lr;
+        p.validate().map_err(|e| BadInput(e.to_string()))?;
+        presets.push(p);
+    }
+    for preset in presets {
         let r = needle::bench::run(&preset, channels, a.iterations.max(1), a.frames, &dev)?;
+
         if a.json {
             println!("{}", serde_json::to_string(&r)?);
         } else {
             println!(
-                "{} ({}x{}, {}, {} parameters, batch {}):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, needle vector cached)\n  4000 iterations     {:>9.1} min",
-                r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch,
+                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, needle vector cached)\n  4000 iterations     {:>9.1} min",
+                r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch, r.kernels,
                 r.train_iteration_s, r.train_gflops, r.inference_ms, r.inference_gflops,
                 r.train_iteration_s * 4000.0 / 60.0
             );

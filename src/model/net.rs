@@ -188,21 +188,26 @@ impl OneShotNet {
         let (mut pool3, mut pool4, mut stack6) = (None, None, None);
         for (k, convs) in self.stacks.iter().enumerate() {
             for c in convs {
-                x = ops::leaky_relu(&ops::conv3x3(&x, &c.w, &c.b)?, alpha)?;
+                x = ops::conv3x3_lrelu(&x, &c.w, &c.b, alpha)?;
             }
-            x = match gates {
-                Gates::Off => x,
-                Gates::Slices(g) => ops::gate(&x, &g[k])?,
-                Gates::Uniform(s) if *s == 1.0 => x,
-                Gates::Uniform(s) => x.affine(*s, 0.0)?,
-            };
             if k == 5 {
+                // Stack 6's gated output feeds the decoder too, so it is kept whole.
+                x = match gates {
+                    Gates::Slices(g) => ops::gate(&x, &g[k])?,
+                    _ => uniform_gate(x, gates)?,
+                };
                 if let Some(r) = rb(&mut rng) {
                     x = ops::dropout(&x, drop, r)?;
                 }
                 stack6 = Some(x.clone());
+                x = ops::max_pool2x2(&x)?;
+            } else {
+                x = match gates {
+                    // The gate and the pool in one pass: the gated map is never stored.
+                    Gates::Slices(g) => ops::gate_max_pool2x2(&x, &g[k])?,
+                    _ => ops::max_pool2x2(&uniform_gate(x, gates)?)?,
+                };
             }
-            x = ops::max_pool2x2(&x)?;
             match k {
                 2 => pool3 = Some(x.clone()),
                 3 => pool4 = Some(x.clone()),
@@ -331,6 +336,14 @@ impl OneShotNet {
         rng: Option<&mut Rng>,
     ) -> Result<Tensor, ModelError> {
         Ok(min_max_normalize(&self.segment_raw(x, gate, rng)?)?)
+    }
+}
+
+/// The gate of a pass without a needle: none (the needle pass) or one value for every filter.
+fn uniform_gate(x: Tensor, gates: &Gates) -> candle_core::Result<Tensor> {
+    match gates {
+        Gates::Uniform(s) if *s != 1.0 => x.affine(*s, 0.0),
+        _ => Ok(x),
     }
 }
 

@@ -1,15 +1,62 @@
 //! The layer interface of the network: every heavy op the model runs goes through these
 //! functions, and nothing else in `model` calls candle's convolutions or pooling directly.
 //!
-//! **This is the seam where fast kernels plug in.** Stock candle is slow on CPU (its conv2d
-//! input gradient is a naive transposed-convolution loop), so a faster implementation can
-//! replace the body of a function here (for example a `CustomOp` with its own backward)
-//! without touching the network. Each function is differentiable, works on NCHW f32 (f64 in
-//! tests) and on any `Device`; shapes are checked and a mismatch is an error, not a panic.
+//! **This is the seam where the fast kernels plug in.** Stock candle is slow on CPU (its
+//! conv2d input gradient is a naive transposed-convolution loop); [`super::kernels`] has
+//! custom ops with their own backward passes. Each function here checks shapes, then runs
+//! the [`Backend`] in force: `Fast` (the default where the kernels are available; they fall
+//! back to candle's ops on other devices and dtypes) or `Candle` (stock ops: the reference,
+//! chosen with `NEEDLE_KERNELS=candle` or [`with_backend`]). Each function is differentiable,
+//! works on NCHW f32 (f64 in tests) and on any `Device`; a mismatch is an error, not a panic.
+
+use std::cell::Cell;
+use std::sync::OnceLock;
 
 use candle_core::{bail, DType, Result, Tensor};
 
+use super::kernels;
 use crate::domain::Rng;
+
+/// Which implementation the ops use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// candle's stock ops.
+    Candle,
+    /// needle's CPU kernels ([`super::kernels`]).
+    Fast,
+}
+
+thread_local! {
+    static OVERRIDE: Cell<Option<Backend>> = const { Cell::new(None) };
+}
+
+/// The process default: `NEEDLE_KERNELS=candle|fast`, else `Fast` where available.
+fn default_backend() -> Backend {
+    static DEFAULT: OnceLock<Backend> = OnceLock::new();
+    *DEFAULT.get_or_init(|| match std::env::var("NEEDLE_KERNELS").as_deref() {
+        Ok("candle") => Backend::Candle,
+        _ if kernels::is_available() => Backend::Fast,
+        _ => Backend::Candle,
+    })
+}
+
+/// The backend in force on this thread.
+pub fn backend() -> Backend {
+    OVERRIDE.with(|o| o.get()).unwrap_or_else(default_backend)
+}
+
+/// Runs `f` with `b` as this thread's backend (the model's ops run on the calling thread,
+/// so a training run or a test can pin one without touching others).
+pub fn with_backend<R>(b: Backend, f: impl FnOnce() -> R) -> R {
+    let prev = OVERRIDE.with(|o| o.replace(Some(b)));
+    let r = f();
+    OVERRIDE.with(|o| o.set(prev));
+    r
+}
+
+fn fast() -> bool {
+    backend() == Backend::Fast
+}
 
 fn check_bias(w_out: usize, b: &Tensor) -> Result<()> {
     let n = b.dims1()?;
@@ -27,14 +74,27 @@ pub fn conv3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     if (kh, kw) != (3, 3) {
         bail!("conv3x3 got a {kh}x{kw} kernel")
     }
+    if fast() {
+        check_conv(x, w, b, 1)?;
+        return kernels::conv3x3(x, w, b);
+    }
     conv(x, w, b, 1)
 }
 
-/// General convolution, stride 1, with bias; `padding` zeros on every side (0 = VALID).
-///
-/// x `[B, Cin, H, W]`, w `[Cout, Cin, kh, kw]`, b `[Cout]` →
-/// `[B, Cout, H + 2p − kh + 1, W + 2p − kw + 1]`.
-pub fn conv(x: &Tensor, w: &Tensor, b: &Tensor, padding: usize) -> Result<Tensor> {
+/// [`conv3x3`] then [`leaky_relu`], fused into one pass by the fast kernels.
+pub fn conv3x3_lrelu(x: &Tensor, w: &Tensor, b: &Tensor, alpha: f64) -> Result<Tensor> {
+    let (_, _, kh, kw) = w.dims4()?;
+    if (kh, kw) != (3, 3) {
+        bail!("conv3x3 got a {kh}x{kw} kernel")
+    }
+    if fast() {
+        check_conv(x, w, b, 1)?;
+        return kernels::conv3x3_lrelu(x, w, b, alpha);
+    }
+    leaky_relu(&conv(x, w, b, 1)?, alpha)
+}
+
+fn check_conv(x: &Tensor, w: &Tensor, b: &Tensor, padding: usize) -> Result<()> {
     let (_, cin, h, wd) = x.dims4()?;
     let (cout, wcin, kh, kw) = w.dims4()?;
     if cin != wcin {
@@ -43,7 +103,19 @@ pub fn conv(x: &Tensor, w: &Tensor, b: &Tensor, padding: usize) -> Result<Tensor
     if h + 2 * padding < kh || wd + 2 * padding < kw {
         bail!("conv: {kh}x{kw} kernel is larger than the padded {h}x{wd} input")
     }
-    check_bias(cout, b)?;
+    check_bias(cout, b)
+}
+
+/// General convolution, stride 1, with bias; `padding` zeros on every side (0 = VALID).
+///
+/// x `[B, Cin, H, W]`, w `[Cout, Cin, kh, kw]`, b `[Cout]` →
+/// `[B, Cout, H + 2p − kh + 1, W + 2p − kw + 1]`.
+pub fn conv(x: &Tensor, w: &Tensor, b: &Tensor, padding: usize) -> Result<Tensor> {
+    check_conv(x, w, b, padding)?;
+    if fast() {
+        return kernels::conv(x, w, b, padding);
+    }
+    let cout = w.dims4()?.0;
     let y = x.conv2d(w, padding, 1, 1, 1)?;
     y.broadcast_add(&b.reshape((1, cout, 1, 1))?)
 }
@@ -71,6 +143,9 @@ pub fn conv_transpose(
         bail!("conv_transpose: stride {stride} / padding {padding} leave no output")
     }
     check_bias(cout, b)?;
+    if fast() {
+        return kernels::conv_transpose(x, w, b, stride, padding);
+    }
     let y = x.conv_transpose2d(w, padding, 0, stride, 1)?;
     y.broadcast_add(&b.reshape((1, cout, 1, 1))?)
 }
@@ -83,6 +158,9 @@ pub fn conv_transpose(
 /// (at every tied maximum, which only happens on exactly equal values) and 0 elsewhere.
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
+    if fast() {
+        return kernels::max_pool2x2(x);
+    }
     let mut x = x.clone();
     if h % 2 == 1 {
         let pad = Tensor::full(-1e30f32, (b, c, 1, w), x.device())?.to_dtype(x.dtype())?;
@@ -102,6 +180,9 @@ pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
 
 /// Leaky ReLU `max(x, αx)` for 0 ≤ α < 1, as one op (candle_nn's is five).
 pub fn leaky_relu(x: &Tensor, alpha: f64) -> Result<Tensor> {
+    if fast() {
+        return kernels::leaky_relu(x, alpha);
+    }
     x.maximum(&x.affine(alpha, 0.0)?)
 }
 
@@ -113,7 +194,24 @@ pub fn gate(x: &Tensor, g: &Tensor) -> Result<Tensor> {
     if gc != c || (gb != b && gb != 1) {
         bail!("gate is [{gb}, {gc}], the feature map is [{b}, {c}, ..]")
     }
+    if fast() {
+        return kernels::gate(x, &g.broadcast_as((b, c))?.contiguous()?);
+    }
     x.broadcast_mul(&g.reshape((gb, c, 1, 1))?)
+}
+
+/// [`gate`] then [`max_pool2x2`], fused by the fast kernels (the full-size gated map is
+/// never stored).
+pub fn gate_max_pool2x2(x: &Tensor, g: &Tensor) -> Result<Tensor> {
+    let (b, c, _, _) = x.dims4()?;
+    let (gb, gc) = g.dims2()?;
+    if gc != c || (gb != b && gb != 1) {
+        bail!("gate is [{gb}, {gc}], the feature map is [{b}, {c}, ..]")
+    }
+    if fast() {
+        return kernels::gate_max_pool2x2(x, &g.broadcast_as((b, c))?.contiguous()?);
+    }
+    max_pool2x2(&gate(x, g)?)
 }
 
 /// Inverted dropout: each element is zeroed with probability `p` and the rest are scaled by

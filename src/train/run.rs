@@ -361,3 +361,57 @@ fn mean_pickup_error(pred: &Tensor, pairs: &[Pair], set: &TrainSet) -> Result<f3
     }
     Ok(sum / pairs.len().max(1) as f32)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ops::{with_backend, Backend};
+    use crate::model::preset::{Channels, Preset};
+
+    fn curve(backend: Backend) -> Vec<[Option<f32>; 4]> {
+        with_backend(backend, || {
+            let dev = Device::Cpu;
+            let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/fixture");
+            let set =
+                TrainSet::from_dataset(&fixture, &Preset::tiny(), Channels::Rgb, &dev).unwrap();
+            let mut cfg = TrainConfig::new(Preset::tiny(), Channels::Rgb);
+            cfg.iterations = 12;
+            cfg.checkpoint_every = 1000;
+            cfg.lr = 1e-3;
+            let dir = tempfile::tempdir().unwrap();
+            let stop = AtomicBool::new(false);
+            let mut losses = Vec::new();
+            train(&cfg, &set, dir.path(), false, &stop, &dev, None, &mut |e| {
+                if let TrainEvent::Iteration { losses: l, .. } = e {
+                    losses.push(l);
+                }
+            })
+            .unwrap();
+            losses
+        })
+    }
+
+    #[test]
+    fn fast_kernels_give_candles_loss_curve() {
+        let (fast, stock) = (curve(Backend::Fast), curve(Backend::Candle));
+        assert_eq!(fast.len(), 12);
+        let rel: Vec<f32> = fast
+            .iter()
+            .zip(&stock)
+            .map(|(a, b)| {
+                (0..4)
+                    .map(|k| {
+                        let (a, b) = (a[k].unwrap(), b[k].unwrap());
+                        (a - b).abs() / b.abs().max(1e-3)
+                    })
+                    .fold(0.0, f32::max)
+            })
+            .collect();
+        // The first step sees identical weights: only the order of fp32 sums differs.
+        assert!(rel[0] < 1e-4, "first iteration differs by {}", rel[0]);
+        // Adam's normalised steps then amplify those last-bit differences a little each
+        // iteration (its update is ±lr wherever a gradient is tiny): 12 steps stay within 1 %.
+        let worst = rel.iter().copied().fold(0.0, f32::max);
+        assert!(worst < 1e-2, "relative differences per iteration: {rel:?}");
+    }
+}
