@@ -11,7 +11,7 @@
 //! Rows are processed in chunks sized to stay in L2; chunks are shared out across threads.
 //!
 //! - input gradient = the same forward kernel on the padded output gradient with the kernel
-//!   flipped and transposed (w'[ci][co][t] = w[co][ci][8 − t]);
+//!   flipped and transposed (`w'[ci][co][t] = w[co][ci][8 − t]`);
 //! - weight gradient: per (3 output channels, 1 input channel) all 9 taps in 27 registers,
 //!   summed over the pixels of a chunk, so each loaded input vector feeds 3·9 FMAs;
 //! - bias gradient: summed while the output gradient is padded; with the fused leaky ReLU

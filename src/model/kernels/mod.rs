@@ -2,23 +2,30 @@
 //! their own backward passes (so they are differentiable through candle's autograd).
 //!
 //! What this module owns: the public op functions below (the contract `src/model/ops.rs`
-//! dispatches to), their fall-back to candle's stock ops on non-CPU devices and non-f32
-//! dtypes, and the benchmark of the network's layer stack (`bench`). It owns no model
-//! structure, no parameters and no IO.
+//! dispatches to: [`conv3x3`], [`conv3x3_lrelu`], [`conv`], [`conv_transpose`],
+//! [`max_pool2x2`], [`leaky_relu`], [`gate`], the fused [`gate_max_pool2x2`],
+//! [`is_available`]), their fall-back to candle's stock ops on non-CPU devices and non-f32
+//! dtypes, [`tune_allocator`], an opt-in per-kernel [`profile`], and the benchmark of the
+//! network's layer stack ([`bench`](mod@bench)). It owns no model structure, no parameters and no IO.
 //!
 //! Submodules:
 //! - [`elementwise`]: leaky ReLU, the per-sample-per-channel gate, 2x2 max pooling (TF SAME,
-//!   gradient to the argmax: candle's `max_pool2d` backward wrongly scales it by 1/4).
-//! - [`gemm_conv`]: im2col / col2im + the `gemm` crate: any small kernel (1x1, the head's
-//!   VALID kxk), the 3x3 convs on small images with many channels, and the transposed convs.
+//!   gradient to the argmax: candle's `max_pool2d` backward wrongly scales it by 1/4), gate +
+//!   pool fused, and the padding / scratch-buffer helpers.
+//! - [`gemm_conv`]: im2col / col2im + the `gemm` crate (AVX-512 micro-kernels): any small
+//!   kernel (1x1, the head's VALID kxk), the 3x3 convs on maps narrower than 16, and the
+//!   transposed convs; small maps batch all images into one product.
 //! - [`direct`]: the AVX-512 direct 3x3 convolution (forward, input gradient, weight
-//!   gradient), NCHW, vectorised along W, register-blocked over output channels: at the
+//!   gradient), NCHW, vectorised along W, register-blocked over 8 output channels: at the
 //!   network's small channel counts on big images im2col+GEMM is memory bound (the column
-//!   matrix is 9x the input), while this kernel reads each input vector once per 8 outputs.
-//! - [`reference`]: the same ops built from candle's stock ops (the baseline and test oracle).
-//! - [`bench`]: `bench_stack` and `matmul_ceiling_gflops`.
+//!   matrix is 9x the input), while this kernel reads each input vector once per 8 outputs
+//!   (measured 3.5x faster than im2col+GEMM at 8→8 on 192x256).
+//! - [`reference`](mod@reference): the same ops built from candle's stock ops (the baseline and test oracle).
+//! - [`bench`](mod@bench): [`bench::bench_stack`], [`bench::bench_conv_layers`],
+//!   [`bench::matmul_ceiling_gflops`].
 //!
-//! Algorithm choices and the measurements behind them are in `bench/KERNELS.md`.
+//! All parallel loops run on candle's own CPU thread pool (not rayon's; see `threads`). Algorithm
+//! choices and the measurements behind them are in `bench/KERNELS.md`.
 
 pub mod bench;
 pub mod direct;
@@ -85,7 +92,7 @@ pub fn choose_conv3x3_path(w: usize) -> ConvPath {
 }
 
 /// 3x3 convolution, stride 1, padding 1 (SAME), with bias.
-/// `x`: [B, Cin, H, W], `w`: [Cout, Cin, 3, 3], `b`: [Cout] → [B, Cout, H, W].
+/// `x`: `[B, Cin, H, W]`, `w`: `[Cout, Cin, 3, 3]`, `b`: `[Cout]` → `[B, Cout, H, W]`.
 pub fn conv3x3(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     conv3x3_with(x, w, b, None, ConvPath::Auto)
 }
