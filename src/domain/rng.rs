@@ -124,9 +124,6 @@ mod tests {
             acc[r.below(6)] += 1;
             acc
         });
-        assert!(
-            counts.iter().all(|&c| (850..1150).contains(&c)),
-            "{counts:?}"
-        );
+        assert!(counts.iter().all(|&c| (850..1150).contains(&c)), "{counts:?}");
     }
 }
