@@ -147,7 +147,11 @@ async fn swaps_under_concurrent_inference_never_fail_and_tag_the_model_active_at
     // A swap every few milliseconds: promote B, roll back to A, and again.
     let mut swaps = 0;
     let t = Instant::now();
-    while swaps < 60 || t.elapsed() < Duration::from_millis(500) {
+    // Until enough frames have run across the swaps (a loaded machine is slower, so the
+    // stop is a count, with a generous cap, not a duration).
+    while (swaps < 60 || results.lock().unwrap().len() < 60)
+        && t.elapsed() < Duration::from_secs(120)
+    {
         if swaps % 2 == 0 {
             e.promote(b, Origin::Tui, "swap").await.unwrap();
         } else {

@@ -95,11 +95,13 @@ pub struct Dataset {
 impl Dataset {
     pub fn open(root: &Path) -> Result<Self, DataError> {
         let index = root.join(DATASET_FILE);
-        let text = std::fs::read_to_string(&index).map_err(|e| {
-            DataError::Io(format!("cannot read {}: {e}", index.display()))
-        })?;
+        let text = std::fs::read_to_string(&index)
+            .map_err(|e| DataError::Io(format!("cannot read {}: {e}", index.display())))?;
         let meta: DatasetMeta = serde_json::from_str(&text).map_err(|e| {
-            DataError::Invalid(format!("{} is not a needle dataset index: {e}", index.display()))
+            DataError::Invalid(format!(
+                "{} is not a needle dataset index: {e}",
+                index.display()
+            ))
         })?;
         Self::from_meta(root, meta)
     }
@@ -127,7 +129,10 @@ impl Dataset {
             }
             s.circles(&classes)?;
             if s.width == 0 || s.height == 0 {
-                return Err(DataError::Invalid(format!("scene {} has a zero size", s.id)));
+                return Err(DataError::Invalid(format!(
+                    "scene {} has a zero size",
+                    s.id
+                )));
             }
         }
         Ok(Self {
@@ -177,7 +182,14 @@ mod tests {
 
     #[test]
     fn paths_that_leave_the_folder_are_refused() {
-        for bad in ["../x.png", "/etc/passwd", "a/../../b", "", "a\\..\\b", "c:\\x"] {
+        for bad in [
+            "../x.png",
+            "/etc/passwd",
+            "a/../../b",
+            "",
+            "a\\..\\b",
+            "c:\\x",
+        ] {
             assert!(check_relative(bad).is_err(), "{bad}");
         }
         for good in ["rgb/000001.png", "./x.png", "a/b/c.jpg"] {

@@ -55,9 +55,7 @@ pub fn sniff(bytes: &[u8]) -> Result<ImageFormat, DataError> {
     } else if bytes.is_empty() {
         Err(DataError::Invalid("the file is empty".into()))
     } else {
-        Err(DataError::Unsupported(
-            "not a PNG or JPEG image".into(),
-        ))
+        Err(DataError::Unsupported("not a PNG or JPEG image".into()))
     }
 }
 
@@ -100,7 +98,9 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<DynamicImage, DataE
     l.max_alloc = Some(limits.max_alloc);
     reader.limits(l);
     guarded(|| reader.decode())?.map_err(|e| match e {
-        image::ImageError::Limits(e) => DataError::TooLarge(format!("the image exceeds a limit: {e}")),
+        image::ImageError::Limits(e) => {
+            DataError::TooLarge(format!("the image exceeds a limit: {e}"))
+        }
         e => DataError::Invalid(format!("the image is corrupt or truncated: {e}")),
     })
 }
@@ -140,8 +140,8 @@ pub fn write_depth(path: &Path, width: u32, height: u32, mm: &[u16]) -> Result<(
 }
 
 fn read_limited(path: &Path, limits: &DecodeLimits) -> Result<Vec<u8>, DataError> {
-    let meta = std::fs::metadata(path)
-        .map_err(|e| DataError::Io(format!("{}: {e}", path.display())))?;
+    let meta =
+        std::fs::metadata(path).map_err(|e| DataError::Io(format!("{}: {e}", path.display())))?;
     if meta.len() > limits.max_file_bytes {
         return Err(DataError::TooLarge(format!(
             "{}: the file is {} bytes, more than the limit of {}",
@@ -196,7 +196,10 @@ mod tests {
             assert!(decode(&full[..cut], &l).is_err(), "cut {cut}");
         }
         assert!(matches!(decode(b"", &l), Err(DataError::Invalid(_))));
-        assert!(matches!(decode(b"GIF89a....", &l), Err(DataError::Unsupported(_))));
+        assert!(matches!(
+            decode(b"GIF89a....", &l),
+            Err(DataError::Unsupported(_))
+        ));
         assert!(decode(&[0xFF, 0xD8, 0xFF, 0xE0], &l).is_err());
     }
 
@@ -206,7 +209,10 @@ mod tests {
             max_side: 16,
             ..DecodeLimits::default()
         };
-        assert!(matches!(decode(&png(17, 4), &l), Err(DataError::TooLarge(_))));
+        assert!(matches!(
+            decode(&png(17, 4), &l),
+            Err(DataError::TooLarge(_))
+        ));
         // A header that claims 100000x100000 with no pixel data behind it.
         let mut bomb = png(1, 1);
         bomb[16..20].copy_from_slice(&100_000u32.to_be_bytes());

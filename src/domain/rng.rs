@@ -124,6 +124,9 @@ mod tests {
             acc[r.below(6)] += 1;
             acc
         });
-        assert!(counts.iter().all(|&c| (850..1150).contains(&c)), "{counts:?}");
+        assert!(
+            counts.iter().all(|&c| (850..1150).contains(&c)),
+            "{counts:?}"
+        );
     }
 }
