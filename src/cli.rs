@@ -754,6 +754,13 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
         p.validate().map_err(|e| BadInput(e.to_string()))?;
         presets.push(p);
     }
+    // The machine's f32 matrix-product ceiling, measured now, beside the achieved figures.
+    let ceiling = needle::model::kernels::bench::matmul_ceiling_gflops();
+    if a.json {
+        println!("{}", serde_json::json!({"matmul_ceiling_gflops": ceiling}));
+    } else {
+        println!("f32 matrix-product ceiling of this machine (2048³, gemm): {ceiling:.0} GFLOP/s");
+    }
     for preset in presets {
         let r = needle::bench::run(&preset, channels, a.iterations.max(1), a.frames, &dev)?;
 
@@ -761,9 +768,10 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             println!("{}", serde_json::to_string(&r)?);
         } else {
             println!(
-                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, needle vector cached)\n  4000 iterations     {:>9.1} min",
+                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s, {:.2} of the ceiling)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, {:.2} of the ceiling; needle vector cached)\n  4000 iterations     {:>9.1} min",
                 r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch, r.kernels,
-                r.train_iteration_s, r.train_gflops, r.inference_ms, r.inference_gflops,
+                r.train_iteration_s, r.train_gflops, r.train_gflops / ceiling, r.inference_ms,
+                r.inference_gflops, r.inference_gflops / ceiling,
                 r.train_iteration_s * 4000.0 / 60.0
             );
         }
