@@ -377,3 +377,27 @@ fn eval_json_report_and_bad_holdouts() {
         assert_clean_failure(&o, 2, "no model");
     }
 }
+
+#[test]
+fn a_fresh_machine_segments_with_the_bundled_model() {
+    // An empty home and no --model: the bundled model answers, and no workspace is made.
+    let tmp = tempfile::tempdir().unwrap();
+    let empty = tmp.path().join("nothing-here");
+    let (n, h) = pair();
+    let o = needle(
+        &empty,
+        &[
+            "segment",
+            "--needle",
+            n.to_str().unwrap(),
+            "--haystack",
+            h.to_str().unwrap(),
+            "--json",
+        ],
+    );
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert!(v["model"].as_str().unwrap().starts_with("bundled"), "{v}");
+    assert!(v["instances"].is_array());
+    assert!(!empty.exists());
+}
