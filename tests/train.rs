@@ -285,3 +285,53 @@ fn ctrl_c_saves_a_checkpoint_stops_with_130_and_resumes() {
     );
     assert_eq!(ev.iter().filter(|e| e["event"] == "iteration").count(), 2);
 }
+
+#[test]
+fn depth_channel_and_the_other_weightings_train() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = fixture();
+    for (weighting, tasks) in [("kgc", "1-3"), ("equal", "1"), ("aux", "1-4")] {
+        let home = tmp.path().join(weighting);
+        let o = needle(
+            &home,
+            &[
+                "train",
+                "--preset",
+                "tiny",
+                "--channels",
+                "rgbd",
+                "--iterations",
+                "3",
+                "--json",
+                "--weighting",
+                weighting,
+                "--tasks",
+                tasks,
+                "--data",
+                data.to_str().unwrap(),
+            ],
+        );
+        assert!(o.status.success(), "{weighting}: {}", stderr(&o));
+        let ev = events(&stdout(&o));
+        let its: Vec<_> = ev.iter().filter(|e| e["event"] == "iteration").collect();
+        assert_eq!(its.len(), 3);
+        // Only the asked-for tasks have losses.
+        let on: Vec<bool> = (0..4).map(|k| !its[0]["losses"][k].is_null()).collect();
+        let want: Vec<bool> = match tasks {
+            "1" => vec![true, false, false, false],
+            "1-3" => vec![true, true, true, false],
+            _ => vec![true; 4],
+        };
+        assert_eq!(on, want, "{weighting}");
+        let model = ev.iter().find(|e| e["event"] == "model").unwrap();
+        let card: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(
+                home.join(model["file"].as_str().unwrap())
+                    .with_extension("json"),
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(card["config"]["channels"], "rgbd");
+    }
+}
