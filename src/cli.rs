@@ -310,15 +310,11 @@ fn import_cmd(home: &std::path::Path, a: ImportArgs) -> Result<()> {
         .map_err(|e| BadInput(e.to_string()))?;
     let ws = Workspace::open(home)?;
     let rt = runtime()?;
-    let source = match format {
-        Format::Needle => ImageSource::Import,
-        _ => ImageSource::Import,
-    };
     let summary = rt.block_on(async {
         let store = ws.store().await?;
         let mut shown = 0usize;
         let s = ws
-            .import(&store, items, source, &mut |s| {
+            .import(&store, items, ImageSource::Import, &mut |s| {
                 for p in &s.problems[shown..] {
                     eprintln!("needle: {p}");
                 }

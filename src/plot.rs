@@ -13,7 +13,8 @@ pub struct PlotError(pub String);
 
 static FONT: &[u8] = include_bytes!("../static/fonts/DejaVuSans.ttf");
 
-fn ensure_font() {
+/// Registers the bundled font as "sans-serif" for plotters (once per process).
+pub fn ensure_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);

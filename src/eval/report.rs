@@ -9,7 +9,6 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 
 use image::{Rgb, RgbImage};
 use plotters::prelude::*;
@@ -29,17 +28,10 @@ pub const PAPER_ONE_SHOT_PICKUP: f64 = 0.8753;
 pub const PAPER_RETRAINED_ACCURACY: f64 = 0.94;
 pub const PAPER_RETRAINED_PICKUP: f64 = 0.9777;
 
-static FONT: Once = Once::new();
 const FONT_NAME: &str = "sans-serif";
 
 fn register_font() {
-    FONT.call_once(|| {
-        let _ = plotters::style::register_font(
-            FONT_NAME,
-            FontStyle::Normal,
-            include_bytes!("../../static/fonts/DejaVuSans.ttf"),
-        );
-    });
+    crate::plot::ensure_font();
 }
 
 fn plot_err<E: std::fmt::Display>(e: E) -> EvalError {
