@@ -889,7 +889,6 @@ impl Engine {
         let rt = self.inner.rt.clone();
         // The validation fifth is left out by the training loop itself (the run's
         // `split_seed`, set to the gate's seed when the job starts).
-        let exclude: Vec<i64> = Vec::new();
         let run_id = run.id;
         let events = self.inner.events.clone();
         let mut on_event = |e: TrainEvent| {
@@ -905,7 +904,7 @@ impl Engine {
             run,
             cfg,
             resume,
-            TrainData::Store { exclude: &exclude },
+            TrainData::Store { exclude: &[] },
             stop,
             self.device(),
             origin,

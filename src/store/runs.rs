@@ -251,32 +251,6 @@ impl Store {
         Ok(row)
     }
 
-    /// At startup: a run still `running` belongs to a process that died (one process runs
-    /// training); mark each `interrupted`, with an event. Returns them.
-    pub async fn mark_interrupted_runs(&self, origin: Origin) -> Result<Vec<RunRow>> {
-        let mut tx = self.write().await?;
-        let rows: Vec<RunRow> = sqlx::query_as(
-            "UPDATE training_runs SET status = 'interrupted', updated_at = ?
-             WHERE status = 'running'
-             RETURNING *",
-        )
-        .bind(now_ms())
-        .fetch_all(&mut *tx)
-        .await?;
-        for row in &rows {
-            append_event(
-                &mut tx,
-                "train.interrupted",
-                origin,
-                &format!("run:{}", row.id),
-                &json!({ "iterations_done": row.iterations_done }),
-            )
-            .await?;
-        }
-        tx.commit().await?;
-        Ok(rows)
-    }
-
     /// Marks one `running` run `interrupted` (its process is known to be gone: the caller
     /// checked the run's lock). `None` when the run was no longer running.
     pub async fn mark_run_interrupted(&self, id: i64, origin: Origin) -> Result<Option<RunRow>> {

@@ -631,15 +631,18 @@ async fn the_story_of_a_workspace() {
     assert_eq!(resumed.status, RunStatus::Running);
     assert!(resumed.finished_at.is_none());
     // The process "dies"; the next start finds the run still running.
-    let interrupted = store.mark_interrupted_runs(Origin::Engine).await.unwrap();
-    assert_eq!(interrupted.len(), 1);
-    assert_eq!(interrupted[0].id, run3.id);
-    assert_eq!(interrupted[0].status, RunStatus::Interrupted);
-    assert!(store
-        .mark_interrupted_runs(Origin::Engine)
+    let interrupted = store
+        .mark_run_interrupted(run3.id, Origin::Engine)
         .await
         .unwrap()
-        .is_empty());
+        .expect("the running run is marked");
+    assert_eq!(interrupted.id, run3.id);
+    assert_eq!(interrupted.status, RunStatus::Interrupted);
+    assert!(store
+        .mark_run_interrupted(run3.id, Origin::Engine)
+        .await
+        .unwrap()
+        .is_none());
     let runs = store.runs().await.unwrap();
     assert_eq!(
         runs.iter().map(|r| r.id).collect::<Vec<_>>(),
@@ -1115,7 +1118,11 @@ async fn reopening_keeps_the_data_and_migrates_once() {
             .unwrap();
         assert_eq!(migrations, MIGRATOR.iter().count() as i64);
         // The run the "dead" process left is found and marked.
-        let _ = store.mark_interrupted_runs(Origin::Engine).await.unwrap();
+        let last = store.last_run().await.unwrap().unwrap();
+        let _ = store
+            .mark_run_interrupted(last.id, Origin::Engine)
+            .await
+            .unwrap();
         assert_eq!(
             store.last_run().await.unwrap().unwrap().status,
             RunStatus::Interrupted
