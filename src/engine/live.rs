@@ -105,6 +105,11 @@ impl LiveHandle {
         self.selection.store(Arc::new(class_ids));
     }
 
+    /// The classes looked for now (empty = all with a prototype).
+    pub fn selection(&self) -> Vec<i64> {
+        self.selection.load_full().as_ref().clone()
+    }
+
     pub fn stats(&self) -> LiveStats {
         let c = &self.counters;
         LiveStats {

@@ -291,6 +291,8 @@ struct Inner {
     startup: Mutex<Vec<EngineEvent>>,
     opening: std::sync::atomic::AtomicBool,
     started: Instant,
+    /// The shared camera: one live loop that every front end reads (see [`Engine::camera`]).
+    camera: Mutex<Option<Arc<LiveHandle>>>,
 }
 
 impl Engine {
@@ -330,6 +332,7 @@ impl Engine {
                 startup: Mutex::new(Vec::new()),
                 opening: std::sync::atomic::AtomicBool::new(true),
                 started: Instant::now(),
+                camera: Mutex::new(None),
             }),
         };
         engine.load_prototypes().await?;
@@ -434,6 +437,45 @@ impl Engine {
             origin,
         });
         Ok(f)
+    }
+
+    /// Starts the shared camera: the one live loop whose frames and results the terminal
+    /// app, the web page and the robot API all read. A camera already running is stopped
+    /// first (its threads end when the last reader drops its handle).
+    pub fn start_camera(
+        &self,
+        source: Box<dyn FrameSource>,
+        class_ids: Vec<i64>,
+    ) -> Result<Arc<LiveHandle>> {
+        let live = Arc::new(self.start_live(source, class_ids)?);
+        let old = self
+            .inner
+            .camera
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .replace(live.clone());
+        drop(old);
+        Ok(live)
+    }
+
+    /// The shared camera, when one was started.
+    pub fn camera(&self) -> Option<Arc<LiveHandle>> {
+        self.inner
+            .camera
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Stops the shared camera (at shutdown).
+    pub fn stop_camera(&self) {
+        let old = self
+            .inner
+            .camera
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        drop(old);
     }
 
     /// Seconds since the engine opened.
