@@ -62,7 +62,10 @@ pub use job::{
 pub use live::{LiveHandle, LiveResult};
 pub use registry::{ActiveRecord, ModelHandle};
 pub use segment::{CropBox, Detection, Instance, PrototypeImage, PrototypeInfo, Segmentation};
-pub use source::{FolderSource, FrameSource, SequenceSource, SourceFrame, SynthSource};
+pub use source::{
+    from_spec as camera_from_spec, FolderSource, FrameSource, SequenceSource, SourceFrame,
+    SynthSource,
+};
 
 /// The engine's errors: one clear sentence each.
 #[derive(Debug, thiserror::Error)]

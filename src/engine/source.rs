@@ -308,3 +308,65 @@ impl FrameSource for SynthSource {
         format!("synthetic scenes, seed {}", self.seed)
     }
 }
+
+/// Opens a source from the command line's `--camera` spelling:
+/// `synth` (the demo default), `synth:SEED`, `folder:DIR` (a camera program writes into
+/// DIR; only files that appear after the start), `sequence:DIR` (DIR's images in a loop, at
+/// 10 frames per second) or `sequence:DIR@FPS`.
+pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
+    let bad = || {
+        EngineError::Invalid(format!(
+            "unknown camera {spec:?}: use synth, synth:SEED, folder:DIR, sequence:DIR or sequence:DIR@FPS"
+        ))
+    };
+    let (kind, arg) = match spec.split_once(':') {
+        Some((k, a)) => (k, Some(a)),
+        None => (spec, None),
+    };
+    match (kind, arg) {
+        ("synth", None) => Ok(Box::new(SynthSource::demo())),
+        ("synth", Some(seed)) => {
+            let seed: u64 = seed.parse().map_err(|_| bad())?;
+            let demo = SynthSource::demo();
+            Ok(Box::new(SynthSource::new(demo.cfg, seed, 10.0)))
+        }
+        ("folder", Some(dir)) if !dir.is_empty() => Ok(Box::new(FolderSource::new(
+            Path::new(dir),
+            Duration::from_millis(100),
+        )?)),
+        ("sequence", Some(rest)) if !rest.is_empty() => {
+            let (dir, fps) = match rest.rsplit_once('@') {
+                Some((d, f)) => (d, f.parse::<f64>().map_err(|_| bad())?),
+                None => (rest, 10.0),
+            };
+            Ok(Box::new(SequenceSource::from_dir(Path::new(dir), fps)?))
+        }
+        _ => Err(bad()),
+    }
+}
+
+#[cfg(test)]
+mod spec_tests {
+    use super::*;
+
+    #[test]
+    fn camera_specs() {
+        assert!(from_spec("synth").unwrap().describe().contains("seed 2019"));
+        assert!(from_spec("synth:7").unwrap().describe().contains("seed 7"));
+        for bad in [
+            "",
+            "webcam",
+            "synth:x",
+            "folder:",
+            "sequence:",
+            "sequence:d@x",
+        ] {
+            let e = from_spec(bad).err().expect(bad).to_string();
+            assert!(e.contains("camera") || e.contains("cannot"), "{bad}: {e}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        assert!(from_spec(&format!("folder:{}", dir.path().display())).is_ok());
+        // An empty folder cannot be a sequence.
+        assert!(from_spec(&format!("sequence:{}", dir.path().display())).is_err());
+    }
+}
