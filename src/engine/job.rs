@@ -8,7 +8,8 @@
 //!
 //! The gate promotes a candidate only if it loads (sha256, shapes, no NaN: `modelfile::load`),
 //! has the expected configuration (preset and channels), and scores at least as well as the
-//! active model (within a margin) on the same validation split, judged by a [`Judge`].
+//! active model (within a margin) on the same validation split, judged by a [`Judge`]
+//! (by default [`EvalJudge`]: the evaluation's metrics, the paper's accuracy compared).
 //! Otherwise the candidate is rejected with the reason. Both are events and audit entries.
 //!
 //! [`prepare_new_run`], [`prepare_resume`] and [`execute_run`] are the shared part of a
@@ -18,18 +19,18 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use serde::Serialize;
 use serde_json::json;
 use tokio::runtime::Handle;
 use tokio::sync::watch;
 
 use super::{Engine, EngineError, EngineEvent, Result};
-use crate::data::prepare::prepare;
 use crate::data::Frame;
-use crate::domain::geometry::target_mask;
-use crate::domain::{Circle, ClassId, ClassTable};
-use crate::model::net::input_tensor;
+use crate::domain::Circle;
+use crate::eval::{
+    evaluate, split_protocol_with_needles, EvalData, EvalOptions, Protocol, ProtocolOptions,
+};
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::modelfile::{self, LoadedModel, ModelCard};
 use crate::store::{ModelRow, ModelState, NewModel, Origin, RunRow, RunStatus, Store};
@@ -376,178 +377,154 @@ pub async fn register_file(
         .await?)
 }
 
-/// The labelled frames a gate compares models on, at frame resolution (each model
-/// prepares them at its own input size), with one needle image per class.
+/// The gate's validation split: every confirmed frame of the store, and the evaluation
+/// protocol of the re-training case over them (`eval::split_protocol`: the fifth of
+/// [`crate::domain::split::split_80_20`] that training jobs leave out, by the engine's
+/// `validation_seed`; needles and haystacks both from that fifth). Frames are kept at
+/// their own size: each judged model prepares them at its input size.
 pub struct ValidationSet {
-    pub classes: ClassTable,
-    /// (image id, frame, circles in frame pixels).
-    pub frames: Vec<(i64, Frame, Vec<Circle>)>,
-    /// (class, image id of the needle, needle frame).
-    pub needles: Vec<(ClassId, i64, Frame)>,
-    pub max_pairs: usize,
+    pub data: EvalData,
+    /// `None` when the split has no (haystack, needle) query to ask.
+    pub protocol: Option<Protocol>,
+    /// The store ids of the validation frames.
+    pub frame_ids: Vec<i64>,
 }
 
 impl ValidationSet {
-    /// The (haystack index, needle index) pairs judged: each validation frame with each
-    /// class it shows that has a needle from another image, in order, at most `max_pairs`.
-    pub fn pairs(&self) -> Vec<(usize, usize)> {
-        let mut out = Vec::new();
-        for (h, (id, _, circles)) in self.frames.iter().enumerate() {
-            let mut seen: Vec<ClassId> = Vec::new();
-            for c in circles {
-                if seen.contains(&c.class) {
-                    continue;
-                }
-                seen.push(c.class);
-                if let Some(n) = self
-                    .needles
-                    .iter()
-                    .position(|(k, nid, _)| *k == c.class && nid != id)
-                {
-                    out.push((h, n));
-                }
-            }
-        }
-        out.truncate(self.max_pairs);
-        out
-    }
-
     pub fn is_empty(&self) -> bool {
-        self.pairs().is_empty()
+        self.protocol.as_ref().is_none_or(|p| p.queries.is_empty())
     }
 }
 
-/// Scores a model on a validation split; higher is better.
-pub trait Judge: Send + Sync {
-    fn score(&self, model: &LoadedModel, split: &ValidationSet) -> Result<f64>;
+/// What a judge found: the score the gate compares (higher is better) and the metrics
+/// shown beside it (stored on the model row, sent with the `judged` event).
+#[derive(Debug, Clone, Serialize)]
+pub struct Judgement {
+    pub score: f64,
+    pub metrics: serde_json::Value,
 }
 
-/// Mean soft IoU of the Task 1 map (needle in haystack) against the needle class's circles.
-/// A stand-in for the evaluation branch's metrics.
-pub struct SoftIouJudge;
+/// Scores a model on a validation split.
+pub trait Judge: Send + Sync {
+    fn judge(&self, model: &LoadedModel, split: &ValidationSet) -> Result<Judgement>;
+}
 
-impl Judge for SoftIouJudge {
-    fn score(&self, model: &LoadedModel, split: &ValidationSet) -> Result<f64> {
+/// The evaluation's own metrics ([`crate::eval::evaluate`], as `needle eval` computes them
+/// without `--holdout`): the score is the paper's accuracy; the metrics are the report's
+/// summary (accuracy, the code's accuracy, IoU, pickup success, the needle-agnostic baseline
+/// and the switch test), so that every model considered for a swap is judged by them.
+pub struct EvalJudge;
+
+impl Judge for EvalJudge {
+    fn judge(&self, model: &LoadedModel, split: &ValidationSet) -> Result<Judgement> {
+        let protocol = split.protocol.as_ref().ok_or_else(|| {
+            EngineError::Invalid("the validation split has no (haystack, needle) query".into())
+        })?;
         let cfg = model.net.config();
-        let (w, h) = (cfg.preset.input_width, cfg.preset.input_height);
         let device = model
             .varmap
             .all_vars()
             .first()
             .map(|v| v.device().clone())
             .unwrap_or(Device::Cpu);
-        let input = |f: &Frame| -> Result<(Tensor, crate::data::prepare::Prepared)> {
-            let p = prepare(f, w, h);
-            let depth = match cfg.channels {
-                Channels::Rgbd => Some(p.depth.as_deref().ok_or_else(|| {
-                    EngineError::Invalid(
-                        "an rgbd model needs depth on every validation frame".into(),
-                    )
-                })?),
-                Channels::Rgb => None,
-            };
-            let x = input_tensor(&p.rgb, depth, p.width, p.height, cfg.channels, &device)?;
-            Ok((x, p))
+        let ev = |e: crate::eval::EvalError| EngineError::Invalid(e.to_string());
+        let scenes = split
+            .data
+            .load(
+                &protocol.scenes(),
+                cfg.preset.input_width,
+                cfg.preset.input_height,
+                cfg.channels,
+                &device,
+            )
+            .map_err(ev)?;
+        let opts = EvalOptions {
+            examples: 0,
+            ..Default::default()
         };
-        let pairs = split.pairs();
-        if pairs.is_empty() {
-            return Err(EngineError::Invalid(
-                "the validation split has no (haystack, needle) pairs".into(),
+        let out =
+            evaluate(&model.net, &scenes, protocol, split.data.classes(), &opts).map_err(ev)?;
+        let metrics = out.report.summary();
+        let main = out
+            .report
+            .main()
+            .ok_or_else(|| EngineError::Invalid("the validation split asked no query".into()))?;
+        if main.soft_iou.is_some_and(|v| !v.is_finite()) {
+            return Err(EngineError::Model(
+                "the model's belief map contains NaN".into(),
             ));
         }
-        let mut vectors: Vec<Option<Tensor>> = vec![None; split.needles.len()];
-        let mut total = 0.0f64;
-        for &(hi, ni) in &pairs {
-            let v = match &vectors[ni] {
-                Some(v) => v.clone(),
-                None => {
-                    let (x, _) = input(&split.needles[ni].2)?;
-                    let v = model.net.needle_vector(&x, None)?;
-                    vectors[ni] = Some(v.clone());
-                    v
-                }
-            };
-            let (_, frame, circles) = &split.frames[hi];
-            let (x, p) = input(frame)?;
-            let class = split.needles[ni].0;
-            let net_circles: Vec<Circle> = circles.iter().map(|c| p.to_net(c)).collect();
-            let target = target_mask(&net_circles, w, h, |c| c == class);
-            let pred = model
-                .net
-                .segment(&x, Some(&v), None)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
-            let (mut i, mut u) = (0f64, 0f64);
-            for (pv, tv) in pred.iter().zip(&target.data) {
-                let (pv, tv) = (*pv as f64, *tv as f64);
-                if !pv.is_finite() {
-                    return Err(EngineError::Model(
-                        "the model's belief map contains NaN".into(),
-                    ));
-                }
-                i += pv * tv;
-                u += pv + tv - pv * tv;
-            }
-            total += (i + 1e-6) / (u + 1e-6);
-        }
-        Ok(total / pairs.len() as f64)
+        let score = main.accuracy.unwrap_or(0.0);
+        Ok(Judgement { score, metrics })
     }
 }
 
 impl Engine {
-    /// The validation split of the store's labelled frames (blocking: decodes images).
-    fn validation_set_blocking(&self) -> Result<(ValidationSet, Vec<i64>)> {
+    /// The validation split of the store's confirmed frames (blocking: decodes images).
+    fn validation_set_blocking(&self) -> Result<ValidationSet> {
         let o = &self.inner.opts;
         let (classes, frames) = self
             .inner
             .rt
             .block_on(self.inner.ws.labeled_frames(&self.inner.store, true))?;
-        let ids: Vec<String> = frames.iter().map(|f| format!("image {}", f.0)).collect();
-        let (_, held) = crate::domain::split::split_80_20(&ids, o.validation_seed);
-        let mut val = Vec::new();
-        let mut rest = Vec::new();
-        for (i, f) in frames.into_iter().enumerate() {
-            if held.binary_search(&i).is_ok() {
-                val.push(f);
-            } else {
-                rest.push(f);
-            }
-        }
-        if val.is_empty() && !rest.is_empty() {
-            val.push(rest.remove(0));
-        }
-        let val_ids: Vec<i64> = val.iter().map(|f| f.0).collect();
-        // Needles: the class's prototype if it has one, else the labelled image with the
-        // fewest circles that shows the class (training images first).
+        let store_ids: Vec<i64> = frames.iter().map(|f| f.0).collect();
+        let ids: Vec<String> = store_ids.iter().map(|id| format!("image {id}")).collect();
+        let (train_side, held) = crate::domain::split::split_80_20(&ids, o.validation_seed);
+        let frame_ids = held.iter().map(|&i| store_ids[i]).collect();
+        let mut scenes: Vec<(String, Frame, Vec<Circle>)> = frames
+            .into_iter()
+            .zip(&ids)
+            .map(|((_, f, c), id)| (id.clone(), f, c))
+            .collect();
+        // The prototypes are the operator's needles: one part each, asked with first.
         let protos = self.inner.prototypes.load_full();
-        let mut needles = Vec::new();
-        for k in classes.ids() {
-            let name = classes.name(k).unwrap_or_default();
-            if let Some(p) = protos
-                .values()
-                .find(|p| p.class_name.eq_ignore_ascii_case(name))
-            {
-                needles.push((k, p.image_id, p.frame.clone()));
+        let mut proto_idx = Vec::new();
+        for p in protos.values() {
+            let Some(k) = classes.id(&p.class_name) else {
                 continue;
-            }
-            let best = rest
-                .iter()
-                .chain(val.iter())
-                .filter(|(_, _, c)| c.iter().any(|c| c.class == k))
-                .min_by_key(|(id, _, c)| (c.len(), *id));
-            if let Some((id, f, _)) = best {
-                needles.push((k, *id, f.clone()));
-            }
+            };
+            let (w, h) = (p.frame.width() as f32, p.frame.height() as f32);
+            let circle = Circle {
+                class: k,
+                x: w / 2.0,
+                y: h / 2.0,
+                radius: w.min(h) / 2.0,
+            };
+            proto_idx.push(scenes.len());
+            scenes.push((
+                format!("prototype {}", p.image_id),
+                p.frame.clone(),
+                vec![circle],
+            ));
         }
-        Ok((
-            ValidationSet {
-                classes,
-                frames: val,
-                needles,
-                max_pairs: o.max_validation_pairs,
-            },
-            val_ids,
-        ))
+        let data = EvalData::Frames {
+            classes,
+            frames: scenes,
+        };
+        let infos = data
+            .scene_classes()
+            .map_err(|e| EngineError::Invalid(e.to_string()))?;
+        let popts = ProtocolOptions {
+            max_queries: Some(o.max_validation_pairs.max(1)),
+            ..Default::default()
+        };
+        // Needles: the validation fifth's single-part frames and the prototypes; a workspace
+        // with neither for its kinds asks with training-side frames too. A split without a
+        // query (too few labelled frames) is not an error here: the gate says what that
+        // means for the candidate.
+        let protocol =
+            split_protocol_with_needles(&infos, &ids, o.validation_seed, &popts, &proto_idx)
+                .or_else(|_| {
+                    let mut pool = proto_idx.clone();
+                    pool.extend_from_slice(&train_side);
+                    split_protocol_with_needles(&infos, &ids, o.validation_seed, &popts, &pool)
+                })
+                .ok();
+        Ok(ValidationSet {
+            data,
+            protocol,
+            frame_ids,
+        })
     }
 
     /// Judges a candidate against the active model and promotes or rejects it.
@@ -605,30 +582,49 @@ impl Engine {
                 .reject(candidate_id, "its card lists no classes".into(), None, None)
                 .await;
         }
-        let (cand, cand_score, active_score, n) = self
+        let (cand, cand_j, active_j, n) = self
             .blocking(move |e| {
-                let (val, ids) = e.validation_set_blocking()?;
+                let val = e.validation_set_blocking()?;
+                let n = val.frame_ids.len();
                 if val.is_empty() {
-                    return Ok((cand, None, None, ids.len()));
+                    return Ok((cand, None, None, n));
                 }
                 let judge = e.inner.judge.clone();
-                let c = judge.score(&cand, &val);
-                let a = active.as_ref().map(|a| judge.score(&a.model, &val));
-                let c = match c {
-                    Ok(s) => Some(s),
+                let c = match judge.judge(&cand, &val) {
+                    Ok(j) => j,
                     Err(err) => {
                         tracing::warn!("judging candidate {candidate_id} failed: {err}");
-                        Some(f64::NAN)
+                        Judgement {
+                            score: f64::NAN,
+                            metrics: json!({ "error": err.to_string() }),
+                        }
                     }
                 };
-                let a = a.and_then(|r| r.ok());
-                Ok((cand, c, a, ids.len()))
+                let a = active
+                    .as_ref()
+                    .and_then(|a| judge.judge(&a.model, &val).ok());
+                Ok((cand, Some(c), a, n))
             })
             .await?;
+        let cand_score = cand_j.as_ref().map(|j| j.score);
+        let active_score = active_j.as_ref().map(|j| j.score);
+        if let Some(j) = &cand_j {
+            let m = json!({ "validation": j.metrics, "validation_frames": n });
+            if let Err(e) = self
+                .inner
+                .store
+                .set_model_metrics(candidate_id, &m.to_string())
+                .await
+            {
+                tracing::warn!("could not store the metrics of model {candidate_id}: {e}");
+            }
+        }
         self.emit(EngineEvent::Judged {
             model_id: candidate_id,
             candidate_score: cand_score,
             active_score,
+            candidate_metrics: cand_j.map(|j| j.metrics),
+            active_metrics: active_j.map(|j| j.metrics),
             validation_frames: n,
         });
         let margin = self.inner.opts.gate_margin;
@@ -638,7 +634,7 @@ impl Engine {
                 return self
                     .reject(
                         candidate_id,
-                        "its validation score is not a number".into(),
+                        "its validation metrics could not be computed (NaN or a failed evaluation)".into(),
                         cand_score,
                         active_score,
                     )
@@ -649,7 +645,7 @@ impl Engine {
                     .reject(
                         candidate_id,
                         format!(
-                            "it scored {c:.4} on the validation split, below the active model's {a:.4} (margin {margin})"
+                            "its validation accuracy {c:.4} is below the active model's {a:.4} (margin {margin})"
                         ),
                         cand_score,
                         active_score,
@@ -657,13 +653,13 @@ impl Engine {
                     .await
             }
             (Some(c), Some(a)) => format!(
-                "it scored {c:.4} on the validation split against the active model's {a:.4} (margin {margin})"
+                "its validation accuracy {c:.4} is at least the active model's {a:.4} (margin {margin})"
             ),
             (Some(c), None) if !has_active => {
-                format!("first model of this workspace (validation score {c:.4})")
+                format!("first model of this workspace (validation accuracy {c:.4})")
             }
             (Some(c), None) => format!(
-                "it scored {c:.4}; the active model could not be scored on the validation split"
+                "its validation accuracy is {c:.4}; the active model could not be judged on the validation split"
             ),
             (None, _) if !has_active => "first model of this workspace".into(),
             (None, _) => {

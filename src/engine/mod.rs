@@ -56,8 +56,8 @@ use crate::train::{TrainError, TrainEvent};
 use crate::workspace::{Workspace, WorkspaceError};
 
 pub use job::{
-    execute_run, prepare_new_run, prepare_resume, register_file, GateDecision, JobEnd, Judge,
-    RunEnd, SoftIouJudge, TrainData, TrainOptions, ValidationSet,
+    execute_run, prepare_new_run, prepare_resume, register_file, EvalJudge, GateDecision, JobEnd,
+    Judge, Judgement, RunEnd, TrainData, TrainOptions, ValidationSet,
 };
 pub use live::{LiveHandle, LiveResult};
 pub use registry::{ActiveRecord, ModelHandle};
@@ -174,6 +174,9 @@ pub enum EngineEvent {
         model_id: i64,
         candidate_score: Option<f64>,
         active_score: Option<f64>,
+        /// The evaluation summaries (`EvalReport::summary`) side by side.
+        candidate_metrics: Option<serde_json::Value>,
+        active_metrics: Option<serde_json::Value>,
         validation_frames: usize,
     },
     Promoted {
@@ -304,7 +307,7 @@ impl Engine {
     /// see [`registry`]). Never fails because of a bad model file: it says so and serves
     /// another, or none.
     pub async fn open(home: &Path, opts: EngineOptions) -> Result<Engine> {
-        Self::open_with_judge(home, opts, Arc::new(SoftIouJudge)).await
+        Self::open_with_judge(home, opts, Arc::new(EvalJudge)).await
     }
 
     /// [`Engine::open`] with another [`Judge`] for the gate.

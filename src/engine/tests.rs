@@ -312,6 +312,16 @@ async fn the_gate_rejects_worse_nan_and_wrong_shape_models_and_keeps_the_active_
     assert!(d.reason.starts_with("first model"), "{}", d.reason);
     let good_score = d.candidate_score.unwrap();
     assert!(good_score > 0.0);
+    // The gate judges by the evaluation's metrics, stored on the model and sent along.
+    let m = e.store().model(good).await.unwrap().metrics;
+    let v = &m["validation"];
+    assert_eq!(v["accuracy"].as_f64(), Some(good_score), "{m}");
+    for k in ["switch", "baseline_accuracy", "iou", "pickup_success"] {
+        assert!(v.get(k).is_some(), "{k} missing in {m}");
+    }
+    let mut seen = drain(&mut rx);
+    assert!(seen.iter().any(|x| matches!(x,
+        EngineEvent::Judged { model_id, candidate_metrics: Some(_), .. } if *model_id == good)));
 
     // Worse: zero weights give an empty belief map.
     let zeros = add_model(&e, Weights::Zeros).await;
@@ -368,7 +378,8 @@ async fn the_gate_rejects_worse_nan_and_wrong_shape_models_and_keeps_the_active_
         assert_eq!(m.state, ModelState::Rejected);
         assert!(m.reason.is_some_and(|r| !r.is_empty()));
     }
-    let ev = drain(&mut rx);
+    seen.extend(drain(&mut rx));
+    let ev = seen;
     assert_eq!(
         ev.iter()
             .filter(|x| matches!(x, EngineEvent::Rejected { .. }))

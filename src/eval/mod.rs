@@ -13,8 +13,8 @@ pub mod run;
 pub mod scenes;
 
 pub use protocol::{
-    all_pairs, holdout_protocol, parse_holdout, split_80_20, split_protocol, HoldoutSpec, Mode,
-    Protocol, ProtocolOptions, Query, QueryKind,
+    all_pairs, holdout_protocol, parse_holdout, split_80_20, split_protocol,
+    split_protocol_with_needles, HoldoutSpec, Mode, Protocol, ProtocolOptions, Query, QueryKind,
 };
 pub use run::{evaluate, EvalOptions, EvalOutcome, EvalReport, HookState, Segmenter};
 pub use scenes::{EvalData, EvalScene};

@@ -331,6 +331,40 @@ pub fn split_protocol<S: AsRef<str>>(
     Ok(p)
 }
 
+/// [`split_protocol`] with more needles to ask with: `extra_needles` (indices into `scenes`
+/// past the split's `ids`, such as the workspace's prototypes, or training-side images)
+/// join the evaluation fifth's single-part images in the needle pool. The haystacks are
+/// the evaluation fifth's, as in [`split_protocol`].
+pub fn split_protocol_with_needles<S: AsRef<str>>(
+    scenes: &[Vec<ClassId>],
+    ids: &[S],
+    seed: u64,
+    opts: &ProtocolOptions,
+    extra_needles: &[usize],
+) -> Result<Protocol, EvalError> {
+    if ids.len() > scenes.len() || extra_needles.iter().any(|&i| i >= scenes.len()) {
+        return Err(EvalError::Data("a needle index is past the scenes".into()));
+    }
+    let (_, eval) = split_80_20(ids, seed);
+    let haystacks: Vec<usize> = eval
+        .iter()
+        .copied()
+        .filter(|&i| scenes[i].len() >= 2)
+        .collect();
+    let mut pool = eval.clone();
+    pool.extend_from_slice(extra_needles);
+    pool.sort_unstable();
+    pool.dedup();
+    let p = build(Mode::Split, scenes, &[], haystacks, &pool, seed, opts);
+    if p.queries.is_empty() {
+        return Err(EvalError::Data(
+            "the evaluation fifth of the data has no haystack with a needle of one of its kinds"
+                .into(),
+        ));
+    }
+    Ok(p)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -531,6 +565,27 @@ mod tests {
             assert_eq!(q.kind, QueryKind::Known);
         }
         assert!(p.holdout.is_empty());
+    }
+
+    #[test]
+    fn extra_needles_join_the_pool_but_haystacks_stay_in_the_fifth() {
+        // 40 multi-part frames (no needle among them) and 3 prototypes after them.
+        let mut s: Vec<Vec<ClassId>> = (0..40u32).map(|i| c(&[i % 3, (i + 1) % 3])).collect();
+        let ids: Vec<String> = (0..40).map(|i| i.to_string()).collect();
+        assert!(split_protocol(&s, &ids, 1, &Default::default()).is_err());
+        for k in 0..3 {
+            s.push(c(&[k]));
+        }
+        let extra = [40, 41, 42];
+        let p = split_protocol_with_needles(&s, &ids, 1, &Default::default(), &extra).unwrap();
+        let (_, ev) = split_80_20(&ids, 1);
+        assert!(!p.queries.is_empty());
+        for q in &p.queries {
+            assert!(ev.contains(&q.haystack));
+            assert!(extra.contains(&q.needle));
+            assert_eq!(s[q.needle], vec![q.class]);
+        }
+        assert!(split_protocol_with_needles(&s, &ids, 1, &Default::default(), &[99]).is_err());
     }
 
     #[test]
