@@ -84,6 +84,16 @@ pub struct BenchArgs {
     /// Timed inference frames.
     #[arg(long, default_value_t = 20)]
     pub frames: usize,
+    /// Instead: the live engine's frame rate and a front end's request latency, alone and
+    /// while a training job runs (the bundled model, the synthetic camera, a throw-away home).
+    #[arg(long)]
+    pub live: bool,
+    /// Seconds per phase of --live.
+    #[arg(long, default_value_t = 15.0)]
+    pub live_seconds: f64,
+    /// The model --live serves (default the bundled one).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }
@@ -720,6 +730,9 @@ fn plot_losses_cmd(a: PlotLossesArgs) -> Result<()> {
 }
 
 fn bench_cmd(a: BenchArgs) -> Result<()> {
+    if a.live {
+        return bench_live_cmd(a);
+    }
     let channels = parse_channels(&a.channels)?;
     let dev = device()?;
     needle::model::kernels::tune_allocator();
@@ -771,6 +784,57 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
                 r.train_iteration_s * 4000.0 / 60.0
             );
         }
+    }
+    Ok(())
+}
+
+fn bench_live_cmd(a: BenchArgs) -> Result<()> {
+    let model = a
+        .model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(BUNDLED_MODEL));
+    if !model.is_file() {
+        return Err(BadInput(format!(
+            "{} not found: run needle bench --live from the source tree, or name a model with --model",
+            model.display()
+        ))
+        .into());
+    }
+    let fixture = PathBuf::from("datasets/fixture");
+    if !fixture.join("dataset.json").is_file() {
+        return Err(BadInput(
+            "datasets/fixture not found: run needle bench --live from the source tree".into(),
+        )
+        .into());
+    }
+    needle::model::kernels::tune_allocator();
+    let home = std::env::temp_dir().join(format!("needle-bench-live-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&home);
+    let rt = runtime()?;
+    let secs = a.live_seconds.clamp(1.0, 600.0);
+    let r = rt.block_on(needle::engine::livebench::live_bench(
+        &home, &model, &fixture, secs,
+    ));
+    drop(rt);
+    let _ = std::fs::remove_dir_all(&home);
+    let r = r?;
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "live engine: {} ({} preset), synthetic camera {}x{}, one prototype",
+        r.model, r.preset, r.frame.0, r.frame.1
+    );
+    for p in &r.phases {
+        let train = p
+            .train_iterations_per_s
+            .map(|t| format!(", training {t:.2} it/s"))
+            .unwrap_or_default();
+        println!(
+            "  {:<20} {:>6.1} frames/s segmented ({} in, {} dropped as stale){train}\n  {:<20} front-end request p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms ({} requests)",
+            p.name, p.fps, p.frames_in, p.frames_dropped, "", p.probe_p50_ms, p.probe_p99_ms, p.probe_max_ms, p.probes
+        );
     }
     Ok(())
 }

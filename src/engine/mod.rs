@@ -30,6 +30,7 @@
 mod instances;
 pub mod job;
 pub mod live;
+pub mod livebench;
 mod registry;
 mod segment;
 pub mod source;

@@ -271,6 +271,10 @@ impl SynthSource {
         }
     }
 
+    pub fn config(&self) -> &SynthConfig {
+        &self.cfg
+    }
+
     /// The demo default: 320x240 scenes (haystacks mostly) at 10 frames per second.
     pub fn demo() -> Self {
         Self::new(
