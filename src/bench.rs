@@ -149,6 +149,7 @@ pub fn run(
             id: format!("n{k}"),
             input: rand_input(&mut rng)?,
             circles: vec![circle(k, w as f32 / 2.0, h as f32 / 2.0)],
+            needle: None,
         });
         samples.push(Sample {
             id: format!("h{k}"),
@@ -157,6 +158,7 @@ pub fn run(
                 circle(k, w as f32 * 0.25, h as f32 * 0.3),
                 circle((k + 1) % 6, w as f32 * 0.7, h as f32 * 0.6),
             ],
+            needle: None,
         });
     }
     let set = TrainSet {

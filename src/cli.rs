@@ -198,6 +198,10 @@ pub struct TrainArgs {
     /// Evaluate every N iterations on a small fixed validation set (learning curves).
     #[arg(long, default_value_t = 0)]
     pub eval_every: u64,
+    /// Crop each needle around its part, F circle diameters high (as a prototype box does);
+    /// default: the whole single-part image, as in the paper.
+    #[arg(long, value_name = "F")]
+    pub needle_crop: Option<f32>,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -439,6 +443,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         cfg.seed = a.seed;
         cfg.checkpoint_every = a.checkpoint_every;
         cfg.split_seed = (!a.all_data).then_some(a.split_seed);
+        cfg.needle_crop = a.needle_crop;
         if let Some(b) = a.batch {
             cfg.batch = b;
         }
@@ -547,6 +552,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 cfg.preset.input_width,
                 cfg.preset.input_height,
                 cfg.channels,
+                cfg.needle_crop,
                 &dev,
             )
             .map_err(|e| BadInput(format!("--eval-every: {e}")))?,
@@ -832,8 +838,8 @@ fn bench_live_cmd(a: BenchArgs) -> Result<()> {
             .map(|t| format!(", training {t:.2} it/s"))
             .unwrap_or_default();
         println!(
-            "  {:<20} {:>6.1} frames/s segmented ({} in, {} dropped as stale){train}\n  {:<20} front-end request p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms ({} requests)",
-            p.name, p.fps, p.frames_in, p.frames_dropped, "", p.probe_p50_ms, p.probe_p99_ms, p.probe_max_ms, p.probes
+            "  {:<20} {:>6.1} frames/s segmented, {:.1} ms each ({} in, {} dropped as stale){train}\n  {:<20} front-end request p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms ({} requests)",
+            p.name, p.fps, p.segment_p50_ms, p.frames_in, p.frames_dropped, "", p.probe_p50_ms, p.probe_p99_ms, p.probe_max_ms, p.probes
         );
     }
     Ok(())
@@ -1082,7 +1088,14 @@ fn eval_one(
     let cfg = resolved.model.net.config().clone();
     let (w, h) = (cfg.preset.input_width, cfg.preset.input_height);
     let scenes = data
-        .load(&protocol.scenes(), w, h, cfg.channels, dev)
+        .load(
+            &protocol.scenes(),
+            w,
+            h,
+            cfg.channels,
+            resolved.model.card.needle_crop(),
+            dev,
+        )
         .map_err(eval_err)?;
     let opts = ev::EvalOptions {
         batch: a.batch.max(1),

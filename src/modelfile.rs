@@ -33,6 +33,17 @@ pub struct ModelCard {
     pub created_ms: i64,
 }
 
+impl ModelCard {
+    /// The needle crop the model was trained with (`TrainConfig::needle_crop`): needles
+    /// shown to it are cropped the same way.
+    pub fn needle_crop(&self) -> Option<f32> {
+        self.training
+            .get("needle_crop")
+            .and_then(|v| v.as_f64())
+            .map(|f| f as f32)
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ModelFileError {
     #[error("{0}")]

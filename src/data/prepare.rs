@@ -143,3 +143,95 @@ mod tests {
         assert_eq!(r, vec![20]);
     }
 }
+
+/// The part of `frame` inside the box (x, y, width, height), which must lie inside it:
+/// colour and, where present, depth.
+pub fn crop(frame: &Frame, x: u32, y: u32, width: u32, height: u32) -> Frame {
+    let rgb = imageops::crop_imm(&frame.rgb, x, y, width, height).to_image();
+    let full = (frame.width() * frame.height()) as usize;
+    let depth = frame.depth.as_ref().filter(|d| d.len() == full).map(|d| {
+        let w = frame.width() as usize;
+        let mut out = Vec::with_capacity((width * height) as usize);
+        for row in y..y + height {
+            let r = row as usize * w;
+            out.extend_from_slice(&d[r + x as usize..r + (x + width) as usize]);
+        }
+        out
+    });
+    Frame { rgb, depth }
+}
+
+/// A needle cropped around its part, as an operator draws a box around the part when they
+/// capture a prototype: a box of `factor` circle diameters in height, of the network's
+/// aspect ratio (`aspect` = width / height), centred on the circle and shifted (never
+/// shrunk, unless the frame is smaller) to stay inside the frame. Returns the crop and the
+/// circle in the crop's pixels.
+pub fn crop_around(frame: &Frame, circle: &Circle, factor: f32, aspect: f32) -> (Frame, Circle) {
+    let (fw, fh) = (frame.width() as f32, frame.height() as f32);
+    let aspect = if aspect.is_finite() && aspect > 0.0 {
+        aspect
+    } else {
+        4.0 / 3.0
+    };
+    let mut h = (factor.max(0.5) * 2.0 * circle.radius).max(8.0).min(fh);
+    let mut w = h * aspect;
+    if w > fw {
+        w = fw;
+        h = (w / aspect).min(fh);
+    }
+    let (w, h) = (w.round().max(1.0), h.round().max(1.0));
+    let x0 = (circle.x - w / 2.0).round().clamp(0.0, (fw - w).max(0.0));
+    let y0 = (circle.y - h / 2.0).round().clamp(0.0, (fh - h).max(0.0));
+    let out = crop(frame, x0 as u32, y0 as u32, w as u32, h as u32);
+    let c = Circle {
+        x: circle.x - x0,
+        y: circle.y - y0,
+        ..*circle
+    };
+    (out, c)
+}
+
+#[cfg(test)]
+mod crop_tests {
+    use super::*;
+    use crate::domain::ClassId;
+
+    fn frame(w: u32, h: u32) -> Frame {
+        Frame {
+            rgb: RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 0])),
+            depth: Some((0..w * h).map(|i| i as u16).collect()),
+        }
+    }
+
+    #[test]
+    fn crops_keep_the_aspect_and_stay_inside() {
+        let f = frame(640, 480);
+        let c = Circle {
+            class: ClassId(2),
+            x: 320.0,
+            y: 240.0,
+            radius: 20.0,
+        };
+        let (out, cc) = crop_around(&f, &c, 3.0, 4.0 / 3.0);
+        assert_eq!(out.rgb.dimensions(), (160, 120));
+        assert_eq!(
+            (cc.x, cc.y, cc.radius, cc.class),
+            (80.0, 60.0, 20.0, ClassId(2))
+        );
+        // The crop's pixels are the frame's.
+        assert_eq!(out.rgb.get_pixel(0, 0).0, [240, 180, 0]);
+        assert_eq!(out.depth.as_ref().unwrap()[0], (180 * 640 + 240) as u16);
+        // Near a corner the box shifts inside; the circle follows.
+        let corner = Circle {
+            x: 5.0,
+            y: 470.0,
+            ..c
+        };
+        let (out, cc) = crop_around(&f, &corner, 3.0, 4.0 / 3.0);
+        assert_eq!(out.rgb.dimensions(), (160, 120));
+        assert_eq!((cc.x, cc.y), (5.0, 470.0 - 360.0));
+        // A box bigger than the frame is the whole frame.
+        let (out, _) = crop_around(&frame(64, 48), &c, 50.0, 4.0 / 3.0);
+        assert_eq!(out.rgb.dimensions(), (64, 48));
+    }
+}

@@ -52,6 +52,9 @@ pub struct TrainOptions {
     pub lr: Option<f64>,
     pub seed: u64,
     pub checkpoint_every: u64,
+    /// See `TrainConfig::needle_crop`.
+    #[serde(default)]
+    pub needle_crop: Option<f32>,
 }
 
 impl Default for TrainOptions {
@@ -67,6 +70,7 @@ impl Default for TrainOptions {
             lr: None,
             seed: 1,
             checkpoint_every: 500,
+            needle_crop: None,
         }
     }
 }
@@ -81,6 +85,7 @@ impl TrainOptions {
         cfg.weighting = self.weighting.clone();
         cfg.seed = self.seed;
         cfg.checkpoint_every = self.checkpoint_every;
+        cfg.needle_crop = self.needle_crop;
         if let Some(b) = self.batch {
             cfg.batch = b;
         }
@@ -263,7 +268,9 @@ fn execute_inner(
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<RunEnd> {
     let set = match data {
-        TrainData::Dataset(dir) => TrainSet::from_dataset(dir, &cfg.preset, cfg.channels, device)?,
+        TrainData::Dataset(dir) => {
+            TrainSet::from_dataset(dir, &cfg.preset, cfg.channels, cfg.needle_crop, device)?
+        }
         TrainData::Store { exclude } => {
             let with_depth = cfg.channels == Channels::Rgbd;
             let (classes, frames) = rt.block_on(ws.labeled_frames(store, with_depth))?;
@@ -278,7 +285,14 @@ fn execute_inner(
                 .filter(|(id, _, _)| !exclude.contains(id))
                 .map(|(id, f, c)| (format!("image {id}"), f, c))
                 .collect();
-            TrainSet::from_frames(classes, &frames, &cfg.preset, cfg.channels, device)?
+            TrainSet::from_frames(
+                classes,
+                &frames,
+                &cfg.preset,
+                cfg.channels,
+                cfg.needle_crop,
+                device,
+            )?
         }
     };
     let run_dir = ws.path(&run.checkpoint_dir)?;
@@ -435,6 +449,7 @@ impl Judge for EvalJudge {
                 cfg.preset.input_width,
                 cfg.preset.input_height,
                 cfg.channels,
+                model.card.needle_crop(),
                 &device,
             )
             .map_err(ev)?;

@@ -33,6 +33,9 @@ pub struct LivePhase {
     pub probe_p99_ms: f64,
     pub probe_max_ms: f64,
     pub probes: usize,
+    /// The engine's own time per segmented frame (prepare, network, instances), median of
+    /// the results the probe saw, in ms.
+    pub segment_p50_ms: f64,
     /// Training iterations per second during the phase (when a job ran), and how many.
     pub train_iterations_per_s: Option<f64>,
     pub train_iterations: Option<u64>,
@@ -193,14 +196,22 @@ async fn phase(
     let (mut it_first, mut it_last) = (None::<(u64, Instant)>, None::<(u64, Instant)>);
     let t0 = Instant::now();
     let mut lat = Vec::new();
+    let (mut seg_ms, mut last_seq) = (Vec::new(), 0u64);
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     while t0.elapsed().as_secs_f64() < seconds {
         tick.tick().await;
         let s = Instant::now();
         let latest = live.latest();
         let _ = engine.store().count_images().await?;
-        std::hint::black_box(latest.map(|r| r.seq));
         lat.push(s.elapsed().as_secs_f64() * 1e3);
+        if let Some(r) = latest {
+            if r.seq != last_seq {
+                last_seq = r.seq;
+                if let Ok(seg) = &r.result {
+                    seg_ms.push(seg.elapsed_ms);
+                }
+            }
+        }
         while let Ok(e) = events.try_recv() {
             if let super::EngineEvent::Training {
                 progress: crate::train::TrainEvent::Iteration { iteration, .. },
@@ -223,6 +234,7 @@ async fn phase(
         _ => None,
     };
     lat.sort_by(|a, b| a.total_cmp(b));
+    seg_ms.sort_by(|a, b| a.total_cmp(b));
     Ok(LivePhase {
         name: name.into(),
         seconds: dt,
@@ -233,6 +245,7 @@ async fn phase(
         probe_p99_ms: percentile(&lat, 0.99),
         probe_max_ms: lat.last().copied().unwrap_or(f64::NAN),
         probes: lat.len(),
+        segment_p50_ms: percentile(&seg_ms, 0.5),
         train_iterations_per_s: train_rate,
         train_iterations: run.map(|_| match (it_first, it_last) {
             (Some((a, _)), Some((b, _))) => b - a + 1,

@@ -104,18 +104,7 @@ fn check_crop(frame: &Frame, c: &CropBox) -> Result<()> {
 }
 
 fn crop_frame(frame: &Frame, c: &CropBox) -> Frame {
-    let rgb = image::imageops::crop_imm(&frame.rgb, c.x, c.y, c.width, c.height).to_image();
-    let full = (frame.width() * frame.height()) as usize;
-    let depth = frame.depth.as_ref().filter(|d| d.len() == full).map(|d| {
-        let w = frame.width() as usize;
-        let mut out = Vec::with_capacity((c.width * c.height) as usize);
-        for y in c.y..c.y + c.height {
-            let row = y as usize * w;
-            out.extend_from_slice(&d[row + c.x as usize..row + (c.x + c.width) as usize]);
-        }
-        out
-    });
-    Frame { rgb, depth }
+    crate::data::prepare::crop(frame, c.x, c.y, c.width, c.height)
 }
 
 /// The network's input for a frame.

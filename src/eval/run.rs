@@ -784,6 +784,7 @@ impl HookState {
         width: usize,
         height: usize,
         channels: Channels,
+        needle_crop: Option<f32>,
         device: &candle_core::Device,
     ) -> Result<Self, EvalError> {
         let infos = data.scene_classes()?;
@@ -796,7 +797,14 @@ impl HookState {
         } else {
             super::split_protocol(&infos, &data.ids(), seed, &opts)?
         };
-        let scenes = data.load(&protocol.scenes(), width, height, channels, device)?;
+        let scenes = data.load(
+            &protocol.scenes(),
+            width,
+            height,
+            channels,
+            needle_crop,
+            device,
+        )?;
         Ok(Self {
             scenes,
             protocol,

@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 
 use super::EvalError;
 use crate::data::image_io::{self, DecodeLimits};
-use crate::data::prepare::{prepare, Prepared};
+use crate::data::prepare::{crop_around, prepare, Prepared};
 use crate::data::{Dataset, Frame};
 use crate::domain::{Circle, ClassId, ClassTable};
 use crate::model::net::input_tensor;
@@ -111,28 +111,50 @@ impl EvalData {
         }
     }
 
-    /// Loads the scenes at `indices` at `width` x `height`, keyed by index.
+    /// Loads the scenes at `indices` at `width` x `height`, keyed by index. With
+    /// `needle_crop` (the model's training setting), single-part scenes (needles) are
+    /// cropped around their part as the model's training needles were.
     pub fn load(
         &self,
         indices: &[usize],
         width: usize,
         height: usize,
         channels: Channels,
+        needle_crop: Option<f32>,
         device: &Device,
     ) -> Result<BTreeMap<usize, EvalScene>, EvalError> {
+        let aspect = width as f32 / height.max(1) as f32;
         let mut wanted: Vec<usize> = indices.to_vec();
         wanted.sort_unstable();
         wanted.dedup();
         let load_one = |&i: &usize| -> Result<(usize, EvalScene), EvalError> {
             let scene = match self {
-                EvalData::Dataset(d) => load_dataset_scene(d, i, width, height, channels, device)?,
+                EvalData::Dataset(d) => {
+                    load_dataset_scene(d, i, width, height, channels, needle_crop, device)?
+                }
                 EvalData::Frames { frames, .. } => {
                     let (id, frame, circles) = frames.get(i).ok_or_else(|| {
                         EvalError::Data(format!("scene index {i} is out of range"))
                     })?;
-                    scene_from_frame(
-                        id, frame, circles, None, None, width, height, channels, device,
-                    )?
+                    match (needle_crop, circles.as_slice()) {
+                        (Some(f), [c]) => {
+                            let (crop, cc) = crop_around(frame, c, f, aspect);
+                            scene_from_frame(
+                                id,
+                                &crop,
+                                &[cc],
+                                None,
+                                None,
+                                width,
+                                height,
+                                channels,
+                                device,
+                            )?
+                        }
+                        _ => scene_from_frame(
+                            id, frame, circles, None, None, width, height, channels, device,
+                        )?,
+                    }
                 }
             };
             Ok((i, scene))
@@ -151,6 +173,7 @@ fn load_dataset_scene(
     width: usize,
     height: usize,
     channels: Channels,
+    needle_crop: Option<f32>,
     device: &Device,
 ) -> Result<EvalScene, EvalError> {
     let s = d
@@ -192,6 +215,21 @@ fn load_dataset_scene(
     let circles = s.circles(&d.classes).map_err(data)?;
     let depth_mm: Vec<Option<f32>> = s.objects.iter().map(|o| o.depth_mm).collect();
     let frame = Frame { rgb, depth };
+    if let (Some(f), [c]) = (needle_crop, circles.as_slice()) {
+        let aspect = width as f32 / height.max(1) as f32;
+        let (crop, cc) = crop_around(&frame, c, f, aspect);
+        return scene_from_frame(
+            &s.id,
+            &crop,
+            &[cc],
+            None,
+            Some(&depth_mm),
+            width,
+            height,
+            channels,
+            device,
+        );
+    }
     scene_from_frame(
         &s.id,
         &frame,

@@ -67,6 +67,12 @@ pub struct TrainConfig {
     /// 1/5 is what `needle eval` and the swap gate judge on); `None` trains on everything.
     #[serde(default = "default_split_seed")]
     pub split_seed: Option<u64>,
+    /// Needles cropped around their part, `factor` circle diameters high (see
+    /// `data::prepare::crop_around`), as an operator's prototype box crops them; `None`:
+    /// the whole single-part image, as the paper and its code use it. The evaluation crops
+    /// its needles the same way for a model trained so.
+    #[serde(default)]
+    pub needle_crop: Option<f32>,
 }
 
 fn default_split_seed() -> Option<u64> {
@@ -88,6 +94,7 @@ impl TrainConfig {
             checkpoint_every: 500,
             keep_checkpoints: 2,
             split_seed: default_split_seed(),
+            needle_crop: None,
         }
     }
 
@@ -100,6 +107,13 @@ impl TrainConfig {
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(TrainError::Config("--lr must be a positive number".into()));
+        }
+        if let Some(f) = self.needle_crop {
+            if !(f.is_finite() && (0.5..=50.0).contains(&f)) {
+                return Err(TrainError::Config(
+                    "--needle-crop must be between 0.5 and 50 circle diameters".into(),
+                ));
+            }
         }
         if self.checkpoint_every == 0 {
             return Err(TrainError::Config(

@@ -271,6 +271,7 @@ fn masks(
     pairs: &[Pair],
     set: &TrainSet,
     pick: impl Fn(&Pair) -> (usize, Option<ClassId>),
+    needle_role: bool,
     w: usize,
     h: usize,
     device: &Device,
@@ -278,9 +279,12 @@ fn masks(
     let mut data = Vec::with_capacity(pairs.len() * w * h);
     for p in pairs {
         let (idx, class) = pick(p);
-        let m = target_mask(&set.samples[idx].circles, w, h, |c| {
-            class.is_none_or(|k| k == c)
-        });
+        let sample = if needle_role {
+            set.samples[idx].as_needle()
+        } else {
+            &set.samples[idx]
+        };
+        let m = target_mask(&sample.circles, w, h, |c| class.is_none_or(|k| k == c));
         data.extend_from_slice(&m.data);
     }
     Ok(Tensor::from_vec(data, (pairs.len(), 1, h, w), device)?)
@@ -301,30 +305,50 @@ fn step(
         built.net.config().preset.input_width,
         built.net.config().preset.input_height,
     );
-    let cat = |pick: fn(&Pair) -> usize| -> Result<Tensor, TrainError> {
-        let xs: Vec<&Tensor> = pairs.iter().map(|p| &set.samples[pick(p)].input).collect();
-        Ok(Tensor::cat(&xs, 0)?)
-    };
-    let needles = cat(|p| p.needle)?;
-    let haystacks = cat(|p| p.haystack)?;
+    let needles: Vec<&Tensor> = pairs
+        .iter()
+        .map(|p| &set.samples[p.needle].as_needle().input)
+        .collect();
+    let needles = Tensor::cat(&needles, 0)?;
+    let haystacks: Vec<&Tensor> = pairs
+        .iter()
+        .map(|p| &set.samples[p.haystack].input)
+        .collect();
+    let haystacks = Tensor::cat(&haystacks, 0)?;
     let vector = built.net.needle_vector(&needles, Some(rng))?;
 
     let mut losses: [Option<Tensor>; 4] = [None, None, None, None];
     let mut pickup_px = f32::NAN;
     if tasks.t1 {
         let pred = built.net.segment(&haystacks, Some(&vector), Some(rng))?;
-        let target = masks(pairs, set, |p| (p.haystack, Some(p.class)), w, h, device)?;
+        let target = masks(
+            pairs,
+            set,
+            |p| (p.haystack, Some(p.class)),
+            false,
+            w,
+            h,
+            device,
+        )?;
         losses[0] = Some(losses::soft_iou_loss(&pred, &target)?);
         pickup_px = mean_pickup_error(&pred, pairs, set)?;
     }
     if tasks.t2 {
         let pred = built.net.segment(&haystacks, None, Some(rng))?;
-        let target = masks(pairs, set, |p| (p.haystack, None), w, h, device)?;
+        let target = masks(pairs, set, |p| (p.haystack, None), false, w, h, device)?;
         losses[1] = Some(losses::soft_iou_loss(&pred, &target)?);
     }
     if tasks.t3 {
         let pred = built.net.segment(&needles, Some(&vector), Some(rng))?;
-        let target = masks(pairs, set, |p| (p.needle, Some(p.class)), w, h, device)?;
+        let target = masks(
+            pairs,
+            set,
+            |p| (p.needle, Some(p.class)),
+            true,
+            w,
+            h,
+            device,
+        )?;
         losses[2] = Some(losses::soft_iou_loss(&pred, &target)?);
     }
     if tasks.t4 {
@@ -372,8 +396,8 @@ mod tests {
         with_backend(backend, || {
             let dev = Device::Cpu;
             let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/fixture");
-            let set =
-                TrainSet::from_dataset(&fixture, &Preset::tiny(), Channels::Rgb, &dev).unwrap();
+            let set = TrainSet::from_dataset(&fixture, &Preset::tiny(), Channels::Rgb, None, &dev)
+                .unwrap();
             let mut cfg = TrainConfig::new(Preset::tiny(), Channels::Rgb);
             cfg.iterations = 12;
             cfg.checkpoint_every = 1000;

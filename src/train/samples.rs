@@ -21,6 +21,16 @@ pub struct Sample {
     pub input: Tensor,
     /// In network pixels.
     pub circles: Vec<Circle>,
+    /// The same image cropped around its one part, when the run crops needles: what the
+    /// needle pass and Task 3 see of it.
+    pub needle: Option<Box<Sample>>,
+}
+
+impl Sample {
+    /// What this image is when it serves as a needle.
+    pub fn as_needle(&self) -> &Sample {
+        self.needle.as_deref().unwrap_or(self)
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -44,6 +54,7 @@ impl TrainSet {
         dir: &Path,
         preset: &Preset,
         channels: Channels,
+        needle_crop: Option<f32>,
         device: &Device,
     ) -> Result<Self, TrainError> {
         let ds = Dataset::open(dir)?;
@@ -98,7 +109,15 @@ impl TrainSet {
                 None => None,
             };
             let frame = Frame { rgb, depth };
-            sample_from_frame(id.clone(), &frame, circles, preset, channels, device)
+            sample_from_frame(
+                id.clone(),
+                &frame,
+                circles,
+                preset,
+                channels,
+                needle_crop,
+                device,
+            )
         };
         let samples = parallel_map(&jobs, load)?;
         Ok(Self {
@@ -115,24 +134,51 @@ impl TrainSet {
         frames: &[(String, Frame, Vec<Circle>)],
         preset: &Preset,
         channels: Channels,
+        needle_crop: Option<f32>,
         device: &Device,
     ) -> Result<Self, TrainError> {
         let samples = parallel_map(frames, |(id, frame, circles)| {
-            sample_from_frame(id.clone(), frame, circles, preset, channels, device)
+            sample_from_frame(
+                id.clone(),
+                frame,
+                circles,
+                preset,
+                channels,
+                needle_crop,
+                device,
+            )
         })?;
         Ok(Self { classes, samples })
     }
 }
 
-/// One frame with its circles in frame pixels → a sample at network resolution.
+/// One frame with its circles in frame pixels → a sample at network resolution (with its
+/// needle crop, when `needle_crop` is set and the frame shows one part).
 pub fn sample_from_frame(
     id: String,
     frame: &Frame,
     circles: &[Circle],
     preset: &Preset,
     channels: Channels,
+    needle_crop: Option<f32>,
     device: &Device,
 ) -> Result<Sample, TrainError> {
+    let needle = match (needle_crop, circles) {
+        (Some(f), [c]) => {
+            let aspect = preset.input_width as f32 / preset.input_height as f32;
+            let (crop, cc) = crate::data::prepare::crop_around(frame, c, f, aspect);
+            Some(Box::new(sample_from_frame(
+                id.clone(),
+                &crop,
+                &[cc],
+                preset,
+                channels,
+                None,
+                device,
+            )?))
+        }
+        _ => None,
+    };
     let p = prepare(frame, preset.input_width, preset.input_height);
     let depth = match channels {
         Channels::Rgbd => Some(p.depth.as_deref().ok_or_else(|| {
@@ -147,6 +193,7 @@ pub fn sample_from_frame(
         id,
         input,
         circles: circles.iter().map(|c| p.to_net(c)).collect(),
+        needle,
     })
 }
 
@@ -178,4 +225,49 @@ pub fn parallel_map<T: Sync, R: Send>(
         out.extend(r?);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domain::ClassId;
+
+    #[test]
+    fn single_part_images_get_a_needle_crop_when_asked() {
+        let frame = Frame {
+            rgb: image::RgbImage::from_pixel(640, 480, image::Rgb([10, 20, 30])),
+            depth: None,
+        };
+        let one = [Circle {
+            class: ClassId(1),
+            x: 100.0,
+            y: 400.0,
+            radius: 37.5,
+        }];
+        let p = Preset::tiny();
+        let dev = Device::Cpu;
+        let s = sample_from_frame("a".into(), &frame, &one, &p, Channels::Rgb, Some(2.0), &dev)
+            .unwrap();
+        let n = s.needle.as_deref().expect("a needle crop");
+        assert_eq!(n.input.dims(), s.input.dims());
+        // The crop is 2 diameters (150 px) high: the part fills it, 37.5 * 48 / 150 network
+        // pixels in radius instead of 37.5 * 48 / 480 in the whole image.
+        let r = n.circles[0].radius;
+        assert!(
+            (r - 37.5 * p.input_height as f32 / 150.0).abs() < 1e-3,
+            "{r}"
+        );
+        assert!((s.circles[0].radius - 37.5 * p.input_height as f32 / 480.0).abs() < 1e-3);
+        // Centred on the part (the box did not have to shift here).
+        assert!((n.circles[0].x - p.input_width as f32 / 2.0).abs() < 0.5);
+        assert!((n.circles[0].y - p.input_height as f32 / 2.0).abs() < 0.5);
+        assert!(std::ptr::eq(s.as_needle(), n));
+        // Haystacks and runs without the option keep the whole image.
+        let two = [one[0], Circle { x: 500.0, ..one[0] }];
+        let h = sample_from_frame("b".into(), &frame, &two, &p, Channels::Rgb, Some(2.0), &dev)
+            .unwrap();
+        assert!(h.needle.is_none());
+        let w = sample_from_frame("c".into(), &frame, &one, &p, Channels::Rgb, None, &dev).unwrap();
+        assert!(w.needle.is_none() && std::ptr::eq(w.as_needle(), &w));
+    }
 }
