@@ -65,6 +65,20 @@ pub enum Command {
     Eval(EvalArgs),
     /// One-shot segmentation of two files: every instance of the needle's part in the haystack.
     Segment(SegmentArgs),
+    /// The floor terminal app: live view, prototype capture, label fixing, training, models.
+    Tui(TuiArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TuiArgs {
+    /// The camera: synth (demo scenes), synth:SEED, folder:DIR (a camera program writes
+    /// into DIR), sequence:DIR or sequence:DIR@FPS (DIR's images in a loop).
+    #[arg(long, default_value = "synth")]
+    pub camera: String,
+    /// How the live frame is drawn: auto (sixel or kitty where the terminal answers, else
+    /// half blocks) or halfblocks.
+    #[arg(long, default_value = "auto")]
+    pub graphics: String,
 }
 
 #[derive(Args, Debug)]
@@ -259,7 +273,50 @@ pub fn run(cli: Cli) -> Result<()> {
         Some(Command::Bench(a)) => bench_cmd(a),
         Some(Command::Eval(a)) => eval_cmd(&cli.home, a),
         Some(Command::Segment(a)) => segment_cmd(&cli.home, a),
+        Some(Command::Tui(a)) => tui_cmd(&cli.home, a),
     }
+}
+
+/// Where the log goes instead of stderr while a command owns the terminal (the TUI): a
+/// file in the home folder.
+pub fn log_file(cli: &Cli) -> Option<PathBuf> {
+    match cli.command {
+        Some(Command::Tui(_)) => Some(cli.home.join("needle-tui.log")),
+        _ => None,
+    }
+}
+
+fn tui_cmd(home: &std::path::Path, a: TuiArgs) -> Result<()> {
+    use needle::engine::{camera_from_spec, Engine, EngineOptions};
+    use needle::tui::{GraphicsMode, TuiOptions};
+    let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
+    if !std::io::stdout().is_terminal() || !std::io::stdin().is_terminal() {
+        bail!(BadInput(
+            "needle tui needs a terminal (stdin and stdout must be a TTY)".into()
+        ));
+    }
+    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
+    let rt = runtime()?;
+    let engine = rt.block_on(Engine::open(
+        home,
+        EngineOptions {
+            device: device()?,
+            ..Default::default()
+        },
+    ))?;
+    engine.start_camera(source, vec![])?;
+    let res = needle::tui::run(
+        engine.clone(),
+        rt.handle().clone(),
+        TuiOptions {
+            web_url: None,
+            graphics,
+        },
+    );
+    engine.stop_camera();
+    rt.block_on(engine.store().close());
+    res?;
+    Ok(())
 }
 
 fn synth_cmd(a: SynthArgs) -> Result<()> {

@@ -20,6 +20,8 @@
 //! - [`engine`]: the live engine every front end shares: the active model behind a
 //!   lock-free swap, prototypes and their cached needle vectors, frame sources, the one
 //!   background training job, the gate that decides a swap.
+//! - [`tui`]: the floor terminal app (ratatui): keys to actions, state changed only in
+//!   `App::update`, engine calls off the UI thread.
 //! - [`bench`], [`plot`]: the network's arithmetic for benchmarks; charts as PNG.
 //! - `cli` (in the binary's tree): the subcommands.
 
@@ -33,4 +35,5 @@ pub mod modelfile;
 pub mod plot;
 pub mod store;
 pub mod train;
+pub mod tui;
 pub mod workspace;
