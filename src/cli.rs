@@ -290,12 +290,12 @@ fn tui_cmd(home: &std::path::Path, a: TuiArgs) -> Result<()> {
     use needle::engine::{camera_from_spec, Engine, EngineOptions};
     use needle::tui::{GraphicsMode, TuiOptions};
     let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
+    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
     if !std::io::stdout().is_terminal() || !std::io::stdin().is_terminal() {
         bail!(BadInput(
             "needle tui needs a terminal (stdin and stdout must be a TTY)".into()
         ));
     }
-    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
     let rt = runtime()?;
     let engine = rt.block_on(Engine::open(
         home,

@@ -77,6 +77,28 @@ pub enum TuiError {
     NotATerminal,
 }
 
+/// The terminal's line settings as they were before the app touched them.
+static SAVED_TERMIOS: std::sync::Mutex<Option<libc::termios>> = std::sync::Mutex::new(None);
+
+fn save_termios() {
+    // SAFETY: a zeroed termios is a valid out-parameter; fd 0 is only read.
+    let mut t: libc::termios = unsafe { std::mem::zeroed() };
+    if unsafe { libc::tcgetattr(0, &mut t) } == 0 {
+        *SAVED_TERMIOS.lock().unwrap_or_else(|p| p.into_inner()) = Some(t);
+    }
+}
+
+/// Puts the saved line settings back: whatever raw mode any library left (ratatui-image's
+/// terminal query leaves raw mode on when the terminal does not answer).
+fn restore_termios() {
+    if let Some(t) = *SAVED_TERMIOS.lock().unwrap_or_else(|p| p.into_inner()) {
+        // SAFETY: `t` came from tcgetattr on the same descriptor.
+        unsafe {
+            libc::tcsetattr(0, libc::TCSANOW, &t);
+        }
+    }
+}
+
 /// Puts the terminal back: raw mode off, mouse off, main screen, cursor shown. Safe to call
 /// more than once, and from the panic hook.
 pub fn restore_terminal() {
@@ -89,6 +111,7 @@ pub fn restore_terminal() {
     );
     let _ = out.flush();
     let _ = terminal::disable_raw_mode();
+    restore_termios();
 }
 
 type PanicHook = Box<dyn Fn(&std::panic::PanicHookInfo<'_>) + Sync + Send + 'static>;
@@ -108,18 +131,20 @@ impl TerminalGuard {
             restore_terminal();
             chained(info);
         }));
-        let mut guard = TerminalGuard {
+        let guard = TerminalGuard {
             terminal: Terminal::new(CrosstermBackend::new(io::stdout()))?,
             previous_hook: Some(previous),
         };
         terminal::enable_raw_mode()?;
+        // (Not `Terminal::clear`: it asks the terminal for the cursor position, and a slow
+        // SSH link or a terminal that never answers would make that fail.)
         execute!(
             io::stdout(),
             terminal::EnterAlternateScreen,
             event::EnableMouseCapture,
-            cursor::Hide
+            cursor::Hide,
+            terminal::Clear(terminal::ClearType::All)
         )?;
-        guard.terminal.clear()?;
         Ok(guard)
     }
 }
@@ -339,7 +364,9 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
     if !io::stdout().is_terminal() || !io::stdin().is_terminal() {
         return Err(TuiError::NotATerminal);
     }
+    save_termios();
     let mut gfx = graphics(opts.graphics);
+    restore_termios();
     let mut guard = TerminalGuard::enter()?;
     let size = guard.terminal.size()?;
     let (tx, rx) = mpsc::channel::<Msg>();
