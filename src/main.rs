@@ -35,7 +35,11 @@ fn main() -> ExitCode {
     // A command that owns the terminal logs to a file, so that no line tears its screen.
     let log_file = cli::log_file(&cli).and_then(|p| {
         std::fs::create_dir_all(p.parent()?).ok()?;
-        std::fs::OpenOptions::new().create(true).append(true).open(p).ok()
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(p)
+            .ok()
     });
     let _ = match log_file {
         Some(f) => tracing_subscriber::fmt()

@@ -35,15 +35,7 @@ fn spawn_in_pty(home: &Path, args: &[&str], cols: u16, rows: u16) -> Pty {
         ws_ypixel: 0,
     };
     // SAFETY: openpty writes two descriptors into the given ints; the rest are null/valid.
-    let rc = unsafe {
-        libc::openpty(
-            &mut m,
-            &mut s,
-            std::ptr::null_mut(),
-            std::ptr::null(),
-            &ws,
-        )
-    };
+    let rc = unsafe { libc::openpty(&mut m, &mut s, std::ptr::null_mut(), std::ptr::null(), &ws) };
     assert_eq!(rc, 0, "openpty failed");
     // SAFETY: both descriptors are fresh and owned from here on.
     let (master, slave) = unsafe { (File::from_raw_fd(m), File::from_raw_fd(s)) };
@@ -110,11 +102,17 @@ impl Pty {
                 return;
             }
             if let Ok(Some(st)) = self.child.try_wait() {
-                panic!("needle tui exited ({st}) before showing {text:?}:\n{}", self.contents());
+                panic!(
+                    "needle tui exited ({st}) before showing {text:?}:\n{}",
+                    self.contents()
+                );
             }
             std::thread::sleep(Duration::from_millis(50));
         }
-        panic!("{text:?} did not appear within {timeout:?}; the screen:\n{}", self.contents());
+        panic!(
+            "{text:?} did not appear within {timeout:?}; the screen:\n{}",
+            self.contents()
+        );
     }
 
     fn send(&mut self, bytes: &[u8]) {
@@ -166,7 +164,10 @@ fn tui_captures_a_prototype_from_the_keyboard_and_restores_the_terminal() {
         if let Some(st) = pty.child.try_wait().unwrap() {
             break st;
         }
-        assert!(t0.elapsed() < Duration::from_secs(30), "needle tui did not quit");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "needle tui did not quit"
+        );
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "exit {status}:\n{}", pty.contents());
@@ -182,7 +183,10 @@ fn tui_captures_a_prototype_from_the_keyboard_and_restores_the_terminal() {
     // SAFETY: a zeroed termios is a valid out-parameter for tcgetattr.
     let mut t: libc::termios = unsafe { std::mem::zeroed() };
     assert_eq!(unsafe { libc::tcgetattr(pty.slave.as_raw_fd(), &mut t) }, 0);
-    assert!(t.c_lflag & libc::ICANON != 0, "still in raw mode (no ICANON)");
+    assert!(
+        t.c_lflag & libc::ICANON != 0,
+        "still in raw mode (no ICANON)"
+    );
     assert!(t.c_lflag & libc::ECHO != 0, "still in raw mode (no ECHO)");
 
     // The prototype is in the workspace.

@@ -82,9 +82,17 @@ pub enum Action {
     StartCapture,
     // Capture
     /// Move the box by steps (Shift: big steps).
-    MoveBox { dx: i32, dy: i32, big: bool },
+    MoveBox {
+        dx: i32,
+        dy: i32,
+        big: bool,
+    },
     /// Grow or shrink the box by steps.
-    SizeBox { dw: i32, dh: i32, big: bool },
+    SizeBox {
+        dw: i32,
+        dh: i32,
+        big: bool,
+    },
     ToggleBoxMode,
     /// Enter: name the box, then confirm the name.
     Submit,
@@ -94,7 +102,11 @@ pub enum Action {
     NextFrame,
     PrevFrame,
     CycleCircle(i32),
-    MoveCircle { dx: i32, dy: i32, big: bool },
+    MoveCircle {
+        dx: i32,
+        dy: i32,
+        big: bool,
+    },
     /// Grow (+1) or shrink (-1) the selected circle.
     SizeCircle(i32),
     AddCircle,
@@ -1359,10 +1371,7 @@ impl App {
                 active_score,
                 ..
             } => {
-                let o = self
-                    .training
-                    .outcome
-                    .get_or_insert_with(Outcome::default);
+                let o = self.training.outcome.get_or_insert_with(Outcome::default);
                 o.model_id = Some(model_id);
                 o.candidate_score = candidate_score;
                 o.active_score = active_score;
@@ -1375,9 +1384,12 @@ impl App {
             } => {
                 self.models.active = Some(model_id);
                 self.models.bundled = false;
-                if self.training.outcome.as_ref().is_some_and(|o| {
-                    o.model_id == Some(model_id) && o.promoted.is_none()
-                }) {
+                if self
+                    .training
+                    .outcome
+                    .as_ref()
+                    .is_some_and(|o| o.model_id == Some(model_id) && o.promoted.is_none())
+                {
                     let o = self.training.outcome.as_mut().expect("checked");
                     o.promoted = Some(true);
                     o.reason = reason.clone();
@@ -1452,22 +1464,24 @@ pub fn keys(screen: Screen) -> &'static [(&'static str, &'static str)] {
             ("↑↓", "prototype"),
         ],
         Screen::Capture => &[
-            ("←↑→↓", "move/size (Shift: more)"),
+            ("←↑→↓", "move/size"),
             ("Tab", "move⇄size"),
-            ("+-", "size"),
             ("Enter", "name / confirm"),
+            ("Shift", "bigger steps"),
+            ("+-", "size"),
             ("c", "new frame"),
             ("Esc", "back"),
         ],
         Screen::Labels => &[
-            ("n/p", "next/prev frame"),
-            ("Tab", "circle"),
-            ("←↑→↓", "move (Shift: more)"),
-            ("+-", "radius"),
-            ("a/d", "add/delete"),
-            ("c", "class"),
             ("Enter", "confirm"),
+            ("←↑→↓", "move"),
+            ("Tab", "circle"),
+            ("n/p", "frame"),
+            ("a/d", "add/del"),
+            ("c", "class"),
             ("u", "undo"),
+            ("+-", "radius"),
+            ("Shift", "bigger steps"),
             ("r", "reload"),
         ],
         Screen::Training => &[

@@ -91,9 +91,7 @@ pub fn key(app: &App, k: &KeyEvent) -> Option<Action> {
                 });
             }
             match k.code {
-                KeyCode::Tab | KeyCode::BackTab | KeyCode::Char('m') => {
-                    Some(Action::ToggleBoxMode)
-                }
+                KeyCode::Tab | KeyCode::BackTab | KeyCode::Char('m') => Some(Action::ToggleBoxMode),
                 KeyCode::Char('+') | KeyCode::Char('=') => Some(Action::SizeBox {
                     dw: 1,
                     dh: 1,

@@ -194,7 +194,10 @@ async fn label_queue(engine: &Engine) -> Result<Vec<crate::store::ImageRow>, Sto
             ..Default::default()
         })
         .await?;
-    rows.extend(rest.into_iter().filter(|r| r.label_state != LabelState::Draft));
+    rows.extend(
+        rest.into_iter()
+            .filter(|r| r.label_state != LabelState::Draft),
+    );
     Ok(rows)
 }
 
@@ -266,11 +269,12 @@ impl Runner {
                     let row = engine.store().image(id).await?;
                     let labels = engine.store().frame_labels(id).await?;
                     let (e2, r2) = (engine.clone(), row.clone());
-                    let frame = tokio::task::spawn_blocking(move || {
-                        e2.workspace().read_frame(&r2, false)
-                    })
-                    .await
-                    .map_err(|e| EngineError::Io(format!("a worker thread failed: {e}")))??;
+                    let frame =
+                        tokio::task::spawn_blocking(move || e2.workspace().read_frame(&r2, false))
+                            .await
+                            .map_err(|e| {
+                                EngineError::Io(format!("a worker thread failed: {e}"))
+                            })??;
                     Ok::<_, EngineError>(Msg::FrameLoaded {
                         row,
                         frame: Arc::new(frame),
@@ -290,19 +294,15 @@ impl Runner {
                 .await
             {
                 Ok(f) => Msg::Saved(f),
-                Err(EngineError::Store(StoreError::Conflict { current, .. })) => {
-                    match *current {
-                        crate::store::Current::Frame(f) => Msg::Conflict(f),
-                        crate::store::Current::Label(_) => match engine
-                            .store()
-                            .frame_labels(image_id)
-                            .await
-                        {
+                Err(EngineError::Store(StoreError::Conflict { current, .. })) => match *current {
+                    crate::store::Current::Frame(f) => Msg::Conflict(f),
+                    crate::store::Current::Label(_) => {
+                        match engine.store().frame_labels(image_id).await {
                             Ok(f) => Msg::Conflict(f),
                             Err(e) => failed("saving the labels", e),
-                        },
+                        }
                     }
-                }
+                },
                 Err(e) => failed("saving the labels", e),
             },
             Effect::StartTraining { iterations } => {
@@ -323,7 +323,10 @@ impl Runner {
                 Err(e) => failed("cancelling", e),
             },
             Effect::Promote(id) => {
-                match engine.promote(id, Origin::Tui, "promoted from the terminal app").await {
+                match engine
+                    .promote(id, Origin::Tui, "promoted from the terminal app")
+                    .await
+                {
                     Ok(_) => models_msg(engine).await,
                     Err(e) => failed(&format!("promoting model {id}"), e),
                 }
@@ -450,9 +453,9 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
                         at: Instant::now(),
                     })));
                     if app.live.camera.is_none() {
-                        effects.extend(app.update(Action::Msg(Msg::Camera(Some(
-                            cam.describe().to_string(),
-                        )))));
+                        effects.extend(
+                            app.update(Action::Msg(Msg::Camera(Some(cam.describe().to_string())))),
+                        );
                     }
                     dirty = true;
                 }

@@ -14,7 +14,9 @@ use crate::domain::ClassId;
 
 /// A class's colour by its store id (the same palette as the other front ends' drawings).
 pub fn class_rgb(class_id: i64) -> [u8; 3] {
-    class_color(ClassId(class_id.saturating_sub(1).clamp(0, u32::MAX as i64) as u32))
+    class_color(ClassId(
+        class_id.saturating_sub(1).clamp(0, u32::MAX as i64) as u32,
+    ))
 }
 
 pub fn class_color_term(class_id: i64) -> Color {
@@ -79,7 +81,12 @@ pub fn scaled(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     if img.dimensions() == (w, h) {
         return img.clone();
     }
-    image::imageops::resize(img, w.max(1), h.max(1), image::imageops::FilterType::Triangle)
+    image::imageops::resize(
+        img,
+        w.max(1),
+        h.max(1),
+        image::imageops::FilterType::Triangle,
+    )
 }
 
 fn put(img: &mut RgbImage, x: i64, y: i64, c: [u8; 3]) {

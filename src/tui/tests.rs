@@ -1,1 +1,1430 @@
-//! Tests of the terminal app.
+//! Tests of the terminal app: every flow through `App::update` alone (no terminal), the
+//! keys of each mode, every screen drawn on ratatui's `TestBackend` at 80x24 and at a large
+//! size, and the runner's effects against a real engine on a temp home (the versioned label
+//! save that the web page shares, prototype capture, keeping a frame).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use image::{Rgb, RgbImage};
+use ratatui::backend::TestBackend;
+use ratatui::crossterm::event::{Event, KeyCode, KeyEvent, KeyModifiers};
+use ratatui::Terminal;
+
+use super::app::*;
+use super::ui::{self, Graphics};
+use super::{keys, Runner};
+use crate::data::Frame;
+use crate::engine::live::LiveStats;
+use crate::engine::{
+    CropBox, Detection, EngineEvent, Instance, LiveResult, PrototypeInfo, Segmentation,
+};
+use crate::store::{
+    ClassRow, FrameLabels, ImageRow, ImageSource, LabelRow, LabelState, ModelRow, ModelState,
+    NewCircle, Origin,
+};
+use crate::train::TrainEvent;
+
+fn frame(w: u32, h: u32) -> Arc<Frame> {
+    let rgb = RgbImage::from_fn(w, h, |x, y| Rgb([(x * 3) as u8, (y * 5) as u8, 90]));
+    Arc::new(Frame { rgb, depth: None })
+}
+
+fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
+    let (mw, mh) = (32, 24);
+    let mut belief = vec![0.0f32; mw * mh];
+    for y in 8..14 {
+        for x in 10..16 {
+            belief[y * mw + x] = 0.9;
+        }
+    }
+    Segmentation {
+        model_id: Some(3),
+        model_sha256: "ab".repeat(32),
+        generation: 1,
+        width: w,
+        height: h,
+        detections: vec![Detection {
+            class_id,
+            class_name: "Widget".into(),
+            prototype_image_id: 1,
+            instances: vec![
+                Instance {
+                    x: 65.0,
+                    y: 55.0,
+                    area: 300.0,
+                    score: 0.91,
+                },
+                Instance {
+                    x: 120.0,
+                    y: 20.0,
+                    area: 100.0,
+                    score: 0.55,
+                },
+            ],
+            model_id: Some(3),
+            belief: Arc::new(belief),
+            belief_size: (mw, mh),
+        }],
+        elapsed_ms: 42.0,
+    }
+}
+
+fn live(seq: u64, ok: bool) -> Arc<LiveResult> {
+    Arc::new(LiveResult {
+        seq,
+        frame_id: format!("synth-7-{seq}"),
+        frame: frame(160, 120),
+        result: if ok {
+            Ok(segmentation(1, 160, 120))
+        } else {
+            Err("no class has a prototype yet: capture one first".into())
+        },
+    })
+}
+
+fn live_msg(seq: u64, ok: bool, at: Instant) -> Action {
+    Action::Msg(Msg::Live {
+        result: live(seq, ok),
+        stats: LiveStats::default(),
+        at,
+    })
+}
+
+fn class(id: i64, name: &str) -> ClassRow {
+    ClassRow {
+        id,
+        name: name.into(),
+        prototype_image_id: Some(id),
+        created_at: 0,
+    }
+}
+
+fn proto(id: i64, name: &str) -> PrototypeInfo {
+    PrototypeInfo {
+        class_id: id,
+        class_name: name.into(),
+        image_id: id,
+    }
+}
+
+fn image_row(id: i64, state: LabelState, confidence: Option<f64>) -> ImageRow {
+    ImageRow {
+        id,
+        sha256: "cd".repeat(32),
+        file: format!("images/x/{id}.png"),
+        width: 160,
+        height: 120,
+        has_depth: false,
+        depth_file: None,
+        source: ImageSource::Camera,
+        created_at: 0,
+        label_state: state,
+        labels_version: 1,
+        confidence,
+        draft_model_id: Some(3),
+    }
+}
+
+fn labels(image_id: i64, version: i64, circles: &[(i64, f64, f64)]) -> FrameLabels {
+    FrameLabels {
+        image_id,
+        labels_version: version,
+        label_state: LabelState::Draft,
+        labels: circles
+            .iter()
+            .enumerate()
+            .map(|(i, &(class_id, x, y))| LabelRow {
+                id: i as i64 + 1,
+                image_id,
+                class_id,
+                x,
+                y,
+                radius: 9.0,
+                version: 1,
+                updated_at: 0,
+                origin: Origin::Model,
+            })
+            .collect(),
+    }
+}
+
+fn model(id: i64, state: ModelState) -> ModelRow {
+    ModelRow {
+        id,
+        file: format!("models/m{id}.safetensors"),
+        sha256: "ef".repeat(32),
+        preset: serde_json::json!({}),
+        classes: serde_json::json!([]),
+        metrics: serde_json::json!({"iterations": 4000, "final_losses": [0.31, 0.22, 0.1, 0.05]}),
+        created_at: 0,
+        state,
+        reason: Some("it scored 0.61".into()),
+        training_run_id: Some(id),
+    }
+}
+
+fn app() -> App {
+    let mut a = App::new(Some("http://127.0.0.1:8080".into()), (80, 24));
+    a.update(Action::Msg(Msg::Classes(vec![
+        class(1, "Widget"),
+        class(2, "Bolt"),
+    ])));
+    a.update(Action::Msg(Msg::Prototypes(vec![
+        proto(1, "Widget"),
+        proto(2, "Bolt"),
+    ])));
+    a.update(Action::Msg(Msg::Camera(Some(
+        "synthetic scenes, seed 7".into(),
+    ))));
+    a
+}
+
+/// An app on the labels screen editing image 10 (two circles, version 4).
+fn editing_app() -> App {
+    let mut a = app();
+    a.update(Action::Show(Screen::Labels));
+    let fx = a.update(Action::Msg(Msg::Queue(vec![
+        image_row(10, LabelState::Draft, Some(0.2)),
+        image_row(11, LabelState::Draft, Some(0.7)),
+    ])));
+    assert!(matches!(fx[..], [Effect::LoadFrame(10)]), "{fx:?}");
+    a.update(Action::Msg(Msg::FrameLoaded {
+        row: image_row(10, LabelState::Draft, Some(0.2)),
+        frame: frame(160, 120),
+        labels: labels(10, 4, &[(1, 40.0, 30.0), (2, 100.0, 80.0)]),
+    }));
+    a
+}
+
+fn render(a: &App, w: u16, h: u16) -> String {
+    let mut t = Terminal::new(TestBackend::new(w, h)).unwrap();
+    t.draw(|f| ui::draw(f, a, &mut Graphics::halfblocks()))
+        .unwrap();
+    let buf = t.backend().buffer().clone();
+    let mut s = String::new();
+    for y in 0..h {
+        for x in 0..w {
+            s.push_str(buf[(x, y)].symbol());
+        }
+        s.push('\n');
+    }
+    s
+}
+
+fn status(a: &App) -> String {
+    a.status.as_ref().map(|s| s.1.clone()).unwrap_or_default()
+}
+
+fn key(code: KeyCode) -> Event {
+    Event::Key(KeyEvent::new(code, KeyModifiers::NONE))
+}
+
+// ---------------------------------------------------------------- flows through update
+
+#[test]
+fn live_results_give_fps_a_tinted_picture_and_keep() {
+    let mut a = app();
+    let t0 = Instant::now();
+    for k in 0..4 {
+        a.update(live_msg(k + 1, true, t0 + Duration::from_millis(100 * k)));
+    }
+    assert!((a.live.fps - 10.0).abs() < 0.01, "{}", a.live.fps);
+    // The belief is tinted in the class colour where it is high, not elsewhere.
+    let pic = a.live.picture.clone().unwrap();
+    let orig = &a.live.result.as_ref().unwrap().frame.rgb;
+    assert_ne!(pic.get_pixel(65, 55), orig.get_pixel(65, 55));
+    assert_eq!(pic.get_pixel(2, 2), orig.get_pixel(2, 2));
+    assert_eq!(a.shown_detection().unwrap().instances.len(), 2);
+
+    let fx = a.update(Action::KeepFrame);
+    match &fx[..] {
+        [Effect::KeepFrame { segmentation, .. }] => {
+            assert_eq!(segmentation.detections[0].instances.len(), 2)
+        }
+        other => panic!("{other:?}"),
+    }
+    let fx = a.update(Action::Msg(Msg::Kept {
+        image_id: 5,
+        instances: 2,
+    }));
+    assert!(status(&a).contains("image 5"));
+    assert!(matches!(fx[..], [Effect::LoadQueue]));
+
+    // A frame without segmentation cannot be kept.
+    a.update(live_msg(9, false, t0 + Duration::from_secs(1)));
+    assert!(a.update(Action::KeepFrame).is_empty());
+    assert!(status(&a).contains("no segmentation"), "{}", status(&a));
+    assert_eq!(
+        a.live.error(),
+        Some("no class has a prototype yet: capture one first")
+    );
+}
+
+#[test]
+fn prototypes_cycle_and_missing_ones_clear_the_selection() {
+    let mut a = app();
+    a.update(live_msg(1, true, Instant::now()));
+    a.update(Action::CyclePrototype(1));
+    assert_eq!(a.selected_class, Some(2));
+    a.update(Action::CyclePrototype(1));
+    assert_eq!(a.selected_class, Some(1));
+    a.update(Action::CyclePrototype(-1));
+    assert_eq!(a.selected_class, Some(2));
+    // The detection shown falls back to the first when the selected class is not in it.
+    assert_eq!(a.shown_detection().unwrap().class_id, 1);
+    a.update(Action::Msg(Msg::Prototypes(vec![proto(1, "Widget")])));
+    assert_eq!(a.selected_class, None);
+}
+
+#[test]
+fn capture_freezes_moves_sizes_names_and_switches_the_live_view() {
+    let mut a = app();
+    // Without a frame there is nothing to freeze.
+    a.update(Action::StartCapture);
+    assert!(a.capture.is_none());
+    assert_eq!(a.screen, Screen::Live);
+
+    a.update(live_msg(1, false, Instant::now()));
+    a.update(Action::StartCapture);
+    assert_eq!(a.screen, Screen::Capture);
+    let c = a.capture.clone().unwrap();
+    assert_eq!(
+        c.crop,
+        CropBox {
+            x: 53,
+            y: 40,
+            width: 53,
+            height: 40
+        }
+    );
+    // A newer live frame does not change the frozen one.
+    a.update(live_msg(2, false, Instant::now()));
+    assert!(Arc::ptr_eq(&a.capture.as_ref().unwrap().frame, &c.frame));
+
+    a.update(Action::MoveBox {
+        dx: 1,
+        dy: 0,
+        big: false,
+    });
+    assert_eq!(a.capture.as_ref().unwrap().crop.x, 55);
+    a.update(Action::MoveBox {
+        dx: 1,
+        dy: 1,
+        big: true,
+    });
+    assert_eq!(a.capture.as_ref().unwrap().crop.x, 65);
+    assert_eq!(a.capture.as_ref().unwrap().crop.y, 50);
+    // The box stays inside the frame.
+    for _ in 0..50 {
+        a.update(Action::MoveBox {
+            dx: 1,
+            dy: 1,
+            big: true,
+        });
+    }
+    let b = a.capture.as_ref().unwrap().crop;
+    assert_eq!((b.x + b.width, b.y + b.height), (160, 120));
+    a.update(Action::ToggleBoxMode);
+    assert_eq!(a.capture.as_ref().unwrap().mode, BoxMode::Size);
+    for _ in 0..50 {
+        a.update(Action::SizeBox {
+            dw: -1,
+            dh: -1,
+            big: true,
+        });
+    }
+    let b = a.capture.as_ref().unwrap().crop;
+    assert_eq!((b.width, b.height), (4, 4));
+    a.update(Action::SizeBox {
+        dw: 1,
+        dh: 1,
+        big: false,
+    });
+    assert_eq!(a.capture.as_ref().unwrap().crop.width, 6);
+
+    // Enter names the box; an empty name is refused.
+    assert!(a.update(Action::Submit).is_empty());
+    assert_eq!(a.capture.as_ref().unwrap().naming.as_deref(), Some(""));
+    assert!(a.update(Action::Submit).is_empty());
+    assert!(status(&a).contains("must not be empty"));
+    for ch in "Gear x".chars() {
+        a.update(Action::TypeChar(ch));
+    }
+    a.update(Action::Backspace);
+    a.update(Action::Backspace);
+    a.update(Action::TypeChar('\u{7}')); // control characters are not typed
+                                         // Arrows do nothing while naming.
+    a.update(Action::MoveBox {
+        dx: -1,
+        dy: 0,
+        big: false,
+    });
+    assert_eq!(a.capture.as_ref().unwrap().crop, {
+        let mut b = b;
+        b.width = 6;
+        b.height = 6;
+        b
+    });
+    let fx = a.update(Action::Submit);
+    let crop = match &fx[..] {
+        [Effect::Capture { name, crop, .. }] => {
+            assert_eq!(name, "Gear");
+            *crop
+        }
+        other => panic!("{other:?}"),
+    };
+    assert_eq!((crop.width, crop.height), (6, 6));
+    // While it saves, keys change nothing and Enter does not send it twice.
+    assert!(a.update(Action::Submit).is_empty());
+    a.update(Action::Cancel);
+    assert!(a.capture.is_some());
+
+    let fx = a.update(Action::Msg(Msg::Captured(proto(7, "Gear"))));
+    assert!(matches!(fx[..], [Effect::LoadClasses]));
+    assert_eq!(a.screen, Screen::Live);
+    assert!(a.capture.is_none());
+    assert_eq!(a.selected_class, Some(7));
+    assert!(a.prototypes.iter().any(|p| p.class_name == "Gear"));
+    assert!(status(&a).contains("captured the prototype of Gear"));
+}
+
+#[test]
+fn capture_failures_and_escape() {
+    let mut a = app();
+    a.update(live_msg(1, true, Instant::now()));
+    a.update(Action::Show(Screen::Capture));
+    assert_eq!(a.screen, Screen::Capture);
+    a.update(Action::Submit);
+    a.update(Action::TypeChar('A'));
+    a.update(Action::Submit);
+    a.update(Action::Msg(Msg::Failed {
+        what: "capturing the prototype".into(),
+        error: "the class name must not contain control characters".into(),
+    }));
+    assert!(!a.capture.as_ref().unwrap().busy);
+    assert!(status(&a).contains("control characters"));
+    // Esc leaves naming, then the capture.
+    a.update(Action::Cancel);
+    assert!(a.capture.as_ref().unwrap().naming.is_none());
+    a.update(Action::Cancel);
+    assert!(a.capture.is_none());
+    assert_eq!(a.screen, Screen::Live);
+}
+
+#[test]
+fn labels_edit_undo_and_confirm_with_the_version_read() {
+    let mut a = editing_app();
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!((e.image_id, e.base_version, e.selected), (10, 4, Some(0)));
+
+    a.update(Action::MoveCircle {
+        dx: 1,
+        dy: 0,
+        big: false,
+    });
+    a.update(Action::MoveCircle {
+        dx: 0,
+        dy: -1,
+        big: true,
+    });
+    let c = a.labels.current.as_ref().unwrap().circles[0];
+    assert_eq!((c.x, c.y), (42.0, 20.0));
+    a.update(Action::Undo);
+    let c = a.labels.current.as_ref().unwrap().circles[0];
+    assert_eq!((c.x, c.y), (42.0, 30.0));
+
+    a.update(Action::CycleCircle(1));
+    assert_eq!(a.labels.current.as_ref().unwrap().selected, Some(1));
+    a.update(Action::CycleClass);
+    assert_eq!(a.labels.current.as_ref().unwrap().circles[1].class_id, 1);
+    a.update(Action::SizeCircle(1));
+    assert_eq!(a.labels.current.as_ref().unwrap().circles[1].radius, 10.25);
+    a.update(Action::AddCircle);
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!(e.circles.len(), 3);
+    assert_eq!(e.selected, Some(2));
+    assert_eq!(e.circles[2].class_id, 1);
+    a.update(Action::DeleteCircle);
+    a.update(Action::CycleCircle(-1));
+    a.update(Action::DeleteCircle);
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!(e.circles.len(), 1);
+    assert!(e.dirty);
+
+    let fx = a.update(Action::ConfirmLabels);
+    match &fx[..] {
+        [Effect::SaveLabels {
+            image_id,
+            expected_version,
+            circles,
+            state,
+        }] => {
+            assert_eq!((*image_id, *expected_version), (10, 4));
+            assert_eq!(circles.len(), 1);
+            assert_eq!(*state, LabelState::Confirmed);
+        }
+        other => panic!("{other:?}"),
+    }
+    // No edits while it saves; no second save.
+    assert!(a.update(Action::ConfirmLabels).is_empty());
+    a.update(Action::AddCircle);
+    assert_eq!(a.labels.current.as_ref().unwrap().circles.len(), 1);
+
+    let mut saved = labels(10, 5, &[(1, 42.0, 30.0)]);
+    saved.label_state = LabelState::Confirmed;
+    let fx = a.update(Action::Msg(Msg::Saved(saved)));
+    assert!(status(&a).contains("confirmed (version 5)"));
+    assert_eq!(a.labels.queue[0].state, LabelState::Confirmed);
+    // On to the next frame.
+    assert!(matches!(fx[..], [Effect::LoadFrame(11)]), "{fx:?}");
+    assert_eq!(a.labels.pos, 1);
+}
+
+#[test]
+fn a_stale_save_is_shown_not_overwritten_and_the_edits_stay_one_undo_away() {
+    let mut a = editing_app();
+    a.update(Action::MoveCircle {
+        dx: 1,
+        dy: 0,
+        big: true,
+    });
+    a.update(Action::ConfirmLabels);
+    let theirs = labels(10, 6, &[(2, 10.0, 10.0)]);
+    a.update(Action::Msg(Msg::Conflict(theirs.clone())));
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!(e.changed_elsewhere, Some(6));
+    assert!(e.conflict.is_some());
+    assert!(!e.saving);
+    assert!(status(&a).contains("changed elsewhere"), "{}", status(&a));
+    // Confirming again is refused until the current labels are loaded.
+    assert!(a.update(Action::ConfirmLabels).is_empty());
+    let fx = a.update(Action::Reload);
+    assert!(matches!(fx[0], Effect::LoadFrame(10)));
+    a.update(Action::Msg(Msg::FrameLoaded {
+        row: image_row(10, LabelState::Draft, Some(0.2)),
+        frame: frame(160, 120),
+        labels: theirs,
+    }));
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!(e.base_version, 6);
+    assert_eq!(e.circles[0].x, 10.0);
+    assert!(e.conflict.is_none());
+    // u brings the operator's edit back, now based on version 6.
+    a.update(Action::Undo);
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!(e.circles[0].x, 50.0);
+    assert_eq!(e.circles.len(), 2);
+    match &a.update(Action::ConfirmLabels)[..] {
+        [Effect::SaveLabels {
+            expected_version, ..
+        }] => assert_eq!(*expected_version, 6),
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn changes_from_the_web_reload_a_clean_frame_and_warn_on_a_dirty_one() {
+    let mut a = editing_app();
+    let ev = |v| {
+        Action::Msg(Msg::Engine(EngineEvent::LabelChanged {
+            image_id: 10,
+            labels_version: v,
+            origin: Origin::Web,
+        }))
+    };
+    // Our own version (or older) is nothing new.
+    assert!(a.update(ev(4)).is_empty());
+    let fx = a.update(ev(5));
+    assert!(matches!(fx[..], [Effect::LoadFrame(10)]));
+    assert!(status(&a).contains("changed by web"));
+
+    let mut a = editing_app();
+    a.update(Action::DeleteCircle);
+    assert!(a.update(ev(5)).is_empty());
+    assert_eq!(
+        a.labels.current.as_ref().unwrap().changed_elsewhere,
+        Some(5)
+    );
+    assert!(status(&a).contains("will be refused"));
+}
+
+#[test]
+fn leaving_a_frame_with_edits_asks_twice() {
+    let mut a = editing_app();
+    a.update(Action::DeleteCircle);
+    assert!(a.update(Action::NextFrame).is_empty());
+    assert!(status(&a).contains("unsaved edits"));
+    assert!(matches!(
+        a.update(Action::NextFrame)[..],
+        [Effect::LoadFrame(11)]
+    ));
+    // The queue's ends.
+    a.update(Action::Msg(Msg::FrameLoaded {
+        row: image_row(11, LabelState::Draft, Some(0.7)),
+        frame: frame(160, 120),
+        labels: labels(11, 2, &[]),
+    }));
+    assert_eq!(a.labels.current.as_ref().unwrap().selected, None);
+    assert!(matches!(
+        a.update(Action::NextFrame)[..],
+        [Effect::LoadQueue]
+    ));
+    assert!(status(&a).contains("last frame"));
+    assert!(matches!(
+        a.update(Action::PrevFrame)[..],
+        [Effect::LoadFrame(10)]
+    ));
+    // A late answer for another frame is ignored.
+    a.update(Action::Msg(Msg::FrameLoaded {
+        row: image_row(11, LabelState::Draft, Some(0.7)),
+        frame: frame(160, 120),
+        labels: labels(11, 2, &[]),
+    }));
+    assert!(a.labels.current.as_ref().unwrap().image_id == 11 || a.labels.loading == Some(10));
+}
+
+#[test]
+fn a_click_selects_the_nearest_circle() {
+    let mut a = editing_app();
+    let area = ui::labels_image_area(ratatui::layout::Rect::new(0, 0, 80, 24));
+    let (pw, ph) = super::picture::fit(area.width, area.height, 160, 120);
+    let at = super::picture::placement(area, pw, ph);
+    // The second circle, at (100, 80) in the frame.
+    let col = at.x + (100.0 * pw as f64 / 160.0) as u16;
+    let row = at.y + (80.0 * ph as f64 / 120.0 / 2.0) as u16;
+    a.update(Action::Click(col, row));
+    assert_eq!(a.labels.current.as_ref().unwrap().selected, Some(1));
+    // Outside the picture: nothing changes.
+    a.update(Action::Click(0, 0));
+    assert_eq!(a.labels.current.as_ref().unwrap().selected, Some(1));
+}
+
+#[test]
+fn training_start_progress_outcome_and_cancel() {
+    let mut a = app();
+    a.update(Action::Show(Screen::Training));
+    a.update(Action::AdjustIterations(1));
+    a.update(Action::AdjustIterations(-1));
+    assert!(matches!(
+        a.update(Action::StartTraining)[..],
+        [Effect::StartTraining { iterations: 4000 }]
+    ));
+    // Not twice.
+    assert!(a.update(Action::StartTraining).is_empty());
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobStarted {
+        run_id: 8,
+        iterations: 4000,
+        resumed: false,
+        origin: Origin::Tui,
+    })));
+    for i in 1..=3u64 {
+        a.update(Action::Msg(Msg::Engine(EngineEvent::Training {
+            run_id: 8,
+            progress: TrainEvent::Iteration {
+                iteration: i * 100,
+                total: 4000,
+                losses: [Some(1.0 / i as f32), Some(0.5), None, Some(f32::NAN)],
+                weights: [1.0; 4],
+                total_loss: 1.0,
+                pickup_px: 3.0,
+                iterations_per_second: 2.5,
+                eta_seconds: 1500.0,
+            },
+        })));
+    }
+    let t = &a.training;
+    assert!(t.running);
+    assert_eq!((t.iteration, t.total), (300, 4000));
+    assert_eq!(t.losses[0].len(), 3);
+    assert_eq!(t.losses[2].len(), 0);
+    assert_eq!(t.losses[3].len(), 0, "NaN losses are not plotted");
+
+    a.update(Action::CancelTraining);
+    assert_eq!(a.confirm, Some(Confirm::CancelTraining));
+    assert!(matches!(
+        a.update(Action::Yes)[..],
+        [Effect::CancelTraining]
+    ));
+
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobFinished {
+        run_id: 8,
+        model_id: 4,
+        seconds: 1600.0,
+    })));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Judged {
+        model_id: 4,
+        candidate_score: Some(0.61),
+        active_score: Some(0.55),
+        validation_frames: 6,
+    })));
+    let fx = a.update(Action::Msg(Msg::Engine(EngineEvent::Promoted {
+        model_id: 4,
+        previous: Some(3),
+        reason: "it scored 0.61".into(),
+        origin: Origin::Engine,
+    })));
+    assert!(matches!(fx[..], [Effect::LoadModels]));
+    let o = a.training.outcome.clone().unwrap();
+    assert_eq!(o.promoted, Some(true));
+    assert_eq!(
+        (o.candidate_score, o.active_score),
+        (Some(0.61), Some(0.55))
+    );
+    assert_eq!(o.previous, Some(3));
+    assert_eq!(a.models.active, Some(4));
+    assert!(!a.training.running);
+
+    // A rejected run.
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobStarted {
+        run_id: 9,
+        iterations: 500,
+        resumed: false,
+        origin: Origin::Web,
+    })));
+    assert!(a.training.outcome.is_none());
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobFinished {
+        run_id: 9,
+        model_id: 5,
+        seconds: 10.0,
+    })));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Rejected {
+        model_id: 5,
+        reason: "it scored 0.2, below".into(),
+    })));
+    assert_eq!(a.training.outcome.as_ref().unwrap().promoted, Some(false));
+    assert!(status(&a).contains("rejected"));
+}
+
+#[test]
+fn a_failed_start_and_a_cancel_without_a_run() {
+    let mut a = app();
+    a.update(Action::StartTraining);
+    a.update(Action::Msg(Msg::Failed {
+        what: "training".into(),
+        error: "there are no confirmed labels".into(),
+    }));
+    assert!(!a.training.starting);
+    assert!(status(&a).contains("no confirmed labels"));
+    assert!(a.update(Action::CancelTraining).is_empty());
+    assert!(a.confirm.is_none());
+    for _ in 0..300 {
+        a.update(Action::AdjustIterations(1));
+    }
+    assert_eq!(a.training.iterations, 100_000);
+}
+
+#[test]
+fn models_promote_and_roll_back_only_after_a_yes() {
+    let mut a = app();
+    a.update(Action::Show(Screen::Models));
+    a.update(Action::Msg(Msg::Models {
+        rows: vec![
+            model(3, ModelState::Candidate),
+            model(2, ModelState::Active),
+            model(1, ModelState::Retired),
+            model(0, ModelState::Rejected),
+        ],
+        active: Some(2),
+        bundled: false,
+    }));
+    // A candidate can be promoted, not rolled back to.
+    assert!(a.update(Action::Rollback).is_empty());
+    assert!(a.confirm.is_none());
+    assert!(status(&a).contains("only a retired"));
+    a.update(Action::Promote);
+    assert_eq!(a.confirm, Some(Confirm::Promote(3)));
+    // Other keys wait for the answer.
+    assert!(a.update(Action::SelectModel(1)).is_empty());
+    assert_eq!(a.models.selected, 0);
+    assert!(matches!(a.update(Action::Yes)[..], [Effect::Promote(3)]));
+
+    a.update(Action::SelectModel(1));
+    a.update(Action::Promote);
+    assert!(status(&a).contains("already active"));
+    a.update(Action::SelectModel(1));
+    a.update(Action::Rollback);
+    assert_eq!(a.confirm, Some(Confirm::Rollback(1)));
+    assert!(a.update(Action::No).is_empty());
+    assert!(a.confirm.is_none());
+    a.update(Action::SelectModel(5));
+    assert_eq!(a.models.selected, 3);
+    a.update(Action::Promote);
+    assert!(status(&a).contains("rejected"));
+    // A refresh keeps the selected model selected.
+    a.update(Action::Msg(Msg::Models {
+        rows: vec![
+            model(4, ModelState::Candidate),
+            model(0, ModelState::Rejected),
+        ],
+        active: Some(2),
+        bundled: false,
+    }));
+    assert_eq!(a.models.selected, 1);
+}
+
+#[test]
+fn quit_asks_when_something_would_be_lost() {
+    let mut a = app();
+    a.update(Action::Quit);
+    assert!(a.quit);
+
+    let mut a = editing_app();
+    a.update(Action::DeleteCircle);
+    a.update(Action::Quit);
+    assert!(!a.quit);
+    assert_eq!(a.confirm, Some(Confirm::Quit));
+    a.update(Action::No);
+    assert!(!a.quit);
+    a.update(Action::Quit);
+    a.update(Action::Yes);
+    assert!(a.quit);
+
+    let mut a = app();
+    a.update(Action::Msg(Msg::TrainingRun(Some(3))));
+    a.update(Action::Quit);
+    assert_eq!(a.confirm, Some(Confirm::Quit));
+    a.update(Action::ForceQuit);
+    assert!(a.quit);
+}
+
+#[test]
+fn screens_help_and_startup_messages() {
+    let mut a = app();
+    assert_eq!(
+        a.startup().len(),
+        4,
+        "prototypes, classes, models and the label queue"
+    );
+    assert!(matches!(
+        a.update(Action::Show(Screen::Models))[..],
+        [Effect::LoadModels]
+    ));
+    assert!(matches!(
+        a.update(Action::Show(Screen::Labels))[..],
+        [Effect::LoadQueue]
+    ));
+    // The capture screen needs a frame.
+    a.update(Action::Show(Screen::Capture));
+    assert_eq!(a.screen, Screen::Labels);
+    a.update(Action::ToggleHelp);
+    assert!(a.help);
+    a.update(Action::Cancel);
+    assert!(!a.help);
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Ready {
+        model_id: None,
+        bundled: true,
+        interrupted_runs: vec![],
+    })));
+    assert!(a.models.bundled);
+    a.update(Action::Msg(Msg::Engine(EngineEvent::NoModel {
+        message: "no model yet".into(),
+    })));
+    assert_eq!(a.status.as_ref().unwrap().0, Level::Warn);
+    a.update(Action::Resize(120, 40));
+    assert_eq!(a.size, (120, 40));
+    // Another front end's capture refreshes the prototypes.
+    let fx = a.update(Action::Msg(Msg::Engine(EngineEvent::PrototypeCaptured {
+        class_id: 4,
+        class_name: "Nut".into(),
+        image_id: 9,
+        origin: Origin::Web,
+    })));
+    assert!(matches!(
+        fx[..],
+        [Effect::LoadPrototypes, Effect::LoadClasses]
+    ));
+}
+
+// ---------------------------------------------------------------- keys
+
+#[test]
+fn keys_depend_on_the_screen_and_the_mode() {
+    let mut a = app();
+    let act = |a: &App, e: Event| keys::action(a, &e);
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('k'))),
+        Some(Action::KeepFrame)
+    ));
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('3'))),
+        Some(Action::Show(Screen::Labels))
+    ));
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('q'))),
+        Some(Action::Quit)
+    ));
+    let ctrl_c = Event::Key(KeyEvent::new(KeyCode::Char('c'), KeyModifiers::CONTROL));
+    assert!(matches!(act(&a, ctrl_c.clone()), Some(Action::ForceQuit)));
+    assert!(matches!(
+        act(&a, Event::Resize(100, 30)),
+        Some(Action::Resize(100, 30))
+    ));
+
+    a.update(live_msg(1, true, Instant::now()));
+    a.update(Action::StartCapture);
+    assert!(matches!(
+        act(&a, key(KeyCode::Left)),
+        Some(Action::MoveBox {
+            dx: -1,
+            dy: 0,
+            big: false
+        })
+    ));
+    let shift_up = Event::Key(KeyEvent::new(KeyCode::Up, KeyModifiers::SHIFT));
+    assert!(matches!(
+        act(&a, shift_up.clone()),
+        Some(Action::MoveBox {
+            dx: 0,
+            dy: -1,
+            big: true
+        })
+    ));
+    a.update(Action::ToggleBoxMode);
+    assert!(matches!(
+        act(&a, shift_up),
+        Some(Action::SizeBox {
+            dw: 0,
+            dh: 1,
+            big: true
+        })
+    ));
+    a.update(Action::Submit);
+    // Naming: letters, digits and q are text.
+    for c in ['q', '3', 'k', '?'] {
+        assert!(
+            matches!(act(&a, key(KeyCode::Char(c))), Some(Action::TypeChar(x)) if x == c),
+            "{c}"
+        );
+    }
+    assert!(matches!(act(&a, key(KeyCode::Enter)), Some(Action::Submit)));
+    assert!(matches!(act(&a, ctrl_c), Some(Action::ForceQuit)));
+
+    let mut a = editing_app();
+    assert!(matches!(
+        act(&a, key(KeyCode::Right)),
+        Some(Action::MoveCircle {
+            dx: 1,
+            dy: 0,
+            big: false
+        })
+    ));
+    assert!(matches!(
+        act(&a, key(KeyCode::Tab)),
+        Some(Action::CycleCircle(1))
+    ));
+    assert!(matches!(
+        act(&a, key(KeyCode::Enter)),
+        Some(Action::ConfirmLabels)
+    ));
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('u'))),
+        Some(Action::Undo)
+    ));
+    a.update(Action::DeleteCircle);
+    a.update(Action::Quit);
+    // A question takes y and n only.
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('y'))),
+        Some(Action::Yes)
+    ));
+    assert!(matches!(act(&a, key(KeyCode::Esc)), Some(Action::No)));
+    assert!(act(&a, key(KeyCode::Char('k'))).is_none());
+
+    let mut a = app();
+    a.update(Action::Show(Screen::Models));
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('p'))),
+        Some(Action::Promote)
+    ));
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('b'))),
+        Some(Action::Rollback)
+    ));
+    a.update(Action::Show(Screen::Training));
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('t'))),
+        Some(Action::StartTraining)
+    ));
+    a.update(Action::ToggleHelp);
+    assert!(matches!(
+        act(&a, key(KeyCode::Char('x'))),
+        Some(Action::ToggleHelp)
+    ));
+}
+
+// ---------------------------------------------------------------- screens
+
+const SIZES: [(u16, u16); 2] = [(80, 24), (160, 48)];
+
+fn assert_has(screen: &str, texts: &[&str]) {
+    for t in texts {
+        assert!(screen.contains(t), "{t:?} missing from\n{screen}");
+    }
+}
+
+#[test]
+fn live_screen_shows_the_frame_instances_model_and_keys() {
+    let mut a = app();
+    let t0 = Instant::now();
+    a.update(live_msg(1, true, t0));
+    a.update(live_msg(2, true, t0 + Duration::from_millis(100)));
+    for (w, h) in SIZES {
+        let s = render(&a, w, h);
+        assert_has(
+            &s,
+            &[
+                "1 Live",
+                "5 Models",
+                "synthetic scenes, seed 7",
+                "▀",
+                "Prototypes",
+                "▶ ■ Widget",
+                "model 3",
+                "Widget: 2 found",
+                "(  65,   55)  0.91",
+                "web http://127.0.0.1:8080",
+                "10.0 fps",
+                "model 3",
+                "keep frame",
+                "capture prototype",
+                "all keys",
+            ],
+        );
+    }
+    // Half blocks carry the picture's colours.
+    let mut t = Terminal::new(TestBackend::new(80, 24)).unwrap();
+    t.draw(|f| ui::draw(f, &a, &mut Graphics::halfblocks()))
+        .unwrap();
+    let colours: std::collections::HashSet<_> = t
+        .backend()
+        .buffer()
+        .content()
+        .iter()
+        .filter(|c| c.symbol() == "▀")
+        .map(|c| c.fg)
+        .collect();
+    assert!(colours.len() > 50, "{}", colours.len());
+
+    // Without a segmentation the reason is shown on the frame.
+    a.update(live_msg(3, false, t0 + Duration::from_millis(200)));
+    assert_has(&render(&a, 80, 24), &["capture one first"]);
+    // Before the first frame.
+    let a = app();
+    assert_has(&render(&a, 80, 24), &["waiting for the first frame"]);
+}
+
+#[test]
+fn capture_screen_shows_the_box_and_the_name() {
+    let mut a = app();
+    a.update(live_msg(1, true, Instant::now()));
+    a.update(Action::StartCapture);
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "Capture · frozen frame",
+                "box 53x40 at (53, 40)",
+                "arrows: move",
+                "Enter: name the part",
+                "name / confirm",
+            ],
+        );
+    }
+    a.update(Action::Submit);
+    for c in "Gear".chars() {
+        a.update(Action::TypeChar(c));
+    }
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "class name:",
+                "Gear▏",
+                "known:",
+                "Widget, Bolt",
+                "confirm name",
+            ],
+        );
+    }
+}
+
+#[test]
+fn labels_screen_shows_the_circles_state_and_conflicts() {
+    let mut a = app();
+    a.update(Action::Show(Screen::Labels));
+    assert_has(&render(&a, 80, 24), &["loading"]);
+    a.update(Action::Msg(Msg::Queue(vec![])));
+    assert_has(&render(&a, 80, 24), &["no kept frames yet"]);
+
+    let mut a = editing_app();
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "Labels · frame 1/2 · image 10",
+                "draft · v4 · conf 0.20",
+                "draft by model 3",
+                "Widget",
+                "( 40, 30) r9",
+                "Bolt",
+                "confirm",
+                "move",
+            ],
+        );
+    }
+    a.update(Action::DeleteCircle);
+    a.update(Action::ConfirmLabels);
+    a.update(Action::Msg(Msg::Conflict(labels(10, 7, &[]))));
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &["changed elsewhere: v7", "r: load theirs", "not saved"],
+        );
+    }
+}
+
+#[test]
+fn training_screen_shows_the_gauge_sparklines_and_outcome() {
+    let mut a = app();
+    a.update(Action::Show(Screen::Training));
+    assert_has(
+        &render(&a, 80, 24),
+        &[
+            "idle",
+            "next run: 4000 iterations",
+            "no run finished",
+            "start re-training",
+        ],
+    );
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobStarted {
+        run_id: 8,
+        iterations: 4000,
+        resumed: false,
+        origin: Origin::Tui,
+    })));
+    for i in 1..=40u64 {
+        a.update(Action::Msg(Msg::Engine(EngineEvent::Training {
+            run_id: 8,
+            progress: TrainEvent::Iteration {
+                iteration: i * 50,
+                total: 4000,
+                losses: [
+                    Some(1.0 / i as f32),
+                    Some(0.5 + (i % 3) as f32 * 0.1),
+                    Some(0.2),
+                    Some(0.05),
+                ],
+                weights: [1.0; 4],
+                total_loss: 1.0,
+                pickup_px: 3.0,
+                iterations_per_second: 2.5,
+                eta_seconds: 800.0,
+            },
+        })));
+    }
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "run 8 training",
+                "iteration 2000/4000",
+                "2.5 it/s",
+                "ETA 13m20s",
+                "task 1",
+                "task 4",
+                "0.025",
+                "training 50%",
+                "cancel",
+            ],
+        );
+    }
+    a.update(Action::Msg(Msg::Models {
+        rows: vec![model(4, ModelState::Active), model(3, ModelState::Retired)],
+        active: Some(3),
+        bundled: false,
+    }));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobFinished {
+        run_id: 8,
+        model_id: 4,
+        seconds: 1600.0,
+    })));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Judged {
+        model_id: 4,
+        candidate_score: Some(0.61),
+        active_score: Some(0.55),
+        validation_frames: 6,
+    })));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Promoted {
+        model_id: 4,
+        previous: Some(3),
+        reason: "it scored 0.6100".into(),
+        origin: Origin::Engine,
+    })));
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "PROMOTED",
+                "model 4",
+                "candidate 4",
+                "previous 3",
+                "validation score",
+                "0.6100",
+                "0.5500",
+                "final losses",
+            ],
+        );
+    }
+}
+
+#[test]
+fn models_screen_marks_the_active_model_and_asks_before_a_swap() {
+    let mut a = app();
+    a.update(Action::Show(Screen::Models));
+    assert_has(&render(&a, 80, 24), &["loading"]);
+    a.update(Action::Msg(Msg::Models {
+        rows: vec![],
+        active: None,
+        bundled: true,
+    }));
+    assert_has(&render(&a, 80, 24), &["no trained models", "bundled model"]);
+    a.update(Action::Msg(Msg::Models {
+        rows: vec![
+            model(3, ModelState::Candidate),
+            model(2, ModelState::Active),
+            model(1, ModelState::Retired),
+        ],
+        active: Some(2),
+        bundled: false,
+    }));
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "Models · active: model 2",
+                "candidate",
+                "● 2",
+                "retired",
+                "final_losses 0.310",
+                "p promotes it",
+                "roll back",
+            ],
+        );
+    }
+    a.update(Action::SelectModel(2));
+    a.update(Action::Rollback);
+    for (w, h) in SIZES {
+        assert_has(&render(&a, w, h), &["Roll back to model 1?", "yes", "no"]);
+    }
+}
+
+#[test]
+fn help_lists_every_screens_keys_and_tiny_terminals_do_not_panic() {
+    let mut a = editing_app();
+    a.update(Action::ToggleHelp);
+    for (w, h) in SIZES {
+        assert_has(
+            &render(&a, w, h),
+            &[
+                "Keys",
+                "Live",
+                "keep frame",
+                "Capture",
+                "move⇄size",
+                "Labels",
+                "undo",
+                "Training",
+                "start re-training",
+                "Models",
+                "promote",
+                "Anywhere",
+                "Ctrl-C",
+            ],
+        );
+    }
+    a.update(Action::ToggleHelp);
+    for screen in Screen::ALL {
+        a.screen = screen;
+        for (w, h) in [(1, 1), (20, 6), (80, 24), (300, 100)] {
+            render(&a, w, h);
+        }
+    }
+}
+
+// ---------------------------------------------------------------- effects on a real engine
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn effects_keep_capture_and_save_through_the_engine_with_versions() {
+    use crate::engine::{Engine, EngineOptions};
+    let home = tempfile::tempdir().unwrap();
+    let engine = Engine::open(
+        home.path(),
+        EngineOptions {
+            bundled_model: None,
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    let run = |e: Effect| {
+        let engine = engine.clone();
+        async move { Runner::execute(&engine, e).await }
+    };
+    // Capture a prototype from a frame.
+    let f = frame(160, 120);
+    let msg = run(Effect::Capture {
+        name: "Gear".into(),
+        frame: f.clone(),
+        crop: CropBox {
+            x: 10,
+            y: 10,
+            width: 40,
+            height: 30,
+        },
+    })
+    .await;
+    let p = match msg {
+        Msg::Captured(p) => p,
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(engine.prototypes().len(), 1);
+    // A crop outside the frame is the engine's clear refusal.
+    match run(Effect::Capture {
+        name: "Gear".into(),
+        frame: f.clone(),
+        crop: CropBox {
+            x: 150,
+            y: 10,
+            width: 40,
+            height: 30,
+        },
+    })
+    .await
+    {
+        Msg::Failed { error, .. } => assert!(error.contains("does not lie inside"), "{error}"),
+        other => panic!("{other:?}"),
+    }
+
+    // Keep a frame with draft labels from a segmentation.
+    let seg = segmentation(p.class_id, 160, 120);
+    let image_id = match run(Effect::KeepFrame {
+        frame: f.clone(),
+        segmentation: Box::new(seg),
+    })
+    .await
+    {
+        Msg::Kept {
+            image_id,
+            instances,
+        } => {
+            assert_eq!(instances, 2);
+            image_id
+        }
+        other => panic!("{other:?}"),
+    };
+
+    // The queue and the frame, into the app.
+    let mut a = App::new(None, (80, 24));
+    a.update(Action::Show(Screen::Labels));
+    let Msg::Queue(q) = run(Effect::LoadQueue).await else {
+        panic!()
+    };
+    assert_eq!(q.len(), 2, "the kept frame and the prototype image");
+    assert_eq!(q[0].id, image_id, "drafts first");
+    let fx = a.update(Action::Msg(Msg::Queue(q)));
+    let [Effect::LoadFrame(id)] = fx[..] else {
+        panic!("{fx:?}")
+    };
+    let loaded = run(Effect::LoadFrame(id)).await;
+    a.update(Action::Msg(loaded));
+    let e = a.labels.current.as_ref().unwrap();
+    assert_eq!(e.circles.len(), 2);
+    assert_eq!(e.frame.width(), 160);
+
+    // The web page saves first; the terminal's save on the old version is a conflict.
+    let web = engine
+        .save_frame_labels(
+            image_id,
+            e.base_version,
+            &[NewCircle {
+                class_id: p.class_id,
+                x: 5.0,
+                y: 5.0,
+                radius: 9.0,
+            }],
+            LabelState::Draft,
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    a.update(Action::DeleteCircle);
+    let mut fx = a.update(Action::ConfirmLabels);
+    let msg = run(fx.remove(0)).await;
+    assert!(matches!(&msg, Msg::Conflict(f) if f.labels_version == web.labels_version));
+    a.update(Action::Msg(msg));
+    // Reload theirs, bring ours back, save on the new version.
+    let fx = a.update(Action::Reload);
+    let loaded = run(fx[0].clone()).await;
+    a.update(Action::Msg(loaded));
+    assert_eq!(a.labels.current.as_ref().unwrap().circles[0].x, 5.0);
+    a.update(Action::Undo);
+    let mut fx = a.update(Action::ConfirmLabels);
+    let msg = run(fx.remove(0)).await;
+    let Msg::Saved(saved) = &msg else {
+        panic!("{msg:?}")
+    };
+    assert_eq!(saved.label_state, LabelState::Confirmed);
+    assert_eq!(saved.labels.len(), 1);
+    assert!(saved.labels.iter().all(|l| l.origin == Origin::Tui));
+    let stored = engine.store().frame_labels(image_id).await.unwrap();
+    assert_eq!(stored.labels_version, saved.labels_version);
+
+    // Models and training through the engine: none trained, so the list is empty.
+    let Msg::Models { rows, active, .. } = run(Effect::LoadModels).await else {
+        panic!()
+    };
+    assert!(rows.is_empty() && active.is_none());
+    assert!(matches!(
+        run(Effect::CancelTraining).await,
+        Msg::Failed { .. }
+    ));
+    assert!(matches!(run(Effect::Promote(99)).await, Msg::Failed { .. }));
+}
+
+/// Prints every screen at 80x24 (`cargo test --release --lib tui::tests::print_screens --
+/// --ignored --nocapture`): the README's screenshot comes from here.
+#[test]
+#[ignore]
+fn print_screens() {
+    let mut a = app();
+    let t0 = Instant::now();
+    a.update(live_msg(1, true, t0));
+    a.update(live_msg(2, true, t0 + Duration::from_millis(100)));
+    a.update(Action::Msg(Msg::Models {
+        rows: vec![model(3, ModelState::Active), model(2, ModelState::Retired)],
+        active: Some(3),
+        bundled: false,
+    }));
+    println!("{}", render(&a, 80, 24));
+    a.update(Action::StartCapture);
+    a.update(Action::Submit);
+    println!("{}", render(&a, 80, 24));
+    let mut b = editing_app();
+    println!("{}", render(&b, 80, 24));
+    b.update(Action::Show(Screen::Training));
+    println!("{}", render(&b, 80, 24));
+    b.update(Action::Show(Screen::Models));
+    b.update(Action::Msg(Msg::Models {
+        rows: vec![
+            model(3, ModelState::Candidate),
+            model(2, ModelState::Active),
+            model(1, ModelState::Retired),
+        ],
+        active: Some(2),
+        bundled: false,
+    }));
+    println!("{}", render(&b, 80, 24));
+    b.update(Action::ToggleHelp);
+    println!("{}", render(&b, 80, 24));
+}

@@ -75,7 +75,11 @@ pub fn body_area(full: Rect) -> Rect {
 
 /// The split of an image screen: the picture's bordered block and the side panel.
 fn image_split(body: Rect) -> (Rect, Rect) {
-    let side = if body.width >= 60 { SIDE } else { body.width / 3 };
+    let side = if body.width >= 60 {
+        SIDE
+    } else {
+        body.width / 3
+    };
     let [img, side] =
         Layout::horizontal([Constraint::Min(10), Constraint::Length(side)]).areas(body);
     (img, side)
@@ -160,18 +164,20 @@ fn model_label(id: Option<i64>, bundled: bool) -> String {
 }
 
 fn draw_status(f: &mut Frame, app: &App, area: Rect) {
-    let mut right = Vec::new();
-    if let Some(u) = &app.web_url {
-        right.push(format!("web {u}"));
-    }
-    if app.live.camera.is_some() || app.live.result.is_some() {
-        right.push(format!("{:.1} fps", app.live.fps));
-    }
-    right.push(model_label(app.models.active, app.models.bundled));
-    let right = format!(" {} ", right.join(" │ "));
+    let msg = app
+        .status
+        .as_ref()
+        .map(|(_, m)| m.chars().count() as u16 + 2)
+        .unwrap_or(0);
+    let model = model_label(app.models.active, app.models.bundled);
+    // The web page's address always shows; the model gives way to a long message.
+    let right = match &app.web_url {
+        Some(u) if msg + (u.len() + model.len() + 10) as u16 > area.width => format!(" web {u} "),
+        Some(u) => format!(" web {u} │ {model} "),
+        None => format!(" {model} "),
+    };
     let rw = (right.chars().count() as u16).min(area.width);
-    let [l, r] =
-        Layout::horizontal([Constraint::Min(0), Constraint::Length(rw)]).areas(area);
+    let [l, r] = Layout::horizontal([Constraint::Min(0), Constraint::Length(rw)]).areas(area);
     if let Some((level, msg)) = &app.status {
         let style = match level {
             Level::Info => Style::new().fg(Color::Green),
@@ -195,8 +201,13 @@ fn key_spans(list: &[(&str, &str)]) -> Vec<Span<'static>> {
     spans
 }
 
+fn key_width(k: &str, what: &str) -> u16 {
+    (k.chars().count() + what.chars().count() + 4) as u16
+}
+
 fn draw_help_bar(f: &mut Frame, app: &App, area: Rect) {
     let mut list: Vec<(&str, &str)> = Vec::new();
+    let mut tail: Vec<(&str, &str)> = Vec::new();
     if app.confirm.is_some() {
         list.extend([("y", "yes"), ("n", "no")]);
     } else if app.capture.as_ref().is_some_and(|c| c.naming.is_some())
@@ -205,9 +216,24 @@ fn draw_help_bar(f: &mut Frame, app: &App, area: Rect) {
         list.extend([("Enter", "confirm name"), ("Esc", "back to the box")]);
     } else {
         list.extend_from_slice(keys(app.screen));
-        list.extend([("?", "all keys"), ("q", "quit")]);
+        tail.extend([("?", "all keys"), ("q", "quit")]);
     }
-    f.render_widget(Line::from(key_spans(&list)), area);
+    // As many of the screen's keys as fit, then always the way to see them all.
+    let room = area
+        .width
+        .saturating_sub(tail.iter().map(|(k, w)| key_width(k, w)).sum());
+    let mut used = 0;
+    let mut shown = Vec::new();
+    for (k, w) in list {
+        let kw = key_width(k, w);
+        if used + kw > room {
+            break;
+        }
+        used += kw;
+        shown.push((k, w));
+    }
+    shown.extend(tail);
+    f.render_widget(Line::from(key_spans(&shown)), area);
 }
 
 fn draw_help(f: &mut Frame, app: &App) {
@@ -250,7 +276,11 @@ fn draw_confirm(f: &mut Frame, question: &str) {
             Line::from(key_spans(&[("y", "yes"), ("n", "no")])),
         ])
         .wrap(Wrap { trim: true })
-        .block(Block::bordered().title(" Confirm ").border_style(Color::Yellow)),
+        .block(
+            Block::bordered()
+                .title(" Confirm ")
+                .border_style(Color::Yellow),
+        ),
         area,
     );
 }
@@ -287,7 +317,12 @@ fn placeholder(f: &mut Frame, inner: Rect, text: &str) {
             .centered()
             .wrap(Wrap { trim: true })
             .fg(Color::DarkGray),
-        Rect::new(inner.x, y.min(inner.bottom().saturating_sub(1)), inner.width, 2.min(inner.height)),
+        Rect::new(
+            inner.x,
+            y.min(inner.bottom().saturating_sub(1)),
+            inner.width,
+            2.min(inner.height),
+        ),
     );
 }
 
@@ -297,7 +332,7 @@ const OTHER: [u8; 3] = [0, 255, 255];
 fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     let (img_area, side) = image_split(body);
     let title = match &app.live.camera {
-        Some(c) => format!(" Live · {c} "),
+        Some(c) => format!(" Live · {c} · {:.1} fps ", app.live.fps),
         None => " Live ".into(),
     };
     let block = Block::bordered().title(title);
@@ -354,7 +389,9 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
             }
             if let Some(e) = app.live.error() {
                 f.render_widget(
-                    Line::from(format!(" {e} ")).fg(Color::Yellow).bg(Color::Black),
+                    Line::from(format!(" {e} "))
+                        .fg(Color::Yellow)
+                        .bg(Color::Black),
                     Rect::new(inner.x, inner.bottom().saturating_sub(1), inner.width, 1),
                 );
             }
@@ -371,7 +408,11 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
         app.prototypes
             .iter()
             .map(|p| {
-                let mark = if Some(p.class_id) == shown { "▶ " } else { "  " };
+                let mark = if Some(p.class_id) == shown {
+                    "▶ "
+                } else {
+                    "  "
+                };
                 ListItem::new(Line::from(vec![
                     Span::raw(mark),
                     Span::styled("■ ", class_color_term(p.class_id)),
@@ -388,7 +429,10 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     let mut lines = Vec::new();
     if let Some(s) = seg {
         lines.push(Line::from(vec![
-            Span::styled(model_label(s.model_id, s.model_id.is_none()), Style::new().bold()),
+            Span::styled(
+                model_label(s.model_id, s.model_id.is_none()),
+                Style::new().bold(),
+            ),
             Span::raw(format!(" · {:.0} ms", s.elapsed_ms)),
         ]));
     }
@@ -397,7 +441,11 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
             lines.push(Line::from(format!("{}: not found", d.class_name)).fg(Color::DarkGray))
         }
         Some(d) => {
-            lines.push(Line::from(format!("{}: {} found", d.class_name, d.instances.len())));
+            lines.push(Line::from(format!(
+                "{}: {} found",
+                d.class_name,
+                d.instances.len()
+            )));
             lines.push(Line::from(" #  pickup (x, y)  score").fg(Color::DarkGray));
             for (k, i) in d.instances.iter().enumerate() {
                 let c = if k == 0 { BEST } else { OTHER };
@@ -452,19 +500,31 @@ fn draw_capture(f: &mut Frame, app: &App, body: Rect) {
         BoxMode::Size => "size",
     };
     let mut lines = vec![
-        Line::from(format!("box {}x{} at ({}, {})", c.crop.width, c.crop.height, c.crop.x, c.crop.y)),
-        Line::from(vec![Span::raw("arrows: "), Span::styled(mode, Style::new().bold())]),
+        Line::from(format!(
+            "box {}x{} at ({}, {})",
+            c.crop.width, c.crop.height, c.crop.x, c.crop.y
+        )),
+        Line::from(vec![
+            Span::raw("arrows: "),
+            Span::styled(mode, Style::new().bold()),
+        ]),
         Line::from(""),
     ];
     match &c.naming {
         None => lines.push(Line::from("Enter: name the part")),
         Some(name) => {
             lines.push(Line::from("class name:"));
-            lines.push(Line::from(vec![
-                Span::styled(format!("{name}▏"), Style::new().bold().fg(Color::Cyan)),
-            ]));
+            lines.push(Line::from(vec![Span::styled(
+                format!("{name}▏"),
+                Style::new().bold().fg(Color::Cyan),
+            )]));
             lines.push(Line::from(""));
-            let known: Vec<&str> = app.classes.iter().map(|c| c.name.as_str()).take(12).collect();
+            let known: Vec<&str> = app
+                .classes
+                .iter()
+                .map(|c| c.name.as_str())
+                .take(12)
+                .collect();
             if !known.is_empty() {
                 lines.push(Line::from("known:").fg(Color::DarkGray));
                 lines.push(Line::from(known.join(", ")).fg(Color::DarkGray));
@@ -513,7 +573,13 @@ fn draw_labels(f: &mut Frame, app: &App, body: Rect) {
     if let Some((mut s, sx, sy)) = small(&e.frame.rgb, inner) {
         for (i, c) in e.circles.iter().enumerate() {
             if Some(i) != e.selected {
-                picture::ring(&mut s, c.x * sx, c.y * sy, (c.radius * sx).max(1.0), class_rgb(c.class_id));
+                picture::ring(
+                    &mut s,
+                    c.x * sx,
+                    c.y * sy,
+                    (c.radius * sx).max(1.0),
+                    class_rgb(c.class_id),
+                );
             }
         }
         if let Some(c) = e.selected.and_then(|i| e.circles.get(i)) {
@@ -552,7 +618,10 @@ fn draw_labels(f: &mut Frame, app: &App, body: Rect) {
         let line = Line::from(vec![
             Span::raw(if sel { "▶" } else { " " }),
             Span::styled("● ", class_color_term(c.class_id)),
-            Span::raw(format!("{:<10.10} ({:>3.0},{:>3.0}) r{:.0}", name, c.x, c.y, c.radius)),
+            Span::raw(format!(
+                "{:<10.10} ({:>3.0},{:>3.0}) r{:.0}",
+                name, c.x, c.y, c.radius
+            )),
         ]);
         lines.push(if sel {
             line.add_modifier(Modifier::BOLD | Modifier::REVERSED)
@@ -626,11 +695,12 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
             )),
         gauge,
     );
-    let [r1, r2] =
-        Layout::vertical([Constraint::Length(4), Constraint::Length(4)]).areas(sparks);
+    let [r1, r2] = Layout::vertical([Constraint::Length(4), Constraint::Length(4)]).areas(sparks);
     let cells = {
-        let [a, b] = Layout::horizontal([Constraint::Ratio(1, 2), Constraint::Ratio(1, 2)]).areas(r1);
-        let [c, d] = Layout::horizontal([Constraint::Ratio(1, 2), Constraint::Ratio(1, 2)]).areas(r2);
+        let [a, b] =
+            Layout::horizontal([Constraint::Ratio(1, 2), Constraint::Ratio(1, 2)]).areas(r1);
+        let [c, d] =
+            Layout::horizontal([Constraint::Ratio(1, 2), Constraint::Ratio(1, 2)]).areas(r2);
         [a, b, c, d]
     };
     const TASKS: [&str; 4] = ["needle in haystack", "all parts", "own image", "spread"];
@@ -672,8 +742,14 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
         None => lines.push(Line::from(" no run finished in this session yet").fg(Color::DarkGray)),
         Some(o) => {
             let verdict = match o.promoted {
-                Some(true) => Span::styled(" PROMOTED ", Style::new().bold().fg(Color::Black).bg(Color::Green)),
-                Some(false) => Span::styled(" REJECTED ", Style::new().bold().fg(Color::White).bg(Color::Red)),
+                Some(true) => Span::styled(
+                    " PROMOTED ",
+                    Style::new().bold().fg(Color::Black).bg(Color::Green),
+                ),
+                Some(false) => Span::styled(
+                    " REJECTED ",
+                    Style::new().bold().fg(Color::White).bg(Color::Red),
+                ),
                 None => Span::styled(" judging… ", Style::new().fg(Color::Yellow)),
             };
             lines.push(Line::from(vec![
@@ -684,11 +760,12 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
                 )),
                 Span::raw(format!(" · {}", o.reason)),
             ]));
-            let cand = o.model_id.and_then(|id| app.models.rows.iter().find(|m| m.id == id));
-            let prev_id = o.previous.or(app
-                .models
-                .active
-                .filter(|a| Some(*a) != o.model_id));
+            let cand = o
+                .model_id
+                .and_then(|id| app.models.rows.iter().find(|m| m.id == id));
+            let prev_id = o
+                .previous
+                .or(app.models.active.filter(|a| Some(*a) != o.model_id));
             let prev = prev_id.and_then(|id| app.models.rows.iter().find(|m| m.id == id));
             let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.4}"));
             let rows = vec![
@@ -710,21 +787,28 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
             ];
             let header = Row::new(vec![
                 Cell::from(""),
-                Cell::from(format!("candidate {}", o.model_id.map_or("?".into(), |i| i.to_string()))),
+                Cell::from(format!(
+                    "candidate {}",
+                    o.model_id.map_or("?".into(), |i| i.to_string())
+                )),
                 Cell::from(match prev_id {
                     Some(id) => format!("previous {id}"),
                     None => "active".into(),
                 }),
             ])
             .style(Style::new().bold());
-            let [l1, tbl] =
-                Layout::vertical([Constraint::Length(1), Constraint::Min(0)]).areas(Block::bordered().inner(outcome));
+            let [l1, tbl] = Layout::vertical([Constraint::Length(1), Constraint::Min(0)])
+                .areas(Block::bordered().inner(outcome));
             f.render_widget(Block::bordered().title(" Outcome "), outcome);
             f.render_widget(Paragraph::new(lines), l1);
             f.render_widget(
                 Table::new(
                     rows,
-                    [Constraint::Length(17), Constraint::Fill(1), Constraint::Fill(1)],
+                    [
+                        Constraint::Length(17),
+                        Constraint::Fill(1),
+                        Constraint::Fill(1),
+                    ],
                 )
                 .header(header),
                 tbl,
@@ -784,8 +868,7 @@ fn state_color(s: ModelState) -> Color {
 
 fn draw_models(f: &mut Frame, app: &App, body: Rect) {
     let m = &app.models;
-    let [list, detail] =
-        Layout::vertical([Constraint::Min(4), Constraint::Length(6)]).areas(body);
+    let [list, detail] = Layout::vertical([Constraint::Min(4), Constraint::Length(6)]).areas(body);
     let header = Row::new(vec!["", "id", "state", "iter", "metrics"]).style(Style::new().bold());
     let rows: Vec<Row> = m
         .rows
@@ -807,10 +890,7 @@ fn draw_models(f: &mut Frame, app: &App, body: Rect) {
             }
         })
         .collect();
-    let title = format!(
-        " Models · active: {} ",
-        model_label(m.active, m.bundled)
-    );
+    let title = format!(" Models · active: {} ", model_label(m.active, m.bundled));
     if m.rows.is_empty() {
         f.render_widget(
             Paragraph::new(if m.loaded {
