@@ -358,7 +358,12 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
                         .collect()
                 })
                 .unwrap_or_default();
-            if gfx.picker.is_some() && !app.help && app.confirm.is_none() {
+            // (A graphics protocol draws over the cells: not under the help or a question.)
+            let picker = gfx
+                .picker
+                .as_ref()
+                .filter(|_| !app.help && app.confirm.is_none());
+            if let Some(p) = picker {
                 let key = Arc::as_ptr(pic) as usize;
                 if gfx.cached.as_ref().map(|c| c.0) != Some(key) {
                     let mut big = (**pic).clone();
@@ -370,7 +375,6 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
                             picture::cross(&mut big, x, y + o, arm, c);
                         }
                     }
-                    let p = gfx.picker.as_ref().expect("checked");
                     gfx.cached = Some((
                         key,
                         p.new_resize_protocol(image::DynamicImage::ImageRgb8(big)),
