@@ -1428,3 +1428,174 @@ fn print_screens() {
     b.update(Action::ToggleHelp);
     println!("{}", render(&b, 80, 24));
 }
+
+// ---------------------------------------------------------------- the README's screenshot
+
+/// A terminal colour as RGB (the xterm defaults for the named ones).
+fn rgb_of(c: ratatui::style::Color, fg: bool) -> [u8; 3] {
+    use ratatui::style::Color as C;
+    match c {
+        C::Rgb(r, g, b) => [r, g, b],
+        C::Reset if fg => [220, 220, 220],
+        C::Reset => [24, 24, 24],
+        C::Black => [0, 0, 0],
+        C::Red => [205, 49, 49],
+        C::Green => [13, 188, 121],
+        C::Yellow => [229, 229, 16],
+        C::Blue => [36, 114, 200],
+        C::Magenta => [188, 63, 188],
+        C::Cyan => [17, 168, 205],
+        C::Gray => [200, 200, 200],
+        C::DarkGray => [118, 118, 118],
+        C::White => [255, 255, 255],
+        _ => [160, 160, 160],
+    }
+}
+
+/// Draws a ratatui buffer as an image: each cell 9x18 pixels, half blocks as two colour
+/// halves, other symbols with the bundled DejaVu Sans (through plotters, as the charts).
+fn buffer_png(buf: &ratatui::buffer::Buffer, out: &std::path::Path) {
+    use plotters::prelude::*;
+    crate::plot::ensure_font();
+    let (cw, ch) = (9u32, 18u32);
+    let (w, h) = (buf.area.width as u32 * cw, buf.area.height as u32 * ch);
+    let mut pixels = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+        let font = ("sans-serif", 15).into_font();
+        for y in 0..buf.area.height {
+            for x in 0..buf.area.width {
+                let cell = &buf[(x, y)];
+                let reversed = cell.modifier.contains(ratatui::style::Modifier::REVERSED);
+                let (mut fg, mut bg) = (rgb_of(cell.fg, true), rgb_of(cell.bg, false));
+                if reversed {
+                    std::mem::swap(&mut fg, &mut bg);
+                }
+                let (x0, y0) = ((x as u32 * cw) as i32, (y as u32 * ch) as i32);
+                let rect = |c: [u8; 3], top: i32, bottom: i32| {
+                    Rectangle::new(
+                        [(x0, top), (x0 + cw as i32, bottom)],
+                        RGBColor(c[0], c[1], c[2]).filled(),
+                    )
+                };
+                let mid = y0 + ch as i32 / 2;
+                if cell.symbol() == "▀" {
+                    root.draw(&rect(fg, y0, mid)).unwrap();
+                    root.draw(&rect(bg, mid, y0 + ch as i32)).unwrap();
+                    continue;
+                }
+                root.draw(&rect(bg, y0, y0 + ch as i32)).unwrap();
+                let sym = cell.symbol();
+                let line = RGBColor(fg[0], fg[1], fg[2]);
+                let (cx, right, bottom) = (x0 + cw as i32 / 2, x0 + cw as i32, y0 + ch as i32);
+                // Box drawing as lines, so that the frame joins up.
+                let segs: &[((i32, i32), (i32, i32))] = match sym {
+                    "─" => &[((x0, mid), (right, mid))],
+                    "│" => &[((cx, y0), (cx, bottom))],
+                    "┌" => &[((cx, mid), (right, mid)), ((cx, mid), (cx, bottom))],
+                    "┐" => &[((x0, mid), (cx, mid)), ((cx, mid), (cx, bottom))],
+                    "└" => &[((cx, y0), (cx, mid)), ((cx, mid), (right, mid))],
+                    "┘" => &[((cx, y0), (cx, mid)), ((x0, mid), (cx, mid))],
+                    _ => &[],
+                };
+                if !segs.is_empty() {
+                    for &(a, b) in segs {
+                        root.draw(&PathElement::new(vec![a, b], line)).unwrap();
+                    }
+                    continue;
+                }
+                if sym.trim().is_empty() {
+                    continue;
+                }
+                let style = TextStyle::from(font.clone()).color(&line);
+                root.draw(&Text::new(sym.to_string(), (x0, y0 + 1), style))
+                    .unwrap();
+            }
+        }
+        root.present().unwrap();
+    }
+    image::RgbImage::from_raw(w, h, pixels)
+        .unwrap()
+        .save_with_format(out, image::ImageFormat::Png)
+        .unwrap();
+}
+
+/// Renders the live screen with the bundled model on a synthetic scene and writes the
+/// README's screenshot (`cargo test --release --lib tui::tests::readme_screenshot --
+/// --ignored`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore]
+async fn readme_screenshot() {
+    use crate::data::synth::{render_scene, SynthConfig};
+    use crate::engine::{Engine, EngineOptions, PrototypeImage};
+    let home = tempfile::tempdir().unwrap();
+    let engine = Engine::open(home.path(), EngineOptions::default())
+        .await
+        .unwrap();
+    let cfg = SynthConfig {
+        width: 320,
+        height: 240,
+        needle_share: 0.0,
+        depth: true,
+    };
+    let hay = render_scene(&cfg, 2019, 3);
+    // The prototype: the first part of the haystack, cut out with the capture box.
+    let o = &hay.objects[0];
+    let r = (o.radius * 2.2) as u32;
+    let crop = CropBox {
+        x: (o.x as u32).saturating_sub(r),
+        y: (o.y as u32).saturating_sub(r),
+        width: (2 * r).min(320 - (o.x as u32).saturating_sub(r)),
+        height: (2 * r).min(240 - (o.y as u32).saturating_sub(r)),
+    };
+    let frame = Arc::new(Frame {
+        rgb: hay.rgb.clone(),
+        depth: hay.depth.clone(),
+    });
+    let p = engine
+        .capture_prototype(
+            &o.class,
+            PrototypeImage::Frame {
+                frame: (*frame).clone(),
+                crop: Some(crop),
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap();
+    let seg = engine.segment_async(frame.clone(), vec![]).await.unwrap();
+    let mut a = App::new(Some("http://127.0.0.1:8080".into()), (80, 24));
+    a.update(Action::Msg(Msg::Prototypes(engine.prototypes())));
+    a.update(Action::Msg(Msg::Camera(Some(
+        "synthetic scenes, seed 2019".into(),
+    ))));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Ready {
+        model_id: None,
+        bundled: true,
+        interrupted_runs: vec![],
+    })));
+    let t0 = Instant::now();
+    for k in 0..3u64 {
+        a.update(Action::Msg(Msg::Live {
+            result: Arc::new(LiveResult {
+                seq: k + 1,
+                frame_id: "synth-2019-3".into(),
+                frame: frame.clone(),
+                result: Ok(seg.clone()),
+            }),
+            stats: LiveStats::default(),
+            at: t0 + Duration::from_millis(104 * k),
+        }));
+    }
+    a.update(Action::Msg(Msg::Info(format!(
+        "captured the prototype of {}: the live view looks for it now",
+        p.class_name
+    ))));
+    let mut t = Terminal::new(TestBackend::new(80, 24)).unwrap();
+    t.draw(|f| ui::draw(f, &a, &mut Graphics::halfblocks()))
+        .unwrap();
+    let out = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/tui-live.png");
+    std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+    buffer_png(t.backend().buffer(), &out);
+    println!("{}", render(&a, 80, 24));
+}
