@@ -26,7 +26,7 @@ struct Pty {
     screen: Arc<Mutex<vt100::Parser>>,
 }
 
-fn spawn_in_pty(home: &Path, args: &[&str], cols: u16, rows: u16) -> Pty {
+fn spawn_in_pty(home: &Path, args: &[&str], envs: &[(&str, &str)], cols: u16, rows: u16) -> Pty {
     let (mut m, mut s) = (-1, -1);
     let ws = libc::winsize {
         ws_row: rows,
@@ -47,6 +47,7 @@ fn spawn_in_pty(home: &Path, args: &[&str], cols: u16, rows: u16) -> Pty {
         .env_remove("NEEDLE_HOME")
         .env("RUST_LOG", "warn")
         .env("TERM", "xterm-256color")
+        .envs(envs.iter().copied())
         .stdin(Stdio::from(slave.try_clone().unwrap()))
         .stdout(Stdio::from(slave.try_clone().unwrap()))
         .stderr(Stdio::from(slave.try_clone().unwrap()));
@@ -133,10 +134,70 @@ fn find_last(hay: &[u8], needle: &[u8]) -> Option<usize> {
     hay.windows(needle.len()).rposition(|w| w == needle)
 }
 
+/// The alternate screen was left and the cursor shown after it was entered, and the line
+/// discipline is back in cooked mode with echo.
+fn assert_restored(pty: &Pty) {
+    let raw = pty.raw.lock().unwrap().clone();
+    let entered = find_last(&raw, b"\x1b[?1049h").expect("entered the alternate screen");
+    let left = find_last(&raw, b"\x1b[?1049l").expect("left the alternate screen");
+    let shown = find_last(&raw, b"\x1b[?25h").expect("showed the cursor");
+    assert!(left > entered && shown > entered);
+    // SAFETY: a zeroed termios is a valid out-parameter for tcgetattr.
+    let mut t: libc::termios = unsafe { std::mem::zeroed() };
+    assert_eq!(unsafe { libc::tcgetattr(pty.slave.as_raw_fd(), &mut t) }, 0);
+    assert!(
+        t.c_lflag & libc::ICANON != 0,
+        "still in raw mode (no ICANON)"
+    );
+    assert!(t.c_lflag & libc::ECHO != 0, "still in raw mode (no ECHO)");
+}
+
+fn wait_exit(pty: &mut Pty) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = pty.child.try_wait().unwrap() {
+            // Let the reader take the last bytes.
+            std::thread::sleep(Duration::from_millis(200));
+            return st;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "needle tui did not exit"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn a_panic_restores_the_terminal_before_its_one_line() {
+    let home = tempfile::tempdir().unwrap();
+    let mut pty = spawn_in_pty(
+        home.path(),
+        &["tui", "--graphics", "halfblocks"],
+        &[("NEEDLE_TUI_TEST_PANIC", "1")],
+        80,
+        24,
+    );
+    let status = wait_exit(&mut pty);
+    assert_eq!(status.code(), Some(101), "{status}");
+    assert_restored(&pty);
+    let raw = String::from_utf8_lossy(&pty.raw.lock().unwrap()).into_owned();
+    // The hook restores first (the unwinding guard restores again later).
+    let left = raw.find("\x1b[?1049l").unwrap();
+    let msg = raw
+        .rfind("needle: internal error: a deliberate panic")
+        .expect(&raw);
+    assert!(
+        msg > left,
+        "the message was printed on the alternate screen"
+    );
+    assert!(!raw.contains("RUST_BACKTRACE"), "{raw}");
+}
+
 #[test]
 fn tui_captures_a_prototype_from_the_keyboard_and_restores_the_terminal() {
     let home = tempfile::tempdir().unwrap();
-    let mut pty = spawn_in_pty(home.path(), &["tui", "--camera", "synth:7"], 100, 30);
+    let mut pty = spawn_in_pty(home.path(), &["tui", "--camera", "synth:7"], &[], 100, 30);
     let long = Duration::from_secs(90);
     pty.wait_for("1 Live", long);
     pty.wait_for("synthetic scenes, seed 7", long);
@@ -159,35 +220,11 @@ fn tui_captures_a_prototype_from_the_keyboard_and_restores_the_terminal() {
     pty.wait_for("▶ ■ Widget", long);
 
     pty.send(b"q");
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(st) = pty.child.try_wait().unwrap() {
-            break st;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "needle tui did not quit"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = wait_exit(&mut pty);
     assert!(status.success(), "exit {status}:\n{}", pty.contents());
     std::thread::sleep(Duration::from_millis(200));
 
-    // The terminal is restored: the alternate screen left and the cursor shown after it was
-    // entered, and the line discipline back in cooked mode with echo.
-    let raw = pty.raw.lock().unwrap().clone();
-    let entered = find_last(&raw, b"\x1b[?1049h").expect("entered the alternate screen");
-    let left = find_last(&raw, b"\x1b[?1049l").expect("left the alternate screen");
-    let shown = find_last(&raw, b"\x1b[?25h").expect("showed the cursor");
-    assert!(left > entered && shown > entered);
-    // SAFETY: a zeroed termios is a valid out-parameter for tcgetattr.
-    let mut t: libc::termios = unsafe { std::mem::zeroed() };
-    assert_eq!(unsafe { libc::tcgetattr(pty.slave.as_raw_fd(), &mut t) }, 0);
-    assert!(
-        t.c_lflag & libc::ICANON != 0,
-        "still in raw mode (no ICANON)"
-    );
-    assert!(t.c_lflag & libc::ECHO != 0, "still in raw mode (no ECHO)");
+    assert_restored(&pty);
 
     // The prototype is in the workspace.
     let o = needle(home.path(), &["status", "--json"]);

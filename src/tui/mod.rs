@@ -415,6 +415,8 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
         runner.run(e);
     }
 
+    // For the pseudo-terminal test of the panic path only.
+    let test_panic = std::env::var_os("NEEDLE_TUI_TEST_PANIC").is_some();
     let mut last_seq = 0;
     let mut dirty = true;
     let result = loop {
@@ -423,6 +425,9 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
                 break Err(TuiError::Terminal(e));
             }
             dirty = false;
+            if test_panic {
+                panic!("a deliberate panic (NEEDLE_TUI_TEST_PANIC is set)");
+            }
         }
         match event::poll(POLL) {
             Ok(true) => match event::read() {
