@@ -787,8 +787,10 @@ impl App {
         let (sx, sy) = Self::box_step(&c.frame, big);
         let (w, h) = (c.frame.width() as i64, c.frame.height() as i64);
         let b = &mut c.crop;
-        let nw = (b.width as i64 + dw as i64 * sx).clamp(4.min(w), w - b.x as i64);
-        let nh = (b.height as i64 + dh as i64 * sy).clamp(4.min(h), h - b.y as i64);
+        // At least 4 pixels (or what is left of a tiny frame), never past the frame's edge.
+        let (max_w, max_h) = (w - b.x as i64, h - b.y as i64);
+        let nw = (b.width as i64 + dw as i64 * sx).clamp(4.min(max_w), max_w);
+        let nh = (b.height as i64 + dh as i64 * sy).clamp(4.min(max_h), max_h);
         b.width = nw.max(1) as u32;
         b.height = nh.max(1) as u32;
     }

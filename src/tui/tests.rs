@@ -390,6 +390,35 @@ fn capture_freezes_moves_sizes_names_and_switches_the_live_view() {
 }
 
 #[test]
+fn a_tiny_frame_keeps_the_box_inside() {
+    let mut a = app();
+    a.update(Action::Msg(Msg::Live {
+        result: Arc::new(LiveResult {
+            seq: 1,
+            frame_id: "tiny".into(),
+            frame: frame(5, 5),
+            result: Err("no model".into()),
+        }),
+        stats: LiveStats::default(),
+        at: Instant::now(),
+    }));
+    a.update(Action::StartCapture);
+    for (dw, dh) in [(-1, -1), (1, 1), (5, 5), (-9, -9)] {
+        a.update(Action::SizeBox { dw, dh, big: true });
+        a.update(Action::MoveBox {
+            dx: dw,
+            dy: dh,
+            big: true,
+        });
+        let b = a.capture.as_ref().unwrap().crop;
+        assert!(
+            b.width >= 1 && b.height >= 1 && b.x + b.width <= 5 && b.y + b.height <= 5,
+            "{b:?}"
+        );
+    }
+}
+
+#[test]
 fn capture_failures_and_escape() {
     let mut a = app();
     a.update(live_msg(1, true, Instant::now()));
