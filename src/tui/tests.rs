@@ -1481,6 +1481,9 @@ fn rgb_of(c: ratatui::style::Color, fg: bool) -> [u8; 3] {
     }
 }
 
+/// A line from one point to another, in pixels.
+type Segment = ((i32, i32), (i32, i32));
+
 /// Draws a ratatui buffer as an image: each cell 9x18 pixels, half blocks as two colour
 /// halves, other symbols with the bundled DejaVu Sans (through plotters, as the charts).
 fn buffer_png(buf: &ratatui::buffer::Buffer, out: &std::path::Path) {
@@ -1518,7 +1521,7 @@ fn buffer_png(buf: &ratatui::buffer::Buffer, out: &std::path::Path) {
                 let line = RGBColor(fg[0], fg[1], fg[2]);
                 let (cx, right, bottom) = (x0 + cw as i32 / 2, x0 + cw as i32, y0 + ch as i32);
                 // Box drawing as lines, so that the frame joins up.
-                let segs: &[((i32, i32), (i32, i32))] = match sym {
+                let segs: &[Segment] = match sym {
                     "─" => &[((x0, mid), (right, mid))],
                     "│" => &[((cx, y0), (cx, bottom))],
                     "┌" => &[((cx, mid), (right, mid)), ((cx, mid), (cx, bottom))],
