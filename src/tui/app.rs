@@ -126,7 +126,6 @@ pub enum Action {
     SelectModel(i32),
     Promote,
     Rollback,
-    RefreshModels,
     /// An answer from the engine or the runner.
     Msg(Msg),
 }
@@ -622,7 +621,6 @@ impl App {
             }
             Action::Promote => self.ask_model(true),
             Action::Rollback => self.ask_model(false),
-            Action::RefreshModels => fx.push(Effect::LoadModels),
             Action::Msg(m) => self.message(m, &mut fx),
         }
         fx
