@@ -21,6 +21,7 @@
 //!   lock-free swap, prototypes and their cached needle vectors, frame sources, the one
 //!   background training job, the gate that decides a swap.
 //! - [`bench`], [`plot`]: the network's arithmetic for benchmarks; charts as PNG.
+//! - [`web`]: the browser labeling page and the robot's JSON API (`needle serve`).
 //! - `cli` (in the binary's tree): the subcommands.
 
 pub mod bench;
@@ -33,4 +34,5 @@ pub mod modelfile;
 pub mod plot;
 pub mod store;
 pub mod train;
+pub mod web;
 pub mod workspace;
