@@ -2,6 +2,17 @@
 // the server is only ever put into the page with textContent, never as HTML.
 "use strict";
 
+// Script errors and CSP violations are counted on the page (the browser test reads them).
+(() => {
+  const count = (what) => {
+    const d = document.documentElement.dataset;
+    d[what] = String(Number(d[what] || 0) + 1);
+  };
+  window.addEventListener("error", () => count("jsErrors"));
+  window.addEventListener("unhandledrejection", () => count("jsErrors"));
+  document.addEventListener("securitypolicyviolation", () => count("cspViolations"));
+})();
+
 const needle = (() => {
   // fetch + JSON: resolves to {ok, status, data}; data is the parsed body (or null).
   async function api(method, url, body) {

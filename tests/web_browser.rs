@@ -275,6 +275,8 @@ async fn editor_in_a_real_browser() {
 
     let result = std::panic::AssertUnwindSafe(async {
         open_editor(&c, &url, frame.id).await;
+        let html = c.find(Locator::Css("html")).await.unwrap();
+        assert_eq!(html.attr("data-js-errors").await.unwrap(), None);
         let before = circles(&c).await;
         assert_eq!(before.len(), n0);
         let radius = before
@@ -416,6 +418,27 @@ async fn editor_in_a_real_browser() {
             saves(store.events(10_000, None).await.unwrap()) - saves_before,
             3
         );
+
+        // Every page loads its scripts without an error or a CSP violation.
+        for page in [
+            "/frames",
+            "/frames?order=confidence",
+            "/live",
+            "/prototypes",
+            "/training",
+            "/models",
+        ] {
+            c.goto(&format!("{url}{page}")).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(700)).await;
+            let html = c.find(Locator::Css("html")).await.unwrap();
+            for what in ["data-js-errors", "data-csp-violations"] {
+                assert_eq!(html.attr(what).await.unwrap(), None, "{page}: {what}");
+            }
+            if page.starts_with("/frames") {
+                let cards = c.find_all(Locator::Css("#frames li.card")).await.unwrap();
+                assert_eq!(cards.len(), 30, "{page}");
+            }
+        }
     })
     .catch_unwind()
     .await;

@@ -17,7 +17,7 @@ use axum::{Json, Router};
 use futures_util::Stream;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
-use tokio::sync::broadcast;
+use tokio::sync::{broadcast, watch};
 
 use super::error::{parse_id, ApiJson, ApiQuery};
 use super::live::HeldResult;
@@ -25,7 +25,7 @@ use super::{ApiError, AppState};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::Frame;
 use crate::domain::ClassId;
-use crate::engine::{CropBox, PrototypeImage, Segmentation, TrainOptions};
+use crate::engine::{CropBox, EngineEvent, PrototypeImage, Segmentation, TrainOptions};
 use crate::store::{ImageFilter, ImageOrder, ImageRow, LabelState, NewCircle, Origin};
 
 type ApiResult<T> = Result<T, ApiError>;
@@ -694,14 +694,26 @@ async fn events(State(s): State<AppState>) -> Sse<impl Stream<Item = Result<Even
         "training_run": s.engine.training_run(),
         "model_id": s.engine.active_model_id(),
     });
+    type St = (
+        Option<Value>,
+        broadcast::Receiver<EngineEvent>,
+        watch::Receiver<bool>,
+    );
     let stream = futures_util::stream::unfold(
-        (Some(hello), rx),
-        |(first, mut rx): (Option<Value>, broadcast::Receiver<_>)| async move {
+        (Some(hello), rx, s.closing.subscribe()),
+        |(first, mut rx, mut closing): St| async move {
             if let Some(h) = first {
                 let ev = Event::default().event("hello").data(h.to_string());
-                return Some((Ok(ev), (None, rx)));
+                return Some((Ok(ev), (None, rx, closing)));
             }
-            let ev = match rx.recv().await {
+            if *closing.borrow() {
+                return None;
+            }
+            let got = tokio::select! {
+                got = rx.recv() => got,
+                _ = closing.changed() => return None,
+            };
+            let ev = match got {
                 Ok(e) => {
                     let v = serde_json::to_value(&e).unwrap_or(Value::Null);
                     let name = v["event"].as_str().unwrap_or("event").to_string();
@@ -712,7 +724,7 @@ async fn events(State(s): State<AppState>) -> Sse<impl Stream<Item = Result<Even
                     .data(json!({ "event": "lagged", "missed": n }).to_string()),
                 Err(broadcast::error::RecvError::Closed) => return None,
             };
-            Some((Ok(ev), (None, rx)))
+            Some((Ok(ev), (None, rx, closing)))
         },
     );
     Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15)))

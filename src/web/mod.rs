@@ -103,6 +103,9 @@ pub(crate) struct AppState {
     pub decodes: Arc<Semaphore>,
     pub live: Arc<live::Held>,
     pub security: Arc<security::Policy>,
+    /// Becomes true when the server stops: long-lived responses (event streams) end then,
+    /// so a graceful shutdown does not wait for a browser tab to close.
+    pub closing: Arc<tokio::sync::watch::Sender<bool>>,
 }
 
 /// A bound server: it knows its address before it serves.
@@ -111,6 +114,7 @@ pub struct Server {
     router: Router,
     addr: SocketAddr,
     token: Option<String>,
+    closing: Arc<tokio::sync::watch::Sender<bool>>,
 }
 
 impl Server {
@@ -134,6 +138,11 @@ impl Server {
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), WebError> {
+        let closing = self.closing;
+        let shutdown = async move {
+            shutdown.await;
+            closing.send_replace(true);
+        };
         axum::serve(self.listener, self.router)
             .with_graceful_shutdown(shutdown)
             .await
@@ -155,12 +164,14 @@ pub async fn bind(engine: Engine, opts: ServeOptions) -> Result<Server, WebError
     })?;
     let opts = ServeOptions { addr, ..opts };
     let token = resolve_token(&engine.workspace().root, &opts)?;
-    let router = router_with_token(engine, &opts, token.clone())?;
+    let closing = Arc::new(tokio::sync::watch::channel(false).0);
+    let router = router_with_token(engine, &opts, token.clone(), closing.clone())?;
     Ok(Server {
         listener,
         router,
         addr,
         token,
+        closing,
     })
 }
 
@@ -179,13 +190,15 @@ fn resolve_token(home: &Path, opts: &ServeOptions) -> Result<Option<String>, Web
 /// The routes for these options, without binding (tests drive it with `oneshot`).
 pub fn router(engine: Engine, opts: &ServeOptions) -> Result<Router, WebError> {
     let token = resolve_token(&engine.workspace().root, opts)?;
-    router_with_token(engine, opts, token)
+    let closing = Arc::new(tokio::sync::watch::channel(false).0);
+    router_with_token(engine, opts, token, closing)
 }
 
 fn router_with_token(
     engine: Engine,
     opts: &ServeOptions,
     token: Option<String>,
+    closing: Arc<tokio::sync::watch::Sender<bool>>,
 ) -> Result<Router, WebError> {
     if opts.max_decodes == 0 {
         return Err(WebError::Invalid("max_decodes must be at least 1".into()));
@@ -195,6 +208,7 @@ fn router_with_token(
         decodes: Arc::new(Semaphore::new(opts.max_decodes)),
         live: Arc::new(live::Held::default()),
         security: Arc::new(security::Policy::new(opts, token)),
+        closing,
     };
     let uploads = api::upload_routes().layer(DefaultBodyLimit::max(opts.max_upload_bytes));
     let app = Router::new()

@@ -73,7 +73,7 @@ impl Policy {
     /// Whether a Host header's name (port stripped) is one this server answers to.
     fn host_allowed(&self, host: &str) -> bool {
         let name = host_name(host).to_ascii_lowercase();
-        if self.names.iter().any(|n| *n == name) {
+        if self.names.contains(&name) {
             return true;
         }
         // An address literal cannot be rebound by DNS: accept it when it is the address
@@ -151,7 +151,7 @@ pub fn load_or_create_token(home: &Path) -> Result<String, WebError> {
     Ok(token)
 }
 
-fn header_str<'a>(h: &'a HeaderMap, name: header::HeaderName) -> Option<&'a str> {
+fn header_str(h: &HeaderMap, name: header::HeaderName) -> Option<&str> {
     h.get(name).and_then(|v| v.to_str().ok())
 }
 

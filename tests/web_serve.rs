@@ -1,0 +1,127 @@
+//! `needle serve` from the command line: it prints where it serves, answers on loopback
+//! without a token, requires the one given with --token, and refuses bad flags with one
+//! clear line.
+
+mod common;
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+use common::*;
+
+struct Reaper(Child);
+
+impl Drop for Reaper {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn serve(home: &Path, extra: &[&str]) -> (Reaper, String, Vec<String>) {
+    let mut child = Command::new(bin())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("--home")
+        .arg(home)
+        .args(["serve", "--addr", "127.0.0.1:0", "--camera", "none"])
+        .args(extra)
+        .env_remove("NEEDLE_HOME")
+        .env_remove("NEEDLE_TOKEN")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let addr = first
+        .strip_prefix("needle serves http://")
+        .unwrap_or_else(|| panic!("{first}"))
+        .trim_end_matches('/')
+        .to_string();
+    let mut more = Vec::new();
+    if !extra.is_empty() {
+        more.push(lines.next().unwrap().unwrap());
+    }
+    std::thread::spawn(move || for _ in lines.by_ref() {});
+    (Reaper(child), addr, more)
+}
+
+/// One HTTP/1.1 request; returns the status code and the body.
+fn http(addr: &str, head: &str) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(s, "{head}Host: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let code = out[9..12].parse().unwrap();
+    let body = out
+        .split_once("\r\n\r\n")
+        .map(|x| x.1)
+        .unwrap_or("")
+        .to_string();
+    (code, body)
+}
+
+#[test]
+fn serve_on_loopback_with_and_without_a_token() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_s, addr, _) = serve(tmp.path(), &[]);
+    let (code, body) = http(&addr, "GET /api/status HTTP/1.1\r\n");
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains("\"images\":0"), "{body}");
+    let (code, _) = http(&addr, "GET /frames HTTP/1.1\r\n");
+    assert_eq!(code, 200);
+    let (code, body) = http(&addr, "GET /api/live HTTP/1.1\r\n");
+    assert_eq!(code, 404);
+    assert!(body.contains("no camera"), "{body}");
+    // A foreign Host is refused even on loopback (DNS rebinding).
+    let mut s = TcpStream::connect(&addr).unwrap();
+    write!(
+        s,
+        "GET /api/status HTTP/1.1\r\nHost: evil.example\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    assert!(out.starts_with("HTTP/1.1 403"), "{out}");
+    drop(_s);
+
+    let token = "a-token-for-the-test-0123456789";
+    let (_s, addr, more) = serve(tmp.path(), &["--token", token]);
+    assert!(more[0].contains("access token"), "{more:?}");
+    assert!(
+        !more[0].contains(token),
+        "the given token is echoed: {more:?}"
+    );
+    let (code, _) = http(&addr, "GET /api/status HTTP/1.1\r\n");
+    assert_eq!(code, 401);
+    let (code, _) = http(
+        &addr,
+        &format!("GET /api/status HTTP/1.1\r\nAuthorization: Bearer {token}\r\n"),
+    );
+    assert_eq!(code, 200);
+}
+
+#[test]
+fn serve_refuses_bad_flags_in_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = needle(tmp.path(), &["serve", "--camera", "webcam"]);
+    assert_clean_failure(&o, 2, "unknown camera");
+    let o = needle(
+        tmp.path(),
+        &[
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--camera",
+            "none",
+            "--token",
+            "short",
+        ],
+    );
+    assert_clean_failure(&o, 2, "token");
+    let o = needle(tmp.path(), &["serve", "--addr", "not-an-address"]);
+    assert_eq!(o.status.code(), Some(2));
+}
