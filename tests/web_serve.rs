@@ -86,7 +86,27 @@ fn serve_on_loopback_with_and_without_a_token() {
     let mut out = String::new();
     s.read_to_string(&mut out).unwrap();
     assert!(out.starts_with("HTTP/1.1 403"), "{out}");
-    drop(_s);
+    // SIGTERM stops it cleanly, even with an event stream open.
+    let mut sse = TcpStream::connect(&addr).unwrap();
+    write!(sse, "GET /api/events HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+    let mut first = [0u8; 512];
+    let n = sse.read(&mut first).unwrap();
+    assert!(String::from_utf8_lossy(&first[..n]).contains("200 OK"));
+    let mut child = _s;
+    let pid = child.0.id() as libc::pid_t;
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
+    let t0 = std::time::Instant::now();
+    let status = loop {
+        if let Some(st) = child.0.try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            t0.elapsed().as_secs() < 15,
+            "needle serve did not stop on SIGTERM"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status:?}");
 
     let token = "a-token-for-the-test-0123456789";
     let (_s, addr, more) = serve(tmp.path(), &["--token", token]);
