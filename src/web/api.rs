@@ -300,7 +300,14 @@ fn multipart_error(e: axum::extract::multipart::MultipartError) -> ApiError {
     }
 }
 
-async fn read_upload(mut mp: Multipart) -> ApiResult<Upload> {
+/// The whole upload, within the server's body timeout (a 408 when it dawdles).
+async fn read_upload(s: &AppState, mp: Multipart) -> ApiResult<Upload> {
+    tokio::time::timeout(s.body_timeout, read_fields(mp))
+        .await
+        .map_err(|_| super::error::body_timeout())?
+}
+
+async fn read_fields(mut mp: Multipart) -> ApiResult<Upload> {
     let mut up = Upload {
         fields: Vec::new(),
         image: None,
@@ -364,7 +371,7 @@ fn check_upload_header(bytes: &[u8]) -> ApiResult<()> {
 }
 
 async fn upload_prototype(State(s): State<AppState>, mp: Multipart) -> ApiResult<Response> {
-    let up = read_upload(mp).await?;
+    let up = read_upload(&s, mp).await?;
     let name = up
         .text("class_name")
         .map(str::trim)
@@ -471,7 +478,7 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
         let mp = Multipart::from_request(req, &s)
             .await
             .map_err(|e| ApiError::new(e.status(), e.body_text()))?;
-        let up = read_upload(mp).await?;
+        let up = read_upload(&s, mp).await?;
         let mut ids = Vec::new();
         for raw in up.all("class_id") {
             ids.push(parse_id("class", raw.trim())?);

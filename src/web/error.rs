@@ -142,15 +142,24 @@ impl From<EngineError> for ApiError {
 /// `Json<T>` whose rejections are JSON errors too.
 pub struct ApiJson<T>(pub T);
 
-impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
+impl<T: DeserializeOwned> FromRequest<super::AppState> for ApiJson<T> {
     type Rejection = ApiError;
 
-    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
-        match Json::<T>::from_request(req, state).await {
-            Ok(Json(v)) => Ok(ApiJson(v)),
-            Err(e) => Err(json_rejection(e)),
+    async fn from_request(req: Request, state: &super::AppState) -> Result<Self, ApiError> {
+        match tokio::time::timeout(state.body_timeout, Json::<T>::from_request(req, state)).await {
+            Ok(Ok(Json(v))) => Ok(ApiJson(v)),
+            Ok(Err(e)) => Err(json_rejection(e)),
+            Err(_) => Err(body_timeout()),
         }
     }
+}
+
+/// A 408: the body did not arrive in time.
+pub fn body_timeout() -> ApiError {
+    ApiError::new(
+        StatusCode::REQUEST_TIMEOUT,
+        "the request body took too long to arrive",
+    )
 }
 
 fn json_rejection(e: JsonRejection) -> ApiError {

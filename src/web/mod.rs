@@ -62,6 +62,8 @@ pub struct ServeOptions {
     pub max_json_bytes: usize,
     /// At most this many image decodes at once; more wait their turn.
     pub max_decodes: usize,
+    /// A request body (upload or JSON) that takes longer than this to arrive is a 408.
+    pub body_timeout: std::time::Duration,
     /// Host names (without port) accepted besides the bound address and, on loopback,
     /// `localhost`/`127.0.0.1`/`[::1]`: the machine's name on the factory network, say.
     pub allowed_hosts: Vec<String>,
@@ -75,6 +77,7 @@ impl Default for ServeOptions {
             max_upload_bytes: 20 * 1024 * 1024,
             max_json_bytes: 1024 * 1024,
             max_decodes: 4,
+            body_timeout: std::time::Duration::from_secs(30),
             allowed_hosts: Vec::new(),
         }
     }
@@ -106,6 +109,7 @@ pub(crate) struct AppState {
     /// Becomes true when the server stops: long-lived responses (event streams) end then,
     /// so a graceful shutdown does not wait for a browser tab to close.
     pub closing: Arc<tokio::sync::watch::Sender<bool>>,
+    pub body_timeout: std::time::Duration,
 }
 
 /// A bound server: it knows its address before it serves.
@@ -209,6 +213,7 @@ fn router_with_token(
         live: Arc::new(live::Held::default()),
         security: Arc::new(security::Policy::new(opts, token)),
         closing,
+        body_timeout: opts.body_timeout,
     };
     let uploads = api::upload_routes().layer(DefaultBodyLimit::max(opts.max_upload_bytes));
     let app = Router::new()

@@ -1380,3 +1380,44 @@ async fn bind_reports_its_address_and_stops() {
     .unwrap();
     assert!(err.to_string().contains("cannot listen"), "{err}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_that_never_finishes_is_a_408() {
+    use futures_util::StreamExt;
+    let so = ServeOptions {
+        body_timeout: Duration::from_millis(300),
+        ..ServeOptions::default()
+    };
+    let f = fixture_with(so).await;
+    let stalled = |first: Vec<u8>| {
+        let s =
+            futures_util::stream::once(async move { Ok::<_, std::io::Error>(Bytes::from(first)) })
+                .chain(futures_util::stream::pending());
+        Body::from_stream(s)
+    };
+    let head = multipart(&[("class_name", "Slow")], None);
+    let t0 = Instant::now();
+    let r = send(
+        &f.app,
+        req(Method::POST, "/api/prototypes")
+            .header(
+                header::CONTENT_TYPE,
+                format!("multipart/form-data; boundary={BOUNDARY}"),
+            )
+            .body(stalled(head[..head.len() / 2].to_vec()))
+            .unwrap(),
+    )
+    .await;
+    r.assert_error(StatusCode::REQUEST_TIMEOUT);
+    let r2 = send(
+        &f.app,
+        req(Method::PUT, &format!("/api/frames/{}/labels", f.frame))
+            .header(header::CONTENT_TYPE, "application/json")
+            .body(stalled(b"{\"version\": 0, \"labels\": [".to_vec()))
+            .unwrap(),
+    )
+    .await;
+    r2.assert_error(StatusCode::REQUEST_TIMEOUT);
+    assert!(t0.elapsed() < Duration::from_secs(5));
+    assert_eq!(get(&f.app, "/api/status").await.status, StatusCode::OK);
+}
