@@ -23,6 +23,7 @@
 //! - [`tui`]: the floor terminal app (ratatui): keys to actions, state changed only in
 //!   `App::update`, engine calls off the UI thread.
 //! - [`bench`], [`plot`]: the network's arithmetic for benchmarks; charts as PNG.
+//! - [`web`]: the browser labeling page and the robot's JSON API (`needle serve`).
 //! - `cli` (in the binary's tree): the subcommands.
 
 pub mod bench;
@@ -36,4 +37,5 @@ pub mod plot;
 pub mod store;
 pub mod train;
 pub mod tui;
+pub mod web;
 pub mod workspace;
