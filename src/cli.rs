@@ -69,6 +69,43 @@ pub enum Command {
     Tui(TuiArgs),
     /// The browser labeling page and the robot's JSON API (see API.md).
     Serve(ServeArgs),
+    /// The whole app in one process (what `needle` alone runs): the terminal app and the
+    /// web page sharing one engine, the shared camera and the model.
+    App(AppArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct AppArgs {
+    /// Where the web page listens (loopback by default; elsewhere it needs the token). When
+    /// the default port is taken, a free one is used and shown in the status bar.
+    #[arg(long, default_value = needle::web::DEFAULT_ADDR)]
+    pub addr: std::net::SocketAddr,
+    /// The camera: synth (demo scenes), synth:SEED, folder:DIR, sequence:DIR[@FPS].
+    #[arg(long, default_value = "synth")]
+    pub camera: String,
+    /// The web page only, even on a terminal.
+    #[arg(long)]
+    pub no_tui: bool,
+    /// How the terminal app draws the frame: auto or halfblocks.
+    #[arg(long, default_value = "auto")]
+    pub graphics: String,
+}
+
+impl AppArgs {
+    /// What `needle` with no subcommand runs: the embedded default.
+    fn embedded_default() -> Self {
+        Self {
+            addr: std::net::SocketAddr::from(([127, 0, 0, 1], 8080)),
+            camera: "synth".into(),
+            no_tui: false,
+            graphics: "auto".into(),
+        }
+    }
+
+    /// The terminal app runs when asked and when there is a terminal to run it in.
+    fn with_tui(&self) -> bool {
+        !self.no_tui && std::io::stdout().is_terminal() && std::io::stdin().is_terminal()
+    }
 }
 
 #[derive(Args, Debug)]
@@ -294,12 +331,8 @@ fn bar(total: u64, what: &str) -> ProgressBar {
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        None => {
-            use clap::CommandFactory;
-            Cli::command().print_help()?;
-            println!();
-            Ok(())
-        }
+        None => app_cmd(&cli.home, AppArgs::embedded_default()),
+        Some(Command::App(a)) => app_cmd(&cli.home, a),
         Some(Command::Synth(a)) => synth_cmd(a),
         Some(Command::Import(a)) => import_cmd(&cli.home, a),
         Some(Command::Export(a)) => export_cmd(&cli.home, a),
@@ -317,8 +350,10 @@ pub fn run(cli: Cli) -> Result<()> {
 /// Where the log goes instead of stderr while a command owns the terminal (the TUI): a
 /// file in the home folder.
 pub fn log_file(cli: &Cli) -> Option<PathBuf> {
-    match cli.command {
+    match &cli.command {
         Some(Command::Tui(_)) => Some(cli.home.join("needle-tui.log")),
+        Some(Command::App(a)) if a.with_tui() => Some(cli.home.join("needle-tui.log")),
+        None if AppArgs::embedded_default().with_tui() => Some(cli.home.join("needle-tui.log")),
         _ => None,
     }
 }
@@ -1681,6 +1716,91 @@ fn serve_cmd(home: &std::path::Path, a: ServeArgs) -> Result<()> {
         engine.store().close().await;
         Ok(())
     })
+}
+
+/// `needle` alone: the terminal app and the web page in one process sharing one engine,
+/// on the home's SQLite file, the shared camera and the active (else the bundled) model.
+/// Without a terminal (a service, a pipe) it serves the web page only, until Ctrl-C or
+/// SIGTERM.
+fn app_cmd(home: &std::path::Path, a: AppArgs) -> Result<()> {
+    use needle::engine::{camera_from_spec, Engine, EngineOptions};
+    use needle::tui::{GraphicsMode, TuiOptions};
+    use needle::web::{self, ServeOptions};
+    let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
+    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
+    let with_tui = a.with_tui();
+    let rt = runtime()?;
+    let engine = rt.block_on(Engine::open(
+        home,
+        EngineOptions {
+            device: device()?,
+            ..Default::default()
+        },
+    ))?;
+    for e in engine.startup_events() {
+        tracing::info!("{}", serde_json::to_string(&e).unwrap_or_default());
+    }
+    engine.start_camera(source, vec![])?;
+    let bind = |addr| {
+        web::bind(
+            engine.clone(),
+            ServeOptions {
+                addr,
+                ..ServeOptions::default()
+            },
+        )
+    };
+    let server = match rt.block_on(bind(a.addr)) {
+        Ok(s) => s,
+        // Another app (or a second needle) holds the default port: any free one will do,
+        // the status bar says which.
+        Err(web::WebError::Bind { source, .. })
+            if source.kind() == std::io::ErrorKind::AddrInUse && a.addr.ip().is_loopback() =>
+        {
+            rt.block_on(bind(std::net::SocketAddr::new(a.addr.ip(), 0)))?
+        }
+        Err(e @ (web::WebError::Token(_) | web::WebError::Invalid(_))) => {
+            return Err(BadInput(e.to_string()).into())
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let url = server.url();
+    if let Some(t) = server.token() {
+        tracing::info!("web page access token: {t}");
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let serving = rt.spawn(server.run(async move {
+        let _ = stop_rx.await;
+    }));
+    let res: Result<()> = if with_tui {
+        needle::tui::run(
+            engine.clone(),
+            rt.handle().clone(),
+            TuiOptions {
+                web_url: Some(url),
+                graphics,
+            },
+        )
+        .map_err(Into::into)
+    } else {
+        println!("needle serves {url} (no terminal for the terminal app here: the web page only; Ctrl-C stops)");
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        rt.block_on(stop_signal());
+        Ok(())
+    };
+    // A training job stops at a checkpoint (resumable) rather than dying with the process.
+    if engine.training_run().is_some() {
+        let _ = rt.block_on(engine.cancel_training(Origin::Tui));
+        let _ = rt.block_on(engine.wait_training());
+    }
+    let _ = stop_tx.send(());
+    if let Ok(Err(e)) = rt.block_on(serving) {
+        tracing::warn!("the web page stopped with an error: {e}");
+    }
+    engine.stop_camera();
+    rt.block_on(engine.store().close());
+    res
 }
 
 /// Ctrl-C, or (on Unix) SIGTERM from a service manager.

@@ -250,3 +250,112 @@ fn tui_without_a_terminal_says_so() {
     let o = needle(home.path(), &["tui", "--graphics", "ascii"]);
     assert_clean_failure(&o, 2, "unknown graphics mode");
 }
+
+/// One plain HTTP/1.1 GET on loopback; returns the status line and the body.
+fn http_get(addr: &str, path: &str) -> (String, String) {
+    use std::net::TcpStream;
+    let mut s = TcpStream::connect(addr).expect("connect to the web page");
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let status = out.lines().next().unwrap_or_default().to_string();
+    let body = out.split("\r\n\r\n").nth(1).unwrap_or_default().to_string();
+    (status, body)
+}
+
+/// GET until the answer is a 200 (the camera's first frame takes a moment).
+fn http_get_ok(addr: &str, path: &str) -> String {
+    let t0 = Instant::now();
+    loop {
+        let (status, body) = http_get(addr, path);
+        if status.contains(" 200 ") {
+            return body;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "GET {path}: {status} {body}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// `host:port` after "http://" in `text`.
+fn web_addr(text: &str) -> Option<String> {
+    let at = text.find("http://127.0.0.1:")? + "http://".len();
+    let rest = &text[at..];
+    let end = rest
+        .find(|c: char| !(c.is_ascii_digit() || c == '.' || c == ':'))
+        .unwrap_or(rest.len());
+    Some(rest[..end].to_string())
+}
+
+#[test]
+fn needle_alone_runs_the_terminal_app_and_the_web_page_on_one_engine() {
+    let home = tempfile::tempdir().unwrap();
+    // No subcommand: the embedded default.
+    let mut pty = spawn_in_pty(home.path(), &[], &[], 140, 30);
+    let long = Duration::from_secs(90);
+    pty.wait_for("1 Live", long);
+    pty.wait_for("synthetic scenes, seed 2019", long);
+    pty.wait_for("web http://127.0.0.1:", long);
+    let addr = web_addr(&pty.contents()).expect("the web address in the status bar");
+    // The web page is served by the same process, and sees the same camera and model.
+    let body = http_get_ok(&addr, "/api/live");
+    let v: serde_json::Value = serde_json::from_str(&body).expect(&body);
+    assert_eq!(v["camera"], "synthetic scenes, seed 2019", "{v}");
+    let (status, body) = http_get(&addr, "/api/models");
+    assert!(status.contains("200"), "{status}");
+    assert!(body.contains("\"bundled_active\":true"), "{body}");
+    let (status, _) = http_get(&addr, "/");
+    assert!(status.contains(" 200 ") || status.contains(" 303 "), "{status}");
+
+    pty.send(b"q");
+    let st = wait_exit(&mut pty);
+    assert!(st.success(), "exit {st}:\n{}", pty.contents());
+    assert_restored(&pty);
+    // The workspace is the SQLite file in the home.
+    assert!(home.path().join("needle.db").is_file());
+}
+
+#[test]
+fn needle_alone_without_a_terminal_serves_the_web_page_until_sigterm() {
+    use std::io::BufRead;
+    let home = tempfile::tempdir().unwrap();
+    let mut child = Command::new(bin())
+        .arg("--home")
+        .arg(home.path())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env_remove("NEEDLE_HOME")
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = web_addr(&line).expect(&line);
+    assert!(line.contains("the web page only"), "{line}");
+    http_get_ok(&addr, "/api/live");
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let t0 = Instant::now();
+    let st = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "no exit after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(st.success(), "{st}");
+}
