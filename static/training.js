@@ -90,7 +90,13 @@ document.addEventListener("DOMContentLoaded", () => {
   es.addEventListener("job_finished", (e) => { const d = JSON.parse(e.data); outcome("run #" + d.run_id + " finished in " + d.seconds.toFixed(0) + " s: model #" + d.model_id); runs(); });
   es.addEventListener("job_cancelled", (e) => { const d = JSON.parse(e.data); outcome("run #" + d.run_id + " cancelled at iteration " + d.iteration); runs(); });
   es.addEventListener("job_failed", (e) => { const d = JSON.parse(e.data); outcome("run #" + d.run_id + " failed: " + d.error, "error"); runs(); });
-  es.addEventListener("judged", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " judged: " + (d.candidate_score === null ? "?" : d.candidate_score.toFixed(3)) + " vs active " + (d.active_score === null ? "none" : d.active_score.toFixed(3)) + " on " + d.validation_frames + " frames"); });
+  // The gate's metrics side by side: candidate vs active.
+  function sideBySide(d) {
+    const keys = [["accuracy", "accuracy"], ["baseline_accuracy", "baseline (no needle)"], ["switch", "switch test"], ["iou", "soft IoU"], ["pickup_success", "pickup success"]];
+    const f = (m, k) => (m && typeof m[k] === "number") ? m[k].toFixed(3) : "–";
+    return keys.map(([k, label]) => label + " " + f(d.candidate_metrics, k) + " vs " + f(d.active_metrics, k)).join(" · ");
+  }
+  es.addEventListener("judged", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " judged on " + d.validation_frames + " validation frames (candidate vs active): " + sideBySide(d)); });
   es.addEventListener("promoted", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " promoted: " + d.reason, "ok"); });
   es.addEventListener("rejected", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " rejected: " + d.reason, "error"); });
   es.addEventListener("lagged", () => outcome("(some progress events were skipped)"));

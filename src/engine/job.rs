@@ -624,7 +624,13 @@ impl Engine {
         let cand_score = cand_j.as_ref().map(|j| j.score);
         let active_score = active_j.as_ref().map(|j| j.score);
         if let Some(j) = &cand_j {
-            let m = json!({ "validation": j.metrics, "validation_frames": n });
+            // Beside what training recorded (iterations, final losses), not instead of it.
+            let mut m = match &row.metrics {
+                serde_json::Value::Object(o) => serde_json::Value::Object(o.clone()),
+                _ => json!({}),
+            };
+            m["validation"] = j.metrics.clone();
+            m["validation_frames"] = json!(n);
             if let Err(e) = self
                 .inner
                 .store

@@ -328,6 +328,9 @@ pub struct Outcome {
     pub reason: String,
     pub candidate_score: Option<f64>,
     pub active_score: Option<f64>,
+    /// The evaluation summaries the gate compared (accuracy, baseline, switch test, ...).
+    pub candidate_metrics: Option<serde_json::Value>,
+    pub active_metrics: Option<serde_json::Value>,
     pub previous: Option<i64>,
 }
 
@@ -1369,12 +1372,16 @@ impl App {
                 model_id,
                 candidate_score,
                 active_score,
+                candidate_metrics,
+                active_metrics,
                 ..
             } => {
                 let o = self.training.outcome.get_or_insert_with(Outcome::default);
                 o.model_id = Some(model_id);
                 o.candidate_score = candidate_score;
                 o.active_score = active_score;
+                o.candidate_metrics = candidate_metrics;
+                o.active_metrics = active_metrics;
             }
             EngineEvent::Promoted {
                 model_id,

@@ -685,6 +685,8 @@ fn training_start_progress_outcome_and_cancel() {
         model_id: 4,
         candidate_score: Some(0.61),
         active_score: Some(0.55),
+        candidate_metrics: Some(serde_json::json!({"accuracy": 0.61, "switch": 0.7})),
+        active_metrics: Some(serde_json::json!({"accuracy": 0.55, "switch": 0.4})),
         validation_frames: 6,
     })));
     let fx = a.update(Action::Msg(Msg::Engine(EngineEvent::Promoted {
@@ -1182,6 +1184,8 @@ fn training_screen_shows_the_gauge_sparklines_and_outcome() {
         model_id: 4,
         candidate_score: Some(0.61),
         active_score: Some(0.55),
+        candidate_metrics: Some(serde_json::json!({"accuracy": 0.61, "switch": 0.7})),
+        active_metrics: Some(serde_json::json!({"accuracy": 0.55, "switch": 0.4})),
         validation_frames: 6,
     })));
     a.update(Action::Msg(Msg::Engine(EngineEvent::Promoted {
@@ -1198,10 +1202,12 @@ fn training_screen_shows_the_gauge_sparklines_and_outcome() {
                 "model 4",
                 "candidate 4",
                 "previous 3",
-                "validation score",
+                "accuracy",
                 "0.6100",
                 "0.5500",
-                "final losses",
+                "switch test",
+                "0.7000",
+                "0.4000",
             ],
         );
     }

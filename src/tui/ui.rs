@@ -772,12 +772,27 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
                 .or(app.models.active.filter(|a| Some(*a) != o.model_id));
             let prev = prev_id.and_then(|id| app.models.rows.iter().find(|m| m.id == id));
             let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.4}"));
-            let rows = vec![
-                Row::new(vec![
-                    Cell::from("validation score"),
-                    Cell::from(fmt(o.candidate_score)),
-                    Cell::from(fmt(o.active_score)),
-                ]),
+            let judged = |m: &Option<serde_json::Value>, k: &str| {
+                fmt(m.as_ref().and_then(|m| m.get(k)).and_then(|v| v.as_f64()))
+            };
+            let mut rows = vec![Row::new(vec![
+                Cell::from("accuracy"),
+                Cell::from(fmt(o.candidate_score)),
+                Cell::from(fmt(o.active_score)),
+            ])];
+            for (label, key) in [
+                ("baseline (no needle)", "baseline_accuracy"),
+                ("switch test", "switch"),
+                ("soft IoU", "iou"),
+                ("pickup success", "pickup_success"),
+            ] {
+                rows.push(Row::new(vec![
+                    Cell::from(label),
+                    Cell::from(judged(&o.candidate_metrics, key)),
+                    Cell::from(judged(&o.active_metrics, key)),
+                ]));
+            }
+            rows.extend([
                 Row::new(vec![
                     Cell::from("iterations"),
                     Cell::from(cand.map_or("–".into(), |m| metric(m, "iterations"))),
@@ -788,7 +803,7 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
                     Cell::from(cand.map_or("–".into(), |m| metric(m, "final_losses"))),
                     Cell::from(prev.map_or("–".into(), |m| metric(m, "final_losses"))),
                 ]),
-            ];
+            ]);
             let header = Row::new(vec![
                 Cell::from(""),
                 Cell::from(format!(
@@ -809,7 +824,7 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
                 Table::new(
                     rows,
                     [
-                        Constraint::Length(17),
+                        Constraint::Length(21),
                         Constraint::Fill(1),
                         Constraint::Fill(1),
                     ],
