@@ -275,6 +275,10 @@ pub struct TrainArgs {
     /// default: the whole single-part image, as in the paper.
     #[arg(long, value_name = "F")]
     pub needle_crop: Option<f32>,
+    /// Ask every haystack of a batch for two kinds it holds (the switch test as a training
+    /// signal); default: the paper's independent pairs.
+    #[arg(long)]
+    pub switch_pairs: bool,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -559,6 +563,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
         cfg.checkpoint_every = a.checkpoint_every;
         cfg.split_seed = (!a.all_data).then_some(a.split_seed);
         cfg.needle_crop = a.needle_crop;
+        cfg.switch_pairs = a.switch_pairs;
         if let Some(b) = a.batch {
             cfg.batch = b;
         }

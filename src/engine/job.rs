@@ -55,6 +55,9 @@ pub struct TrainOptions {
     /// See `TrainConfig::needle_crop`.
     #[serde(default)]
     pub needle_crop: Option<f32>,
+    /// See `TrainConfig::switch_pairs`.
+    #[serde(default)]
+    pub switch_pairs: bool,
 }
 
 impl Default for TrainOptions {
@@ -71,6 +74,7 @@ impl Default for TrainOptions {
             seed: 1,
             checkpoint_every: 500,
             needle_crop: None,
+            switch_pairs: false,
         }
     }
 }
@@ -86,6 +90,7 @@ impl TrainOptions {
         cfg.seed = self.seed;
         cfg.checkpoint_every = self.checkpoint_every;
         cfg.needle_crop = self.needle_crop;
+        cfg.switch_pairs = self.switch_pairs;
         if let Some(b) = self.batch {
             cfg.batch = b;
         }

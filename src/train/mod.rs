@@ -73,6 +73,10 @@ pub struct TrainConfig {
     /// its needles the same way for a model trained so.
     #[serde(default)]
     pub needle_crop: Option<f32>,
+    /// Switch pairs (`PairSampler::switch_batch`): every haystack of a batch is asked for
+    /// two kinds it holds; `false` is the paper's independent pairs.
+    #[serde(default)]
+    pub switch_pairs: bool,
 }
 
 fn default_split_seed() -> Option<u64> {
@@ -95,6 +99,7 @@ impl TrainConfig {
             keep_checkpoints: 2,
             split_seed: default_split_seed(),
             needle_crop: None,
+            switch_pairs: false,
         }
     }
 

@@ -188,7 +188,11 @@ pub fn train(
             });
         }
         let step_start = Instant::now();
-        let pairs = sampler.batch(&mut rng, cfg.batch);
+        let pairs = if cfg.switch_pairs {
+            sampler.switch_batch(&mut rng, cfg.batch)
+        } else {
+            sampler.batch(&mut rng, cfg.batch)
+        };
         let step = step(
             &built, set, &pairs, tasks, &weighting, &stats, &mut rng, device,
         )?;

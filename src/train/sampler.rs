@@ -27,6 +27,8 @@ pub struct PairSampler {
     needles: BTreeMap<ClassId, Vec<usize>>,
     haystacks: BTreeMap<ClassId, Vec<usize>>,
     classes: Vec<ClassId>,
+    /// Each haystack's distinct trainable classes.
+    kinds: BTreeMap<usize, Vec<ClassId>>,
 }
 
 impl PairSampler {
@@ -55,6 +57,14 @@ impl PairSampler {
             .filter(|c| haystacks.contains_key(c))
             .copied()
             .collect();
+        let mut kinds: BTreeMap<usize, Vec<ClassId>> = BTreeMap::new();
+        for (c, hs) in &haystacks {
+            if classes.contains(c) {
+                for &h in hs {
+                    kinds.entry(h).or_default().push(*c);
+                }
+            }
+        }
         if classes.is_empty() {
             return Err(TrainError::Data(
                 "no training pairs: the data needs single-part images (needles) and \
@@ -66,6 +76,7 @@ impl PairSampler {
             needles,
             haystacks,
             classes,
+            kinds,
         })
     }
 
@@ -94,6 +105,50 @@ impl PairSampler {
                     haystack: h[rng.below(h.len())],
                     class,
                 });
+            }
+        }
+        out
+    }
+}
+
+impl PairSampler {
+    /// Switch pairs: the batch's haystacks come twice, each time with a needle of another
+    /// kind that it holds (the switch test as a training signal: the same image must give
+    /// two different maps, so the map has to follow the needle). A haystack with only one
+    /// trainable kind comes once. Needle kinds still vary across the batch (Task 4).
+    pub fn switch_batch(&self, rng: &mut Rng, size: usize) -> Vec<Pair> {
+        let mut out = Vec::with_capacity(size);
+        let mut order = self.classes.clone();
+        let mut guard = 0;
+        while out.len() < size && guard < 64 {
+            guard += 1;
+            rng.shuffle(&mut order);
+            for &class in &order {
+                if out.len() >= size {
+                    break;
+                }
+                let n = &self.needles[&class];
+                let h = &self.haystacks[&class];
+                let haystack = h[rng.below(h.len())];
+                out.push(Pair {
+                    needle: n[rng.below(n.len())],
+                    haystack,
+                    class,
+                });
+                let others: Vec<ClassId> = self.kinds[&haystack]
+                    .iter()
+                    .copied()
+                    .filter(|&k| k != class)
+                    .collect();
+                if out.len() < size && !others.is_empty() {
+                    let other = others[rng.below(others.len())];
+                    let n = &self.needles[&other];
+                    out.push(Pair {
+                        needle: n[rng.below(n.len())],
+                        haystack,
+                        class: other,
+                    });
+                }
             }
         }
         out
@@ -149,5 +204,35 @@ mod tests {
     fn no_pairs_is_a_clear_error() {
         let e = PairSampler::new(&[s(&[0]), s(&[1, 2])], &[]).unwrap_err();
         assert!(e.to_string().contains("no training pairs"));
+    }
+
+    #[test]
+    fn switch_batches_ask_each_haystack_for_two_kinds_it_holds() {
+        let samples = vec![
+            s(&[0]),
+            s(&[1]),
+            s(&[2]),
+            s(&[0, 1]),
+            s(&[1, 2]),
+            s(&[0, 2, 2]),
+            s(&[3, 3]),
+            s(&[3]),
+        ];
+        let sp = PairSampler::new(&samples, &[]).unwrap();
+        let mut rng = Rng::new(5);
+        for _ in 0..50 {
+            let b = sp.switch_batch(&mut rng, 6);
+            assert_eq!(b.len(), 6);
+            for p in &b {
+                assert_eq!(samples[p.needle].classes, vec![p.class]);
+                assert!(samples[p.haystack].classes.contains(&p.class));
+            }
+            // Haystacks with two kinds are asked for both, one after the other.
+            let switched = b
+                .windows(2)
+                .filter(|w| w[0].haystack == w[1].haystack && w[0].class != w[1].class)
+                .count();
+            assert!(switched >= 2, "{b:?}");
+        }
     }
 }
