@@ -312,7 +312,10 @@ fn needle_alone_runs_the_terminal_app_and_the_web_page_on_one_engine() {
     assert!(status.contains("200"), "{status}");
     assert!(body.contains("\"bundled_active\":true"), "{body}");
     let (status, _) = http_get(&addr, "/");
-    assert!(status.contains(" 200 ") || status.contains(" 303 "), "{status}");
+    assert!(
+        status.contains(" 200 ") || status.contains(" 303 "),
+        "{status}"
+    );
 
     pty.send(b"q");
     let st = wait_exit(&mut pty);
@@ -326,7 +329,7 @@ fn needle_alone_runs_the_terminal_app_and_the_web_page_on_one_engine() {
 fn needle_alone_without_a_terminal_serves_the_web_page_until_sigterm() {
     use std::io::BufRead;
     let home = tempfile::tempdir().unwrap();
-    let mut child = Command::new(bin())
+    let child = Command::new(bin())
         .arg("--home")
         .arg(home.path())
         .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -337,6 +340,16 @@ fn needle_alone_without_a_terminal_serves_the_web_page_until_sigterm() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // A failed assertion must not leave the server running.
+    struct KillOnDrop(Child);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut guard = KillOnDrop(child);
+    let child = &mut guard.0;
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().unwrap())
         .read_line(&mut line)
