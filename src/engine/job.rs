@@ -417,10 +417,13 @@ impl ValidationSet {
 
 /// What a judge found: the score the gate compares (higher is better) and the metrics
 /// shown beside it (stored on the model row, sent with the `judged` event).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Clone, Serialize)]
 pub struct Judgement {
     pub score: f64,
     pub metrics: serde_json::Value,
+    /// The whole evaluation, for the report pictures (when the judge ran one).
+    #[serde(skip)]
+    pub outcome: Option<Arc<crate::eval::EvalOutcome>>,
 }
 
 /// Scores a model on a validation split.
@@ -458,8 +461,9 @@ impl Judge for EvalJudge {
                 &device,
             )
             .map_err(ev)?;
+        // A few example panels for the report the model's page shows.
         let opts = EvalOptions {
-            examples: 0,
+            examples: 4,
             ..Default::default()
         };
         let out =
@@ -475,7 +479,11 @@ impl Judge for EvalJudge {
             ));
         }
         let score = main.accuracy.unwrap_or(0.0);
-        Ok(Judgement { score, metrics })
+        Ok(Judgement {
+            score,
+            metrics,
+            outcome: Some(Arc::new(out)),
+        })
     }
 }
 
@@ -617,12 +625,35 @@ impl Engine {
                         Judgement {
                             score: f64::NAN,
                             metrics: json!({ "error": err.to_string() }),
+                            outcome: None,
                         }
                     }
                 };
                 let a = active
                     .as_ref()
                     .and_then(|a| judge.judge(&a.model, &val).ok());
+                // The candidate's report (report.md, metrics.json, confusion matrix, example
+                // panels) under the home, for the front ends' model pages.
+                let mut c = c;
+                if let Some(o) = &c.outcome {
+                    let rel = format!("reports/model-{candidate_id}");
+                    let dir = e.inner.ws.root.join(&rel);
+                    match crate::eval::report::write_dir(&dir, o, val.data.classes(), None) {
+                        Ok(files) => {
+                            let pngs: Vec<String> = files
+                                .iter()
+                                .filter(|f| f.extension().is_some_and(|x| x == "png"))
+                                .filter_map(|f| f.file_name())
+                                .map(|f| format!("{rel}/{}", f.to_string_lossy()))
+                                .collect();
+                            c.metrics["report_dir"] = json!(rel);
+                            c.metrics["report_files"] = json!(pngs);
+                        }
+                        Err(err) => tracing::warn!(
+                            "could not write the report of model {candidate_id}: {err}"
+                        ),
+                    }
+                }
                 Ok((cand, Some(c), a, n))
             })
             .await?;
@@ -636,6 +667,10 @@ impl Engine {
             };
             m["validation"] = j.metrics.clone();
             m["validation_frames"] = json!(n);
+            // Where the web page finds the report's pictures.
+            if let Some(f) = j.metrics.get("report_files") {
+                m["report_files"] = f.clone();
+            }
             if let Err(e) = self
                 .inner
                 .store

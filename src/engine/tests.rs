@@ -319,6 +319,23 @@ async fn the_gate_rejects_worse_nan_and_wrong_shape_models_and_keeps_the_active_
     for k in ["switch", "baseline_accuracy", "iou", "pickup_success"] {
         assert!(v.get(k).is_some(), "{k} missing in {m}");
     }
+    // Its report's pictures are under the home, named on the row for the model pages.
+    let pics: Vec<&str> = m["report_files"]
+        .as_array()
+        .expect("report_files")
+        .iter()
+        .filter_map(|p| p.as_str())
+        .collect();
+    assert!(pics.iter().any(|p| p.ends_with("confusion.png")), "{m}");
+    assert!(pics.iter().any(|p| p.ends_with("examples.png")), "{m}");
+    for p in &pics {
+        assert!(e.workspace().path(p).unwrap().is_file(), "{p}");
+    }
+    assert!(e
+        .workspace()
+        .path(&format!("reports/model-{good}/report.md"))
+        .unwrap()
+        .is_file());
     let mut seen = drain(&mut rx);
     assert!(seen.iter().any(|x| matches!(x,
         EngineEvent::Judged { model_id, candidate_metrics: Some(_), .. } if *model_id == good)));
