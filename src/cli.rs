@@ -279,6 +279,10 @@ pub struct TrainArgs {
     /// signal); default: the paper's independent pairs.
     #[arg(long)]
     pub switch_pairs: bool,
+    /// How the needle vector's gates are scaled: unit_rms (default), per_stack (each
+    /// stack's slice to unit RMS) or code (the authors' code: they compound over stacks).
+    #[arg(long)]
+    pub gate_norm: Option<String>,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -554,6 +558,12 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 Preset::names().join(", ")
             ))
         })?;
+        let mut preset = preset;
+        if let Some(g) = &a.gate_norm {
+            preset.gate_norm = g
+                .parse()
+                .map_err(|e| BadInput(format!("--gate-norm: {e}")))?;
+        }
         let mut cfg = TrainConfig::new(preset, parse_channels(&a.channels)?);
         cfg.iterations = a.iterations.unwrap_or(4000);
         cfg.holdout = a.holdout.clone();
