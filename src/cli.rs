@@ -1689,6 +1689,7 @@ fn serve_cmd(home: &std::path::Path, a: ServeArgs) -> Result<()> {
             home,
             EngineOptions {
                 device: device()?,
+                crash_point: needle::engine::CrashPoint::from_env(),
                 ..EngineOptions::default()
             },
         )

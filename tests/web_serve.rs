@@ -1,6 +1,6 @@
 //! `needle serve` from the command line: it prints where it serves, answers on loopback
 //! without a token, requires the one given with --token, and refuses bad flags with one
-//! clear line.
+//! clear line; a server killed in the middle of a promotion restarts with one active model.
 
 mod common;
 
@@ -144,4 +144,81 @@ fn serve_refuses_bad_flags_in_one_line() {
     assert_clean_failure(&o, 2, "token");
     let o = needle(tmp.path(), &["serve", "--addr", "not-an-address"]);
     assert_eq!(o.status.code(), Some(2));
+}
+
+/// The fault: the process dies (abort: no destructors, no flush, as SIGKILL) in the
+/// middle of a promotion, after the store made the model active and before the in-memory
+/// swap. On restart exactly one model is active and it loads.
+#[test]
+fn a_process_killed_during_a_promotion_restarts_with_one_active_model_that_loads() {
+    let home = tempfile::tempdir().unwrap();
+    let h = home.path();
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/datasets/fixture");
+    assert!(needle(h, &["import", fixture]).status.success());
+    for _ in 0..2 {
+        let o = needle(
+            h,
+            &["train", "--preset", "tiny", "--iterations", "2", "--json"],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    // Model 1 is active (the workspace's first); model 2 waits as a candidate.
+    let mut child = Command::new(bin())
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("--home")
+        .arg(h)
+        .args(["serve", "--addr", "127.0.0.1:0", "--camera", "none"])
+        .env_remove("NEEDLE_HOME")
+        .env_remove("NEEDLE_TOKEN")
+        .env("RUST_LOG", "warn")
+        .env("NEEDLE_TEST_CRASH", "after-store-promote")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let addr = first
+        .strip_prefix("needle serves http://")
+        .unwrap_or_else(|| panic!("{first}"))
+        .trim_end_matches('/')
+        .to_string();
+    let mut reaper = Reaper(child);
+    // The promotion kills the server: no answer comes back.
+    let mut s = TcpStream::connect(&addr).unwrap();
+    write!(
+        s,
+        "POST /api/models/2/promote HTTP/1.1\r\nHost: {addr}\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut out = String::new();
+    let _ = s.read_to_string(&mut out);
+    assert!(!out.contains("200 OK"), "{out}");
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(st) = reaper.0.try_wait().unwrap() {
+            assert!(!st.success(), "the server should have died: {st}");
+            break;
+        }
+        assert!(t0.elapsed().as_secs() < 30, "the server did not die");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // Restart: exactly one active model, the one the store promoted, and it loads.
+    let o = needle(h, &["status", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let active: Vec<i64> = v["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|m| m["state"] == "active")
+        .map(|m| m["id"].as_i64().unwrap())
+        .collect();
+    assert_eq!(active, vec![2], "{v}");
+    let (_r, addr, _) = serve(h, &[]);
+    let (code, body) = http(&addr, "GET /api/models HTTP/1.1\r\n");
+    assert_eq!(code, 200, "{body}");
+    let m: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(m["active_model_id"], 2, "{m}");
+    assert_eq!(m["bundled_active"], false, "{m}");
 }

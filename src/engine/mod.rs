@@ -226,6 +226,21 @@ pub enum CrashPoint {
     Never,
     /// After the store made a model active, before the in-memory swap.
     AfterStorePromote,
+    /// The same point, but the process dies there at once (`abort`: no destructors, no
+    /// flush; to the store, the same as SIGKILL). Set in the binary by the hidden
+    /// `NEEDLE_TEST_CRASH=after-store-promote`, for the real-process fault test.
+    AbortAfterStorePromote,
+}
+
+impl CrashPoint {
+    /// The test hook named by `NEEDLE_TEST_CRASH` (unset or unknown: none).
+    #[doc(hidden)]
+    pub fn from_env() -> CrashPoint {
+        match std::env::var("NEEDLE_TEST_CRASH").as_deref() {
+            Ok("after-store-promote") => CrashPoint::AbortAfterStorePromote,
+            _ => CrashPoint::Never,
+        }
+    }
 }
 
 /// How the engine behaves. `EngineOptions::default()` is the embedded default.

@@ -150,6 +150,9 @@ impl Engine {
             .store
             .promote(model_id, origin, Some(reason))
             .await?;
+        if self.inner.opts.crash_point == CrashPoint::AbortAfterStorePromote {
+            std::process::abort();
+        }
         if self.inner.opts.crash_point == CrashPoint::AfterStorePromote {
             return Err(EngineError::Injected(
                 "after the store promoted, before the swap",
