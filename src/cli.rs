@@ -366,8 +366,27 @@ pub fn log_file(cli: &Cli) -> Option<PathBuf> {
     }
 }
 
+/// The engine the front-end commands (tui, serve, the default app) share: the device,
+/// the test crash hook, and what happened while opening, logged.
+async fn open_engine(home: &std::path::Path) -> Result<needle::engine::Engine> {
+    use needle::engine::{CrashPoint, Engine, EngineOptions};
+    let engine = Engine::open(
+        home,
+        EngineOptions {
+            device: device()?,
+            crash_point: CrashPoint::from_env(),
+            ..EngineOptions::default()
+        },
+    )
+    .await?;
+    for e in engine.startup_events() {
+        tracing::info!("{}", serde_json::to_string(&e).unwrap_or_default());
+    }
+    Ok(engine)
+}
+
 fn tui_cmd(home: &std::path::Path, a: TuiArgs) -> Result<()> {
-    use needle::engine::{camera_from_spec, Engine, EngineOptions};
+    use needle::engine::camera_from_spec;
     use needle::tui::{GraphicsMode, TuiOptions};
     let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
     let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
@@ -377,13 +396,7 @@ fn tui_cmd(home: &std::path::Path, a: TuiArgs) -> Result<()> {
         ));
     }
     let rt = runtime()?;
-    let engine = rt.block_on(Engine::open(
-        home,
-        EngineOptions {
-            device: device()?,
-            ..Default::default()
-        },
-    ))?;
+    let engine = rt.block_on(open_engine(home))?;
     engine.start_camera(source, vec![])?;
     let res = needle::tui::run(
         engine.clone(),
@@ -1676,7 +1689,7 @@ fn segment_cmd(home: &std::path::Path, a: SegmentArgs) -> Result<()> {
 }
 
 fn serve_cmd(home: &std::path::Path, a: ServeArgs) -> Result<()> {
-    use needle::engine::{camera_from_spec, Engine, EngineOptions};
+    use needle::engine::camera_from_spec;
     use needle::web::{self, ServeOptions};
     if a.max_upload_mb == 0 || a.max_upload_mb > 1024 {
         bail!(BadInput(
@@ -1685,18 +1698,7 @@ fn serve_cmd(home: &std::path::Path, a: ServeArgs) -> Result<()> {
     }
     let rt = runtime()?;
     rt.block_on(async {
-        let engine = Engine::open(
-            home,
-            EngineOptions {
-                device: device()?,
-                crash_point: needle::engine::CrashPoint::from_env(),
-                ..EngineOptions::default()
-            },
-        )
-        .await?;
-        for e in engine.startup_events() {
-            tracing::info!("{}", serde_json::to_string(&e).unwrap_or_default());
-        }
+        let engine = open_engine(home).await?;
         if a.camera != "none" {
             let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
             engine.start_camera(source, vec![])?;
@@ -1739,23 +1741,14 @@ fn serve_cmd(home: &std::path::Path, a: ServeArgs) -> Result<()> {
 /// Without a terminal (a service, a pipe) it serves the web page only, until Ctrl-C or
 /// SIGTERM.
 fn app_cmd(home: &std::path::Path, a: AppArgs) -> Result<()> {
-    use needle::engine::{camera_from_spec, Engine, EngineOptions};
+    use needle::engine::camera_from_spec;
     use needle::tui::{GraphicsMode, TuiOptions};
     use needle::web::{self, ServeOptions};
     let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
     let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
     let with_tui = a.with_tui();
     let rt = runtime()?;
-    let engine = rt.block_on(Engine::open(
-        home,
-        EngineOptions {
-            device: device()?,
-            ..Default::default()
-        },
-    ))?;
-    for e in engine.startup_events() {
-        tracing::info!("{}", serde_json::to_string(&e).unwrap_or_default());
-    }
+    let engine = rt.block_on(open_engine(home))?;
     engine.start_camera(source, vec![])?;
     let bind = |addr| {
         web::bind(

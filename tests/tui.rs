@@ -251,34 +251,17 @@ fn tui_without_a_terminal_says_so() {
     assert_clean_failure(&o, 2, "unknown graphics mode");
 }
 
-/// One plain HTTP/1.1 GET on loopback; returns the status line and the body.
-fn http_get(addr: &str, path: &str) -> (String, String) {
-    use std::net::TcpStream;
-    let mut s = TcpStream::connect(addr).expect("connect to the web page");
-    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
-    )
-    .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    let status = out.lines().next().unwrap_or_default().to_string();
-    let body = out.split("\r\n\r\n").nth(1).unwrap_or_default().to_string();
-    (status, body)
-}
-
 /// GET until the answer is a 200 (the camera's first frame takes a moment).
 fn http_get_ok(addr: &str, path: &str) -> String {
     let t0 = Instant::now();
     loop {
-        let (status, body) = http_get(addr, path);
-        if status.contains(" 200 ") {
+        let (code, body) = http(addr, &format!("GET {path} HTTP/1.1\r\n"));
+        if code == 200 {
             return body;
         }
         assert!(
             t0.elapsed() < Duration::from_secs(60),
-            "GET {path}: {status} {body}"
+            "GET {path}: {code} {body}"
         );
         std::thread::sleep(Duration::from_millis(200));
     }
@@ -308,14 +291,11 @@ fn needle_alone_runs_the_terminal_app_and_the_web_page_on_one_engine() {
     let body = http_get_ok(&addr, "/api/live");
     let v: serde_json::Value = serde_json::from_str(&body).expect(&body);
     assert_eq!(v["camera"], "synthetic scenes, seed 2019", "{v}");
-    let (status, body) = http_get(&addr, "/api/models");
-    assert!(status.contains("200"), "{status}");
+    let (code, body) = http(&addr, "GET /api/models HTTP/1.1\r\n");
+    assert_eq!(code, 200, "{body}");
     assert!(body.contains("\"bundled_active\":true"), "{body}");
-    let (status, _) = http_get(&addr, "/");
-    assert!(
-        status.contains(" 200 ") || status.contains(" 303 "),
-        "{status}"
-    );
+    let (code, _) = http(&addr, "GET / HTTP/1.1\r\n");
+    assert!(code == 200 || code == 303, "{code}");
 
     pty.send(b"q");
     let st = wait_exit(&mut pty);

@@ -49,21 +49,6 @@ fn serve(home: &Path, extra: &[&str]) -> (Reaper, String, Vec<String>) {
     (Reaper(child), addr, more)
 }
 
-/// One HTTP/1.1 request; returns the status code and the body.
-fn http(addr: &str, head: &str) -> (u16, String) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    write!(s, "{head}Host: {addr}\r\nConnection: close\r\n\r\n").unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    let code = out[9..12].parse().unwrap();
-    let body = out
-        .split_once("\r\n\r\n")
-        .map(|x| x.1)
-        .unwrap_or("")
-        .to_string();
-    (code, body)
-}
-
 #[test]
 fn serve_on_loopback_with_and_without_a_token() {
     let tmp = tempfile::tempdir().unwrap();

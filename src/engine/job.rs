@@ -610,12 +610,12 @@ impl Engine {
                 .reject(candidate_id, "its card lists no classes".into(), None, None)
                 .await;
         }
-        let (cand, cand_j, active_j, n) = self
+        let (cand, cand_j, active_j, n, report) = self
             .blocking(move |e| {
                 let val = e.validation_set_blocking()?;
                 let n = val.frame_ids.len();
                 if val.is_empty() {
-                    return Ok((cand, None, None, n));
+                    return Ok((cand, None, None, n, None));
                 }
                 let judge = e.inner.judge.clone();
                 let c = match judge.judge(&cand, &val) {
@@ -634,7 +634,7 @@ impl Engine {
                     .and_then(|a| judge.judge(&a.model, &val).ok());
                 // The candidate's report (report.md, metrics.json, confusion matrix, example
                 // panels) under the home, for the front ends' model pages.
-                let mut c = c;
+                let mut report = None;
                 if let Some(o) = &c.outcome {
                     let rel = format!("reports/model-{candidate_id}");
                     let dir = e.inner.ws.root.join(&rel);
@@ -646,15 +646,14 @@ impl Engine {
                                 .filter_map(|f| f.file_name())
                                 .map(|f| format!("{rel}/{}", f.to_string_lossy()))
                                 .collect();
-                            c.metrics["report_dir"] = json!(rel);
-                            c.metrics["report_files"] = json!(pngs);
+                            report = Some(json!({ "report_dir": rel, "report_files": pngs }));
                         }
                         Err(err) => tracing::warn!(
                             "could not write the report of model {candidate_id}: {err}"
                         ),
                     }
                 }
-                Ok((cand, Some(c), a, n))
+                Ok((cand, Some(c), a, n, report))
             })
             .await?;
         let cand_score = cand_j.as_ref().map(|j| j.score);
@@ -667,9 +666,11 @@ impl Engine {
             };
             m["validation"] = j.metrics.clone();
             m["validation_frames"] = json!(n);
-            // Where the web page finds the report's pictures.
-            if let Some(f) = j.metrics.get("report_files") {
-                m["report_files"] = f.clone();
+            // Where the model pages find the report and its pictures.
+            if let Some(serde_json::Value::Object(r)) = &report {
+                for (k, v) in r {
+                    m[k] = v.clone();
+                }
             }
             if let Err(e) = self
                 .inner

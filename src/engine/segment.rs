@@ -103,10 +103,6 @@ fn check_crop(frame: &Frame, c: &CropBox) -> Result<()> {
     }
 }
 
-fn crop_frame(frame: &Frame, c: &CropBox) -> Frame {
-    crate::data::prepare::crop(frame, c.x, c.y, c.width, c.height)
-}
-
 /// The network's input for a frame.
 fn input_for(
     handle: &ModelHandle,
@@ -235,7 +231,7 @@ impl Engine {
                     let frame = match &crop {
                         Some(c) => {
                             check_crop(&frame, c)?;
-                            crop_frame(&frame, c)
+                            crate::data::prepare::crop(&frame, c.x, c.y, c.width, c.height)
                         }
                         None => frame,
                     };

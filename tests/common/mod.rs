@@ -1,6 +1,8 @@
 //! Helpers for the integration tests: they drive the real `needle` binary in a temp dir.
 #![allow(dead_code)]
 
+use std::io::{Read, Write};
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -49,4 +51,19 @@ pub fn fixture() -> PathBuf {
 
 pub fn sha256_file(p: &Path) -> String {
     needle::data::sha256_hex(&std::fs::read(p).unwrap())
+}
+
+/// One HTTP/1.1 request; returns the status code and the body.
+pub fn http(addr: &str, head: &str) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(s, "{head}Host: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let code = out[9..12].parse().unwrap();
+    let body = out
+        .split_once("\r\n\r\n")
+        .map(|x| x.1)
+        .unwrap_or("")
+        .to_string();
+    (code, body)
 }
