@@ -162,10 +162,11 @@ pub fn crop(frame: &Frame, x: u32, y: u32, width: u32, height: u32) -> Frame {
 }
 
 /// A needle cropped around its part, as an operator draws a box around the part when they
-/// capture a prototype: a box of `factor` circle diameters in height, of the network's
-/// aspect ratio (`aspect` = width / height), centred on the circle and shifted (never
-/// shrunk, unless the frame is smaller) to stay inside the frame. Returns the crop and the
-/// circle in the crop's pixels.
+/// capture a prototype: a box of `factor` circle diameters in height (at most the frame's),
+/// of the network's aspect ratio (`aspect` = width / height), centred on the circle. Where
+/// the box leaves the frame the nearest edge pixel is repeated: the part stays at the
+/// crop's centre, which the similarity gate's prototype pooling relies on. Returns the crop
+/// and the circle in the crop's pixels.
 pub fn crop_around(frame: &Frame, circle: &Circle, factor: f32, aspect: f32) -> (Frame, Circle) {
     let (fw, fh) = (frame.width() as f32, frame.height() as f32);
     let aspect = if aspect.is_finite() && aspect > 0.0 {
@@ -180,9 +181,37 @@ pub fn crop_around(frame: &Frame, circle: &Circle, factor: f32, aspect: f32) -> 
         h = (w / aspect).min(fh);
     }
     let (w, h) = (w.round().max(1.0), h.round().max(1.0));
-    let x0 = (circle.x - w / 2.0).round().clamp(0.0, (fw - w).max(0.0));
-    let y0 = (circle.y - h / 2.0).round().clamp(0.0, (fh - h).max(0.0));
-    let out = crop(frame, x0 as u32, y0 as u32, w as u32, h as u32);
+    let x0 = (circle.x - w / 2.0).round();
+    let y0 = (circle.y - h / 2.0).round();
+    let inside = x0 >= 0.0 && y0 >= 0.0 && x0 + w <= fw && y0 + h <= fh;
+    let out = if inside {
+        crop(frame, x0 as u32, y0 as u32, w as u32, h as u32)
+    } else {
+        let (xi, yi, w, h) = (x0 as i64, y0 as i64, w as u32, h as u32);
+        let (fwi, fhi) = (frame.width() as i64, frame.height() as i64);
+        let at = |i: u32, j: u32| {
+            (
+                (xi + i as i64).clamp(0, fwi - 1) as u32,
+                (yi + j as i64).clamp(0, fhi - 1) as u32,
+            )
+        };
+        let rgb = RgbImage::from_fn(w, h, |i, j| {
+            let (x, y) = at(i, j);
+            *frame.rgb.get_pixel(x, y)
+        });
+        let full = (frame.width() * frame.height()) as usize;
+        let depth = frame.depth.as_ref().filter(|d| d.len() == full).map(|d| {
+            let mut out = Vec::with_capacity((w * h) as usize);
+            for j in 0..h {
+                for i in 0..w {
+                    let (x, y) = at(i, j);
+                    out.push(d[(y * frame.width() + x) as usize]);
+                }
+            }
+            out
+        });
+        Frame { rgb, depth }
+    };
     let c = Circle {
         x: circle.x - x0,
         y: circle.y - y0,
@@ -221,7 +250,8 @@ mod crop_tests {
         // The crop's pixels are the frame's.
         assert_eq!(out.rgb.get_pixel(0, 0).0, [240, 180, 0]);
         assert_eq!(out.depth.as_ref().unwrap()[0], (180 * 640 + 240) as u16);
-        // Near a corner the box shifts inside; the circle follows.
+        // Near a corner the box stays centred on the circle; outside the frame the nearest
+        // edge pixel repeats (colour and depth).
         let corner = Circle {
             x: 5.0,
             y: 470.0,
@@ -229,7 +259,13 @@ mod crop_tests {
         };
         let (out, cc) = crop_around(&f, &corner, 3.0, 4.0 / 3.0);
         assert_eq!(out.rgb.dimensions(), (160, 120));
-        assert_eq!((cc.x, cc.y), (5.0, 470.0 - 360.0));
+        assert_eq!((cc.x, cc.y), (80.0, 60.0));
+        // Box origin (-75, 410): column 0 repeats x = 0; rows past 479 repeat row 479.
+        assert_eq!(out.rgb.get_pixel(0, 0).0, [0, (410 % 256) as u8, 0]);
+        assert_eq!(out.rgb.get_pixel(159, 119).0, [84, (479 % 256) as u8, 0]);
+        let d = out.depth.as_ref().unwrap();
+        assert_eq!(d[0], (410 * 640) as u16);
+        assert_eq!(d[119 * 160 + 159], (479 * 640 + 84) as u16);
         // A box bigger than the frame is the whole frame.
         let (out, _) = crop_around(&frame(64, 48), &c, 50.0, 4.0 / 3.0);
         assert_eq!(out.rgb.dimensions(), (64, 48));
