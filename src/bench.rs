@@ -48,7 +48,7 @@ pub fn macs(p: &Preset, channels: Channels) -> Macs {
         head += k * cin * cout as u64;
         cin = cout as u64;
     }
-    let v = p.vector_len() as u64;
+    let v = p.gate_len() as u64;
     for _ in 0..p.vector_convs {
         head += cin * v;
         cin = v;

@@ -283,6 +283,15 @@ pub struct TrainArgs {
     /// stack's slice to unit RMS) or code (the authors' code: they compound over stacks).
     #[arg(long)]
     pub gate_norm: Option<String>,
+    /// Add the similarity gate (needs --needle-crop): the haystack's stack-4 features are
+    /// multiplied by their cosine similarity to the needle part's own (an SG-One-style
+    /// prototype), so the map cannot ignore the needle; default: the paper's gates only.
+    #[arg(long)]
+    pub similarity_gate: bool,
+    /// The stack (1 to 4) whose output the similarity gate compares: lower stacks see a
+    /// smaller neighbourhood of each pixel (finer, less context).
+    #[arg(long, value_name = "N", default_value_t = needle::model::preset::SIMILARITY_STACK)]
+    pub similarity_stack: usize,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -576,6 +585,19 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             preset.gate_norm = g
                 .parse()
                 .map_err(|e| BadInput(format!("--gate-norm: {e}")))?;
+        }
+        if a.similarity_gate {
+            let f = a.needle_crop.ok_or_else(|| {
+                BadInput("--similarity-gate needs --needle-crop F: the prototype is pooled over the part at the needle's centre".into())
+            })?;
+            if f.is_nan() || f < 1.0 {
+                return Err(BadInput(format!("--needle-crop {f}: must be at least 1")).into());
+            }
+            preset.similarity = Some(1.0 / f);
+            preset.similarity_stack = a.similarity_stack;
+            preset
+                .validate()
+                .map_err(|e| BadInput(format!("--similarity-stack: {e}")))?;
         }
         let mut cfg = TrainConfig::new(preset, parse_channels(&a.channels)?);
         cfg.iterations = a.iterations.unwrap_or(4000);

@@ -335,3 +335,79 @@ fn depth_channel_and_the_other_weightings_train() {
         assert_eq!(card["config"]["channels"], "rgbd");
     }
 }
+
+#[test]
+fn the_similarity_gate_trains_evaluates_and_checks_its_options() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let data = fixture();
+    let data = data.to_str().unwrap();
+    let base = [
+        "train",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "3",
+        "--json",
+        "--data",
+        data,
+    ];
+    let with = |extra: &[&'static str]| {
+        let mut v = base.to_vec();
+        v.extend_from_slice(extra);
+        v
+    };
+    let o = needle(&home, &with(&["--similarity-gate"]));
+    assert_clean_failure(&o, 2, "--similarity-gate needs --needle-crop");
+    let o = needle(
+        &home,
+        &with(&[
+            "--needle-crop",
+            "4",
+            "--similarity-gate",
+            "--similarity-stack",
+            "5",
+        ]),
+    );
+    assert_clean_failure(&o, 2, "similarity stack 5 must be 1 to 4");
+
+    let o = needle(
+        &home,
+        &with(&[
+            "--needle-crop",
+            "4",
+            "--switch-pairs",
+            "--similarity-gate",
+            "--similarity-stack",
+            "3",
+        ]),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ev = events(&stdout(&o));
+    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
+    let file = home.join(model["file"].as_str().unwrap());
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    let preset = &card["config"]["preset"];
+    assert_eq!(preset["similarity"].as_f64(), Some(0.25));
+    assert_eq!(preset["similarity_stack"], 3);
+
+    // The evaluation crops the needles as the model was trained and runs its gate (the
+    // fixture is too small for the re-training split's fifth: the hold-out protocol).
+    let o = needle(
+        &home,
+        &[
+            "eval",
+            "--model",
+            file.to_str().unwrap(),
+            "--data",
+            data,
+            "--holdout",
+            "Axis,Bearing",
+            "--json",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(m["counts"]["queries"].as_u64().unwrap() > 0, "{m}");
+}

@@ -61,13 +61,17 @@ impl Conv {
 enum Gates {
     /// Needle pass: no gates.
     Off,
-    /// Haystack pass: per stack, a `[B or 1, width]` slice of the needle vector.
-    Slices(Vec<Tensor>),
+    /// Haystack pass: per stack, a `[B or 1, width]` slice of the needle vector; with the
+    /// similarity gate, the needle's `[B or 1, C4]` stack-4 prototype.
+    Slices(Vec<Tensor>, Option<Tensor>),
     /// All filters on, at the scale of a real gate element (Task 2's ungated map).
     Uniform(f64),
 }
 
 struct Encoded {
+    /// The similarity stack's output before its pool, kept by the needle pass for the
+    /// prototype.
+    sim_in: Option<Tensor>,
     pool3: Tensor,
     pool4: Tensor,
     stack6: Tensor,
@@ -121,7 +125,7 @@ impl OneShotNet {
             Conv::new(&s7.pp("conv0"), (p.head[0], c6, kh, kw), p.head[0])?,
             Conv::new(&s7.pp("conv1"), (p.head[1], p.head[0], 1, 1), p.head[1])?,
         ];
-        let v = p.vector_len();
+        let v = p.gate_len();
         let s8 = vb.pp("stack8");
         let mut vector = Vec::new();
         let mut cin = p.head[1];
@@ -185,15 +189,31 @@ impl OneShotNet {
         let p = &self.cfg.preset;
         let (drop, alpha) = (p.dropout, p.leaky_alpha);
         let mut x = x.clone();
-        let (mut pool3, mut pool4, mut stack6) = (None, None, None);
+        let (mut pool3, mut pool4, mut stack6, mut sim_in) = (None, None, None, None);
         for (k, convs) in self.stacks.iter().enumerate() {
             for c in convs {
                 x = ops::conv3x3_lrelu(&x, &c.w, &c.b, alpha)?;
             }
+            if p.similarity.is_some() && k + 1 == p.similarity_stack {
+                match gates {
+                    Gates::Off => sim_in = Some(x.clone()),
+                    Gates::Slices(_, Some(proto)) => {
+                        // One map gates everything the decoder reads: the deep path from
+                        // here on and, at stack 4 (pool3's size), the pool3 skip, which
+                        // an earlier stack's map reaches through the pool.
+                        let sim = cosine_map(&x, proto)?;
+                        x = x.broadcast_mul(&sim)?;
+                        if let Some(p3) = pool3.take() {
+                            pool3 = Some(Tensor::broadcast_mul(&p3, &sim)?);
+                        }
+                    }
+                    _ => {}
+                }
+            }
             if k == 5 {
                 // Stack 6's gated output feeds the decoder too, so it is kept whole.
                 x = match gates {
-                    Gates::Slices(g) => ops::gate(&x, &g[k])?,
+                    Gates::Slices(g, _) => ops::gate(&x, &g[k])?,
                     _ => uniform_gate(x, gates)?,
                 };
                 if let Some(r) = rb(&mut rng) {
@@ -204,7 +224,7 @@ impl OneShotNet {
             } else {
                 x = match gates {
                     // The gate and the pool in one pass: the gated map is never stored.
-                    Gates::Slices(g) => ops::gate_max_pool2x2(&x, &g[k])?,
+                    Gates::Slices(g, _) => ops::gate_max_pool2x2(&x, &g[k])?,
                     _ => ops::max_pool2x2(&uniform_gate(x, gates)?)?,
                 };
             }
@@ -221,6 +241,7 @@ impl OneShotNet {
         }
         let missing = || ModelError::Invalid("encoder has fewer than 6 stacks".into());
         Ok(Encoded {
+            sim_in,
             pool3: pool3.ok_or_else(missing)?,
             pool4: pool4.ok_or_else(missing)?,
             stack6: stack6.ok_or_else(missing)?,
@@ -237,6 +258,10 @@ impl OneShotNet {
         let alpha = p.leaky_alpha;
         let mut rng = rng;
         let enc = self.encode(x, &Gates::Off, rb(&mut rng))?;
+        let proto = match (p.similarity, &enc.sim_in) {
+            (Some(d), Some(h4)) => Some(centre_pool(h4, d)?),
+            _ => None,
+        };
         let mut h = enc.pool6;
         for c in &self.head {
             h = ops::leaky_relu(&ops::conv(&h, &c.w, &c.b, 0)?, alpha)?;
@@ -256,12 +281,19 @@ impl OneShotNet {
                 }
             }
         }
-        let v = h.reshape((b, p.vector_len()))?;
-        Ok(self.scale_vector(&v)?)
+        let v = self.scale_vector(&h.reshape((b, p.gate_len()))?)?;
+        Ok(match proto {
+            // Unit RMS like the gates, so Task 4's angle weighs both parts by their widths.
+            Some(q) => {
+                let w = q.dim(1)? as f64;
+                Tensor::cat(&[v, l2_normalize(&q)?.affine(w.sqrt(), 0.0)?], 1)?
+            }
+            None => v,
+        })
     }
 
     fn scale_vector(&self, v: &Tensor) -> candle_core::Result<Tensor> {
-        let len = self.cfg.preset.vector_len();
+        let len = self.cfg.preset.gate_len();
         match self.cfg.preset.gate_norm {
             GateNorm::Code => l2_normalize(v)?.affine(len as f64, 0.0),
             GateNorm::UnitRms => l2_normalize(v)?.affine((len as f64).sqrt(), 0.0),
@@ -283,7 +315,7 @@ impl OneShotNet {
     /// used 1/√V here, 4544× below its real gates.
     pub fn ungated_value(&self) -> f64 {
         match self.cfg.preset.gate_norm {
-            GateNorm::Code => (self.cfg.preset.vector_len() as f64).sqrt(),
+            GateNorm::Code => (self.cfg.preset.gate_len() as f64).sqrt(),
             GateNorm::UnitRms | GateNorm::PerStack => 1.0,
         }
     }
@@ -302,7 +334,12 @@ impl OneShotNet {
             .iter()
             .map(|&(off, w)| g.narrow(1, off, w)?.contiguous())
             .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok(Gates::Slices(slices))
+        let p = &self.cfg.preset;
+        let proto = match p.prototype_len() {
+            0 => None,
+            w => Some(g.narrow(1, p.gate_len(), w)?.contiguous()?),
+        };
+        Ok(Gates::Slices(slices, proto))
     }
 
     /// Raw (pre-min-max) belief logits of the gated pass: x `[B, C, H, W]`, gate `[B, V]`
@@ -345,6 +382,39 @@ fn uniform_gate(x: Tensor, gates: &Gates) -> candle_core::Result<Tensor> {
         Gates::Uniform(s) if *s != 1.0 => x.affine(*s, 0.0),
         _ => Ok(x),
     }
+}
+
+/// The similarity gate's map: x `[B, C, H, W]`, prototype `[B or 1, C]` → the positive part
+/// of their cosine similarity at every position, `[B, 1, H, W]`.
+fn cosine_map(x: &Tensor, proto: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, c, _, _) = x.dims4()?;
+    let q = l2_normalize(proto)?.reshape((proto.dim(0)?, c, 1, 1))?;
+    let n = (x.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
+    let dot = x.broadcast_mul(&q)?.sum_keepdim(1)?;
+    let sim = dot.broadcast_div(&n)?.relu()?;
+    if sim.dim(0)? != b {
+        return sim.broadcast_as((b, 1, x.dim(2)?, x.dim(3)?))?.contiguous();
+    }
+    Ok(sim)
+}
+
+/// The needle's prototype: x `[B, C, H, W]` averaged with a centred Gaussian whose σ is half
+/// of `diameter` × H (the part's circle in a needle cropped around it) → `[B, C]`.
+fn centre_pool(x: &Tensor, diameter: f32) -> candle_core::Result<Tensor> {
+    let (_, c, h, w) = x.dims4()?;
+    let sigma = (diameter * h as f32 / 2.0).max(0.5);
+    let (cy, cx) = (h as f32 / 2.0, w as f32 / 2.0);
+    let mut wts = Vec::with_capacity(h * w);
+    for i in 0..h {
+        for j in 0..w {
+            let (dy, dx) = (i as f32 + 0.5 - cy, j as f32 + 0.5 - cx);
+            wts.push((-(dy * dy + dx * dx) / (2.0 * sigma * sigma)).exp());
+        }
+    }
+    let total: f32 = wts.iter().sum();
+    wts.iter_mut().for_each(|v| *v /= total);
+    let k = Tensor::from_vec(wts, (1, 1, h, w), x.device())?.to_dtype(x.dtype())?;
+    x.broadcast_mul(&k)?.sum((2, 3))?.reshape(((), c))
 }
 
 /// Row-wise L2 normalisation of `[B, V]`, safe for a zero row.
@@ -544,6 +614,111 @@ mod tests {
         // 2x2 instead of 3x4, hence fewer).
         let n = Preset::cpu().parameter_count(Channels::Rgbd);
         assert!((3_000_000..5_100_000).contains(&n), "{n}");
+    }
+
+    #[test]
+    fn cosine_map_and_centre_pool_match_hand_values() {
+        let d = Device::Cpu;
+        // x: 2 channels at 1x3; positions (1,0), (1,1), (-1,0).
+        let x = Tensor::from_vec(vec![1f32, 1., -1., 0., 1., 0.], (1, 2, 1, 3), &d).unwrap();
+        let q = Tensor::from_vec(vec![2f32, 0.], (1, 2), &d).unwrap();
+        let m = vec_f64(&cosine_map(&x, &q).unwrap());
+        let r = std::f64::consts::FRAC_1_SQRT_2;
+        for (got, want) in m.iter().zip([1.0, r, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{m:?}");
+        }
+        // A shared prototype broadcasts over the batch.
+        let x2 = Tensor::cat(&[&x, &x], 0).unwrap();
+        assert_eq!(cosine_map(&x2, &q).unwrap().dims(), &[2, 1, 1, 3]);
+        // The centre pool is a weighted mean (constant in, constant out) that favours the
+        // centre: a bump at the centre outweighs the same bump in a corner.
+        let c = Tensor::full(3f32, (1, 4, 6, 8), &d).unwrap();
+        let pooled = vec_f64(&centre_pool(&c, 0.3).unwrap());
+        assert!(pooled.iter().all(|v| (v - 3.0).abs() < 1e-5), "{pooled:?}");
+        let bump = |i: usize, j: usize| {
+            let mut v = vec![0f32; 48];
+            v[i * 8 + j] = 1.0;
+            Tensor::from_vec(v, (1, 1, 6, 8), &d).unwrap()
+        };
+        let mid = vec_f64(&centre_pool(&bump(3, 4), 0.3).unwrap())[0];
+        let corner = vec_f64(&centre_pool(&bump(0, 0), 0.3).unwrap())[0];
+        assert!(mid > 20.0 * corner, "{mid} {corner}");
+    }
+
+    #[test]
+    fn the_similarity_gate_makes_the_map_follow_the_prototype() {
+        // Stack 4 (the default, width 32 at tiny) and stack 2 (width 4).
+        for (stack, pw) in [(4, 32), (2, 4)] {
+            let mut p = Preset::tiny();
+            p.similarity = Some(1.0 / 3.0);
+            p.similarity_stack = stack;
+            assert!(p.validate().is_ok());
+            let (_, net) = build(p.clone(), Channels::Rgb, 5);
+            // The stack's width joins the gates in the needle vector.
+            let v_len = 142 + pw;
+            assert_eq!(p.vector_len(), v_len);
+            let x = input(&p, Channels::Rgb, 2, 6);
+            let v = net
+                .needle_vector(&input(&p, Channels::Rgb, 2, 7), None)
+                .unwrap();
+            assert_eq!(v.dims(), &[2, v_len]);
+            // The prototype part has unit RMS, like the gates.
+            for row in vec_f64(&v).chunks(v_len) {
+                let n: f64 = row[142..].iter().map(|e| e * e).sum();
+                assert!((n - pw as f64).abs() < 1e-3, "{n}");
+            }
+            let with = |f: &dyn Fn(usize) -> f64| {
+                let mut g = vec_f64(&v);
+                for row in g.chunks_mut(v_len) {
+                    row[142..]
+                        .iter_mut()
+                        .enumerate()
+                        .for_each(|(i, e)| *e = f(i));
+                }
+                Tensor::from_vec(
+                    g.iter().map(|&e| e as f32).collect(),
+                    (2, v_len),
+                    &Device::Cpu,
+                )
+                .unwrap()
+            };
+            let maxdiff = |a: &[f64], b: &[f64]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(u, w)| (u - w).abs())
+                    .fold(0.0, f64::max)
+            };
+            let open = vec_f64(&net.segment_raw(&x, Some(&v), None).unwrap());
+            // Same gates, another prototype: another map.
+            let other = with(&|i| if i % 2 == 0 { 1.0 } else { -1.0 });
+            let moved = vec_f64(&net.segment_raw(&x, Some(&other), None).unwrap());
+            let diff = maxdiff(&open, &moved);
+            assert!(
+                diff > 1e-3,
+                "stack {stack}: the prototype must move the map: {diff}"
+            );
+            // A prototype no haystack position resembles (negative where the leaky-ReLU
+            // features are positive) closes the gate: every haystack gives the same map.
+            let closed = with(&|_| -1.0);
+            let a = vec_f64(&net.segment_raw(&x, Some(&closed), None).unwrap());
+            let x2 = input(&p, Channels::Rgb, 2, 99);
+            let b = vec_f64(&net.segment_raw(&x2, Some(&closed), None).unwrap());
+            let gap = maxdiff(&a, &b);
+            assert!(
+                gap < 1e-2,
+                "stack {stack}: a closed gate lets the haystack through: {gap}"
+            );
+            // The ungated pass (Task 2, the baseline) has no similarity gate.
+            let u = net.segment_raw(&x, None, None).unwrap();
+            assert_eq!(u.dims(), &[2, 1, p.input_height, p.input_width]);
+        }
+        let mut p = Preset::tiny();
+        p.similarity = Some(0.5);
+        p.similarity_stack = 5;
+        assert!(p.validate().is_err());
+        p.similarity_stack = 4;
+        p.similarity = Some(0.0);
+        assert!(p.validate().is_err());
     }
 
     #[test]

@@ -137,9 +137,28 @@ pub struct Preset {
     pub dropout: f32,
     pub leaky_alpha: f64,
     pub gate_norm: GateNorm,
+    /// The similarity gate (`needle train --similarity-gate`), off in the paper's
+    /// configuration: Some(d) pools the needle's features at [`Self::similarity_stack`]
+    /// into a prototype with a centred Gaussian of diameter d × the needle's height (the
+    /// part's size in a cropped needle), appends it to the needle vector, and multiplies the
+    /// haystack's output of that stack (and so everything the decoder reads) by the positive
+    /// cosine similarity to it. See `net.rs`.
+    #[serde(default)]
+    pub similarity: Option<f32>,
+    /// The stack (1 to 4) the similarity gate works at: its output, before the pool.
+    #[serde(default = "default_similarity_stack")]
+    pub similarity_stack: usize,
     /// Adam learning rate.
     pub lr: f64,
     pub batch: usize,
+}
+
+/// The similarity gate's default stack (1-based): stack 4 works at pool3's size, so one map
+/// gates both the deep path and the pool3 skip. A stack before it gates the skip by itself.
+pub const SIMILARITY_STACK: usize = 4;
+
+fn default_similarity_stack() -> usize {
+    SIMILARITY_STACK
 }
 
 /// Output channels of decv4: the code has 2, only channel 1 is the belief map.
@@ -163,6 +182,8 @@ impl Preset {
             dropout: 0.15,
             leaky_alpha: 0.02,
             gate_norm: GateNorm::UnitRms,
+            similarity: None,
+            similarity_stack: SIMILARITY_STACK,
             lr: 1e-5,
             batch: 6,
         }
@@ -221,9 +242,28 @@ impl Preset {
         }
     }
 
-    /// The needle vector's length V: the sum of the stacks' gate slice widths.
+    /// The needle vector's length V: the gates ([`Self::gate_len`]) and, with the
+    /// similarity gate, the stack-4 prototype after them.
     pub fn vector_len(&self) -> usize {
+        self.gate_len() + self.prototype_len()
+    }
+
+    /// The gate part of the needle vector: the sum of the stacks' gate slice widths (what
+    /// stack 8 outputs).
+    pub fn gate_len(&self) -> usize {
         self.slice_widths().iter().sum()
+    }
+
+    /// Width of the similarity gate's prototype (stack 4's output width), 0 when it is off.
+    pub fn prototype_len(&self) -> usize {
+        match self.similarity {
+            Some(_) => self
+                .slice_widths()
+                .get(self.similarity_stack.wrapping_sub(1))
+                .copied()
+                .unwrap_or(0),
+            None => 0,
+        }
     }
 
     /// Gate slice width of every stack (its last conv's width).
@@ -273,7 +313,7 @@ impl Preset {
             n += layer(if i == 0 { kh * kw } else { 1 }, cin, cout);
             cin = cout;
         }
-        let v = self.vector_len();
+        let v = self.gate_len();
         for _ in 0..self.vector_convs {
             n += layer(1, cin, v);
             cin = v;
@@ -316,6 +356,20 @@ impl Preset {
                 "preset {p}: decoder widths {:?} must equal the pool4 and pool3 widths [{}, {}]",
                 self.decoder, w[3], w[2]
             ));
+        }
+        if let Some(d) = self.similarity {
+            if d.is_nan() || d <= 0.0 || d > 1.0 {
+                return invalid(format!(
+                    "preset {p}: similarity prototype diameter {d} must be in (0, 1]"
+                ));
+            }
+            if !(1..=4).contains(&self.similarity_stack) {
+                return invalid(format!(
+                    "preset {p}: similarity stack {} must be 1 to 4 (the decoder's skips \
+                     start after stack 4)",
+                    self.similarity_stack
+                ));
+            }
         }
         if self.input_width < 1 || self.input_height < 1 {
             return invalid(format!("preset {p}: empty input size"));
