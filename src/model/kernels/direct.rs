@@ -436,6 +436,79 @@ fn dw_driver(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
     Ok(total)
 }
 
+/// The weight gradient as 9 × B matrix products (one per tap and image), for wide layers
+/// on small maps, where the products beat the direct tile (`bench/KERNELS.md`). In the
+/// padded planes, the output pixel at flat offset q meets input offset q + s_t for tap t
+/// (s_t = ky·wp + kx − wp − 1), so for every (tap, image):
+/// dw_t[co][ci] += Σ_q dzp[co][q] · xp[ci][q + s_t], q over the interior rows (dz is zero
+/// on the padding, so the border columns in that range add nothing).
+fn dw_gemm(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
+    let plane = d.plane_in();
+    let wp = d.wp();
+    if xp.len() < d.b * d.ci * plane || dzp.len() < d.b * d.co * plane {
+        bail!("conv3x3 gemm dw: buffer sizes do not fit the shapes");
+    }
+    let (q0, k) = (wp + 1, plane - 2 * wp - 2);
+    // Tasks: (tap, block of output channels); each sums its images into its own block.
+    let rows = if d.co >= 64 { 64 } else { d.co };
+    let blocks = d.co.div_ceil(rows);
+    let tasks = 9 * blocks;
+    let parts = par_parts(tasks, |share| {
+        let mut out = Vec::new();
+        for task in share {
+            let (t, blk) = (task / blocks, task % blocks);
+            let (ky, kx) = (t / 3, t % 3);
+            let c0 = blk * rows;
+            let mr = rows.min(d.co - c0);
+            let mut dst = vec![0f32; mr * d.ci];
+            for bi in 0..d.b {
+                let lhs = &dzp[bi * d.co * plane + c0 * plane + q0..];
+                let rhs = &xp[bi * d.ci * plane + ky * wp + kx..];
+                super::gemm_conv::matmul(
+                    mr,
+                    d.ci,
+                    k,
+                    &mut dst,
+                    bi > 0,
+                    super::gemm_conv::Mat::new(lhs, plane, 1),
+                    super::gemm_conv::Mat::new(rhs, 1, plane),
+                    false,
+                )?;
+            }
+            out.push((t, c0, mr, dst));
+        }
+        Ok(out)
+    })?;
+    let mut dw = vec![0f32; d.co * d.ci * 9];
+    for (t, c0, mr, dst) in parts.into_iter().flatten() {
+        for r in 0..mr {
+            for ci in 0..d.ci {
+                dw[((c0 + r) * d.ci + ci) * 9 + t] = dst[r * d.ci + ci];
+            }
+        }
+    }
+    Ok(dw)
+}
+
+/// Whether the weight gradient goes through [`dw_gemm`]: wide layers on small maps
+/// (measured, `kernels::direct::micro`). `NEEDLE_DW=direct|gemm` forces one, to compare.
+fn use_dw_gemm(d: &Dims) -> bool {
+    static FORCE: std::sync::OnceLock<Option<bool>> = std::sync::OnceLock::new();
+    let force = FORCE.get_or_init(|| match std::env::var("NEEDLE_DW").as_deref() {
+        Ok("gemm") => Some(true),
+        Ok("direct") => Some(false),
+        _ => None,
+    });
+    force.unwrap_or(d.ci >= DW_GEMM_MIN_CI && d.h * d.w <= DW_GEMM_MAX_PIXELS)
+}
+
+/// Input channels from which [`dw_gemm`] wins, on maps of at most [`DW_GEMM_MAX_PIXELS`]
+/// (`kernels::direct::micro`, single thread, batch 6, best of 10, 2026-12-13: 64→64 at
+/// 48x64 94-109 GFLOP/s against the tile's 86-87, 128→128 at 24x32 102 against 84,
+/// 256→256 at 12x16 90 against 64; at 32 channels the tile wins, 86-94 against 71-73).
+const DW_GEMM_MIN_CI: usize = 64;
+const DW_GEMM_MAX_PIXELS: usize = 48 * 64;
+
 /// The direct 3x3 convolution op (x, w, b) with optional fused leaky ReLU.
 pub struct Conv3x3 {
     pub alpha: Option<f32>,
@@ -539,7 +612,12 @@ impl CustomOp3 for Conv3x3 {
             };
             drop(prof);
             let _prof = super::profile::scope("conv3x3.direct.bwd.dw");
-            Some(tensor_from(dw_driver(&xp, &dzp, d)?, w.dims())?)
+            let dw = if use_dw_gemm(&d) {
+                dw_gemm(&xp, &dzp, d)?
+            } else {
+                dw_driver(&xp, &dzp, d)?
+            };
+            Some(tensor_from(dw, w.dims())?)
         } else {
             None
         };
@@ -589,6 +667,12 @@ mod micro {
             (32, 32, 48, 64),
             (64, 64, 24, 32),
             (128, 128, 12, 16),
+            // Width 1/4 at 256x192: stacks 2-5.
+            (32, 32, 96, 128),
+            (64, 64, 48, 64),
+            (128, 128, 24, 32),
+            (128, 256, 24, 32),
+            (256, 256, 12, 16),
         ];
         let b = 6;
         for (ci, co, h, w) in shapes {
@@ -617,14 +701,30 @@ mod micro {
             let tw = best(&|| {
                 dw_driver(&xp, &dzp, d).unwrap();
             });
+            let tg = best(&|| {
+                dw_gemm(&xp, &dzp, d).unwrap();
+            });
+            // The two weight gradients agree (same sums, another order).
+            let (a, g) = (
+                dw_driver(&xp, &dzp, d).unwrap(),
+                dw_gemm(&xp, &dzp, d).unwrap(),
+            );
+            let scale = a.iter().fold(1f32, |m, v| m.max(v.abs()));
+            let err = a
+                .iter()
+                .zip(&g)
+                .fold(0f32, |m, (u, v)| m.max((u - v).abs()));
+            assert!(err <= 1e-4 * scale, "dw_gemm differs: {err} of {scale}");
             let gf = 2.0 * (b * h * w * 9 * ci * co) as f64 / 1e9;
             println!(
-                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s",
+                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s  dw gemm {:6.2} ms {:6.1} GF/s",
                 tp * 1e3,
                 tf * 1e3,
                 gf / tf,
                 tw * 1e3,
-                gf / tw
+                gf / tw,
+                tg * 1e3,
+                gf / tg
             );
         }
     }

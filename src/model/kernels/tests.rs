@@ -91,6 +91,9 @@ fn conv3x3_matches_candle_both_paths() {
         (1, 8, 16, 5, 33),
         (6, 3, 2, 3, 19),
         (1, 7, 1, 1, 1),
+        // Wide layers on small maps: the direct path's weight gradient goes through GEMMs.
+        (2, 67, 65, 7, 17),
+        (1, 64, 3, 5, 16),
     ] {
         for path in [ConvPath::Direct, ConvPath::Gemm] {
             for alpha in [None, Some(0.02)] {
