@@ -123,6 +123,29 @@ fn input_for(
     Ok((x, p))
 }
 
+/// The prototype image for a box the operator drew around a part. A model trained on needles
+/// cropped around their part (`train --needle-crop F`) gets its needle as in training: a box
+/// of F label-circle diameters of this frame, centred on the drawn box, so the part has the
+/// size and place the model learned (the similarity gate pools the centre). Otherwise the
+/// drawn box itself.
+fn prototype_crop(frame: &Frame, c: &CropBox, model: Option<&ModelHandle>) -> Frame {
+    let trained = model.and_then(|m| {
+        let p = &m.model.net.config().preset;
+        let aspect = p.input_width as f32 / p.input_height as f32;
+        m.model.card.needle_crop().map(|f| (f, aspect))
+    });
+    let Some((factor, aspect)) = trained else {
+        return crate::data::prepare::crop(frame, c.x, c.y, c.width, c.height);
+    };
+    let circle = crate::domain::Circle {
+        class: crate::domain::ClassId(0),
+        x: c.x as f32 + c.width as f32 / 2.0,
+        y: c.y as f32 + c.height as f32 / 2.0,
+        radius: crate::domain::Circle::default_radius(frame.width()),
+    };
+    crate::data::prepare::crop_around(frame, &circle, factor, aspect).0
+}
+
 /// The needle vector `[1, V]` of a prototype with this model: computed once, then cached.
 fn needle_vector(
     handle: &ModelHandle,
@@ -213,7 +236,7 @@ impl Engine {
         origin: Origin,
     ) -> Result<PrototypeInfo> {
         let (frame, rgb_bytes, ext, depth_bytes, crop) = self
-            .blocking(move |_| match image {
+            .blocking(move |engine| match image {
                 PrototypeImage::Bytes(bytes) => {
                     let fmt = image_io::sniff(&bytes)?;
                     let frame = Frame {
@@ -231,7 +254,7 @@ impl Engine {
                     let frame = match &crop {
                         Some(c) => {
                             check_crop(&frame, c)?;
-                            crate::data::prepare::crop(&frame, c.x, c.y, c.width, c.height)
+                            prototype_crop(&frame, c, engine.active().as_deref())
                         }
                         None => frame,
                     };

@@ -25,6 +25,16 @@ pub(super) enum Weights {
 }
 
 pub(super) fn write_model(dir: &Path, preset: Preset, w: Weights) -> PathBuf {
+    write_model_trained(dir, preset, w, serde_json::Value::Null)
+}
+
+/// [`write_model`] with the card's training record (its options, as `needle train` writes).
+fn write_model_trained(
+    dir: &Path,
+    preset: Preset,
+    w: Weights,
+    training: serde_json::Value,
+) -> PathBuf {
     let cfg = ModelConfig {
         preset,
         channels: Channels::Rgb,
@@ -48,7 +58,7 @@ pub(super) fn write_model(dir: &Path, preset: Preset, w: Weights) -> PathBuf {
         config: cfg,
         classes: vec!["Axis".into(), "M20".into()],
         iterations: 0,
-        training: serde_json::Value::Null,
+        training,
         metrics: serde_json::Value::Null,
         sha256: String::new(),
         created_ms: modelfile::now_ms(),
@@ -253,6 +263,62 @@ async fn prototypes_segment_and_vectors_are_cached_per_model() {
     assert!(audit
         .iter()
         .any(|r| r.kind == "prototype.capture" && r.origin == Origin::Tui));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_trained_on_cropped_needles_gets_its_prototypes_cropped_the_same_way() {
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    let path = write_model_trained(
+        &e.workspace().models_dir(),
+        Preset::tiny(),
+        Weights::He(1),
+        serde_json::json!({ "needle_crop": 3.0 }),
+    );
+    let id = register_file(
+        e.workspace(),
+        e.store(),
+        &path,
+        &serde_json::json!({}),
+        None,
+    )
+    .await
+    .unwrap()
+    .id;
+    e.promote(id, Origin::Tui, "test").await.unwrap();
+    let frame = scene(1);
+    // A tight box near the corner: the needle is the training crop around its centre.
+    let crop = CropBox {
+        x: 4,
+        y: 6,
+        width: 20,
+        height: 16,
+    };
+    let p = e
+        .capture_prototype(
+            "Widget",
+            PrototypeImage::Frame {
+                frame: frame.clone(),
+                crop: Some(crop),
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap();
+    let circle = crate::domain::Circle {
+        class: crate::domain::ClassId(0),
+        x: 14.0,
+        y: 14.0,
+        radius: crate::domain::Circle::default_radius(frame.width()),
+    };
+    let (want, at) = crate::data::prepare::crop_around(&frame, &circle, 3.0, 64.0 / 48.0);
+    let row = e.store().image(p.image_id).await.unwrap();
+    let (w, h) = want.rgb.dimensions();
+    assert_eq!((row.width, row.height), (w as i64, h as i64));
+    assert!(row.width > 3 * crop.width as i64, "{}", row.width);
+    // The part sits at the stored needle's centre.
+    assert!((at.x - row.width as f32 / 2.0).abs() <= 1.0, "{at:?}");
+    assert!((at.y - row.height as f32 / 2.0).abs() <= 1.0, "{at:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
