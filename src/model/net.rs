@@ -18,6 +18,10 @@
 //!   map.
 //!   Transposed convs follow TF SAME output sizes: an odd skip size is met by cropping as TF
 //!   does, so any input size works.
+//! - the similarity gate (`Preset::similarity`, off in the paper's configuration): the needle
+//!   pass also centre-pools its output of stack N into a prototype, appended to the needle
+//!   vector; the haystack pass multiplies its stack-N output by the positive cosine
+//!   similarity to it, position by position (and, at stack 4, the pool3 skip as well).
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
@@ -62,7 +66,7 @@ enum Gates {
     /// Needle pass: no gates.
     Off,
     /// Haystack pass: per stack, a `[B or 1, width]` slice of the needle vector; with the
-    /// similarity gate, the needle's `[B or 1, C4]` stack-4 prototype.
+    /// similarity gate, the needle's `[B or 1, C]` prototype at the similarity stack.
     Slices(Vec<Tensor>, Option<Tensor>),
     /// All filters on, at the scale of a real gate element (Task 2's ungated map).
     Uniform(f64),
@@ -259,7 +263,7 @@ impl OneShotNet {
         let mut rng = rng;
         let enc = self.encode(x, &Gates::Off, rb(&mut rng))?;
         let proto = match (p.similarity, &enc.sim_in) {
-            (Some(d), Some(h4)) => Some(centre_pool(h4, d)?),
+            (Some(d), Some(f)) => Some(centre_pool(f, d)?),
             _ => None,
         };
         let mut h = enc.pool6;
