@@ -271,7 +271,8 @@ pub struct TrainArgs {
     /// Evaluate every N iterations on a small fixed validation set (learning curves).
     #[arg(long, default_value_t = 0)]
     pub eval_every: u64,
-    /// Crop each needle around its part, F circle diameters high (as a prototype box does);
+    /// Crop each needle around its part, F circle diameters high (at most the frame's height),
+    /// centred on it, as a prototype box does (6.4 keeps the haystack's scale at 640x480);
     /// default: the whole single-part image, as in the paper.
     #[arg(long, value_name = "F")]
     pub needle_crop: Option<f32>,
@@ -283,9 +284,9 @@ pub struct TrainArgs {
     /// stack's slice to unit RMS) or code (the authors' code: they compound over stacks).
     #[arg(long)]
     pub gate_norm: Option<String>,
-    /// Add the similarity gate (needs --needle-crop): the haystack's stack-4 features are
-    /// multiplied by their cosine similarity to the needle part's own (an SG-One-style
-    /// prototype), so the map cannot ignore the needle; default: the paper's gates only.
+    /// Add the similarity gate (needs --needle-crop): the haystack's features at
+    /// --similarity-stack are multiplied by their cosine similarity to the needle part's own
+    /// (an SG-One-style prototype); default: the paper's gates only.
     #[arg(long)]
     pub similarity_gate: bool,
     /// The stack (1 to 4) whose output the similarity gate compares: lower stacks see a
