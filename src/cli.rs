@@ -293,6 +293,11 @@ pub struct TrainArgs {
     /// smaller neighbourhood of each pixel (finer, less context).
     #[arg(long, value_name = "N", default_value_t = needle::model::preset::SIMILARITY_STACK)]
     pub similarity_stack: usize,
+    /// The network's input size WxH instead of the preset's (the same layer table at another
+    /// resolution; the model file keeps it), e.g. 256x192 for the `cpu` table at the
+    /// paper's resolution.
+    #[arg(long, value_name = "WxH")]
+    pub input: Option<String>,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -586,6 +591,15 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
             preset.gate_norm = g
                 .parse()
                 .map_err(|e| BadInput(format!("--gate-norm: {e}")))?;
+        }
+        if let Some(spec) = &a.input {
+            let bad = || BadInput(format!("--input {spec:?}: expected WxH, e.g. 256x192"));
+            let (w, h) = spec.split_once(['x', 'X']).ok_or_else(bad)?;
+            preset.input_width = w.trim().parse().map_err(|_| bad())?;
+            preset.input_height = h.trim().parse().map_err(|_| bad())?;
+            preset
+                .validate()
+                .map_err(|e| BadInput(format!("--input: {e}")))?;
         }
         if a.similarity_gate {
             let f = a.needle_crop.ok_or_else(|| {

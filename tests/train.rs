@@ -337,7 +337,7 @@ fn depth_channel_and_the_other_weightings_train() {
 }
 
 #[test]
-fn the_similarity_gate_trains_evaluates_and_checks_its_options() {
+fn the_similarity_gate_and_another_input_size_train_evaluate_and_check_their_options() {
     let tmp = tempfile::tempdir().unwrap();
     let home = tmp.path().join("home");
     let data = fixture();
@@ -370,6 +370,8 @@ fn the_similarity_gate_trains_evaluates_and_checks_its_options() {
         ]),
     );
     assert_clean_failure(&o, 2, "similarity stack 5 must be 1 to 4");
+    let o = needle(&home, &with(&["--input", "12"]));
+    assert_clean_failure(&o, 2, "--input \"12\": expected WxH");
 
     let o = needle(
         &home,
@@ -380,6 +382,8 @@ fn the_similarity_gate_trains_evaluates_and_checks_its_options() {
             "--similarity-gate",
             "--similarity-stack",
             "3",
+            "--input",
+            "80x60",
         ]),
     );
     assert!(o.status.success(), "{}", stderr(&o));
@@ -391,6 +395,13 @@ fn the_similarity_gate_trains_evaluates_and_checks_its_options() {
     let preset = &card["config"]["preset"];
     assert_eq!(preset["similarity"].as_f64(), Some(0.25));
     assert_eq!(preset["similarity_stack"], 3);
+    assert_eq!(
+        (
+            preset["input_width"].as_u64(),
+            preset["input_height"].as_u64()
+        ),
+        (Some(80), Some(60))
+    );
 
     // The evaluation crops the needles as the model was trained and runs its gate (the
     // fixture is too small for the re-training split's fifth: the hold-out protocol).
