@@ -593,10 +593,9 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 .map_err(|e| BadInput(format!("--gate-norm: {e}")))?;
         }
         if let Some(spec) = &a.input {
-            let bad = || BadInput(format!("--input {spec:?}: expected WxH, e.g. 256x192"));
-            let (w, h) = spec.split_once(['x', 'X']).ok_or_else(bad)?;
-            preset.input_width = w.trim().parse().map_err(|_| bad())?;
-            preset.input_height = h.trim().parse().map_err(|_| bad())?;
+            let (w, h) = parse_wxh(spec)
+                .ok_or_else(|| BadInput(format!("--input {spec:?}: expected WxH, e.g. 256x192")))?;
+            (preset.input_width, preset.input_height) = (w, h);
             preset
                 .validate()
                 .map_err(|e| BadInput(format!("--input: {e}")))?;
@@ -938,12 +937,8 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             ))
         };
         let (m, size) = spec.split_once('@').ok_or_else(bad)?;
-        let (w, h) = size.split_once('x').ok_or_else(bad)?;
-        let (m, w, h): (f64, usize, usize) = (
-            m.parse().map_err(|_| bad())?,
-            w.parse().map_err(|_| bad())?,
-            h.parse().map_err(|_| bad())?,
-        );
+        let (w, h) = parse_wxh(size).ok_or_else(bad)?;
+        let m: f64 = m.parse().map_err(|_| bad())?;
         let mut p = Preset::scaled(&format!("scaled-{spec}"), m, w, h);
         p.lr = Preset::cpu().lr;
         p.validate().map_err(|e| BadInput(e.to_string()))?;
@@ -1297,6 +1292,12 @@ fn eval_one(
     s.preset = cfg.preset.name.clone();
     s.channels = cfg.channels.to_string();
     Ok(out)
+}
+
+/// "WxH" (e.g. 256x192) → (W, H).
+fn parse_wxh(s: &str) -> Option<(usize, usize)> {
+    let (w, h) = s.split_once(['x', 'X'])?;
+    Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
 }
 
 fn eval_cmd(home: &std::path::Path, a: EvalArgs) -> Result<()> {

@@ -79,7 +79,12 @@ pub(super) async fn add_model(e: &Engine, w: Weights) -> i64 {
 }
 
 async fn add_model_preset(e: &Engine, p: Preset, w: Weights) -> i64 {
-    let path = write_model(&e.workspace().models_dir(), p, w);
+    add_model_trained(e, p, w, serde_json::Value::Null).await
+}
+
+/// [`add_model_preset`] with the card's training record.
+async fn add_model_trained(e: &Engine, p: Preset, w: Weights, training: serde_json::Value) -> i64 {
+    let path = write_model_trained(&e.workspace().models_dir(), p, w, training);
     register_file(
         e.workspace(),
         e.store(),
@@ -90,6 +95,25 @@ async fn add_model_preset(e: &Engine, p: Preset, w: Weights) -> i64 {
     .await
     .unwrap()
     .id
+}
+
+/// Captures the part inside `crop` of `frame` as the prototype of `class`, from the TUI.
+async fn capture_box(
+    e: &Engine,
+    class: &str,
+    frame: &crate::data::Frame,
+    crop: CropBox,
+) -> PrototypeInfo {
+    e.capture_prototype(
+        class,
+        PrototypeImage::Frame {
+            frame: frame.clone(),
+            crop: Some(crop),
+        },
+        Origin::Tui,
+    )
+    .await
+    .unwrap()
 }
 
 fn fixture() -> PathBuf {
@@ -166,17 +190,7 @@ async fn prototypes_segment_and_vectors_are_cached_per_model() {
         width: 80,
         height: 60,
     };
-    let p = e
-        .capture_prototype(
-            "Widget",
-            PrototypeImage::Frame {
-                frame: frame.clone(),
-                crop: Some(crop),
-            },
-            Origin::Tui,
-        )
-        .await
-        .unwrap();
+    let p = capture_box(&e, "Widget", &frame, crop).await;
     assert_eq!(p.class_name, "Widget");
     let row = e.store().image(p.image_id).await.unwrap();
     assert_eq!((row.width, row.height, row.has_depth), (80, 60, true));
@@ -269,22 +283,8 @@ async fn prototypes_segment_and_vectors_are_cached_per_model() {
 async fn a_model_trained_on_cropped_needles_gets_its_prototypes_cropped_the_same_way() {
     let tmp = tempfile::tempdir().unwrap();
     let e = Engine::open(tmp.path(), opts()).await.unwrap();
-    let path = write_model_trained(
-        &e.workspace().models_dir(),
-        Preset::tiny(),
-        Weights::He(1),
-        serde_json::json!({ "needle_crop": 3.0 }),
-    );
-    let id = register_file(
-        e.workspace(),
-        e.store(),
-        &path,
-        &serde_json::json!({}),
-        None,
-    )
-    .await
-    .unwrap()
-    .id;
+    let training = serde_json::json!({ "needle_crop": 3.0 });
+    let id = add_model_trained(&e, Preset::tiny(), Weights::He(1), training).await;
     e.promote(id, Origin::Tui, "test").await.unwrap();
     let frame = scene(1);
     // A tight box near the corner: the needle is the training crop around its centre.
@@ -294,17 +294,7 @@ async fn a_model_trained_on_cropped_needles_gets_its_prototypes_cropped_the_same
         width: 20,
         height: 16,
     };
-    let p = e
-        .capture_prototype(
-            "Widget",
-            PrototypeImage::Frame {
-                frame: frame.clone(),
-                crop: Some(crop),
-            },
-            Origin::Tui,
-        )
-        .await
-        .unwrap();
+    let p = capture_box(&e, "Widget", &frame, crop).await;
     let circle = crate::domain::Circle {
         class: crate::domain::ClassId(0),
         x: 14.0,

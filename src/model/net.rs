@@ -391,15 +391,11 @@ fn uniform_gate(x: Tensor, gates: &Gates) -> candle_core::Result<Tensor> {
 /// The similarity gate's map: x `[B, C, H, W]`, prototype `[B or 1, C]` → the positive part
 /// of their cosine similarity at every position, `[B, 1, H, W]`.
 fn cosine_map(x: &Tensor, proto: &Tensor) -> candle_core::Result<Tensor> {
-    let (b, c, _, _) = x.dims4()?;
-    let q = l2_normalize(proto)?.reshape((proto.dim(0)?, c, 1, 1))?;
+    // x carries the batch, so a shared `[1, C]` prototype broadcasts in the product.
+    let q = l2_normalize(proto)?.reshape((proto.dim(0)?, x.dim(1)?, 1, 1))?;
     let n = (x.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
     let dot = x.broadcast_mul(&q)?.sum_keepdim(1)?;
-    let sim = dot.broadcast_div(&n)?.relu()?;
-    if sim.dim(0)? != b {
-        return sim.broadcast_as((b, 1, x.dim(2)?, x.dim(3)?))?.contiguous();
-    }
-    Ok(sim)
+    dot.broadcast_div(&n)?.relu()
 }
 
 /// The needle's prototype: x `[B, C, H, W]` averaged with a centred Gaussian whose σ is half
