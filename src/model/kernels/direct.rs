@@ -39,14 +39,14 @@ const CHUNK_FLOATS: usize = 1 << 18;
 /// One vector position: offset of its first pixel in the padded plane (`pin`, row y at
 /// y·wp + x) and in the unpadded output plane (`pout`), and its lane mask.
 #[derive(Clone, Copy, Default)]
-struct Pos {
-    pin: usize,
-    pout: usize,
-    mask: u16,
+pub(super) struct Pos {
+    pub(super) pin: usize,
+    pub(super) pout: usize,
+    pub(super) mask: u16,
 }
 
 /// The vector positions of rows `rows` of an h x w image (padded row stride wp).
-fn positions(w: usize, wp: usize, rows: std::ops::Range<usize>) -> Vec<Pos> {
+pub(super) fn positions(w: usize, wp: usize, rows: std::ops::Range<usize>) -> Vec<Pos> {
     let nxv = w.div_ceil(16);
     let mut v = Vec::with_capacity(rows.len() * nxv);
     for y in rows {
@@ -68,7 +68,7 @@ fn positions(w: usize, wp: usize, rows: std::ops::Range<usize>) -> Vec<Pos> {
 }
 
 /// Work chunks: (image, row range), rows sized to `CHUNK_FLOATS`, and at least 4 per thread.
-fn chunks(b: usize, h: usize, per_row: usize) -> Vec<(usize, std::ops::Range<usize>)> {
+pub(super) fn chunks(b: usize, h: usize, per_row: usize) -> Vec<(usize, std::ops::Range<usize>)> {
     let mut rows = (CHUNK_FLOATS / per_row.max(1)).clamp(1, h.max(1));
     let want = 4 * threads();
     while rows > 1 && b * h.div_ceil(rows) < want {
@@ -119,19 +119,19 @@ fn pack_block(wt: &[f32], ci: usize, c0: usize, n: usize, cb: usize) -> Vec<f32>
 
 /// Shapes of one direct convolution: `b` images, `ci` → `co` channels, h x w.
 #[derive(Clone, Copy)]
-struct Dims {
-    b: usize,
-    ci: usize,
-    co: usize,
-    h: usize,
-    w: usize,
+pub(super) struct Dims {
+    pub(super) b: usize,
+    pub(super) ci: usize,
+    pub(super) co: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
 }
 
 impl Dims {
-    fn wp(&self) -> usize {
+    pub(super) fn wp(&self) -> usize {
         self.w + 2
     }
-    fn plane_in(&self) -> usize {
+    pub(super) fn plane_in(&self) -> usize {
         (self.h + 2) * self.wp()
     }
 }
@@ -146,6 +146,7 @@ fn fwd_driver(
     wt: &[f32],
     bias: Option<&[f32]>,
     alpha: Option<f32>,
+    amx: bool,
 ) -> Result<Vec<f32>> {
     let n_out = d.b * d.co * d.h * d.w;
     if xp.len() < d.b * d.ci * d.plane_in()
@@ -156,6 +157,9 @@ fn fwd_driver(
     }
     if !avx512_available() {
         bail!("conv3x3 direct: this CPU has no AVX-512");
+    }
+    if amx && super::amx::takes(&d) {
+        return super::amx::fwd(xp, d, wt, bias, alpha);
     }
     let blocks: Vec<(usize, usize, usize, Vec<f32>)> = fwd_blocks(d.co)
         .into_iter()
@@ -515,14 +519,17 @@ pub struct Conv3x3 {
     /// Keep the padded input for the backward (training: saves re-padding it there, at the
     /// cost of holding one padded copy of the input until the graph is dropped).
     pub keep_padded: bool,
+    /// Run the forward pass and the input gradient on AMX where the layer is wide enough.
+    pub amx: bool,
     padded: std::sync::Mutex<Option<super::elementwise::Scratch>>,
 }
 
 impl Conv3x3 {
-    pub fn new(alpha: Option<f32>, keep_padded: bool) -> Self {
+    pub fn new(alpha: Option<f32>, keep_padded: bool, amx: bool) -> Self {
         Conv3x3 {
             alpha,
             keep_padded,
+            amx,
             padded: std::sync::Mutex::new(None),
         }
     }
@@ -564,7 +571,7 @@ impl CustomOp3 for Conv3x3 {
         let bias = cpu_slice(s3, l3, "conv3x3")?;
         let d = dims_of(l1.shape().dims(), l2.shape().dims())?;
         let (xp, _) = pad_planes(x, d.b * d.ci, d.h, d.w, None, false);
-        let out = fwd_driver(&xp, d, w, Some(bias), self.alpha)?;
+        let out = fwd_driver(&xp, d, w, Some(bias), self.alpha, self.amx)?;
         if self.keep_padded {
             if let Ok(mut slot) = self.padded.lock() {
                 *slot = Some(xp);
@@ -640,7 +647,7 @@ impl CustomOp3 for Conv3x3 {
                     h: d.h,
                     w: d.w,
                 };
-                fwd_driver(&dzp, dd, &wt, None, None)
+                fwd_driver(&dzp, dd, &wt, None, None, self.amx)
             })?;
             Some(tensor_from(v, x.dims())?)
         } else {
@@ -696,7 +703,10 @@ mod micro {
             let (xp, _) = pad_planes(&x, b * ci, h, w, None, false);
             let (dzp, _) = pad_planes(&dz, b * co, h, w, None, false);
             let tf = best(&|| {
-                fwd_driver(&xp, d, &wt, Some(&bias), Some(0.02)).unwrap();
+                fwd_driver(&xp, d, &wt, Some(&bias), Some(0.02), false).unwrap();
+            });
+            let ta = best(&|| {
+                fwd_driver(&xp, d, &wt, Some(&bias), Some(0.02), true).unwrap();
             });
             let tw = best(&|| {
                 dw_driver(&xp, &dzp, d).unwrap();
@@ -717,10 +727,12 @@ mod micro {
             assert!(err <= 1e-4 * scale, "dw_gemm differs: {err} of {scale}");
             let gf = 2.0 * (b * h * w * 9 * ci * co) as f64 / 1e9;
             println!(
-                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s  dw gemm {:6.2} ms {:6.1} GF/s",
+                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  amx {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s  dw gemm {:6.2} ms {:6.1} GF/s",
                 tp * 1e3,
                 tf * 1e3,
                 gf / tf,
+                ta * 1e3,
+                gf / ta,
                 tw * 1e3,
                 gf / tw,
                 tg * 1e3,

@@ -20,6 +20,8 @@
 //!   network's small channel counts on big images im2col+GEMM is memory bound (the column
 //!   matrix is 9x the input), while this kernel reads each input vector once per 8 outputs
 //!   (measured 3.5x faster than im2col+GEMM at 8→8 on 192x256).
+//! - [`amx`]: the direct 3x3 convolution's forward pass and input gradient on Intel AMX
+//!   (bf16 products, fp32 sums), where the CPU has it.
 //! - [`reference`](mod@reference): the same ops built from candle's stock ops (the baseline and test oracle).
 //! - [`bench`](mod@bench): [`bench::bench_stack`], [`bench::bench_conv_layers`],
 //!   [`bench::matmul_ceiling_gflops`].
@@ -27,6 +29,7 @@
 //! All parallel loops run on candle's own CPU thread pool (not rayon's; see `threads`). Algorithm
 //! choices and the measurements behind them are in `bench/KERNELS.md`.
 
+pub mod amx;
 pub mod bench;
 pub mod direct;
 pub mod elementwise;
@@ -74,6 +77,9 @@ pub enum ConvPath {
     Auto,
     /// The AVX-512 direct kernel (falls back to `Gemm` where AVX-512 is missing).
     Direct,
+    /// The direct kernel with its forward pass and input gradient on AMX in bf16 (fp32
+    /// accumulation) where a layer is wide enough ([`amx::takes`]); `Direct` elsewhere.
+    Amx,
     /// im2col + gemm.
     Gemm,
 }
@@ -82,10 +88,15 @@ pub enum ConvPath {
 /// `bench/KERNELS.md`): below it a 16-lane vector along W is mostly masked off.
 pub const DIRECT_MIN_W: usize = 16;
 
-/// The path `ConvPath::Auto` takes for an input of width `w`.
+/// The path `ConvPath::Auto` takes for an input of width `w`: AMX where the CPU has it
+/// (and `NEEDLE_AMX` is not `0`).
 pub fn choose_conv3x3_path(w: usize) -> ConvPath {
     if direct::avx512_available() && w >= DIRECT_MIN_W {
-        ConvPath::Direct
+        if amx::available() {
+            ConvPath::Amx
+        } else {
+            ConvPath::Direct
+        }
     } else {
         ConvPath::Gemm
     }
@@ -137,15 +148,16 @@ pub fn conv3x3_with(
     }
     let path = match path {
         ConvPath::Auto => choose_conv3x3_path(width),
-        ConvPath::Direct if !direct::avx512_available() => ConvPath::Gemm,
+        ConvPath::Direct | ConvPath::Amx if !direct::avx512_available() => ConvPath::Gemm,
+        ConvPath::Amx if !amx::available() => ConvPath::Direct,
         p => p,
     };
     let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
     match path {
-        ConvPath::Direct => x.apply_op3(
+        ConvPath::Direct | ConvPath::Amx => x.apply_op3(
             &w,
             &b,
-            direct::Conv3x3::new(alpha.map(|a| a as f32), w.track_op()),
+            direct::Conv3x3::new(alpha.map(|a| a as f32), w.track_op(), path == ConvPath::Amx),
         ),
         _ => {
             let z = x.apply_op3(

@@ -80,6 +80,59 @@ fn check(
     }
 }
 
+/// The AMX path: forward and input gradient have bf16 products (their exact bound is
+/// `amx::tests`; here max error / max|ref| ≤ 1e-2: on random inputs the rounding errors of
+/// a K-term sum are a random walk, about 2^-9·√K of the terms, and the largest of many
+/// outputs a few times that, 2e-3 to 3e-3), the weight and bias gradients stay fp32 (1e-4).
+#[test]
+fn conv3x3_amx_path_matches_candle_to_bf16() {
+    if !amx::available() {
+        eprintln!("no AMX here: nothing to check");
+        return;
+    }
+    let mut rng = Rng::fresh();
+    for &(b, ci, co, h, w) in &[(2, 67, 65, 7, 17), (1, 32, 16, 5, 16), (6, 16, 40, 3, 19)] {
+        for alpha in [None, Some(0.02)] {
+            let vars = [
+                rng.var(&[b, ci, h, w]),
+                rng.var(&[co, ci, 3, 3]),
+                rng.var(&[co]),
+            ];
+            let seed = rng.0;
+            let what = format!(
+                "conv3x3 amx alpha {alpha:?} {:?} (seed {seed})",
+                (b, ci, co, h, w)
+            );
+            let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+            let yf = conv3x3_with(&ts[0], &ts[1], &ts[2], alpha, ConvPath::Amx).unwrap();
+            let z = reference::conv3x3(&ts[0], &ts[1], &ts[2]).unwrap();
+            let yr = match alpha {
+                Some(a) => reference::leaky_relu(&z, a).unwrap(),
+                None => z,
+            };
+            let e = rel_err(&yf, &yr);
+            assert!(e <= 1e-2 && e > 1e-6, "{what}: forward error {e}");
+            // With the leaky ReLU, an output within rounding of zero takes the other side of
+            // the activation's mask than in fp32, and its gradient is then alpha times (or
+            // 1/alpha times) the reference's: a difference of the activation, not of the
+            // convolution, so gradients are compared without it (the fused mask is the
+            // direct path's code, checked in `conv3x3_matches_candle_both_paths`).
+            if alpha.is_some() {
+                continue;
+            }
+            let r = rng.tensor(yr.dims());
+            let gf = (&yf * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let gr = (&yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for (i, v) in vars.iter().enumerate() {
+                let e = rel_err(gf.get(v).unwrap(), gr.get(v).unwrap());
+                // The weight and bias gradients see the exact output gradient and input.
+                let tol = if i == 0 { 1e-2 } else { 1e-4 };
+                assert!(e <= tol, "{what}: gradient {i} error {e}");
+            }
+        }
+    }
+}
+
 #[test]
 fn conv3x3_matches_candle_both_paths() {
     let mut rng = Rng::fresh();

@@ -1,0 +1,511 @@
+//! The 3x3 convolution's forward pass (and so its input gradient, the same kernel on the
+//! output gradient) on Intel AMX: bf16 inputs and weights, fp32 accumulation.
+//!
+//! Why: on this machine one core's fp32 FMA ceiling is about 150-200 GFLOP/s and the direct
+//! kernel already runs at 0.8 of it; AMX's `tdpbf16ps` peaks at about 2.6 TFLOP/s per core
+//! (`bench/KERNELS.md`). AVX512-BF16's `vdpbf16ps` is no help: it issues once a cycle, so it
+//! is half as fast as two fp32 FMAs (measured 103 against 208 GFLOP/s).
+//!
+//! Algorithm: an implicit GEMM per tap. The padded fp32 planes are rounded to bf16 once and
+//! stored channel-pair-interleaved, `[C/2][H+2][W+2][2]`, so that 16 output pixels of one
+//! row and 32 input channels of one tap are a single B tile (16 rows of 64 bytes, one per
+//! channel pair, a plane apart: `tileloadd` takes the plane as its stride). The weights are
+//! packed as A tiles, 16 output channels x 32 input channels per tap. Four accumulator tiles
+//! hold 32 output channels x 32 pixels; bias and the leaky ReLU are applied when they are
+//! written out. Rows of a last, partial 16-pixel vector read on into the next row (their
+//! results are dropped by the store mask), so the buffer has a vector of slack at its end.
+//!
+//! Accuracy: each product has both factors rounded to bf16 (relative error at most 2^-9
+//! each), so a sum's error is at most about 2^-8 of Σ|w·x| plus the fp32 accumulation's;
+//! the tests check exactly that bound, and `BENCHMARKS.md` shows a training run's loss
+//! curve with and without AMX. `NEEDLE_AMX=0` turns it off.
+
+use super::direct::{chunks, positions, Dims, Pos};
+use super::{par_for, SyncPtr};
+use candle_core::{bail, Result};
+
+/// Output channels per A tile, and input channels (bf16) per tile row.
+const TM: usize = 16;
+const TK: usize = 32;
+
+/// Whether AMX-BF16 can be used: the CPU has it, the kernel granted this process the tile
+/// state, and `NEEDLE_AMX` is not `0`. Checked once.
+pub fn available() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("NEEDLE_AMX").as_deref() != Ok("0") && enable())
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn enable() -> bool {
+    // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
+    let r = std::arch::x86_64::__cpuid_count(7, 0);
+    if r.edx & (1 << 22) == 0 || r.edx & (1 << 24) == 0 {
+        return false;
+    }
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: arch_prctl with these arguments only asks the kernel for the AMX tile state
+    // permission for this process; it fails cleanly on kernels without it.
+    unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        ) == 0
+    }
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn enable() -> bool {
+    false
+}
+
+/// Input channels from which the AMX kernel is used (fewer would leave most of each 32-wide
+/// tile row zero) and output channels (an A tile is 16 rows).
+pub const MIN_CI: usize = 32;
+pub const MIN_CO: usize = 16;
+
+/// Whether [`fwd`] takes this convolution.
+pub(super) fn takes(d: &Dims) -> bool {
+    d.ci >= MIN_CI && d.co >= MIN_CO && available()
+}
+
+/// fp32 → bf16, round to nearest even (NaN stays NaN as long as its payload's top bits do).
+#[inline]
+pub fn bf16_bits(v: f32) -> u16 {
+    let b = v.to_bits();
+    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// The value a bf16 bit pattern stands for.
+#[inline]
+pub fn bf16_value(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+/// Padded fp32 planes `xp` ([b·ci][plane]) → bf16 pairs `[b][pairs][plane][2]`, `pairs` =
+/// ci rounded up to a multiple of 32, halved (missing channels are zero); plus the slack.
+fn to_pairs(xp: &[f32], b: usize, ci: usize, plane: usize) -> (Vec<u32>, usize) {
+    let pairs = ci.div_ceil(TK) * (TK / 2);
+    let len = b * pairs * plane + TM;
+    let mut out = vec![0u32; len];
+    let optr = SyncPtr(out.as_mut_ptr().cast::<f32>());
+    par_for(b * pairs, |i| {
+        let (bi, p) = (i / pairs, i % pairs);
+        let (c0, c1) = (2 * p, 2 * p + 1);
+        // SAFETY: row i of `out` (plane u32s at i·plane) is written by this task only.
+        let dst = unsafe {
+            std::slice::from_raw_parts_mut(optr.get().cast::<u32>().add(i * plane), plane)
+        };
+        let src = |c: usize| (c < ci).then(|| &xp[(bi * ci + c) * plane..][..plane]);
+        match (src(c0), src(c1)) {
+            (Some(a), Some(bv)) => pack_rows(dst, a, Some(bv)),
+            (Some(a), None) => pack_rows(dst, a, None),
+            _ => {}
+        }
+    });
+    (out, pairs)
+}
+
+/// dst[q] = bf16(a[q]) | bf16(b[q]) << 16.
+fn pack_rows(dst: &mut [u32], a: &[f32], b: Option<&[f32]>) {
+    #[cfg(target_arch = "x86_64")]
+    if super::direct::avx512_available() {
+        // SAFETY: AVX-512F detected; the slices have equal lengths (checked inside).
+        unsafe { simd::pack_rows(dst, a, b) };
+        return;
+    }
+    for (q, d) in dst.iter_mut().enumerate() {
+        let hi = b.map_or(0, |b| bf16_bits(b[q]) as u32);
+        *d = bf16_bits(a[q]) as u32 | hi << 16;
+    }
+}
+
+/// Weights [co][ci][9] → A tiles `[co/16][ci/32][9][16][32]` bf16 (zero-padded).
+fn pack_weights(wt: &[f32], co: usize, ci: usize) -> Vec<u16> {
+    let (mb, kb) = (co.div_ceil(TM), ci.div_ceil(TK));
+    let mut p = vec![0u16; mb * kb * 9 * TM * TK];
+    for o in 0..co {
+        for c in 0..ci {
+            for t in 0..9 {
+                let (m, r, g, k) = (o / TM, o % TM, c / TK, c % TK);
+                p[(((m * kb + g) * 9 + t) * TM + r) * TK + k] = bf16_bits(wt[(o * ci + c) * 9 + t]);
+            }
+        }
+    }
+    p
+}
+
+/// out[b][co] = conv3x3(xp[b], wt) (+ bias, + leaky ReLU), as `direct::fwd_driver`, on AMX.
+pub(super) fn fwd(
+    xp: &[f32],
+    d: Dims,
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    alpha: Option<f32>,
+) -> Result<Vec<f32>> {
+    if !available() {
+        bail!("conv3x3 amx: this CPU or kernel offers no AMX");
+    }
+    let plane = d.plane_in();
+    if xp.len() < d.b * d.ci * plane || wt.len() != d.co * d.ci * 9 {
+        bail!("conv3x3 amx: buffer sizes do not fit the shapes");
+    }
+    let (xb, pairs) = to_pairs(xp, d.b, d.ci, plane);
+    let a = pack_weights(wt, d.co, d.ci);
+    let kb = d.ci.div_ceil(TK);
+    let mb = d.co.div_ceil(TM);
+    let mut bv = vec![0f32; mb * TM];
+    if let Some(b) = bias {
+        bv[..d.co].copy_from_slice(b);
+    }
+    let n_out = d.b * d.co * d.h * d.w;
+    let mut out = vec![0f32; n_out];
+    let optr = SyncPtr(out.as_mut_ptr());
+    let wp = d.wp();
+    let plane_out = d.h * d.w;
+    let work = chunks(d.b, d.h, d.ci * wp / 2 + d.co * d.w);
+    par_for(work.len(), |wi| {
+        let (bi, rows) = &work[wi];
+        let pos = positions(d.w, wp, rows.clone());
+        let args = Args {
+            xb: xb[bi * pairs * plane..].as_ptr(),
+            plane,
+            wp,
+            kb,
+            a: a.as_ptr(),
+            bias: &bv,
+            out: optr,
+            out_img: bi * d.co * plane_out,
+            plane_out,
+            co: d.co,
+            alpha,
+        };
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AMX was enabled for this process (`available`); `xb` holds `pairs` planes
+        // per image plus a vector of slack, so every B row read (pin + tap offset + 16
+        // pixels of a plane within image bi) stays inside it; `a` holds mb·kb·9 A tiles;
+        // the output rows `rows` of image bi are written by this task only.
+        unsafe {
+            simd::run(&args, &pos, mb)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (args, pos, mb);
+    });
+    Ok(out)
+}
+
+/// What one task of [`fwd`] needs.
+struct Args<'a> {
+    /// Image bi's bf16 pairs.
+    xb: *const u32,
+    plane: usize,
+    wp: usize,
+    /// 32-channel groups of the input.
+    kb: usize,
+    a: *const u16,
+    bias: &'a [f32],
+    out: SyncPtr,
+    out_img: usize,
+    plane_out: usize,
+    co: usize,
+    alpha: Option<f32>,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::incompatible_msrv)]
+mod simd {
+    use super::{Args, Pos, TK, TM};
+    use std::arch::asm;
+    use std::arch::x86_64::*;
+
+    /// See [`super::pack_rows`].
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn pack_rows(dst: &mut [u32], a: &[f32], b: Option<&[f32]>) {
+        let n = dst
+            .len()
+            .min(a.len())
+            .min(b.map_or(usize::MAX, |b| b.len()));
+        let round = |v: __m512i| {
+            let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), _mm512_set1_epi32(1));
+            _mm512_add_epi32(_mm512_add_epi32(v, _mm512_set1_epi32(0x7fff)), lsb)
+        };
+        let mut q = 0;
+        while q < n {
+            let m: u16 = if n - q >= 16 {
+                u16::MAX
+            } else {
+                (1u16 << (n - q)) - 1
+            };
+            // SAFETY: lanes q..q+16 masked to n, inside every slice.
+            unsafe {
+                let lo = round(_mm512_castps_si512(_mm512_maskz_loadu_ps(
+                    m,
+                    a.as_ptr().add(q),
+                )));
+                let lo = _mm512_srli_epi32::<16>(lo);
+                let v = match b {
+                    Some(b) => {
+                        let hi = round(_mm512_castps_si512(_mm512_maskz_loadu_ps(
+                            m,
+                            b.as_ptr().add(q),
+                        )));
+                        let hi = _mm512_and_si512(hi, _mm512_set1_epi32(0xffff_0000u32 as i32));
+                        _mm512_or_si512(lo, hi)
+                    }
+                    None => lo,
+                };
+                _mm512_mask_storeu_epi32(dst.as_mut_ptr().add(q).cast(), m, v);
+            }
+            q += 16;
+        }
+    }
+
+    /// The tile configuration: palette 1, all eight tiles 16 rows x 64 bytes.
+    #[repr(C, align(64))]
+    struct Config([u8; 64]);
+
+    fn config() -> Config {
+        let mut c = Config([0; 64]);
+        c.0[0] = 1;
+        for i in 0..8 {
+            c.0[16 + 2 * i] = 64;
+            c.0[48 + i] = 16;
+        }
+        c
+    }
+
+    /// All output blocks of one task: 32 (or a last 16) output channels x 2 vectors.
+    ///
+    /// SAFETY (for callers): AMX enabled for the process; the pointers in `a` valid for
+    /// every position (see `fwd`).
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn run(a: &Args, pos: &[Pos], mb: usize) {
+        let cfg = config();
+        // SAFETY: the configuration is a valid palette-1 layout (AMX enabled by the caller).
+        unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack)) };
+        let mut scratch = [0f32; 4 * 256];
+        let tile = TM * TK;
+        let sb = a.plane * 4; // bytes between channel pairs
+        let mut m = 0;
+        while m < mb {
+            let two = m + 1 < mb;
+            for grp in pos.chunks(2) {
+                let p0 = grp[0];
+                let p1 = if grp.len() > 1 { grp[1] } else { grp[0] };
+                // SAFETY: tilezero has no memory operands.
+                unsafe {
+                    asm!(
+                        "tilezero tmm0",
+                        "tilezero tmm1",
+                        "tilezero tmm2",
+                        "tilezero tmm3",
+                        options(nostack)
+                    )
+                };
+                for g in 0..a.kb {
+                    let xg = unsafe { a.xb.add(g * (TK / 2) * a.plane) };
+                    for t in 0..9 {
+                        let off = (t / 3) * a.wp + t % 3;
+                        // SAFETY: A tiles m (and m+1) of group g, tap t are inside `a.a`; the
+                        // B rows start at pixel pin + off of 16 pair planes of group g and
+                        // read 16 pixels, inside `xb` (with its slack) by the caller's
+                        // contract.
+                        unsafe {
+                            let a0 = a.a.add(((m * a.kb + g) * 9 + t) * tile);
+                            let b0 = xg.add(p0.pin + off);
+                            let b1 = xg.add(p1.pin + off);
+                            if two {
+                                let a1 = a.a.add((((m + 1) * a.kb + g) * 9 + t) * tile);
+                                asm!(
+                                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                                    "tileloadd tmm5, [{a1} + {sa}*1]",
+                                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                                    "tileloadd tmm7, [{b1} + {sb}*1]",
+                                    "tdpbf16ps tmm0, tmm4, tmm6",
+                                    "tdpbf16ps tmm1, tmm4, tmm7",
+                                    "tdpbf16ps tmm2, tmm5, tmm6",
+                                    "tdpbf16ps tmm3, tmm5, tmm7",
+                                    a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0, b1 = in(reg) b1,
+                                    sa = in(reg) 64usize, sb = in(reg) sb,
+                                    options(nostack, readonly),
+                                );
+                            } else {
+                                asm!(
+                                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                                    "tileloadd tmm7, [{b1} + {sb}*1]",
+                                    "tdpbf16ps tmm0, tmm4, tmm6",
+                                    "tdpbf16ps tmm1, tmm4, tmm7",
+                                    a0 = in(reg) a0, b0 = in(reg) b0, b1 = in(reg) b1,
+                                    sa = in(reg) 64usize, sb = in(reg) sb,
+                                    options(nostack, readonly),
+                                );
+                            }
+                        }
+                    }
+                }
+                let s = scratch.as_mut_ptr();
+                // SAFETY: four 16 x 64-byte tiles fit the 4·256-float scratch.
+                unsafe {
+                    asm!(
+                        "tilestored [{s0} + {st}*1], tmm0",
+                        "tilestored [{s1} + {st}*1], tmm1",
+                        "tilestored [{s2} + {st}*1], tmm2",
+                        "tilestored [{s3} + {st}*1], tmm3",
+                        s0 = in(reg) s, s1 = in(reg) s.add(256), s2 = in(reg) s.add(512),
+                        s3 = in(reg) s.add(768), st = in(reg) 64usize,
+                        options(nostack),
+                    );
+                }
+                let blocks = if two { 2 } else { 1 };
+                for ai in 0..blocks {
+                    for (j, p) in grp.iter().enumerate() {
+                        // SAFETY: forwarded from the caller: rows of image bi's output.
+                        unsafe {
+                            store(a, &scratch[(ai * 2 + j) * 256..][..256], (m + ai) * TM, p)
+                        };
+                    }
+                }
+            }
+            m += if two { 2 } else { 1 };
+        }
+        // SAFETY: releases this thread's tile state (nothing is kept between tasks).
+        unsafe { asm!("tilerelease", options(nostack, nomem)) };
+    }
+
+    /// Writes one accumulator tile (16 output channels from `c0`, 16 pixels at `p`) with
+    /// bias and activation, masked to the real channels and pixels.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store(a: &Args, tile: &[f32], c0: usize, p: &Pos) {
+        let rows = TM.min(a.co.saturating_sub(c0));
+        for r in 0..rows {
+            // SAFETY: row r of the tile has 16 floats.
+            let mut v = unsafe { _mm512_loadu_ps(tile.as_ptr().add(r * 16)) };
+            v = _mm512_add_ps(v, _mm512_set1_ps(a.bias[c0 + r]));
+            if let Some(al) = a.alpha {
+                let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, _mm512_setzero_ps());
+                v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(al));
+            }
+            // SAFETY: channel c0 + r < co of this image, pixels pout.. under the mask.
+            unsafe {
+                let dst = a.out.get().add(a.out_img + (c0 + r) * a.plane_out + p.pout);
+                _mm512_mask_storeu_ps(dst, p.mask, v);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::elementwise::pad_planes;
+    use super::*;
+
+    /// Values in [-1, 1) from a fixed-seed splitmix64, different per shape.
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                let mut z = s;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn bf16_rounding_is_to_nearest_even() {
+        assert_eq!(bf16_bits(1.0), 0x3f80);
+        assert_eq!(bf16_value(bf16_bits(-2.5)), -2.5);
+        // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties go to the even mantissa (1).
+        assert_eq!(bf16_value(bf16_bits(1.0 + 1.0 / 256.0)), 1.0);
+        assert_eq!(bf16_value(bf16_bits(1.0 + 3.0 / 256.0)), 1.0 + 4.0 / 256.0);
+        let (a, b) = ([1.5f32, -3.0, 0.1], [2.0f32, 0.0, -0.1]);
+        let mut d = [0u32; 3];
+        pack_rows(&mut d, &a, Some(&b));
+        for q in 0..3 {
+            assert_eq!(d[q] & 0xffff, bf16_bits(a[q]) as u32);
+            assert_eq!(d[q] >> 16, bf16_bits(b[q]) as u32);
+        }
+    }
+
+    /// Every output against an f64 loop, within the bound bf16 factors allow: each factor
+    /// is rounded with relative error at most 2^-9, so a product is off by at most
+    /// 2^-8 + 2^-18 of itself, and a sum of K of them by that much of Σ|w·x| plus the fp32
+    /// accumulation's K·2^-24 of it.
+    #[test]
+    fn forward_is_within_the_bf16_bound_of_an_exact_sum() {
+        if !available() {
+            eprintln!("no AMX here: nothing to check");
+            return;
+        }
+        // (batch, cin, cout, h, w): channels not multiples of 16 or 32, widths not of 16.
+        for (i, &(b, ci, co, h, w)) in [
+            (1, 37, 19, 5, 21),
+            (6, 64, 67, 7, 9),
+            (2, 16, 48, 3, 33),
+            (1, 32, 16, 1, 1),
+            (3, 96, 33, 6, 17),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let seed = 7 + i as u64;
+            let x = values(b * ci * h * w, seed);
+            let wt = values(co * ci * 9, seed * 31);
+            let bias = values(co, seed * 17);
+            let d = Dims { b, ci, co, h, w };
+            let (xp, _) = pad_planes(&x, b * ci, h, w, None, false);
+            let k = (9 * ci) as f64;
+            let rel = 2f64.powi(-8) + 2f64.powi(-18) + k * 2f64.powi(-24);
+            for alpha in [None, Some(0.02f32)] {
+                let out = fwd(&xp, d, &wt, Some(&bias), alpha).unwrap();
+                let mut worst = 0f64;
+                for bi in 0..b {
+                    for o in 0..co {
+                        for y in 0..h {
+                            for xx in 0..w {
+                                let (mut s, mut mag) = (bias[o] as f64, bias[o].abs() as f64);
+                                for c in 0..ci {
+                                    for t in 0..9 {
+                                        let (yy, xs) = (y + t / 3, xx + t % 3);
+                                        if yy < 1 || xs < 1 || yy > h || xs > w {
+                                            continue;
+                                        }
+                                        let p = (wt[(o * ci + c) * 9 + t]
+                                            * x[((bi * ci + c) * h + yy - 1) * w + xs - 1])
+                                            as f64;
+                                        s += p;
+                                        mag += p.abs();
+                                    }
+                                }
+                                if let Some(a) = alpha {
+                                    if s < 0.0 {
+                                        s *= a as f64;
+                                    }
+                                }
+                                let got = out[((bi * co + o) * h + y) * w + xx] as f64;
+                                let err = (got - s).abs();
+                                assert!(
+                                    err <= rel * mag + 1e-6,
+                                    "{:?} alpha {alpha:?}: [{bi},{o},{y},{xx}] {got} vs {s} (bound {})",
+                                    (b, ci, co, h, w),
+                                    rel * mag
+                                );
+                                worst = worst.max(err / mag.max(1e-12));
+                            }
+                        }
+                    }
+                }
+                // The bf16 path really ran: an fp32 one would be ~2^-20 off, not ~2^-10.
+                assert!(
+                    worst > 1e-5,
+                    "{:?}: error {worst} is fp32-small",
+                    (b, ci, co, h, w)
+                );
+            }
+        }
+    }
+}
