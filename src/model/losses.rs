@@ -5,6 +5,8 @@
 //!   which mask is the training loop's business: T1 gated haystack vs the needle class,
 //!   T2 ungated haystack vs all parts, T3 the needle image gated by its own vector).
 //! - Task 4: [`vector_spread_loss`], the paper's arccos/π form (not the code's squared one).
+//! - [`similarity_loss`] (not the paper's; `--similarity-loss`): the similarity gate's
+//!   cosine map against the Task 1 mask, a balanced binary cross-entropy.
 //! - Pickup: [`pickup_points`] / [`pickup_distance`], the belief map's weighted centroid.
 
 use std::fmt;
@@ -53,6 +55,85 @@ pub fn soft_iou_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     let u = ((pred + target)? - &pt)?.sum_all()?;
     let ratio = ((i + 1e-6)? / (u + 1e-6)?)?;
     ratio.affine(-1.0, 1.0)
+}
+
+/// The similarity loss's sharpness: cos − 0.5 is scaled by this before the sigmoid, so a
+/// cosine of 0.5 is the boundary and ±0.3 around it reaches p ≈ 0.05 / 0.95.
+pub const SIMILARITY_TAU: f64 = 10.0;
+/// A cell of the cosine map is a positive when at least this share of its pixels is mask.
+pub const SIMILARITY_POSITIVE: f32 = 0.5;
+
+/// The mask's share of each `cell`×`cell` block, mask `[B, 1, H, W]` → `[B, 1, ⌈H/cell⌉,
+/// ⌈W/cell⌉]`, blocks from the top left as the TF SAME pools make them (a block cut by the
+/// bottom or right edge averages over its pixels inside the image). Not differentiated.
+pub fn area_downsample(mask: &Tensor, cell: usize) -> Result<Tensor> {
+    let (b, h, w) = check_map("mask", mask)?;
+    if cell == 0 {
+        bail!("cell size 0")
+    }
+    let (oh, ow) = (h.div_ceil(cell), w.div_ceil(cell));
+    let block_sums = |t: &Tensor| -> Result<Tensor> {
+        t.pad_with_zeros(2, 0, oh * cell - h)?
+            .pad_with_zeros(3, 0, ow * cell - w)?
+            .reshape((b, 1, oh, cell, ow, cell))?
+            .sum(5)?
+            .sum(3)
+    };
+    let mask = mask.detach();
+    block_sums(&mask)? / block_sums(&mask.ones_like()?)?
+}
+
+/// The similarity loss (`needle train --similarity-loss`): cos `[B, 1, h, w]` the raw cosine
+/// map of the gated haystack pass (cells of `cell` input pixels), mask `[B, 1, H, W]` the
+/// Task 1 target at input size. A cell is a positive when the mask covers at least
+/// [`SIMILARITY_POSITIVE`] of it ([`area_downsample`]), else a negative. With
+/// p = sigmoid(τ·(cos − 0.5)), τ = [`SIMILARITY_TAU`], per haystack: ½ (mean over positive
+/// cells of −log p + mean over negative cells of −log(1 − p)); a haystack without a positive
+/// (or without a negative) cell takes the other mean alone. Then the mean over the batch.
+/// A scalar.
+pub fn similarity_loss(cos: &Tensor, mask: &Tensor, cell: usize) -> Result<Tensor> {
+    let (b, h, w) = check_map("cosine map", cos)?;
+    let (mb, mh, mw) = check_map("mask", mask)?;
+    if mb != b || mh.div_ceil(cell.max(1)) != h || mw.div_ceil(cell.max(1)) != w {
+        bail!(
+            "mask {:?} with cells of {cell} px does not match the cosine map {:?}",
+            mask.dims(),
+            cos.dims()
+        )
+    }
+    // A hard split, not the share as a soft target: the balancing needs each cell in one
+    // set, and a soft target's cross-entropy never reaches 0 on the edge cells, so the
+    // logged value would not show how well the parts are told apart.
+    let share = area_downsample(mask, cell)?
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let n = h * w;
+    let (mut pos_w, mut neg_w) = (vec![0f32; b * n], vec![0f32; b * n]);
+    for i in 0..b {
+        let cells = &share[i * n..(i + 1) * n];
+        let npos = cells.iter().filter(|&&s| s >= SIMILARITY_POSITIVE).count();
+        let nneg = n - npos;
+        // Each set's cells share weight 1 (their mean), halved when both sets are present.
+        let half = if npos > 0 && nneg > 0 { 0.5 } else { 1.0 };
+        for (j, &s) in cells.iter().enumerate() {
+            if s >= SIMILARITY_POSITIVE {
+                pos_w[i * n + j] = half / npos as f32;
+            } else {
+                neg_w[i * n + j] = half / nneg as f32;
+            }
+        }
+    }
+    let dev = cos.device();
+    let pos_w = Tensor::from_vec(pos_w, cos.shape(), dev)?.to_dtype(cos.dtype())?;
+    let neg_w = Tensor::from_vec(neg_w, cos.shape(), dev)?.to_dtype(cos.dtype())?;
+    // −log p = softplus(−z), −log(1 − p) = softplus(z); |z| ≤ 15 here, so exp cannot
+    // overflow.
+    let z = cos.affine(SIMILARITY_TAU, -0.5 * SIMILARITY_TAU)?;
+    let softplus = |t: &Tensor| -> Result<Tensor> { (t.exp()? + 1.0)?.log() };
+    let pos = (softplus(&z.neg()?)? * pos_w)?.sum_all()?;
+    let neg = (softplus(&z)? * neg_w)?.sum_all()?;
+    (pos + neg)? / b as f64
 }
 
 /// Coefficients of Abramowitz & Stegun 4.4.46: acos(x) = √(1 − x)·Σ aₖxᵏ on 0 ≤ x ≤ 1,
@@ -501,6 +582,81 @@ mod tests {
             |p| pickup_distance(p, &pts).unwrap().sum_all().unwrap(),
             1e-6,
         );
+        assert!(err < 1e-6, "{err}");
+    }
+
+    #[test]
+    fn area_downsample_averages_blocks_cut_by_the_edge_over_their_pixels() {
+        let m = Tensor::from_vec(
+            vec![1f32, 0., 1., 1., 1., 0., 0., 0., 1.],
+            (1, 1, 3, 3),
+            &Device::Cpu,
+        )
+        .unwrap();
+        // Blocks: 2x2 (3 of 4), 2x1 (1 of 2), 1x2 (0 of 2), 1x1 (1 of 1).
+        let d = area_downsample(&m, 2).unwrap();
+        assert_eq!(d.dims(), &[1, 1, 2, 2]);
+        assert_eq!(vec_f64(&d), vec![0.75, 0.5, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn similarity_loss_matches_hand_values() {
+        let d = Device::Cpu;
+        let sp = |z: f64| (1.0 + z.exp()).ln();
+        // Two haystacks, cosine maps of 1x2 cells of 2x2 pixels.
+        let cos = Tensor::from_vec(vec![0.5f32, 0.6, 0.5, 0.4], (2, 1, 1, 2), &d).unwrap();
+        // Haystack 0: the left cell half covered (a positive: ≥ 0.5), the right one a
+        // quarter (a negative). Haystack 1: no mask at all.
+        let mask = Tensor::from_vec(
+            vec![
+                1f32, 0., 1., 0., 1., 0., 0., 0., 0., 0., 0., 0., 0., 0., 0., 0.,
+            ],
+            (2, 1, 2, 4),
+            &d,
+        )
+        .unwrap();
+        // z = 10·(cos − 0.5): 0 and 1, then 0 and −1.
+        let h0 = 0.5 * (sp(0.0) + sp(1.0));
+        // No positive: the negative mean alone.
+        let h1 = (sp(0.0) + sp(-1.0)) / 2.0;
+        let got = similarity_loss(&cos, &mask, 2)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        assert!((got - (h0 + h1) / 2.0).abs() < 1e-6, "{got}");
+        let cos = Tensor::from_vec(vec![0.6f32, 0.5, 0.5, 0.5], (1, 1, 1, 4), &d).unwrap();
+        let mut m = vec![0f32; 16];
+        m[0] = 1.0;
+        let mask = Tensor::from_vec(m, (1, 1, 1, 16), &d).unwrap();
+        // 1x16 pixels in cells of 4: the first cell is a quarter covered, a negative.
+        let got = similarity_loss(&cos, &mask, 4)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        let all_neg = (sp(1.0) + 3.0 * sp(0.0)) / 4.0;
+        assert!((got - all_neg).abs() < 1e-6, "{got}");
+        // Covered: one positive against three negatives, each set's mean weighing half.
+        let mask = Tensor::from_vec(
+            (0..16).map(|i| if i < 4 { 1f32 } else { 0. }).collect(),
+            (1, 1, 1, 16),
+            &d,
+        )
+        .unwrap();
+        let got = similarity_loss(&cos, &mask, 4)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        assert!((got - 0.5 * (sp(-1.0) + sp(0.0))).abs() < 1e-6, "{got}");
+        // A mask that does not tile the map is an error, not a silent crop.
+        assert!(similarity_loss(&cos, &mask, 2).is_err());
+        // Its gradient is the analytic one.
+        let c = uniform(&[2, 1, 3, 3], -1.0, 1.0, 5, DType::F64);
+        let mask = uniform(&[2, 1, 6, 6], 0.0, 1.0, 6, DType::F32)
+            .ge(0.5)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        let err = grad_check(&c, |c| similarity_loss(c, &mask, 2).unwrap(), 1e-6);
         assert!(err < 1e-6, "{err}");
     }
 

@@ -22,6 +22,8 @@
 //!   pass also centre-pools its output of stack N into a prototype, appended to the needle
 //!   vector; the haystack pass multiplies its stack-N output by the positive cosine
 //!   similarity to it, position by position (and, at stack 4, the pool3 skip as well).
+//!   [`OneShotNet::segment_with_cosine`] also returns that cosine map, raw, for the
+//!   similarity loss (`losses::similarity_loss`).
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
@@ -76,6 +78,8 @@ struct Encoded {
     /// The similarity stack's output before its pool, kept by the needle pass for the
     /// prototype.
     sim_in: Option<Tensor>,
+    /// The haystack pass's raw cosine map at the similarity stack, for the similarity loss.
+    cosine: Option<Tensor>,
     pool3: Tensor,
     pool4: Tensor,
     stack6: Tensor,
@@ -194,6 +198,7 @@ impl OneShotNet {
         let (drop, alpha) = (p.dropout, p.leaky_alpha);
         let mut x = x.clone();
         let (mut pool3, mut pool4, mut stack6, mut sim_in) = (None, None, None, None);
+        let mut cos_map = None;
         for (k, convs) in self.stacks.iter().enumerate() {
             for c in convs {
                 x = ops::conv3x3_lrelu(&x, &c.w, &c.b, alpha)?;
@@ -205,11 +210,13 @@ impl OneShotNet {
                         // One map gates everything the decoder reads: the deep path from
                         // here on and, at stack 4 (pool3's size), the pool3 skip, which
                         // an earlier stack's map reaches through the pool.
-                        let sim = cosine_map(&x, proto)?;
+                        let cos = cosine(&x, proto)?;
+                        let sim = cos.relu()?;
                         x = x.broadcast_mul(&sim)?;
                         if let Some(p3) = pool3.take() {
                             pool3 = Some(Tensor::broadcast_mul(&p3, &sim)?);
                         }
+                        cos_map = Some(cos);
                     }
                     _ => {}
                 }
@@ -246,6 +253,7 @@ impl OneShotNet {
         let missing = || ModelError::Invalid("encoder has fewer than 6 stacks".into());
         Ok(Encoded {
             sim_in,
+            cosine: cos_map,
             pool3: pool3.ok_or_else(missing)?,
             pool4: pool4.ok_or_else(missing)?,
             stack6: stack6.ok_or_else(missing)?,
@@ -354,6 +362,31 @@ impl OneShotNet {
         gate: Option<&Tensor>,
         rng: Option<&mut Rng>,
     ) -> Result<Tensor, ModelError> {
+        Ok(self.decode(x, gate, rng)?.0)
+    }
+
+    /// [`Self::segment`] plus the similarity gate's raw cosine map `[B, 1, h, w]` at its
+    /// stack's resolution (cells of [`Preset::similarity_cell`] input pixels; before the
+    /// positive part is taken), the similarity loss's input. None without a similarity
+    /// gate or without a gate (the ungated pass has no prototype).
+    ///
+    /// [`Preset::similarity_cell`]: super::preset::Preset::similarity_cell
+    pub fn segment_with_cosine(
+        &self,
+        x: &Tensor,
+        gate: Option<&Tensor>,
+        rng: Option<&mut Rng>,
+    ) -> Result<(Tensor, Option<Tensor>), ModelError> {
+        let (raw, cos) = self.decode(x, gate, rng)?;
+        Ok((min_max_normalize(&raw)?, cos))
+    }
+
+    fn decode(
+        &self,
+        x: &Tensor,
+        gate: Option<&Tensor>,
+        rng: Option<&mut Rng>,
+    ) -> Result<(Tensor, Option<Tensor>), ModelError> {
         let b = self.check_input(x)?;
         let gates = self.gates(gate, b)?;
         let enc = self.encode(x, &gates, rng)?;
@@ -364,7 +397,7 @@ impl OneShotNet {
         let d = transposed_same(&d, &self.decv3, 2, sizes[3])?;
         let d = (d + &enc.pool3)?;
         let d = transposed_same(&d, &self.decv4, 8, sizes[0])?;
-        Ok(d.narrow(1, BELIEF_CHANNEL, 1)?)
+        Ok((d.narrow(1, BELIEF_CHANNEL, 1)?, enc.cosine))
     }
 
     /// Gated pass: x `[B, C, H, W]`, gate `[B, V]` (or `[1, V]`) or None for "all filters
@@ -388,14 +421,14 @@ fn uniform_gate(x: Tensor, gates: &Gates) -> candle_core::Result<Tensor> {
     }
 }
 
-/// The similarity gate's map: x `[B, C, H, W]`, prototype `[B or 1, C]` → the positive part
-/// of their cosine similarity at every position, `[B, 1, H, W]`.
-fn cosine_map(x: &Tensor, proto: &Tensor) -> candle_core::Result<Tensor> {
+/// The cosine similarity of x `[B, C, H, W]` to a prototype `[B or 1, C]` at every position,
+/// `[B, 1, H, W]`, in [-1, 1]; its positive part is the similarity gate's map.
+fn cosine(x: &Tensor, proto: &Tensor) -> candle_core::Result<Tensor> {
     // x carries the batch, so a shared `[1, C]` prototype broadcasts in the product.
     let q = l2_normalize(proto)?.reshape((proto.dim(0)?, x.dim(1)?, 1, 1))?;
     let n = (x.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
     let dot = x.broadcast_mul(&q)?.sum_keepdim(1)?;
-    dot.broadcast_div(&n)?.relu()
+    dot.broadcast_div(&n)
 }
 
 /// The needle's prototype: x `[B, C, H, W]` averaged with a centred Gaussian whose σ is half
@@ -617,19 +650,19 @@ mod tests {
     }
 
     #[test]
-    fn cosine_map_and_centre_pool_match_hand_values() {
+    fn cosine_and_centre_pool_match_hand_values() {
         let d = Device::Cpu;
         // x: 2 channels at 1x3; positions (1,0), (1,1), (-1,0).
         let x = Tensor::from_vec(vec![1f32, 1., -1., 0., 1., 0.], (1, 2, 1, 3), &d).unwrap();
         let q = Tensor::from_vec(vec![2f32, 0.], (1, 2), &d).unwrap();
-        let m = vec_f64(&cosine_map(&x, &q).unwrap());
+        let m = vec_f64(&cosine(&x, &q).unwrap());
         let r = std::f64::consts::FRAC_1_SQRT_2;
-        for (got, want) in m.iter().zip([1.0, r, 0.0]) {
+        for (got, want) in m.iter().zip([1.0, r, -1.0]) {
             assert!((got - want).abs() < 1e-6, "{m:?}");
         }
         // A shared prototype broadcasts over the batch.
         let x2 = Tensor::cat(&[&x, &x], 0).unwrap();
-        assert_eq!(cosine_map(&x2, &q).unwrap().dims(), &[2, 1, 1, 3]);
+        assert_eq!(cosine(&x2, &q).unwrap().dims(), &[2, 1, 1, 3]);
         // The centre pool is a weighted mean (constant in, constant out) that favours the
         // centre: a bump at the centre outweighs the same bump in a corner.
         let c = Tensor::full(3f32, (1, 4, 6, 8), &d).unwrap();
@@ -719,6 +752,84 @@ mod tests {
         p.similarity_stack = 4;
         p.similarity = Some(0.0);
         assert!(p.validate().is_err());
+    }
+
+    /// The similarity loss reaches the encoder through the haystack pass (the needle
+    /// vector is detached here), and Adam steps on it lower it.
+    #[test]
+    fn the_similarity_loss_trains_the_haystack_encoder() {
+        use crate::model::losses::similarity_loss;
+        use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+        let mut p = Preset::tiny();
+        p.similarity = Some(1.0 / 3.0);
+        p.similarity_loss = Some(1.0);
+        p.validate().unwrap();
+        let (vm, net) = build(p.clone(), Channels::Rgb, 21);
+        let needle = input(&p, Channels::Rgb, 2, 22);
+        let hay = input(&p, Channels::Rgb, 2, 23);
+        let (h, w) = (p.input_height, p.input_width);
+        // Discs large enough to cover whole 8x8 cells at stack 4.
+        let mut t = vec![0f32; 2 * h * w];
+        for (i, e) in t.iter_mut().enumerate() {
+            let (y, x) = ((i / w) % h, i % w);
+            let cx = if i < h * w { 20.0 } else { 44.0 };
+            if (x as f32 - cx).powi(2) + (y as f32 - 24.0).powi(2) < 144.0 {
+                *e = 1.0;
+            }
+        }
+        let target = Tensor::from_vec(t, (2, 1, h, w), &Device::Cpu).unwrap();
+        let cell = p.similarity_cell();
+        assert_eq!(cell, 8);
+        let loss = |rng: Option<&mut Rng>| {
+            let v = net.needle_vector(&needle, None).unwrap().detach();
+            let (map, cos) = net.segment_with_cosine(&hay, Some(&v), rng).unwrap();
+            assert_eq!(map.dims(), &[2, 1, h, w]);
+            let cos = cos.expect("the gated pass returns its cosine map");
+            assert_eq!(cos.dims(), &[2, 1, h / cell, w / cell]);
+            similarity_loss(&cos, &target, cell).unwrap()
+        };
+        // The map is the one `segment` gives; the ungated pass has no cosine map.
+        let v = net.needle_vector(&needle, None).unwrap();
+        let (map, _) = net.segment_with_cosine(&hay, Some(&v), None).unwrap();
+        assert_eq!(
+            vec_f64(&map),
+            vec_f64(&net.segment(&hay, Some(&v), None).unwrap())
+        );
+        assert!(net
+            .segment_with_cosine(&hay, None, None)
+            .unwrap()
+            .1
+            .is_none());
+
+        let grads = loss(None).backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for n in ["stack1.conv0.weight", "stack4.conv3.weight"] {
+            let g = grads
+                .get(data[n].as_tensor())
+                .map(vec_f64)
+                .unwrap_or_default();
+            assert!(g.iter().any(|v| v.abs() > 0.0), "no gradient reaches {n}");
+        }
+        // Nothing after the gate's stack is in the loss.
+        assert!(grads.get(data["stack5.conv0.weight"].as_tensor()).is_none());
+        drop(data);
+
+        let mut opt = AdamW::new(
+            vm.all_vars(),
+            ParamsAdamW {
+                lr: 3e-3,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let before = loss(None).to_scalar::<f32>().unwrap();
+        let mut rng = Rng::new(2);
+        for _ in 0..40 {
+            opt.backward_step(&loss(Some(&mut rng))).unwrap();
+        }
+        let after = loss(None).to_scalar::<f32>().unwrap();
+        assert!(after < before - 0.1, "{before} → {after}");
     }
 
     #[test]

@@ -148,6 +148,12 @@ pub struct Preset {
     /// The stack (1 to 4) the similarity gate works at: its output, before the pool.
     #[serde(default = "default_similarity_stack")]
     pub similarity_stack: usize,
+    /// `needle train --similarity-loss W` (needs [`Self::similarity`]): Task 1's gated
+    /// haystack pass also returns its raw cosine map, and W × `losses::similarity_loss`
+    /// of it against the Task 1 mask joins the total loss. Training only: inference is
+    /// the same with or without it.
+    #[serde(default)]
+    pub similarity_loss: Option<f32>,
     /// Adam learning rate.
     pub lr: f64,
     pub batch: usize,
@@ -184,6 +190,7 @@ impl Preset {
             gate_norm: GateNorm::UnitRms,
             similarity: None,
             similarity_stack: SIMILARITY_STACK,
+            similarity_loss: None,
             lr: 1e-5,
             batch: 6,
         }
@@ -264,6 +271,12 @@ impl Preset {
                 .unwrap_or(0),
             None => 0,
         }
+    }
+
+    /// Input pixels per side of one cell of the similarity gate's cosine map: the stacks
+    /// before it each halve the resolution.
+    pub fn similarity_cell(&self) -> usize {
+        1 << self.similarity_stack.saturating_sub(1).min(16)
     }
 
     /// Gate slice width of every stack (its last conv's width).
@@ -371,6 +384,18 @@ impl Preset {
                 ));
             }
         }
+        if let Some(w) = self.similarity_loss {
+            if self.similarity.is_none() {
+                return invalid(format!(
+                    "preset {p}: the similarity loss needs the similarity gate"
+                ));
+            }
+            if !(w.is_finite() && w > 0.0) {
+                return invalid(format!(
+                    "preset {p}: similarity loss weight {w} must be a positive number"
+                ));
+            }
+        }
         if self.input_width < 1 || self.input_height < 1 {
             return invalid(format!("preset {p}: empty input size"));
         }
@@ -460,6 +485,17 @@ mod tests {
         let mut p = Preset::tiny();
         p.stacks[2] = vec![];
         assert!(p.validate().is_err());
+        let mut p = Preset::tiny();
+        p.similarity_loss = Some(1.0);
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("similarity gate"));
+        p.similarity = Some(0.5);
+        p.validate().unwrap();
+        p.similarity_loss = Some(0.0);
+        assert!(p.validate().unwrap_err().to_string().contains("positive"));
     }
 
     #[test]
@@ -471,6 +507,15 @@ mod tests {
         let s = serde_json::to_string(&cfg).unwrap();
         assert!(s.contains("\"unit_rms\"") && s.contains("\"rgb\""));
         assert_eq!(serde_json::from_str::<ModelConfig>(&s).unwrap(), cfg);
+        // A model file from before the similarity loss still reads, without it.
+        let mut old: serde_json::Value = serde_json::from_str(&s).unwrap();
+        old["preset"]
+            .as_object_mut()
+            .unwrap()
+            .remove("similarity_loss")
+            .unwrap();
+        let old: ModelConfig = serde_json::from_value(old).unwrap();
+        assert_eq!(old.preset.similarity_loss, None);
         assert_eq!("RGBD".parse::<Channels>().unwrap(), Channels::Rgbd);
         assert!("rgba".parse::<Channels>().is_err());
         assert_eq!(Channels::Rgbd.to_string(), "rgbd");
