@@ -293,6 +293,13 @@ pub struct TrainArgs {
     /// smaller neighbourhood of each pixel (finer, less context).
     #[arg(long, value_name = "N", default_value_t = needle::model::preset::SIMILARITY_STACK)]
     pub similarity_stack: usize,
+    /// Add W times a similarity loss to the training loss (needs --similarity-gate): in
+    /// Task 1's haystack pass, the binary cross-entropy of sigmoid(10·(cos − 0.5)), cos the
+    /// gate's cosine map at --similarity-stack, against the queried kind's circles at the
+    /// map's resolution (cells at least half inside a circle are positives; positives and
+    /// negatives weigh equally); default: off.
+    #[arg(long, value_name = "W")]
+    pub similarity_loss: Option<f32>,
     /// The network's input size WxH instead of the preset's (the same layer table at another
     /// resolution; the model file keeps it), e.g. 256x192 for the `cpu` table at the
     /// paper's resolution.
@@ -600,6 +607,20 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 .validate()
                 .map_err(|e| BadInput(format!("--input: {e}")))?;
         }
+        if let Some(w) = a.similarity_loss {
+            if !a.similarity_gate {
+                bail!(BadInput(
+                    "--similarity-loss needs --similarity-gate: it trains the gate's cosine map"
+                        .into()
+                ));
+            }
+            if !(w.is_finite() && w > 0.0) {
+                bail!(BadInput(format!(
+                    "--similarity-loss {w}: must be a positive number"
+                )));
+            }
+            preset.similarity_loss = Some(w);
+        }
         if a.similarity_gate {
             let f = a.needle_crop.ok_or_else(|| {
                 BadInput("--similarity-gate needs --needle-crop F: the prototype is pooled over the part at the needle's centre".into())
@@ -677,6 +698,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 total,
                 losses,
                 total_loss,
+                similarity_loss,
                 eta_seconds,
                 ..
             } => {
@@ -685,6 +707,7 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                     .iter()
                     .enumerate()
                     .filter_map(|(k, v)| v.map(|v| format!("T{} {v:.3}", k + 1)))
+                    .chain(similarity_loss.map(|v| format!("sim {v:.3}")))
                     .collect();
                 pb.set_message(format!("loss {total_loss:.3} ({})", l.join(" ")));
                 if plain && (iteration % step_print == 0 || iteration == total) {

@@ -388,11 +388,17 @@ fn the_similarity_gate_and_another_input_size_train_evaluate_and_check_their_opt
     );
     assert!(o.status.success(), "{}", stderr(&o));
     let ev = events(&stdout(&o));
+    // The similarity loss is off unless asked for.
+    assert!(ev
+        .iter()
+        .filter(|e| e["event"] == "iteration")
+        .all(|e| e.get("similarity_loss").is_none()));
     let model = ev.iter().find(|e| e["event"] == "model").unwrap();
     let file = home.join(model["file"].as_str().unwrap());
     let card: serde_json::Value =
         serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
     let preset = &card["config"]["preset"];
+    assert!(preset["similarity_loss"].is_null());
     assert_eq!(preset["similarity"].as_f64(), Some(0.25));
     assert_eq!(preset["similarity_stack"], 3);
     assert_eq!(
@@ -421,4 +427,75 @@ fn the_similarity_gate_and_another_input_size_train_evaluate_and_check_their_opt
     assert!(o.status.success(), "{}", stderr(&o));
     let m: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert!(m["counts"]["queries"].as_u64().unwrap() > 0, "{m}");
+}
+
+#[test]
+fn the_similarity_loss_trains_is_reported_and_checks_its_options() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let data = fixture();
+    let data = data.to_str().unwrap();
+    let base = [
+        "train",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "4",
+        "--json",
+        "--data",
+        data,
+    ];
+    let with = |extra: &[&'static str]| {
+        let mut v = base.to_vec();
+        v.extend_from_slice(extra);
+        v
+    };
+    let o = needle(
+        &home,
+        &with(&["--needle-crop", "3", "--similarity-loss", "1"]),
+    );
+    assert_clean_failure(&o, 2, "--similarity-loss needs --similarity-gate");
+    let gate = [
+        "--needle-crop",
+        "3",
+        "--similarity-gate",
+        "--similarity-loss",
+    ];
+    for bad in ["0", "NaN", "inf"] {
+        let o = needle(&home, &with(&[&gate[..], &[bad]].concat()));
+        assert_clean_failure(&o, 2, "must be a positive number");
+    }
+    let o = needle(
+        &home,
+        &with(&[&gate[..], &["1", "--tasks", "2-4"]].concat()),
+    );
+    assert_clean_failure(&o, 2, "--similarity-loss needs task 1");
+
+    // Equal weighting, so the total is a plain sum to check.
+    let o = needle(
+        &home,
+        &with(&[&gate[..], &["0.5", "--weighting", "equal"]].concat()),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ev = events(&stdout(&o));
+    let its: Vec<_> = ev.iter().filter(|e| e["event"] == "iteration").collect();
+    assert_eq!(its.len(), 4);
+    for e in &its {
+        let l = e["similarity_loss"].as_f64().unwrap_or(f64::NAN);
+        // A balanced cross-entropy of a sigmoid: positive, and finite.
+        assert!(l.is_finite() && l > 0.0, "{e}");
+        // Added to the total with its weight, beside the four tasks' weights.
+        let tasks: f64 = (0..4).map(|k| e["losses"][k].as_f64().unwrap()).sum();
+        let total = e["total_loss"].as_f64().unwrap();
+        assert!((total - (tasks + 0.5 * l)).abs() < 1e-4, "{e}");
+        assert_eq!(e["weights"], serde_json::json!([1.0, 1.0, 1.0, 1.0]));
+    }
+    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
+    let file = home.join(model["file"].as_str().unwrap());
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    assert_eq!(
+        card["config"]["preset"]["similarity_loss"].as_f64(),
+        Some(0.5)
+    );
 }

@@ -21,6 +21,10 @@ pub enum TrainEvent {
         /// The weight each task got this step.
         weights: [f32; 4],
         total_loss: f32,
+        /// The similarity loss (`--similarity-loss`), before its weight; absent when off.
+        /// `total_loss` includes it times its weight.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        similarity_loss: Option<f32>,
         /// Mean distance (network pixels) between the Task 1 map's centroid and the
         /// needle's pickup point in the haystack.
         pickup_px: f32,

@@ -125,13 +125,20 @@ impl TrainConfig {
                 "--checkpoint-every must be at least 1".into(),
             ));
         }
-        self.tasks
+        let tasks = self
+            .tasks
             .parse::<crate::model::losses::TaskSet>()
             .map_err(|e| TrainError::Config(format!("--tasks: {e}")))?;
         self.weighting
             .parse::<crate::model::weighting::Weighting>()
             .map_err(|e| TrainError::Config(format!("--weighting: {e}")))?;
         self.preset.validate()?;
+        if self.preset.similarity_loss.is_some() && !tasks.t1 {
+            return Err(TrainError::Config(
+                "--similarity-loss needs task 1: it is computed in Task 1's gated haystack pass"
+                    .into(),
+            ));
+        }
         Ok(())
     }
 }

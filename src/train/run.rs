@@ -217,6 +217,7 @@ pub fn train(
             losses: step.losses,
             weights: step.weights,
             total_loss: step.total,
+            similarity_loss: step.similarity,
             pickup_px: step.pickup_px,
             iterations_per_second: rate,
             eta_seconds: (cfg.iterations - it) as f32 / rate.max(1e-6),
@@ -267,6 +268,8 @@ struct Step {
     total: f32,
     losses: [Option<f32>; 4],
     weights: [f32; 4],
+    /// The similarity loss before its weight; None when it is off.
+    similarity: Option<f32>,
     pickup_px: f32,
 }
 
@@ -323,8 +326,12 @@ fn step(
 
     let mut losses: [Option<Tensor>; 4] = [None, None, None, None];
     let mut pickup_px = f32::NAN;
+    let mut similarity = None;
     if tasks.t1 {
-        let pred = built.net.segment(&haystacks, Some(&vector), Some(rng))?;
+        let preset = &built.net.config().preset;
+        let (pred, cosine) = built
+            .net
+            .segment_with_cosine(&haystacks, Some(&vector), Some(rng))?;
         let target = masks(
             pairs,
             set,
@@ -334,6 +341,10 @@ fn step(
             h,
             device,
         )?;
+        if let (Some(weight), Some(cos)) = (preset.similarity_loss, cosine) {
+            let l = losses::similarity_loss(&cos, &target, preset.similarity_cell())?;
+            similarity = Some((l, weight));
+        }
         losses[0] = Some(losses::soft_iou_loss(&pred, &target)?);
         pickup_px = mean_pickup_error(&pred, pairs, set)?;
     }
@@ -362,13 +373,23 @@ fn step(
     let values: [Option<f32>; 4] =
         [0, 1, 2, 3].map(|k| losses[k].as_ref().and_then(|t| t.to_scalar::<f32>().ok()));
     let aux = matches!(weighting, Weighting::Aux).then_some(&built.aux);
-    let (total_tensor, weights) = weighting::combine(weighting, &losses, aux, stats)?;
+    let (mut total_tensor, weights) = weighting::combine(weighting, &losses, aux, stats)?;
+    // Added after the weighting so that the paper's four-task weighting (and the auxnet's
+    // inputs) stay as they were without it.
+    let similarity = match similarity {
+        Some((l, weight)) => {
+            total_tensor = (total_tensor + l.affine(weight as f64, 0.0)?)?;
+            Some(l.to_scalar::<f32>()?)
+        }
+        None => None,
+    };
     let total = total_tensor.to_scalar::<f32>()?;
     Ok(Step {
         total_tensor,
         total,
         losses: values,
         weights,
+        similarity,
         pickup_px,
     })
 }
