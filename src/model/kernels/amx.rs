@@ -15,8 +15,9 @@
 //! written out. Rows of a last, partial 16-pixel vector read on into the next row (their
 //! results are dropped by the store mask), so the buffer has a vector of slack at its end.
 //!
-//! Accuracy: each product has both factors rounded to bf16 (relative error at most 2^-9
-//! each), so a sum's error is at most about 2^-8 of Σ|w·x| plus the fp32 accumulation's;
+//! Accuracy: each product has both factors rounded to bf16 (8 significant bits: relative
+//! error at most 2^-8 each), so a sum's error is at most about 2^-7 of Σ|w·x| plus the fp32
+//! accumulation's (the products themselves are exact in fp32);
 //! the tests check exactly that bound, and `BENCHMARKS.md` shows a training run's loss
 //! curve with and without AMX. `NEEDLE_AMX=0` turns it off.
 
@@ -39,7 +40,11 @@ pub fn available() -> bool {
 fn enable() -> bool {
     // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
     let r = std::arch::x86_64::__cpuid_count(7, 0);
-    if r.edx & (1 << 22) == 0 || r.edx & (1 << 24) == 0 {
+    if r.edx & (1 << 22) == 0
+        || r.edx & (1 << 24) == 0
+        || !std::arch::is_x86_feature_detected!("avx512bf16")
+        || !std::arch::is_x86_feature_detected!("avx512bw")
+    {
         return false;
     }
     const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
@@ -68,6 +73,12 @@ pub const MIN_CO: usize = 16;
 /// Whether [`fwd`] takes this convolution.
 pub(super) fn takes(d: &Dims) -> bool {
     d.ci >= MIN_CI && d.co >= MIN_CO && available()
+}
+
+/// Whether [`dw`] takes this convolution's weight gradient: K runs along pixels there, so
+/// only the 16-channel tile edges need filling.
+pub(super) fn takes_dw(d: &Dims) -> bool {
+    d.ci >= TM && d.co >= TM && available()
 }
 
 /// fp32 → bf16, round to nearest even (NaN stays NaN as long as its payload's top bits do).
@@ -123,16 +134,37 @@ fn pack_rows(dst: &mut [u32], a: &[f32], b: Option<&[f32]>) {
 
 /// Weights [co][ci][9] → A tiles `[co/16][ci/32][9][16][32]` bf16 (zero-padded).
 fn pack_weights(wt: &[f32], co: usize, ci: usize) -> Vec<u16> {
-    let (mb, kb) = (co.div_ceil(TM), ci.div_ceil(TK));
-    let mut p = vec![0u16; mb * kb * 9 * TM * TK];
-    for o in 0..co {
-        for c in 0..ci {
-            for t in 0..9 {
-                let (m, r, g, k) = (o / TM, o % TM, c / TK, c % TK);
-                p[(((m * kb + g) * 9 + t) * TM + r) * TK + k] = bf16_bits(wt[(o * ci + c) * 9 + t]);
+    pack(co, ci, |o, c, t| wt[(o * ci + c) * 9 + t])
+}
+
+/// The input gradient's A tiles straight from the forward weights [co][ci][9]: its weights
+/// are w'[ci][co][t] = w[co][ci][8 − t] (`direct`'s dx), packed as [`pack_weights`] packs.
+pub(super) fn pack_weights_dx(wt: &[f32], co: usize, ci: usize) -> Vec<u16> {
+    pack(ci, co, |o, c, t| wt[(c * ci + o) * 9 + 8 - t])
+}
+
+/// A tiles for `rows` output x `cols` input channels, weight (o, c, t) from `get`; one
+/// 16 x 32 block of channels at a time, so reads and writes stay within a few KiB.
+fn pack(rows: usize, cols: usize, get: impl Fn(usize, usize, usize) -> f32 + Sync) -> Vec<u16> {
+    let (mb, kb) = (rows.div_ceil(TM), cols.div_ceil(TK));
+    let blk = 9 * TM * TK;
+    let mut p = vec![0u16; mb * kb * blk];
+    let optr = SyncPtr(p.as_mut_ptr().cast::<f32>());
+    par_for(mb * kb, |i| {
+        let (m, g) = (i / kb, i % kb);
+        // SAFETY: block (m, g) of `p` is written by this task only.
+        let dst =
+            unsafe { std::slice::from_raw_parts_mut(optr.get().cast::<u16>().add(i * blk), blk) };
+        for r in 0..TM.min(rows - m * TM) {
+            let o = m * TM + r;
+            for k in 0..TK.min(cols - g * TK) {
+                let c = g * TK + k;
+                for t in 0..9 {
+                    dst[(t * TM + r) * TK + k] = bf16_bits(get(o, c, t));
+                }
             }
         }
-    }
+    });
     p
 }
 
@@ -151,8 +183,22 @@ pub(super) fn fwd(
     if xp.len() < d.b * d.ci * plane || wt.len() != d.co * d.ci * 9 {
         bail!("conv3x3 amx: buffer sizes do not fit the shapes");
     }
+    fwd_packed(xp, d, &pack_weights(wt, d.co, d.ci), bias, alpha)
+}
+
+/// [`fwd`] with the weights already packed (by [`pack_weights`] or [`pack_weights_dx`]).
+pub(super) fn fwd_packed(
+    xp: &[f32],
+    d: Dims,
+    a: &[u16],
+    bias: Option<&[f32]>,
+    alpha: Option<f32>,
+) -> Result<Vec<f32>> {
+    let plane = d.plane_in();
+    if xp.len() < d.b * d.ci * plane || a.len() != d.co.div_ceil(TM) * d.ci.div_ceil(TK) * 9 * TM * TK {
+        bail!("conv3x3 amx: buffer sizes do not fit the shapes");
+    }
     let (xb, pairs) = to_pairs(xp, d.b, d.ci, plane);
-    let a = pack_weights(wt, d.co, d.ci);
     let kb = d.ci.div_ceil(TK);
     let mb = d.co.div_ceil(TM);
     let mut bv = vec![0f32; mb * TM];
@@ -212,10 +258,180 @@ struct Args<'a> {
     alpha: Option<f32>,
 }
 
+/// The per-plane stride of [`dw`]'s bf16 copies: the padded plane, then zeros, so that a
+/// 32-pixel K step that starts in the last row (and a tap's shift of up to a row on) stays
+/// inside its own plane.
+fn dw_stride(plane: usize) -> usize {
+    (plane + 65) & !1
+}
+
+/// Padded output-gradient planes `dzp` ([b·co][plane]) → bf16 `[b][co rounded to 16][P]`,
+/// zero beyond each plane and in the extra channels: the A operand of [`dw`], K along pixels.
+fn dz_rows(dzp: &[f32], b: usize, co: usize, plane: usize) -> Vec<u16> {
+    let (cs, p) = (co.div_ceil(TM) * TM, dw_stride(plane));
+    let mut out = vec![0u16; b * cs * p];
+    let optr = SyncPtr(out.as_mut_ptr().cast::<f32>());
+    par_for(b * co, |i| {
+        let (bi, c) = (i / co, i % co);
+        // SAFETY: row (bi, c) of `out` is written by this task only.
+        let dst = unsafe {
+            std::slice::from_raw_parts_mut(optr.get().cast::<u16>().add((bi * cs + c) * p), plane)
+        };
+        let src = &dzp[i * plane..][..plane];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AMX implies AVX512-BF16 (checked in `available`); equal lengths.
+        unsafe {
+            simd::to_bf16(dst, src)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        for (d, v) in dst.iter_mut().zip(src) {
+            *d = bf16_bits(*v);
+        }
+    });
+    out
+}
+
+/// Padded input planes `xp` ([b·ci][plane]) → the B operand of [`dw`]:
+/// `[b][ci/16][P/2][16]` words, word [g][m][n] = bf16 x[16g + n][2m] | bf16 x[16g + n][2m + 1]
+/// << 16 (pixel pairs, channel-minor; zero beyond the plane and in the extra channels).
+fn x_pairs(xp: &[f32], b: usize, ci: usize, plane: usize) -> Vec<u32> {
+    let (ng, half) = (ci.div_ceil(TM), dw_stride(plane) / 2);
+    let mut out = vec![0u32; b * ng * half * TM];
+    let optr = SyncPtr(out.as_mut_ptr().cast::<f32>());
+    par_for(b * ng, |i| {
+        let (bi, g) = (i / ng, i % ng);
+        // SAFETY: block (bi, g) of `out` is written by this task only.
+        let dst = unsafe {
+            std::slice::from_raw_parts_mut(optr.get().cast::<u32>().add(i * half * TM), half * TM)
+        };
+        let n = TM.min(ci - g * TM);
+        let src = &xp[(bi * ci + g * TM) * plane..][..n * plane];
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AMX implies AVX512-BF16 (checked in `available`); `src` holds n planes,
+        // `dst` half·16 words with 2·half ≥ plane.
+        unsafe {
+            simd::pair_transpose(dst, src, n, plane)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (dst, src, n);
+    });
+    out
+}
+
+/// The weight gradient on AMX: dw[co][ci][t] = Σ_{b,q} dz[b][co][q] · x[b][ci][q + s_t] over
+/// the padded planes' interior (q from wp + 1; dz is zero on the padding), s_t = ky·wp + kx −
+/// wp − 1, as `direct::dw_gemm`, with bf16 factors. Tasks: (tap, 32 output channels, 32
+/// input channels), four accumulator tiles each, summed over every image and pixel.
+pub(super) fn dw(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
+    if !available() {
+        bail!("conv3x3 amx: this CPU or kernel offers no AMX");
+    }
+    let plane = d.plane_in();
+    if xp.len() < d.b * d.ci * plane || dzp.len() < d.b * d.co * plane {
+        bail!("conv3x3 amx dw: buffer sizes do not fit the shapes");
+    }
+    let p = dw_stride(plane);
+    let a = dz_rows(dzp, d.b, d.co, plane);
+    let bx = x_pairs(xp, d.b, d.ci, plane);
+    let (m16, n16) = (d.co.div_ceil(TM), d.ci.div_ceil(TM));
+    let (mb, nb) = (m16.div_ceil(2), n16.div_ceil(2));
+    let wp = d.wp();
+    let q0 = wp + 1;
+    // One step more than the interior needs: a tap with an odd shift starts a pixel early
+    // (on the zero left padding) so that its x pairs start on an even pixel.
+    let steps = (plane - 2 * wp - 1).div_ceil(TK);
+    // Tasks: (32 output channels, 32 input channels, a share of the images' K steps), so
+    // that small layers still give every thread work; each sums all nine taps over its
+    // share, block by block, so a block's dz and x rows are read from L2 nine times, not
+    // from memory.
+    let total = d.b * steps;
+    let shares = (4 * super::threads()).div_ceil(mb * nb).clamp(1, total.max(1));
+    let per = total.div_ceil(shares);
+    let tasks = mb * nb * shares;
+    let parts = super::par_parts(tasks, |range| {
+        let mut out = Vec::new();
+        for task in range {
+            let (blk, share) = (task / shares, task % shares);
+            let (mi, ni) = (blk / nb, blk % nb);
+            let (am, bn) = ((m16 - 2 * mi).min(2), (n16 - 2 * ni).min(2));
+            let mut acc = vec![0f32; 9 * 1024];
+            let job = DwJob {
+                a: a.as_ptr(),
+                bx: bx.as_ptr(),
+                p,
+                m16,
+                n16,
+                m0: 2 * mi,
+                n0: 2 * ni,
+                am,
+                bn,
+                q0,
+                wp,
+                steps,
+                from: share * per,
+                to: ((share + 1) * per).min(total),
+            };
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: AMX enabled (`available`); every A row read is 32 pixels from
+            // q0 − 1 + 32·k (k < steps), so at most plane + 31, of a plane of stride P ≥
+            // plane + 64 in `a` (channels padded to 16); every B block is 16 pixel-pair rows
+            // from (q − q0 + shift) / 2, so up to pixel plane + 31, of a channel group of P/2
+            // rows in `bx`; the nine taps' four tiles fit `acc`.
+            unsafe {
+                simd::dw_task(&job, &mut acc)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = job;
+            out.push((mi, ni, acc));
+        }
+        Ok(out)
+    })?;
+    let mut dw = vec![0f32; d.co * d.ci * 9];
+    for (mi, ni, acc) in parts.into_iter().flatten() {
+        for (tt, tile) in acc.chunks(256).enumerate() {
+            let (t, ai, bj) = (tt / 4, (tt % 4) / 2, tt % 2);
+            for r in 0..TM {
+                let co = (2 * mi + ai) * TM + r;
+                if co >= d.co {
+                    break;
+                }
+                for n in 0..TM {
+                    let ci = (2 * ni + bj) * TM + n;
+                    if ci >= d.ci {
+                        break;
+                    }
+                    dw[(co * d.ci + ci) * 9 + t] += tile[r * 16 + n];
+                }
+            }
+        }
+    }
+    Ok(dw)
+}
+
+/// One task of [`dw`].
+struct DwJob {
+    a: *const u16,
+    bx: *const u32,
+    p: usize,
+    m16: usize,
+    n16: usize,
+    /// First 16-channel block of the output and of the input channels, and how many (1-2).
+    m0: usize,
+    n0: usize,
+    am: usize,
+    bn: usize,
+    q0: usize,
+    wp: usize,
+    /// K steps per image, and this task's share of all images' steps (image-major).
+    steps: usize,
+    from: usize,
+    to: usize,
+}
+
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::incompatible_msrv)]
 mod simd {
-    use super::{Args, Pos, TK, TM};
+    use super::{Args, DwJob, Pos, TK, TM};
     use std::arch::asm;
     use std::arch::x86_64::*;
 
@@ -258,6 +474,71 @@ mod simd {
                 _mm512_mask_storeu_epi32(dst.as_mut_ptr().add(q).cast(), m, v);
             }
             q += 16;
+        }
+    }
+
+    /// dst[q] = bf16(src[q]), round to nearest even (AVX512-BF16).
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn to_bf16(dst: &mut [u16], src: &[f32]) {
+        let n = dst.len().min(src.len());
+        let mut q = 0;
+        while q < n {
+            let m = mask32(n - q);
+            // SAFETY: lanes masked to n, inside both slices.
+            unsafe {
+                let lo = _mm512_maskz_loadu_ps(m as u16, src.as_ptr().add(q));
+                let hi = _mm512_maskz_loadu_ps((m >> 16) as u16, src.as_ptr().add(q + 16));
+                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                _mm512_mask_storeu_epi16(dst.as_mut_ptr().add(q).cast(), m, v);
+            }
+            q += 32;
+        }
+    }
+
+    /// The first `n` (≤ 32) lanes of a 32-lane mask.
+    fn mask32(n: usize) -> u32 {
+        if n >= 32 {
+            u32::MAX
+        } else {
+            (1u32 << n) - 1
+        }
+    }
+
+    /// `n` ≤ 16 planes of `plane` floats → words [m][16]: channel c's pixels 2m, 2m + 1 as a
+    /// bf16 pair in word [m][c] (channels n.. and pixels past the plane stay as they are,
+    /// zero). 32 pixels at a time: 16 channel rows converted, then transposed by gathers.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn pair_transpose(dst: &mut [u32], src: &[f32], n: usize, plane: usize) {
+        let mut tmp = [0u32; 256];
+        let idx = _mm512_setr_epi32(0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240);
+        let half = plane.div_ceil(2);
+        let mut q = 0;
+        while q < plane {
+            let m = mask32(plane - q);
+            for c in 0..n {
+                // SAFETY: lanes masked to the plane, inside plane c of `src`; row c of tmp.
+                unsafe {
+                    let row = src.as_ptr().add(c * plane + q);
+                    let lo = _mm512_maskz_loadu_ps(m as u16, row);
+                    let hi = _mm512_maskz_loadu_ps((m >> 16) as u16, row.add(16));
+                    let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                    _mm512_storeu_si512(tmp.as_mut_ptr().add(c * 16).cast(), v);
+                }
+            }
+            let m0 = q / 2;
+            for r in 0..16.min(half - m0) {
+                // SAFETY: gathers word r of each tmp row (inside the 256 words); the store
+                // is word row m0 + r < half of `dst`, 16 words, masked to n channels.
+                unsafe {
+                    let v = _mm512_i32gather_epi32::<4>(
+                        _mm512_add_epi32(idx, _mm512_set1_epi32(r as i32)),
+                        tmp.as_ptr().cast(),
+                    );
+                    let keep = if n >= 16 { u16::MAX } else { (1u16 << n) - 1 };
+                    _mm512_mask_storeu_epi32(dst.as_mut_ptr().add((m0 + r) * 16).cast(), keep, v);
+                }
+            }
+            q += 32;
         }
     }
 
@@ -374,6 +655,113 @@ mod simd {
         unsafe { asm!("tilerelease", options(nostack, nomem)) };
     }
 
+    /// One [`super::dw`] task: for every tap, four (or fewer) accumulator tiles summed over
+    /// the task's steps, added into `acc` ([tap][tile][16][16], tile = 2·a + b).
+    ///
+    /// SAFETY (for callers): AMX enabled; the pointers in `j` valid for every step (see `dw`).
+    pub(super) unsafe fn dw_task(j: &DwJob, acc: &mut [f32]) {
+        /// Steps per block: 32 dz rows and 32 x channels of 2048 pixels, 256 KiB, stay in L2
+        /// while the nine taps sweep them.
+        const BLOCK: usize = 64;
+        assert!(acc.len() >= 9 * 1024);
+        let cfg = config();
+        // SAFETY: a valid palette-1 layout (AMX enabled by the caller).
+        unsafe { asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack)) };
+        let sa = j.p * 2; // bytes between channels in `a`
+        let half = j.p / 2;
+        let mut s0 = j.from;
+        while s0 < j.to {
+            let s1 = (s0 + BLOCK).min(j.to);
+            for t in 0..9 {
+                let shift = (t / 3) * j.wp + t % 3;
+                let c = acc[t * 1024..].as_mut_ptr();
+                // SAFETY: tap t's four tiles are inside `acc` (asserted above).
+                unsafe {
+                    asm!(
+                        "tileloadd tmm0, [{c0} + {st}*1]",
+                        "tileloadd tmm1, [{c1} + {st}*1]",
+                        "tileloadd tmm2, [{c2} + {st}*1]",
+                        "tileloadd tmm3, [{c3} + {st}*1]",
+                        c0 = in(reg) c, c1 = in(reg) c.add(256), c2 = in(reg) c.add(512),
+                        c3 = in(reg) c.add(768), st = in(reg) 64usize,
+                        options(nostack, readonly),
+                    )
+                };
+                for s in s0..s1 {
+                    let (bi, k) = (s / j.steps, s % j.steps);
+                    // q + s_t (= q − q0 + shift) even, so that x pairs start where `bx`'s do.
+                    let q = j.q0 - (shift & 1) + k * TK;
+                    let m = (q + shift - j.q0) / 2;
+                    // SAFETY: inside `a` and `bx` by the caller's contract.
+                    unsafe {
+                        let a0 = j.a.add((bi * j.m16 + j.m0) * TM * j.p + q);
+                        let a1 = a0.add(TM * j.p);
+                        let b0 = j.bx.add(((bi * j.n16 + j.n0) * half + m) * TM);
+                        let b1 = b0.add(half * TM);
+                        match (j.am, j.bn) {
+                            (2, 2) => asm!(
+                                "tileloadd tmm4, [{a0} + {sa}*1]",
+                                "tileloadd tmm5, [{a1} + {sa}*1]",
+                                "tileloadd tmm6, [{b0} + {sb}*1]",
+                                "tileloadd tmm7, [{b1} + {sb}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                "tdpbf16ps tmm1, tmm4, tmm7",
+                                "tdpbf16ps tmm2, tmm5, tmm6",
+                                "tdpbf16ps tmm3, tmm5, tmm7",
+                                a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0, b1 = in(reg) b1,
+                                sa = in(reg) sa, sb = in(reg) 64usize,
+                                options(nostack, readonly),
+                            ),
+                            (2, _) => asm!(
+                                "tileloadd tmm4, [{a0} + {sa}*1]",
+                                "tileloadd tmm5, [{a1} + {sa}*1]",
+                                "tileloadd tmm6, [{b0} + {sb}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                "tdpbf16ps tmm2, tmm5, tmm6",
+                                a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0,
+                                sa = in(reg) sa, sb = in(reg) 64usize,
+                                options(nostack, readonly),
+                            ),
+                            (_, 2) => asm!(
+                                "tileloadd tmm4, [{a0} + {sa}*1]",
+                                "tileloadd tmm6, [{b0} + {sb}*1]",
+                                "tileloadd tmm7, [{b1} + {sb}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                "tdpbf16ps tmm1, tmm4, tmm7",
+                                a0 = in(reg) a0, b0 = in(reg) b0, b1 = in(reg) b1,
+                                sa = in(reg) sa, sb = in(reg) 64usize,
+                                options(nostack, readonly),
+                            ),
+                            _ => asm!(
+                                "tileloadd tmm4, [{a0} + {sa}*1]",
+                                "tileloadd tmm6, [{b0} + {sb}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                a0 = in(reg) a0, b0 = in(reg) b0,
+                                sa = in(reg) sa, sb = in(reg) 64usize,
+                                options(nostack, readonly),
+                            ),
+                        }
+                    }
+                }
+                // SAFETY: as the loads above.
+                unsafe {
+                    asm!(
+                        "tilestored [{c0} + {st}*1], tmm0",
+                        "tilestored [{c1} + {st}*1], tmm1",
+                        "tilestored [{c2} + {st}*1], tmm2",
+                        "tilestored [{c3} + {st}*1], tmm3",
+                        c0 = in(reg) c, c1 = in(reg) c.add(256), c2 = in(reg) c.add(512),
+                        c3 = in(reg) c.add(768), st = in(reg) 64usize,
+                        options(nostack),
+                    )
+                };
+            }
+            s0 = s1;
+        }
+        // SAFETY: releases this thread's tile state (nothing is kept between tasks).
+        unsafe { asm!("tilerelease", options(nostack, nomem)) };
+    }
+
     /// Writes one accumulator tile (16 output channels from `c0`, 16 pixels at `p`) with
     /// bias and activation, masked to the real channels and pixels.
     #[target_feature(enable = "avx512f")]
@@ -432,9 +820,9 @@ mod tests {
     }
 
     /// Every output against an f64 loop, within the bound bf16 factors allow: each factor
-    /// is rounded with relative error at most 2^-9, so a product is off by at most
-    /// 2^-8 + 2^-18 of itself, and a sum of K of them by that much of Σ|w·x| plus the fp32
-    /// accumulation's K·2^-24 of it.
+    /// is rounded to 8 significant bits, relative error at most 2^-8, so a product (exact
+    /// in fp32) is off by at most 2^-7 + 2^-16 of itself, and a sum of K of them by that
+    /// much of Σ|w·x| plus the fp32 accumulation's K·2^-24 of it.
     #[test]
     fn forward_is_within_the_bf16_bound_of_an_exact_sum() {
         if !available() {
@@ -459,7 +847,7 @@ mod tests {
             let d = Dims { b, ci, co, h, w };
             let (xp, _) = pad_planes(&x, b * ci, h, w, None, false);
             let k = (9 * ci) as f64;
-            let rel = 2f64.powi(-8) + 2f64.powi(-18) + k * 2f64.powi(-24);
+            let rel = 2f64.powi(-7) + 2f64.powi(-16) + k * 2f64.powi(-24);
             for alpha in [None, Some(0.02f32)] {
                 let out = fwd(&xp, d, &wt, Some(&bias), alpha).unwrap();
                 let mut worst = 0f64;
@@ -499,13 +887,77 @@ mod tests {
                         }
                     }
                 }
-                // The bf16 path really ran: an fp32 one would be ~2^-20 off, not ~2^-10.
+                // The bf16 path really ran: an fp32 one would be ~2^-20 off, not ~2^-9.
                 assert!(
                     worst > 1e-5,
                     "{:?}: error {worst} is fp32-small",
                     (b, ci, co, h, w)
                 );
             }
+        }
+    }
+
+    /// The weight gradient against an f64 loop, within the same bound (K = b·h·w pixels).
+    #[test]
+    fn weight_gradient_is_within_the_bf16_bound_of_an_exact_sum() {
+        if !available() {
+            eprintln!("no AMX here: nothing to check");
+            return;
+        }
+        for (i, &(b, ci, co, h, w)) in [
+            (1, 17, 19, 5, 21),
+            (3, 64, 48, 7, 9),
+            (2, 16, 16, 3, 33),
+            (1, 33, 40, 1, 1),
+            (6, 32, 16, 6, 17),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let seed = 101 + i as u64;
+            let x = values(b * ci * h * w, seed);
+            let dz = values(b * co * h * w, seed * 13);
+            let d = Dims { b, ci, co, h, w };
+            let (xp, _) = pad_planes(&x, b * ci, h, w, None, false);
+            let (dzp, _) = pad_planes(&dz, b * co, h, w, None, false);
+            let got = dw(&xp, &dzp, d).unwrap();
+            let k = (b * h * w) as f64;
+            let rel = 2f64.powi(-7) + 2f64.powi(-16) + k * 2f64.powi(-24);
+            let mut worst = 0f64;
+            for o in 0..co {
+                for c in 0..ci {
+                    for t in 0..9 {
+                        let (mut s, mut mag) = (0f64, 0f64);
+                        for bi in 0..b {
+                            for y in 0..h {
+                                for xx in 0..w {
+                                    let (yy, xs) = (y + t / 3, xx + t % 3);
+                                    if yy < 1 || xs < 1 || yy > h || xs > w {
+                                        continue;
+                                    }
+                                    let p = (dz[((bi * co + o) * h + y) * w + xx]
+                                        * x[((bi * ci + c) * h + yy - 1) * w + xs - 1])
+                                        as f64;
+                                    s += p;
+                                    mag += p.abs();
+                                }
+                            }
+                        }
+                        let g = got[(o * ci + c) * 9 + t] as f64;
+                        let err = (g - s).abs();
+                        assert!(
+                            err <= rel * mag + 1e-6,
+                            "{:?}: dw[{o},{c},{t}] {g} vs {s} (bound {})",
+                            (b, ci, co, h, w),
+                            rel * mag
+                        );
+                        if mag > 0.0 {
+                            worst = worst.max(err / mag);
+                        }
+                    }
+                }
+            }
+            assert!(worst > 1e-5, "{:?}: error {worst} is fp32-small", (b, ci, co, h, w));
         }
     }
 }

@@ -619,7 +619,9 @@ impl CustomOp3 for Conv3x3 {
             };
             drop(prof);
             let _prof = super::profile::scope("conv3x3.direct.bwd.dw");
-            let dw = if use_dw_gemm(&d) {
+            let dw = if self.amx && super::amx::takes_dw(&d) {
+                super::amx::dw(&xp, &dzp, d)?
+            } else if use_dw_gemm(&d) {
                 dw_gemm(&xp, &dzp, d)?
             } else {
                 dw_driver(&xp, &dzp, d)?
@@ -630,7 +632,18 @@ impl CustomOp3 for Conv3x3 {
         };
         let dx = if need_x {
             let _prof = super::profile::scope("conv3x3.direct.bwd.dx");
+            let dd = Dims {
+                b: d.b,
+                ci: d.co,
+                co: d.ci,
+                h: d.h,
+                w: d.w,
+            };
             let v = with_data(w, "conv3x3 bwd", |ws| {
+                if self.amx && super::amx::takes(&dd) {
+                    let a = super::amx::pack_weights_dx(ws, d.co, d.ci);
+                    return super::amx::fwd_packed(&dzp, dd, &a, None, None);
+                }
                 // w'[ci][co][t] = w[co][ci][8 − t]: the input gradient is a SAME conv of dz.
                 let mut wt = vec![0f32; d.ci * d.co * 9];
                 for co in 0..d.co {
@@ -640,13 +653,6 @@ impl CustomOp3 for Conv3x3 {
                         }
                     }
                 }
-                let dd = Dims {
-                    b: d.b,
-                    ci: d.co,
-                    co: d.ci,
-                    h: d.h,
-                    w: d.w,
-                };
                 fwd_driver(&dzp, dd, &wt, None, None, self.amx)
             })?;
             Some(tensor_from(v, x.dims())?)
@@ -680,6 +686,8 @@ mod micro {
             (128, 128, 24, 32),
             (128, 256, 24, 32),
             (256, 256, 12, 16),
+            // Stack 6 at 1/4, 256x192 (narrower than a vector: AMX or im2col + GEMM).
+            (512, 512, 6, 8),
         ];
         let b = 6;
         for (ci, co, h, w) in shapes {
@@ -714,6 +722,13 @@ mod micro {
             let tg = best(&|| {
                 dw_gemm(&xp, &dzp, d).unwrap();
             });
+            let tga = if super::super::amx::takes_dw(&d) {
+                best(&|| {
+                    super::super::amx::dw(&xp, &dzp, d).unwrap();
+                })
+            } else {
+                f64::NAN
+            };
             // The two weight gradients agree (same sums, another order).
             let (a, g) = (
                 dw_driver(&xp, &dzp, d).unwrap(),
@@ -727,7 +742,7 @@ mod micro {
             assert!(err <= 1e-4 * scale, "dw_gemm differs: {err} of {scale}");
             let gf = 2.0 * (b * h * w * 9 * ci * co) as f64 / 1e9;
             println!(
-                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  amx {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s  dw gemm {:6.2} ms {:6.1} GF/s",
+                "MICRO {ci:>3}->{co:<3} {h:>3}x{w:<3} pad {:6.2} ms  fwd {:6.2} ms {:6.1} GF/s  amx {:6.2} ms {:6.1} GF/s  dw {:6.2} ms {:6.1} GF/s  dw gemm {:6.2} ms {:6.1} GF/s  dw amx {:6.2} ms {:6.1} GF/s",
                 tp * 1e3,
                 tf * 1e3,
                 gf / tf,
@@ -736,7 +751,9 @@ mod micro {
                 tw * 1e3,
                 gf / tw,
                 tg * 1e3,
-                gf / tg
+                gf / tg,
+                tga * 1e3,
+                gf / tga
             );
         }
     }

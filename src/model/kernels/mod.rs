@@ -88,15 +88,16 @@ pub enum ConvPath {
 /// `bench/KERNELS.md`): below it a 16-lane vector along W is mostly masked off.
 pub const DIRECT_MIN_W: usize = 16;
 
-/// The path `ConvPath::Auto` takes for an input of width `w`: AMX where the CPU has it
-/// (and `NEEDLE_AMX` is not `0`).
-pub fn choose_conv3x3_path(w: usize) -> ConvPath {
-    if direct::avx512_available() && w >= DIRECT_MIN_W {
-        if amx::available() {
-            ConvPath::Amx
-        } else {
-            ConvPath::Direct
-        }
+/// The path `ConvPath::Auto` takes for an input of width `w` with `ci` → `co` channels:
+/// AMX where the CPU has it (and `NEEDLE_AMX` is not `0`), also on maps narrower than a
+/// vector when the layer is wide enough for AMX to take all three of its products (half an
+/// AMX tile still beats im2col + fp32 GEMM there: `bench/KERNELS.md`).
+pub fn choose_conv3x3_path(w: usize, ci: usize, co: usize) -> ConvPath {
+    let avx = direct::avx512_available();
+    if avx && amx::available() && (w >= DIRECT_MIN_W || (ci >= amx::MIN_CI && co >= amx::MIN_CI)) {
+        ConvPath::Amx
+    } else if avx && w >= DIRECT_MIN_W {
+        ConvPath::Direct
     } else {
         ConvPath::Gemm
     }
@@ -147,7 +148,7 @@ pub fn conv3x3_with(
         };
     }
     let path = match path {
-        ConvPath::Auto => choose_conv3x3_path(width),
+        ConvPath::Auto => choose_conv3x3_path(width, cin, cout),
         ConvPath::Direct | ConvPath::Amx if !direct::avx512_available() => ConvPath::Gemm,
         ConvPath::Amx if !amx::available() => ConvPath::Direct,
         p => p,

@@ -81,9 +81,10 @@ fn check(
 }
 
 /// The AMX path: forward and input gradient have bf16 products (their exact bound is
-/// `amx::tests`; here max error / max|ref| ≤ 1e-2: on random inputs the rounding errors of
-/// a K-term sum are a random walk, about 2^-9·√K of the terms, and the largest of many
-/// outputs a few times that, 2e-3 to 3e-3), the weight and bias gradients stay fp32 (1e-4).
+/// `amx::tests`; here max error / max|ref| ≤ 1e-2: on random inputs the products' rounding
+/// errors (each below 2^-7 of the product) make a random walk over the K terms, and the
+/// largest of many outputs is a few times its spread, 2e-3 to 3e-3); so has the weight gradient where both sides
+/// have 16 channels or more; the bias gradient stays fp32 (1e-4).
 #[test]
 fn conv3x3_amx_path_matches_candle_to_bf16() {
     if !amx::available() {
@@ -91,7 +92,7 @@ fn conv3x3_amx_path_matches_candle_to_bf16() {
         return;
     }
     let mut rng = Rng::fresh();
-    for &(b, ci, co, h, w) in &[(2, 67, 65, 7, 17), (1, 32, 16, 5, 16), (6, 16, 40, 3, 19)] {
+    for &(b, ci, co, h, w) in &[(2, 67, 65, 7, 17), (1, 32, 16, 5, 16), (6, 33, 40, 3, 19)] {
         for alpha in [None, Some(0.02)] {
             let vars = [
                 rng.var(&[b, ci, h, w]),
@@ -125,8 +126,8 @@ fn conv3x3_amx_path_matches_candle_to_bf16() {
             let gr = (&yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
             for (i, v) in vars.iter().enumerate() {
                 let e = rel_err(gf.get(v).unwrap(), gr.get(v).unwrap());
-                // The weight and bias gradients see the exact output gradient and input.
-                let tol = if i == 0 { 1e-2 } else { 1e-4 };
+                // The bias gradient sees the exact output gradient.
+                let tol = if i == 2 { 1e-4 } else { 1e-2 };
                 assert!(e <= tol, "{what}: gradient {i} error {e}");
             }
         }
