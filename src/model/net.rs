@@ -817,7 +817,7 @@ mod tests {
         let mut opt = AdamW::new(
             vm.all_vars(),
             ParamsAdamW {
-                lr: 3e-3,
+                lr: 1e-3,
                 weight_decay: 0.0,
                 ..Default::default()
             },

@@ -442,7 +442,9 @@ mod tests {
 
     #[test]
     fn fast_kernels_give_candles_loss_curve() {
-        let (fast, stock) = (curve(Backend::Fast), curve(Backend::Candle));
+        // The fp32 kernels; AMX's bf16 products are the next test's.
+        let fast = crate::model::kernels::amx::without(|| curve(Backend::Fast));
+        let stock = curve(Backend::Candle);
         assert_eq!(fast.len(), 12);
         let rel: Vec<f32> = fast
             .iter()
@@ -462,5 +464,34 @@ mod tests {
         // iteration (its update is ±lr wherever a gradient is tiny): 12 steps stay within 1 %.
         let worst = rel.iter().copied().fold(0.0, f32::max);
         assert!(worst < 1e-2, "relative differences per iteration: {rel:?}");
+    }
+
+    /// With AMX (where the CPU has it) the 3x3 convs' products take bf16 factors, about
+    /// 2^-8 of each product, so the first iteration is within 1e-2 of candle's (not 1e-4),
+    /// and the curve follows candle's within the spread such perturbations grow to: the
+    /// fp32 test above shows Adam amplifying last-bit differences step by step.
+    #[test]
+    fn amx_kernels_follow_candles_loss_curve() {
+        if !crate::model::kernels::amx::available() {
+            eprintln!("no AMX here: nothing to check");
+            return;
+        }
+        let (fast, stock) = (curve(Backend::Fast), curve(Backend::Candle));
+        let rel: Vec<f32> = fast
+            .iter()
+            .zip(&stock)
+            .map(|(a, b)| {
+                (0..4)
+                    .map(|k| {
+                        let (a, b) = (a[k].unwrap(), b[k].unwrap());
+                        (a - b).abs() / b.abs().max(1e-3)
+                    })
+                    .fold(0.0, f32::max)
+            })
+            .collect();
+        eprintln!("AMX loss curve, relative differences per iteration: {rel:?}");
+        assert!(rel[0] < 1e-2, "first iteration differs by {}", rel[0]);
+        let mean = rel.iter().sum::<f32>() / rel.len() as f32;
+        assert!(mean < 5e-2, "relative differences per iteration: {rel:?}");
     }
 }

@@ -33,7 +33,21 @@ const TK: usize = 32;
 /// state, and `NEEDLE_AMX` is not `0`. Checked once.
 pub fn available() -> bool {
     static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| std::env::var("NEEDLE_AMX").as_deref() != Ok("0") && enable())
+    !OFF.with(|o| o.get())
+        && *ON.get_or_init(|| std::env::var("NEEDLE_AMX").as_deref() != Ok("0") && enable())
+}
+
+thread_local! {
+    static OFF: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with AMX off on this thread (the ops decide on the calling thread), so a test
+/// or benchmark can run the fp32 kernels beside AMX in one process.
+pub fn without<R>(f: impl FnOnce() -> R) -> R {
+    let prev = OFF.with(|o| o.replace(true));
+    let r = f();
+    OFF.with(|o| o.set(prev));
+    r
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -195,7 +209,9 @@ pub(super) fn fwd_packed(
     alpha: Option<f32>,
 ) -> Result<Vec<f32>> {
     let plane = d.plane_in();
-    if xp.len() < d.b * d.ci * plane || a.len() != d.co.div_ceil(TM) * d.ci.div_ceil(TK) * 9 * TM * TK {
+    if xp.len() < d.b * d.ci * plane
+        || a.len() != d.co.div_ceil(TM) * d.ci.div_ceil(TK) * 9 * TM * TK
+    {
         bail!("conv3x3 amx: buffer sizes do not fit the shapes");
     }
     let (xb, pairs) = to_pairs(xp, d.b, d.ci, plane);
@@ -345,7 +361,9 @@ pub(super) fn dw(xp: &[f32], dzp: &[f32], d: Dims) -> Result<Vec<f32>> {
     // share, block by block, so a block's dz and x rows are read from L2 nine times, not
     // from memory.
     let total = d.b * steps;
-    let shares = (4 * super::threads()).div_ceil(mb * nb).clamp(1, total.max(1));
+    let shares = (4 * super::threads())
+        .div_ceil(mb * nb)
+        .clamp(1, total.max(1));
     let per = total.div_ceil(shares);
     let tasks = mb * nb * shares;
     let parts = super::par_parts(tasks, |range| {
@@ -510,7 +528,9 @@ mod simd {
     #[target_feature(enable = "avx512f,avx512bf16")]
     pub(super) unsafe fn pair_transpose(dst: &mut [u32], src: &[f32], n: usize, plane: usize) {
         let mut tmp = [0u32; 256];
-        let idx = _mm512_setr_epi32(0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240);
+        let idx = _mm512_setr_epi32(
+            0, 16, 32, 48, 64, 80, 96, 112, 128, 144, 160, 176, 192, 208, 224, 240,
+        );
         let half = plane.div_ceil(2);
         let mut q = 0;
         while q < plane {
@@ -957,7 +977,11 @@ mod tests {
                     }
                 }
             }
-            assert!(worst > 1e-5, "{:?}: error {worst} is fp32-small", (b, ci, co, h, w));
+            assert!(
+                worst > 1e-5,
+                "{:?}: error {worst} is fp32-small",
+                (b, ci, co, h, w)
+            );
         }
     }
 }
