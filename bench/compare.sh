@@ -5,11 +5,12 @@
 #
 # Usage: bench/compare.sh [WIDTH [H W [BATCH [ITERS]]]]    (defaults 0.125 192 256 6 5)
 # Env: THREADS (2), STOCK (1: also time candle's stock ops; slow), ROUNDS (1: alternate the
-# implementations this many times, to see the noise of a shared machine).
+# implementations this many times, to see the noise of a shared machine), FP32 (1: on an AMX
+# CPU also time needle with NEEDLE_AMX=0, all fp32, as "needle-kernels" beside "needle-amx").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WIDTH=${1:-0.125}; H=${2:-192}; W=${3:-256}; BATCH=${4:-6}; ITERS=${5:-5}
-THREADS=${THREADS:-2}; STOCK=${STOCK:-1}; ROUNDS=${ROUNDS:-1}
+THREADS=${THREADS:-2}; STOCK=${STOCK:-1}; ROUNDS=${ROUNDS:-1}; FP32=${FP32:-1}
 export RAYON_NUM_THREADS=$THREADS OMP_NUM_THREADS=$THREADS
 export NEEDLE_BENCH_WIDTH=$WIDTH NEEDLE_BENCH_H=$H NEEDLE_BENCH_W=$W
 export NEEDLE_BENCH_BATCH=$BATCH NEEDLE_BENCH_ITERS=$ITERS
@@ -22,6 +23,10 @@ cargo test --release --lib kernels::bench::runs::ceiling -- --ignored --nocaptur
 for _ in $(seq "$ROUNDS"); do
   NEEDLE_BENCH_IMPL=fast cargo test --release --lib kernels::bench::runs::stack -- --ignored \
     --nocapture 2>/dev/null | grep -o 'BENCH.*' | tee -a "$out"
+  if [ "$FP32" = 1 ]; then
+    NEEDLE_AMX=0 NEEDLE_BENCH_IMPL=fast cargo test --release --lib kernels::bench::runs::stack \
+      -- --ignored --nocapture 2>/dev/null | grep -o 'BENCH.*' | tee -a "$out"
+  fi
   python3 bench/peer_pytorch.py --width "$WIDTH" --h "$H" --w "$W" --batch "$BATCH" \
     --iters "$ITERS" --threads "$THREADS" 2>/dev/null | grep '^PEER' | tee -a "$out"
   if [ "$STOCK" = 1 ]; then
@@ -52,12 +57,14 @@ med = {k: dict(train=statistics.median(r["train_s"] for r in v),
 print(f"{'implementation':<22} {'train s':>8} {'(min)':>7} {'forward s':>10} {'(min)':>7}")
 for k, m in med.items():
     print(f"{k:<22} {m['train']:>8.3f} {m['train_min']:>7.3f} {m['fwd']:>10.3f} {m['fwd_min']:>7.3f}")
-n = med.get("needle-kernels")
 p = next((v for k, v in med.items() if k.startswith("pytorch")), None)
-if n and p:
-    print(f"ratio needle/pytorch (<= 1.0: needle at least as fast): train {n['train'] / p['train']:.2f} "
-          f"(min {n['train_min'] / p['train_min']:.2f}), forward {n['fwd'] / p['fwd']:.2f} "
-          f"(min {n['fwd_min'] / p['fwd_min']:.2f})")
+for name in ("needle-amx", "needle-kernels"):
+    n = med.get(name)
+    if n and p:
+        print(f"ratio {name}/pytorch (<= 1.0: needle at least as fast): train {n['train'] / p['train']:.2f} "
+              f"(min {n['train_min'] / p['train_min']:.2f}), forward {n['fwd'] / p['fwd']:.2f} "
+              f"(min {n['fwd_min'] / p['fwd_min']:.2f})")
+n = med.get("needle-amx") or med.get("needle-kernels")
 s = med.get("candle-stock")
 if n and s:
     print(f"speed-up over candle stock: train {s['train'] / n['train']:.1f}x, forward {s['fwd'] / n['fwd']:.1f}x")

@@ -102,7 +102,9 @@ pub struct BenchReport {
     pub train_gflops: f64,
     pub inference_gflops: f64,
     pub macs: Macs,
-    /// Which ops ran: "fast" (needle's kernels) or "candle" (stock; NEEDLE_KERNELS=candle).
+    /// Which ops ran: "fast" (needle's fp32 kernels), "fast+amx" (the 3x3 convs' products
+    /// in bf16 on AMX where the CPU has it; NEEDLE_AMX=0 turns it off) or "candle" (stock;
+    /// NEEDLE_KERNELS=candle).
     pub kernels: String,
 }
 
@@ -228,6 +230,11 @@ pub fn run(
         train_gflops: macs.train_iteration_flops(cfg.batch) / train_s / 1e9,
         inference_gflops: 2.0 * macs.gated_pass() as f64 / infer_s / 1e9,
         macs,
-        kernels: format!("{:?}", crate::model::ops::backend()).to_lowercase(),
+        kernels: match crate::model::ops::backend() {
+            crate::model::ops::Backend::Fast if crate::model::kernels::amx::available() => {
+                "fast+amx".to_string()
+            }
+            b => format!("{b:?}").to_lowercase(),
+        },
     })
 }

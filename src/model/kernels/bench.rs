@@ -242,7 +242,8 @@ impl Stack {
 /// What `bench_stack` measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
-    /// "needle-kernels" or "candle-stock".
+    /// "needle-kernels" (fp32), "needle-amx" (the 3x3 convs in bf16 on AMX) or
+    /// "candle-stock".
     pub implementation: String,
     pub width_mult: f64,
     pub h: usize,
@@ -340,10 +341,12 @@ pub fn bench_stack(
     let (fw, tr) = (median(fws), median(trs));
     let gf = 2.0 * net.macs.1 * batch as f64 / 1e9;
     Ok(BenchReport {
-        implementation: if use_fast {
-            "needle-kernels"
-        } else {
+        implementation: if !use_fast {
             "candle-stock"
+        } else if super::amx::available() {
+            "needle-amx"
+        } else {
+            "needle-kernels"
         }
         .into(),
         width_mult,
