@@ -23,7 +23,9 @@
 //!   vector; the haystack pass multiplies its stack-N output by the positive cosine
 //!   similarity to it, position by position (and, at stack 4, the pool3 skip as well).
 //!   [`OneShotNet::segment_with_cosine`] also returns that cosine map, raw, for the
-//!   similarity loss (`losses::similarity_loss`).
+//!   similarity loss (`losses::similarity_loss`). With `Preset::similarity_output` the
+//!   gated pass's final belief map is also multiplied by that positive cosine, upsampled
+//!   (see [`OneShotNet::segment`]).
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
@@ -355,7 +357,8 @@ impl OneShotNet {
     }
 
     /// Raw (pre-min-max) belief logits of the gated pass: x `[B, C, H, W]`, gate `[B, V]`
-    /// (or `[1, V]`, shared) or None for all filters on → `[B, 1, H, W]`.
+    /// (or `[1, V]`, shared) or None for all filters on → `[B, 1, H, W]`. Without the
+    /// similarity output mask, which only makes sense on the normalised map.
     pub fn segment_raw(
         &self,
         x: &Tensor,
@@ -378,7 +381,30 @@ impl OneShotNet {
         rng: Option<&mut Rng>,
     ) -> Result<(Tensor, Option<Tensor>), ModelError> {
         let (raw, cos) = self.decode(x, gate, rng)?;
-        Ok((min_max_normalize(&raw)?, cos))
+        Ok((self.belief(&raw, cos.as_ref())?, cos))
+    }
+
+    /// The belief map from decv4's belief logits and the pass's cosine map (Some only in a
+    /// gated pass with the similarity gate).
+    fn belief(&self, raw: &Tensor, cos: Option<&Tensor>) -> Result<Tensor, ModelError> {
+        // The head has no sigmoid: decv4 is linear, and the per-image min-max is what makes
+        // the map a [0, 1) probability-like score for every consumer (soft IoU, the pickup
+        // centroid, the engine's threshold). So the similarity output mask goes after it:
+        // a product of two values in [0, 1] stays in [0, 1], so soft IoU's intersection stays
+        // within its union and the loss in [0, 1]. Before it, the min-max would undo the
+        // mask: a masked zero among negative logits is not the minimum and would come out
+        // mid-range. No renormalisation after: a map whose best cell the prototype matches
+        // poorly is meant to stay low.
+        let map = min_max_normalize(raw)?;
+        let p = &self.cfg.preset;
+        match cos {
+            Some(c) if p.similarity_output => {
+                let (_, _, h, w) = map.dims4()?;
+                let mask = upsample_nearest(&c.relu()?, p.similarity_cell(), h, w)?;
+                Ok((map * mask)?)
+            }
+            _ => Ok(map),
+        }
     }
 
     fn decode(
@@ -402,14 +428,18 @@ impl OneShotNet {
 
     /// Gated pass: x `[B, C, H, W]`, gate `[B, V]` (or `[1, V]`) or None for "all filters
     /// on" (Task 2's ungated map) → belief map `[B, 1, H, W]`, per image min-max normalised
-    /// to [0, 1] (a constant map gives zeros, not NaN). Stacks 7-8 are not run.
+    /// to [0, 1] (a constant map gives zeros, not NaN). With `Preset::similarity_output`
+    /// and a gate, then times the positive cosine map, each cell spread over its
+    /// [`Preset::similarity_cell`]² input pixels. Stacks 7-8 are not run.
+    ///
+    /// [`Preset::similarity_cell`]: super::preset::Preset::similarity_cell
     pub fn segment(
         &self,
         x: &Tensor,
         gate: Option<&Tensor>,
         rng: Option<&mut Rng>,
     ) -> Result<Tensor, ModelError> {
-        Ok(min_max_normalize(&self.segment_raw(x, gate, rng)?)?)
+        Ok(self.segment_with_cosine(x, gate, rng)?.0)
     }
 }
 
@@ -419,6 +449,18 @@ fn uniform_gate(x: Tensor, gates: &Gates) -> candle_core::Result<Tensor> {
         Gates::Uniform(s) if *s != 1.0 => x.affine(*s, 0.0),
         _ => Ok(x),
     }
+}
+
+/// Nearest-neighbour upsampling of t `[B, C, h, w]` by k, cropped to `[B, C, H, W]`: the
+/// SAME pools pad at the bottom and right, so cell (i, j) covers input rows i·k.. and
+/// columns j·k.., and ⌈H/k⌉·k ≥ H overshoots only there.
+fn upsample_nearest(t: &Tensor, k: usize, h: usize, w: usize) -> candle_core::Result<Tensor> {
+    let (b, c, th, tw) = t.dims4()?;
+    t.reshape((b, c, th, 1, tw, 1))?
+        .broadcast_as((b, c, th, k, tw, k))?
+        .reshape((b, c, th * k, tw * k))?
+        .narrow(2, 0, h)?
+        .narrow(3, 0, w)
 }
 
 /// The cosine similarity of x `[B, C, H, W]` to a prototype `[B or 1, C]` at every position,
@@ -830,6 +872,99 @@ mod tests {
         }
         let after = loss(None).to_scalar::<f32>().unwrap();
         assert!(after < before - 0.1, "{before} → {after}");
+    }
+
+    /// Two nets with the same weights at the similarity gate's `stack`, without and with
+    /// the similarity output mask, at an input size its cells do not divide (50x37), a
+    /// haystack batch and a needle vector for it.
+    fn similarity_output_pair(stack: usize) -> (Preset, OneShotNet, OneShotNet, Tensor, Tensor) {
+        let mut p = Preset::tiny();
+        (p.input_width, p.input_height) = (50, 37);
+        p.similarity = Some(1.0 / 3.0);
+        p.similarity_stack = stack;
+        let (_, plain) = build(p.clone(), Channels::Rgb, 31);
+        p.similarity_output = true;
+        let (_, masked) = build(p.clone(), Channels::Rgb, 31);
+        let x = input(&p, Channels::Rgb, 2, 32);
+        let v = plain
+            .needle_vector(&input(&p, Channels::Rgb, 2, 33), None)
+            .unwrap();
+        (p, plain, masked, x, v)
+    }
+
+    /// `--similarity-output`: the gated map is exactly the plain one times the positive
+    /// cosine spread over its cells (cropped where they overhang the map).
+    #[test]
+    fn the_similarity_output_multiplies_the_gated_map_by_the_upsampled_cosine() {
+        let (mut negative, mut positive) = (false, false);
+        for stack in [4, 2, 1] {
+            let (p, plain, masked, x, v) = similarity_output_pair(stack);
+            let (h, w, k) = (p.input_height, p.input_width, p.similarity_cell());
+            // Another prototype of mixed signs, so that some cells' cosines are negative.
+            let g = p.gate_len();
+            let mut mixed = vec_f64(&v);
+            for (i, e) in mixed.iter_mut().enumerate() {
+                if i % v.dim(1).unwrap() >= g {
+                    *e = if i % 3 == 0 { 1.0 } else { -1.0 };
+                }
+            }
+            let mixed = Tensor::from_vec(
+                mixed.iter().map(|&e| e as f32).collect(),
+                v.dims(),
+                &Device::Cpu,
+            )
+            .unwrap();
+            for gate in [&v, &mixed] {
+                let (old, cos) = plain.segment_with_cosine(&x, Some(gate), None).unwrap();
+                let (old, cos) = (vec_f64(&old), vec_f64(&cos.unwrap()));
+                let (ch, cw) = (h.div_ceil(k), w.div_ceil(k));
+                assert_eq!(cos.len(), 2 * ch * cw);
+                let want: Vec<f64> = (0..2 * h * w)
+                    .map(|i| {
+                        let (b, y, xx) = (i / (h * w), (i / w) % h, i % w);
+                        let c = cos[b * ch * cw + (y / k) * cw + xx / k];
+                        negative |= c < 0.0;
+                        positive |= c > 0.0 && c < 0.999;
+                        old[i] * c.max(0.0)
+                    })
+                    .collect();
+                let got = vec_f64(&masked.segment(&x, Some(gate), None).unwrap());
+                assert_eq!(got.len(), want.len());
+                for (a, b) in got.iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-6, "stack {stack}: {a} vs {b}");
+                }
+                assert!(got.iter().all(|e| (0.0..=1.0).contains(e)));
+                assert_ne!(got, old, "stack {stack}: the mask must change the map");
+                // Task 1's map (with the cosine map) is the same masked map.
+                let (t1, _) = masked.segment_with_cosine(&x, Some(gate), None).unwrap();
+                assert_eq!(vec_f64(&t1), got);
+            }
+            // The raw logits are the decoder's, unmasked.
+            assert_eq!(
+                vec_f64(&masked.segment_raw(&x, Some(&v), None).unwrap()),
+                vec_f64(&plain.segment_raw(&x, Some(&v), None).unwrap())
+            );
+        }
+        assert!(negative && positive, "the cosines must exercise the relu");
+    }
+
+    /// The ungated pass (Task 2, the needle-agnostic baseline) has no prototype, so the
+    /// similarity output leaves it as it was.
+    #[test]
+    fn the_similarity_output_leaves_the_ungated_map_alone() {
+        for stack in [4, 1] {
+            let (_, plain, masked, x, _) = similarity_output_pair(stack);
+            let (u, cos) = masked.segment_with_cosine(&x, None, None).unwrap();
+            assert!(cos.is_none());
+            assert_eq!(
+                vec_f64(&u),
+                vec_f64(&plain.segment(&x, None, None).unwrap())
+            );
+            assert_eq!(
+                vec_f64(&masked.segment(&x, None, None).unwrap()),
+                vec_f64(&u)
+            );
+        }
     }
 
     #[test]

@@ -154,6 +154,12 @@ pub struct Preset {
     /// the same with or without it.
     #[serde(default)]
     pub similarity_loss: Option<f32>,
+    /// `needle train --similarity-output` (needs [`Self::similarity`]): every pass that has
+    /// the needle's prototype (Tasks 1 and 3, inference) multiplies its final belief map by
+    /// the gate's positive cosine map, upsampled; the ungated pass (Task 2) does not. Kept
+    /// in the model so inference and `needle eval` apply it as training did. See `net.rs`.
+    #[serde(default)]
+    pub similarity_output: bool,
     /// Adam learning rate.
     pub lr: f64,
     pub batch: usize,
@@ -191,6 +197,7 @@ impl Preset {
             similarity: None,
             similarity_stack: SIMILARITY_STACK,
             similarity_loss: None,
+            similarity_output: false,
             lr: 1e-5,
             batch: 6,
         }
@@ -396,6 +403,11 @@ impl Preset {
                 ));
             }
         }
+        if self.similarity_output && self.similarity.is_none() {
+            return invalid(format!(
+                "preset {p}: the similarity output mask needs the similarity gate"
+            ));
+        }
         if self.input_width < 1 || self.input_height < 1 {
             return invalid(format!("preset {p}: empty input size"));
         }
@@ -496,6 +508,15 @@ mod tests {
         p.validate().unwrap();
         p.similarity_loss = Some(0.0);
         assert!(p.validate().unwrap_err().to_string().contains("positive"));
+        let mut p = Preset::tiny();
+        p.similarity_output = true;
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("output mask needs the similarity gate"));
+        p.similarity = Some(0.5);
+        p.validate().unwrap();
     }
 
     #[test]
@@ -507,15 +528,15 @@ mod tests {
         let s = serde_json::to_string(&cfg).unwrap();
         assert!(s.contains("\"unit_rms\"") && s.contains("\"rgb\""));
         assert_eq!(serde_json::from_str::<ModelConfig>(&s).unwrap(), cfg);
-        // A model file from before the similarity loss still reads, without it.
+        // A model file from before the similarity loss and output mask still reads,
+        // without them.
         let mut old: serde_json::Value = serde_json::from_str(&s).unwrap();
-        old["preset"]
-            .as_object_mut()
-            .unwrap()
-            .remove("similarity_loss")
-            .unwrap();
+        let o = old["preset"].as_object_mut().unwrap();
+        o.remove("similarity_loss").unwrap();
+        o.remove("similarity_output").unwrap();
         let old: ModelConfig = serde_json::from_value(old).unwrap();
         assert_eq!(old.preset.similarity_loss, None);
+        assert!(!old.preset.similarity_output);
         assert_eq!("RGBD".parse::<Channels>().unwrap(), Channels::Rgbd);
         assert!("rgba".parse::<Channels>().is_err());
         assert_eq!(Channels::Rgbd.to_string(), "rgbd");
