@@ -300,6 +300,13 @@ pub struct TrainArgs {
     /// negatives weigh equally); default: off.
     #[arg(long, value_name = "W")]
     pub similarity_loss: Option<f32>,
+    /// Multiply the final belief map by the similarity gate's cosine map, negatives set to 0,
+    /// each cell spread over the pixels it covers (needs --similarity-gate): wherever the
+    /// haystack does not resemble the needle's part, the map is pushed to 0. Applies to every
+    /// pass with a needle (Tasks 1 and 3, and later eval and inference, from the model file),
+    /// not to Task 2's needle-agnostic map; default: off.
+    #[arg(long)]
+    pub similarity_output: bool,
     /// The network's input size WxH instead of the preset's (the same layer table at another
     /// resolution; the model file keeps it), e.g. 256x192 for the `cpu` table at the
     /// paper's resolution.
@@ -620,6 +627,15 @@ fn train_cmd(home: &std::path::Path, a: TrainArgs) -> Result<()> {
                 )));
             }
             preset.similarity_loss = Some(w);
+        }
+        if a.similarity_output {
+            if !a.similarity_gate {
+                bail!(BadInput(
+                    "--similarity-output needs --similarity-gate: it multiplies the map by the gate's cosine map"
+                        .into()
+                ));
+            }
+            preset.similarity_output = true;
         }
         if a.similarity_gate {
             let f = a.needle_crop.ok_or_else(|| {

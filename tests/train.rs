@@ -499,3 +499,73 @@ fn the_similarity_loss_trains_is_reported_and_checks_its_options() {
         Some(0.5)
     );
 }
+
+#[test]
+fn the_similarity_output_trains_is_stored_evaluates_and_checks_its_option() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let data = fixture();
+    let data = data.to_str().unwrap();
+    let base = [
+        "train",
+        "--preset",
+        "tiny",
+        "--iterations",
+        "3",
+        "--json",
+        "--data",
+        data,
+        "--needle-crop",
+        "3",
+    ];
+    let with = |extra: &[&'static str]| {
+        let mut v = base.to_vec();
+        v.extend_from_slice(extra);
+        v
+    };
+    let o = needle(&home, &with(&["--similarity-output"]));
+    assert_clean_failure(&o, 2, "--similarity-output needs --similarity-gate");
+
+    let o = needle(
+        &home,
+        &with(&[
+            "--similarity-gate",
+            "--similarity-output",
+            "--similarity-loss",
+            "0.5",
+        ]),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ev = events(&stdout(&o));
+    let its: Vec<_> = ev.iter().filter(|e| e["event"] == "iteration").collect();
+    assert_eq!(its.len(), 3);
+    assert!(its
+        .iter()
+        .all(|e| e["total_loss"].as_f64().is_some_and(f64::is_finite)));
+    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
+    let file = home.join(model["file"].as_str().unwrap());
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    let preset = &card["config"]["preset"];
+    assert_eq!(preset["similarity_output"], true);
+    assert_eq!(preset["similarity_loss"].as_f64(), Some(0.5));
+
+    // The model file carries the option, so the evaluation's gated maps are masked too
+    // (the net code applies it; nothing here asks for it).
+    let o = needle(
+        &home,
+        &[
+            "eval",
+            "--model",
+            file.to_str().unwrap(),
+            "--data",
+            data,
+            "--holdout",
+            "Axis,Bearing",
+            "--json",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(m["counts"]["queries"].as_u64().unwrap() > 0, "{m}");
+}
