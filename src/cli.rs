@@ -248,8 +248,11 @@ pub struct TrainArgs {
     /// aux (the paper's auxiliary network), kgc (the code's variance weighting), equal.
     #[arg(long, default_value = "aux")]
     pub weighting: String,
+    /// Needle/haystack pairs per batch (default: the preset's, 6). A batch draws its needle
+    /// kinds without replacement, so it holds min(batch, trainable kinds) different kinds.
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Adam's learning rate (default: the preset's).
     #[arg(long)]
     pub lr: Option<f64>,
     #[arg(long, default_value_t = 1)]
