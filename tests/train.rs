@@ -34,6 +34,56 @@ fn with_data<'a>(args: &[&'a str], data: &'a str) -> Vec<&'a str> {
     v
 }
 
+/// `needle train` on the tiny preset for `iterations`, JSON events, the dataset `data`,
+/// then `extra`.
+fn tiny_train<'a>(iterations: &'a str, data: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "train",
+        "--preset",
+        "tiny",
+        "--iterations",
+        iterations,
+        "--json",
+        "--data",
+        data,
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
+/// The model file a training run's events announce, and its card.
+fn trained_model(
+    home: &std::path::Path,
+    ev: &[serde_json::Value],
+) -> (std::path::PathBuf, serde_json::Value) {
+    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
+    let file = home.join(model["file"].as_str().unwrap());
+    let card =
+        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    (file, card)
+}
+
+/// `needle eval` of `model` on the fixture's hold-out protocol (the fixture is too small for
+/// the re-training split's fifth) succeeds with some queries.
+fn assert_evaluates(home: &std::path::Path, model: &std::path::Path, data: &str) {
+    let o = needle(
+        home,
+        &[
+            "eval",
+            "--model",
+            model.to_str().unwrap(),
+            "--data",
+            data,
+            "--holdout",
+            "Axis,Bearing",
+            "--json",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(m["counts"]["queries"].as_u64().unwrap() > 0, "{m}");
+}
+
 /// Runs `needle` and SIGKILLs it as soon as a line of its stdout satisfies `when`.
 fn kill_when(home: &std::path::Path, args: &[&str], when: impl Fn(&str) -> bool) {
     let mut child = Command::new(bin())
@@ -342,21 +392,7 @@ fn the_similarity_gate_and_another_input_size_train_evaluate_and_check_their_opt
     let home = tmp.path().join("home");
     let data = fixture();
     let data = data.to_str().unwrap();
-    let base = [
-        "train",
-        "--preset",
-        "tiny",
-        "--iterations",
-        "3",
-        "--json",
-        "--data",
-        data,
-    ];
-    let with = |extra: &[&'static str]| {
-        let mut v = base.to_vec();
-        v.extend_from_slice(extra);
-        v
-    };
+    let with = |extra: &[&'static str]| tiny_train("3", data, extra);
     let o = needle(&home, &with(&["--similarity-gate"]));
     assert_clean_failure(&o, 2, "--similarity-gate needs --needle-crop");
     let o = needle(
@@ -393,10 +429,7 @@ fn the_similarity_gate_and_another_input_size_train_evaluate_and_check_their_opt
         .iter()
         .filter(|e| e["event"] == "iteration")
         .all(|e| e.get("similarity_loss").is_none()));
-    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
-    let file = home.join(model["file"].as_str().unwrap());
-    let card: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    let (file, card) = trained_model(&home, &ev);
     let preset = &card["config"]["preset"];
     assert!(preset["similarity_loss"].is_null());
     assert_eq!(preset["similarity"].as_f64(), Some(0.25));
@@ -409,24 +442,8 @@ fn the_similarity_gate_and_another_input_size_train_evaluate_and_check_their_opt
         (Some(80), Some(60))
     );
 
-    // The evaluation crops the needles as the model was trained and runs its gate (the
-    // fixture is too small for the re-training split's fifth: the hold-out protocol).
-    let o = needle(
-        &home,
-        &[
-            "eval",
-            "--model",
-            file.to_str().unwrap(),
-            "--data",
-            data,
-            "--holdout",
-            "Axis,Bearing",
-            "--json",
-        ],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let m: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert!(m["counts"]["queries"].as_u64().unwrap() > 0, "{m}");
+    // The evaluation crops the needles as the model was trained and runs its gate.
+    assert_evaluates(&home, &file, data);
 }
 
 #[test]
@@ -435,21 +452,7 @@ fn the_similarity_loss_trains_is_reported_and_checks_its_options() {
     let home = tmp.path().join("home");
     let data = fixture();
     let data = data.to_str().unwrap();
-    let base = [
-        "train",
-        "--preset",
-        "tiny",
-        "--iterations",
-        "4",
-        "--json",
-        "--data",
-        data,
-    ];
-    let with = |extra: &[&'static str]| {
-        let mut v = base.to_vec();
-        v.extend_from_slice(extra);
-        v
-    };
+    let with = |extra: &[&'static str]| tiny_train("4", data, extra);
     let o = needle(
         &home,
         &with(&["--needle-crop", "3", "--similarity-loss", "1"]),
@@ -490,10 +493,7 @@ fn the_similarity_loss_trains_is_reported_and_checks_its_options() {
         assert!((total - (tasks + 0.5 * l)).abs() < 1e-4, "{e}");
         assert_eq!(e["weights"], serde_json::json!([1.0, 1.0, 1.0, 1.0]));
     }
-    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
-    let file = home.join(model["file"].as_str().unwrap());
-    let card: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    let (_, card) = trained_model(&home, &ev);
     assert_eq!(
         card["config"]["preset"]["similarity_loss"].as_f64(),
         Some(0.5)
@@ -506,23 +506,8 @@ fn the_similarity_output_trains_is_stored_evaluates_and_checks_its_option() {
     let home = tmp.path().join("home");
     let data = fixture();
     let data = data.to_str().unwrap();
-    let base = [
-        "train",
-        "--preset",
-        "tiny",
-        "--iterations",
-        "3",
-        "--json",
-        "--data",
-        data,
-        "--needle-crop",
-        "3",
-    ];
-    let with = |extra: &[&'static str]| {
-        let mut v = base.to_vec();
-        v.extend_from_slice(extra);
-        v
-    };
+    let with =
+        |extra: &[&'static str]| tiny_train("3", data, &[&["--needle-crop", "3"], extra].concat());
     let o = needle(&home, &with(&["--similarity-output"]));
     assert_clean_failure(&o, 2, "--similarity-output needs --similarity-gate");
 
@@ -542,30 +527,12 @@ fn the_similarity_output_trains_is_stored_evaluates_and_checks_its_option() {
     assert!(its
         .iter()
         .all(|e| e["total_loss"].as_f64().is_some_and(f64::is_finite)));
-    let model = ev.iter().find(|e| e["event"] == "model").unwrap();
-    let file = home.join(model["file"].as_str().unwrap());
-    let card: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(file.with_extension("json")).unwrap()).unwrap();
+    let (file, card) = trained_model(&home, &ev);
     let preset = &card["config"]["preset"];
     assert_eq!(preset["similarity_output"], true);
     assert_eq!(preset["similarity_loss"].as_f64(), Some(0.5));
 
     // The model file carries the option, so the evaluation's gated maps are masked too
     // (the net code applies it; nothing here asks for it).
-    let o = needle(
-        &home,
-        &[
-            "eval",
-            "--model",
-            file.to_str().unwrap(),
-            "--data",
-            data,
-            "--holdout",
-            "Axis,Bearing",
-            "--json",
-        ],
-    );
-    assert!(o.status.success(), "{}", stderr(&o));
-    let m: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert!(m["counts"]["queries"].as_u64().unwrap() > 0, "{m}");
+    assert_evaluates(&home, &file, data);
 }

@@ -440,15 +440,10 @@ mod tests {
         })
     }
 
-    #[test]
-    fn fast_kernels_give_candles_loss_curve() {
-        // The fp32 kernels; AMX's bf16 products are the next test's.
-        let fast = crate::model::kernels::amx::without(|| curve(Backend::Fast));
-        let stock = curve(Backend::Candle);
-        assert_eq!(fast.len(), 12);
-        let rel: Vec<f32> = fast
-            .iter()
-            .zip(&stock)
+    /// Per iteration, the largest relative difference of the four tasks' losses.
+    fn rel_diffs(fast: &[[Option<f32>; 4]], stock: &[[Option<f32>; 4]]) -> Vec<f32> {
+        fast.iter()
+            .zip(stock)
             .map(|(a, b)| {
                 (0..4)
                     .map(|k| {
@@ -457,7 +452,16 @@ mod tests {
                     })
                     .fold(0.0, f32::max)
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn fast_kernels_give_candles_loss_curve() {
+        // The fp32 kernels; AMX's bf16 products are the next test's.
+        let fast = crate::model::kernels::amx::without(|| curve(Backend::Fast));
+        let stock = curve(Backend::Candle);
+        assert_eq!(fast.len(), 12);
+        let rel = rel_diffs(&fast, &stock);
         // The first step sees identical weights: only the order of fp32 sums differs.
         assert!(rel[0] < 1e-4, "first iteration differs by {}", rel[0]);
         // Adam's normalised steps then amplify those last-bit differences a little each
@@ -477,18 +481,7 @@ mod tests {
             return;
         }
         let (fast, stock) = (curve(Backend::Fast), curve(Backend::Candle));
-        let rel: Vec<f32> = fast
-            .iter()
-            .zip(&stock)
-            .map(|(a, b)| {
-                (0..4)
-                    .map(|k| {
-                        let (a, b) = (a[k].unwrap(), b[k].unwrap());
-                        (a - b).abs() / b.abs().max(1e-3)
-                    })
-                    .fold(0.0, f32::max)
-            })
-            .collect();
+        let rel = rel_diffs(&fast, &stock);
         eprintln!("AMX loss curve, relative differences per iteration: {rel:?}");
         assert!(rel[0] < 1e-2, "first iteration differs by {}", rel[0]);
         let mean = rel.iter().sum::<f32>() / rel.len() as f32;

@@ -519,7 +519,8 @@ pub struct Conv3x3 {
     /// Keep the padded input for the backward (training: saves re-padding it there, at the
     /// cost of holding one padded copy of the input until the graph is dropped).
     pub keep_padded: bool,
-    /// Run the forward pass and the input gradient on AMX where the layer is wide enough.
+    /// Run the forward pass, the input gradient and the weight gradient on AMX where the
+    /// layer is wide enough.
     pub amx: bool,
     padded: std::sync::Mutex<Option<super::elementwise::Scratch>>,
 }

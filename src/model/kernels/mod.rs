@@ -77,8 +77,9 @@ pub enum ConvPath {
     Auto,
     /// The AVX-512 direct kernel (falls back to `Gemm` where AVX-512 is missing).
     Direct,
-    /// The direct kernel with its forward pass and input gradient on AMX in bf16 (fp32
-    /// accumulation) where a layer is wide enough ([`amx::takes`]); `Direct` elsewhere.
+    /// The direct kernel with its forward pass, input gradient and weight gradient on AMX in
+    /// bf16 (fp32 sums) where a layer is wide enough (`amx::takes`, `amx::takes_dw`);
+    /// `Direct` elsewhere.
     Amx,
     /// im2col + gemm.
     Gemm,
