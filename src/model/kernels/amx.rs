@@ -1,6 +1,6 @@
 //! The 3x3 convolution on Intel AMX, bf16 factors and fp32 sums: the forward pass (and so
 //! the input gradient, the same kernel on the output gradient) and the weight gradient
-//! ([`dw`], below).
+//! (`dw`, below).
 //!
 //! Why: on this machine one core's fp32 FMA ceiling is about 150-200 GFLOP/s and the direct
 //! kernel already runs at 0.8 of it; AMX's `tdpbf16ps` peaks at about 2.6 TFLOP/s per core
