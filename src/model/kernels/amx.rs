@@ -22,7 +22,7 @@
 //! the tests check exactly that bound, and `BENCHMARKS.md` shows a training run's loss
 //! curve with and without AMX. `NEEDLE_AMX=0` turns it off.
 
-use super::direct::{chunks, positions, Dims, Pos};
+use super::tiling::{avx512_available, chunks, positions, Dims, Pos};
 use super::{par_for, SyncPtr};
 use candle_core::{bail, Result};
 
@@ -136,7 +136,7 @@ fn to_pairs(xp: &[f32], b: usize, ci: usize, plane: usize) -> (Vec<u32>, usize) 
 /// dst[q] = bf16(a[q]) | bf16(b[q]) << 16.
 fn pack_rows(dst: &mut [u32], a: &[f32], b: Option<&[f32]>) {
     #[cfg(target_arch = "x86_64")]
-    if super::direct::avx512_available() {
+    if avx512_available() {
         // SAFETY: AVX-512F detected; the slices have equal lengths (checked inside).
         unsafe { simd::pack_rows(dst, a, b) };
         return;

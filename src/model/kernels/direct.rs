@@ -18,73 +18,10 @@
 //!   the activation mask (read off the output) is applied in that same pass.
 
 use super::elementwise::pad_planes;
-use super::{cpu_slice, par_for, par_parts, tensor_from, threads, with_data, SyncPtr};
+pub use super::tiling::avx512_available;
+use super::tiling::{chunks, positions, Dims, Pos};
+use super::{cpu_slice, par_for, par_parts, tensor_from, with_data, SyncPtr};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
-
-/// Whether the CPU has AVX-512F (checked once by std's cached detection).
-pub fn avx512_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Floats of input+output rows one work chunk should touch (≈1 MiB, half a core's L2).
-const CHUNK_FLOATS: usize = 1 << 18;
-
-/// One vector position: offset of its first pixel in the padded plane (`pin`, row y at
-/// y·wp + x) and in the unpadded output plane (`pout`), and its lane mask.
-#[derive(Clone, Copy, Default)]
-pub(super) struct Pos {
-    pub(super) pin: usize,
-    pub(super) pout: usize,
-    pub(super) mask: u16,
-}
-
-/// The vector positions of rows `rows` of an h x w image (padded row stride wp).
-pub(super) fn positions(w: usize, wp: usize, rows: std::ops::Range<usize>) -> Vec<Pos> {
-    let nxv = w.div_ceil(16);
-    let mut v = Vec::with_capacity(rows.len() * nxv);
-    for y in rows {
-        for xv in 0..nxv {
-            let x0 = xv * 16;
-            let lanes = (w - x0).min(16);
-            v.push(Pos {
-                pin: y * wp + x0,
-                pout: y * w + x0,
-                mask: if lanes == 16 {
-                    u16::MAX
-                } else {
-                    (1u16 << lanes) - 1
-                },
-            });
-        }
-    }
-    v
-}
-
-/// Work chunks: (image, row range), rows sized to `CHUNK_FLOATS`, and at least 4 per thread.
-pub(super) fn chunks(b: usize, h: usize, per_row: usize) -> Vec<(usize, std::ops::Range<usize>)> {
-    let mut rows = (CHUNK_FLOATS / per_row.max(1)).clamp(1, h.max(1));
-    let want = 4 * threads();
-    while rows > 1 && b * h.div_ceil(rows) < want {
-        rows = rows.div_ceil(2);
-    }
-    let mut v = Vec::new();
-    for bi in 0..b {
-        let mut y = 0;
-        while y < h {
-            let e = (y + rows).min(h);
-            v.push((bi, y..e));
-            y = e;
-        }
-    }
-    v
-}
 
 /// The output-channel blocks of the forward kernel: (first channel, channels, kernel CB).
 fn fwd_blocks(co: usize) -> Vec<(usize, usize, usize)> {
@@ -115,25 +52,6 @@ fn pack_block(wt: &[f32], ci: usize, c0: usize, n: usize, cb: usize) -> Vec<f32>
         }
     }
     p
-}
-
-/// Shapes of one direct convolution: `b` images, `ci` → `co` channels, h x w.
-#[derive(Clone, Copy)]
-pub(super) struct Dims {
-    pub(super) b: usize,
-    pub(super) ci: usize,
-    pub(super) co: usize,
-    pub(super) h: usize,
-    pub(super) w: usize,
-}
-
-impl Dims {
-    pub(super) fn wp(&self) -> usize {
-        self.w + 2
-    }
-    pub(super) fn plane_in(&self) -> usize {
-        (self.h + 2) * self.wp()
-    }
 }
 
 /// out[b][co] = conv3x3(xp[b], wt) (+ bias, + leaky ReLU). `xp` is the padded input

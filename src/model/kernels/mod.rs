@@ -22,6 +22,8 @@
 //!   (measured 3.5x faster than im2col+GEMM at 8→8 on 192x256).
 //! - [`amx`]: the direct 3x3 convolution's forward pass and input gradient on Intel AMX
 //!   (bf16 products, fp32 sums), where the CPU has it.
+//! - `tiling`: the 3x3 convolution's shapes, vector positions and work chunks, which
+//!   `direct` and `amx` share (so that `amx` does not import `direct`).
 //! - [`reference`](mod@reference): the same ops built from candle's stock ops (the baseline and test oracle).
 //! - [`bench`](mod@bench): [`bench::bench_stack`], [`bench::bench_conv_layers`],
 //!   [`bench::matmul_ceiling_gflops`].
@@ -37,6 +39,7 @@ pub mod gemm_conv;
 pub mod reference;
 #[cfg(test)]
 mod tests;
+mod tiling;
 
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Storage, Tensor};
 
