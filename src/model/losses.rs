@@ -176,7 +176,7 @@ pub fn vector_spread_loss(v: &Tensor, classes: &[u32]) -> Result<Tensor> {
     if classes.len() != b {
         bail!("{} classes for {b} vectors", classes.len())
     }
-    let n = super::net::l2_normalize(v)?;
+    let n = super::ops::l2_normalize(v)?;
     let cos = n.matmul(&n.t()?)?;
     let d = (acos(&cos)? / std::f64::consts::PI)?;
     let same: Vec<f32> = classes

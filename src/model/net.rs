@@ -31,7 +31,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
 
 use super::losses::min_max_normalize;
-use super::ops;
+use super::ops::{self, l2_normalize};
 use super::preset::{Channels, GateNorm, ModelConfig, BELIEF_CHANNEL, OUTPUT_CHANNELS};
 use super::{invalid, ModelError};
 use crate::domain::Rng;
@@ -490,12 +490,6 @@ fn centre_pool(x: &Tensor, diameter: f32) -> candle_core::Result<Tensor> {
     wts.iter_mut().for_each(|v| *v /= total);
     let k = Tensor::from_vec(wts, (1, 1, h, w), x.device())?.to_dtype(x.dtype())?;
     x.broadcast_mul(&k)?.sum((2, 3))?.reshape(((), c))
-}
-
-/// Row-wise L2 normalisation of `[B, V]`, safe for a zero row.
-pub fn l2_normalize(v: &Tensor) -> candle_core::Result<Tensor> {
-    let n = (v.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
-    v.broadcast_div(&n)
 }
 
 /// A TF-SAME transposed conv with kernel k = 2·stride to a given (H, W): candle's padding

@@ -238,6 +238,14 @@ pub fn dropout(x: &Tensor, p: f32, rng: &mut Rng) -> Result<Tensor> {
     x.mul(&mask)
 }
 
+/// Row-wise L2 normalisation of `[B, V]`, safe for a zero row. Stock candle ops (cheap);
+/// here because the network (its needle vector and similarity gate) and the losses (Task 4's
+/// angles) both take it, and neither should import the other.
+pub fn l2_normalize(v: &Tensor) -> Result<Tensor> {
+    let n = (v.sqr()?.sum_keepdim(1)? + 1e-12)?.sqrt()?;
+    v.broadcast_div(&n)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
