@@ -44,6 +44,43 @@ pub fn class_color(class: ClassId) -> [u8; 3] {
     [(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]
 }
 
+/// A class's colour by its store id (store ids count from 1, the palette from 0): the one
+/// mapping the terminal app, the web page and the pictures share.
+pub fn store_class_color(class_id: i64) -> [u8; 3] {
+    class_color(ClassId(
+        class_id.saturating_sub(1).clamp(0, u32::MAX as i64) as u32,
+    ))
+}
+
+/// `rgb` with a belief map (`size` = (w, h), row-major, 0..1) blended in `color`: alpha is
+/// the belief times 0.6, so the image stays readable under a sure answer. A map of another
+/// size than the image is sampled at the nearest cell; a malformed map (its length is not
+/// w · h) leaves the image as it is; NaN counts as 0.
+pub fn tint(rgb: &RgbImage, belief: &[f32], size: (usize, usize), color: [u8; 3]) -> RgbImage {
+    let mut out = rgb.clone();
+    let (mw, mh) = size;
+    let (w, h) = rgb.dimensions();
+    if mw == 0 || mh == 0 || belief.len() != mw * mh || w == 0 || h == 0 {
+        return out;
+    }
+    for (x, y, p) in out.enumerate_pixels_mut() {
+        let bx = ((x as usize * mw) / w as usize).min(mw - 1);
+        let by = ((y as usize * mh) / h as usize).min(mh - 1);
+        let a = belief[by * mw + bx];
+        let a = if a.is_finite() {
+            a.clamp(0.0, 1.0) * 0.6
+        } else {
+            0.0
+        };
+        if a > 0.0 {
+            for (v, &c) in p.0.iter_mut().zip(&color) {
+                *v = (*v as f32 * (1.0 - a) + c as f32 * a).round() as u8;
+            }
+        }
+    }
+    out
+}
+
 /// Each circle's outline in its class colour over a thin dark halo (readable on any
 /// table), and a cross at the pickup point. Circles partly or wholly outside the image are
 /// clipped; circles with non-finite values are skipped.
@@ -94,6 +131,25 @@ pub fn draw_circles(img: &mut RgbImage, circles: &[Circle]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tint_blends_where_the_belief_is() {
+        let img = RgbImage::from_pixel(4, 2, image::Rgb([0, 0, 0]));
+        let out = tint(&img, &[1.0, 0.0], (2, 1), [100, 200, 250]);
+        assert_eq!(out.get_pixel(0, 0).0, [60, 120, 150]);
+        assert_eq!(out.get_pixel(3, 1).0, [0, 0, 0]);
+        // A map of the wrong size changes nothing.
+        assert_eq!(tint(&img, &[1.0], (2, 1), [9, 9, 9]), img);
+    }
+
+    #[test]
+    fn store_ids_count_from_one() {
+        assert_eq!(store_class_color(1), class_color(ClassId(0)));
+        assert_eq!(store_class_color(14), class_color(ClassId(13)));
+        // Ids that no store gives (0, negative) take the first colour rather than panic.
+        assert_eq!(store_class_color(0), class_color(ClassId(0)));
+        assert_eq!(store_class_color(-5), class_color(ClassId(0)));
+    }
 
     #[test]
     fn colours_are_distinct_and_stable() {

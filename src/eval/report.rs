@@ -603,24 +603,9 @@ pub fn curves_png(path: &Path, points: &[CurvePoint], title: &str) -> Result<(),
     save_rgb(path, w, h, buf)
 }
 
-/// The haystack with the belief map tinted on it (red, alpha = belief · 0.6).
+/// The haystack with the belief map tinted on it (alpha = belief · 0.6; `data::draw::tint`).
 pub fn tinted(rgb: &RgbImage, map: &Map, color: [u8; 3]) -> RgbImage {
-    let mut out = rgb.clone();
-    if map.width as u32 != rgb.width() || map.height as u32 != rgb.height() {
-        return out;
-    }
-    for (i, p) in out.pixels_mut().enumerate() {
-        let a = map.data.get(i).copied().unwrap_or(0.0);
-        let a = if a.is_finite() {
-            a.clamp(0.0, 1.0) * 0.6
-        } else {
-            0.0
-        };
-        for (v, &c) in p.0.iter_mut().zip(&color) {
-            *v = (*v as f32 * (1.0 - a) + c as f32 * a).round() as u8;
-        }
-    }
-    out
+    crate::data::draw::tint(rgb, &map.data, (map.width, map.height), color)
 }
 
 /// Draws crosses (and a ring around the first one, the best) onto an image with plotters.
@@ -863,7 +848,7 @@ mod tests {
         let t = tinted(&img, &m, [255, 0, 0]);
         assert_eq!(t.get_pixel(0, 0).0[0], 153);
         assert_eq!(t.get_pixel(1, 0).0[0], 0);
-        // a map of the wrong size leaves the image alone
+        // an empty map leaves the image alone
         assert_eq!(tinted(&img, &Map::zeros(3, 3), [255, 0, 0]), img);
         draw_points(&mut img, &[(10.0, 5.0), (50.0, 50.0)], 3).unwrap();
         let lit = (6..15).flat_map(|x| (1..10).map(move |y| (x, y)));

@@ -706,11 +706,11 @@ impl App {
             return;
         };
         let pic = match self.shown_detection() {
-            Some(d) => picture::tint(
+            Some(d) => crate::data::draw::tint(
                 &r.frame.rgb,
                 &d.belief,
                 d.belief_size,
-                picture::class_rgb(d.class_id),
+                crate::data::draw::store_class_color(d.class_id),
             ),
             None => r.frame.rgb.clone(),
         };
@@ -991,7 +991,7 @@ impl App {
         if self.screen != Screen::Labels {
             return;
         }
-        let area = super::ui::labels_image_area(ratatui::layout::Rect::new(
+        let area = super::layout::labels_image_area(ratatui::layout::Rect::new(
             0,
             0,
             self.size.0,

@@ -7,6 +7,7 @@
 //! - [`app`]: the state and `App::update(Action) -> Vec<Effect>`, the one place it changes;
 //! - [`keys`]: terminal events to actions;
 //! - [`ui`]: drawing, which only reads the app; [`picture`]: pixels and half blocks;
+//!   [`layout`]: where the screen's parts are, which drawing and clicks share;
 //! - this file: the terminal (raw mode, alternate screen, restored on exit and on panic) and
 //!   the loop, which carries out effects as tasks on the runtime and feeds their answers,
 //!   the engine's events and the camera's newest result back as messages.
@@ -17,6 +18,7 @@
 
 pub mod app;
 pub mod keys;
+pub mod layout;
 pub mod picture;
 pub mod ui;
 

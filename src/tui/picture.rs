@@ -1,4 +1,4 @@
-//! Pixels for the terminal: the belief tint, boxes, rings and crosses drawn onto small
+//! Pixels for the terminal: boxes, rings and crosses drawn onto small
 //! images, the fit of an image into a block of cells, and the true-colour half-block widget
 //! (one cell = two pixels: the upper one as the foreground of `▀`, the lower as background)
 //! that works in every terminal, over SSH too. Pure functions: no terminal IO.
@@ -9,46 +9,11 @@ use ratatui::layout::Rect;
 use ratatui::style::Color;
 use ratatui::widgets::Widget;
 
-use crate::data::draw::class_color;
-use crate::domain::ClassId;
-
-/// A class's colour by its store id (the same palette as the other front ends' drawings).
-pub fn class_rgb(class_id: i64) -> [u8; 3] {
-    class_color(ClassId(
-        class_id.saturating_sub(1).clamp(0, u32::MAX as i64) as u32,
-    ))
-}
+use crate::data::draw::store_class_color;
 
 pub fn class_color_term(class_id: i64) -> Color {
-    let [r, g, b] = class_rgb(class_id);
+    let [r, g, b] = store_class_color(class_id);
     Color::Rgb(r, g, b)
-}
-
-/// The frame with `belief` (`mw × mh`, row-major, 0..1) blended in `color` (60 % at full
-/// belief). A malformed map leaves the frame as it is.
-pub fn tint(rgb: &RgbImage, belief: &[f32], size: (usize, usize), color: [u8; 3]) -> RgbImage {
-    let mut out = rgb.clone();
-    let (mw, mh) = size;
-    let (w, h) = rgb.dimensions();
-    if mw == 0 || mh == 0 || belief.len() != mw * mh || w == 0 || h == 0 {
-        return out;
-    }
-    for (x, y, p) in out.enumerate_pixels_mut() {
-        let bx = ((x as usize * mw) / w as usize).min(mw - 1);
-        let by = ((y as usize * mh) / h as usize).min(mh - 1);
-        let a = belief[by * mw + bx];
-        let a = if a.is_finite() {
-            a.clamp(0.0, 1.0) * 0.6
-        } else {
-            0.0
-        };
-        if a > 0.0 {
-            for (v, &c) in p.0.iter_mut().zip(&color) {
-                *v = (*v as f32 * (1.0 - a) + c as f32 * a).round() as u8;
-            }
-        }
-    }
-    out
 }
 
 /// The pixel size of an image of `w × h` shown in `cols × rows` cells with half blocks
@@ -181,16 +146,6 @@ mod tests {
         let (w, h) = fit(200, 60, 320, 240);
         assert!(w <= 200 && h <= 120);
         assert!((w as f64 / h as f64 - 4.0 / 3.0).abs() < 0.05);
-    }
-
-    #[test]
-    fn tint_blends_where_the_belief_is() {
-        let img = RgbImage::from_pixel(4, 2, Rgb([0, 0, 0]));
-        let out = tint(&img, &[1.0, 0.0], (2, 1), [100, 200, 250]);
-        assert_eq!(out.get_pixel(0, 0).0, [60, 120, 150]);
-        assert_eq!(out.get_pixel(3, 1).0, [0, 0, 0]);
-        // A map of the wrong size changes nothing.
-        assert_eq!(tint(&img, &[1.0], (2, 1), [9, 9, 9]), img);
     }
 
     #[test]

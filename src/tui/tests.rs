@@ -13,7 +13,7 @@ use ratatui::Terminal;
 
 use super::app::*;
 use super::ui::{self, Graphics};
-use super::{keys, Runner};
+use super::{keys, layout, Runner};
 use crate::data::Frame;
 use crate::engine::live::LiveStats;
 use crate::engine::{
@@ -616,7 +616,7 @@ fn leaving_a_frame_with_edits_asks_twice() {
 #[test]
 fn a_click_selects_the_nearest_circle() {
     let mut a = editing_app();
-    let area = ui::labels_image_area(ratatui::layout::Rect::new(0, 0, 80, 24));
+    let area = layout::labels_image_area(ratatui::layout::Rect::new(0, 0, 80, 24));
     let (pw, ph) = super::picture::fit(area.width, area.height, 160, 120);
     let at = super::picture::placement(area, pw, ph);
     // The second circle, at (100, 80) in the frame.

@@ -21,7 +21,9 @@ use ratatui_image::protocol::StatefulProtocol;
 use ratatui_image::StatefulImage;
 
 use super::app::{keys, App, BoxMode, Level, Screen, GLOBAL_KEYS};
-use super::picture::{self, class_color_term, class_rgb, HalfBlocks};
+use super::layout::image_split;
+use super::picture::{self, class_color_term, HalfBlocks};
+use crate::data::draw::store_class_color;
 use crate::store::{LabelState, ModelRow, ModelState};
 
 /// How the live picture reaches the terminal: half blocks (anywhere), or a graphics
@@ -57,39 +59,6 @@ impl Graphics {
             _ => "half blocks",
         }
     }
-}
-
-const SIDE: u16 = 30;
-
-/// The body of the screen, below the top bar and above the status and help lines.
-pub fn body_area(full: Rect) -> Rect {
-    let [_, body, _, _] = Layout::vertical([
-        Constraint::Length(1),
-        Constraint::Min(0),
-        Constraint::Length(1),
-        Constraint::Length(1),
-    ])
-    .areas(full);
-    body
-}
-
-/// The split of an image screen: the picture's bordered block and the side panel.
-fn image_split(body: Rect) -> (Rect, Rect) {
-    let side = if body.width >= 60 {
-        SIDE
-    } else {
-        body.width / 3
-    };
-    let [img, side] =
-        Layout::horizontal([Constraint::Min(10), Constraint::Length(side)]).areas(body);
-    (img, side)
-}
-
-/// The cells the labels screen draws its frame in (inside the border): clicks map through
-/// it, so `update` and `draw` agree.
-pub fn labels_image_area(full: Rect) -> Rect {
-    let (img, _) = image_split(body_area(full));
-    Block::bordered().inner(img)
 }
 
 pub fn draw(f: &mut Frame, app: &App, gfx: &mut Graphics) {
@@ -582,14 +551,14 @@ fn draw_labels(f: &mut Frame, app: &App, body: Rect) {
                     c.x * sx,
                     c.y * sy,
                     (c.radius * sx).max(1.0),
-                    class_rgb(c.class_id),
+                    store_class_color(c.class_id),
                 );
             }
         }
         if let Some(c) = e.selected.and_then(|i| e.circles.get(i)) {
             let (x, y, r) = (c.x * sx, c.y * sy, (c.radius * sx).max(1.0));
             picture::ring(&mut s, x, y, r, [255, 255, 255]);
-            picture::ring(&mut s, x, y, r + 1.0, class_rgb(c.class_id));
+            picture::ring(&mut s, x, y, r + 1.0, store_class_color(c.class_id));
             picture::cross(&mut s, x, y, 1, [255, 255, 255]);
         }
         f.render_widget(HalfBlocks(&s), inner);
