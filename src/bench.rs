@@ -205,15 +205,27 @@ pub fn run(
         &built.varmap,
         &crate::model::weights::to_safetensors(&outcome.varmap)?,
     )?;
-    let needle = rand_input(&mut rng)?;
-    let vector = built.net.needle_vector(&needle, None)?;
-    let frame = rand_input(&mut rng)?;
-    let _ = built.net.segment(&frame, Some(&vector), None)?;
+    // Inference as every caller runs it (`infer`): a needle's prototype once, then the
+    // haystack's map for it, frame after frame.
+    let model = crate::infer::Model::unsaved(&built.net, device);
+    let rand_frame = |rng: &mut Rng| crate::data::Frame {
+        rgb: image::RgbImage::from_fn(w as u32, h as u32, |_, _| {
+            image::Rgb([
+                rng.below(256) as u8,
+                rng.below(256) as u8,
+                rng.below(256) as u8,
+            ])
+        }),
+        depth: (channels == Channels::Rgbd)
+            .then(|| (0..w * h).map(|_| 400 + rng.below(400) as u16).collect()),
+    };
+    let proto = model.prototype(&rand_frame(&mut rng), None)?;
+    let frame = model.input(&rand_frame(&mut rng))?;
+    let _ = model.maps(&[&frame], &[&proto])?;
     let mut infer = Vec::new();
     for _ in 0..infer_frames.max(1) {
         let t = std::time::Instant::now();
-        let m = built.net.segment(&frame, Some(&vector), None)?;
-        let _ = m.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        let _ = model.maps(&[&frame], &[&proto])?;
         infer.push(t.elapsed().as_secs_f64());
     }
     let macs = macs(preset, channels);

@@ -127,11 +127,12 @@ impl Built {
     }
 }
 
+/// A model file's network, loaded and checked. `infer::Model` is what inference uses; this
+/// is the file layer's part of it.
 pub struct LoadedModel {
     pub net: OneShotNet,
     pub varmap: VarMap,
     pub card: ModelCard,
-    pub path: PathBuf,
 }
 
 pub fn now_ms() -> i64 {
@@ -168,13 +169,16 @@ pub fn read_card(path: &Path) -> Result<ModelCard, ModelFileError> {
     let text = std::fs::read(&cp).map_err(|e| {
         ModelFileError::Io(format!("cannot read the model card {}: {e}", cp.display()))
     })?;
-    let card: ModelCard = serde_json::from_slice(&text).map_err(|e| {
-        ModelFileError::Invalid(format!("{} is not a needle model card: {e}", cp.display()))
-    })?;
+    parse_card(&text, &cp.display().to_string())
+}
+
+/// A card from its JSON; `name` says which in messages.
+pub fn parse_card(text: &[u8], name: &str) -> Result<ModelCard, ModelFileError> {
+    let card: ModelCard = serde_json::from_slice(text)
+        .map_err(|e| ModelFileError::Invalid(format!("{name} is not a needle model card: {e}")))?;
     if card.format != CARD_FORMAT {
         return Err(ModelFileError::Invalid(format!(
-            "{} is not a needle model card",
-            cp.display()
+            "{name} is not a needle model card"
         )));
     }
     Ok(card)
@@ -187,20 +191,34 @@ pub fn load(path: &Path, device: &Device) -> Result<LoadedModel, ModelFileError>
     let bytes = std::fs::read(path).map_err(|e| {
         ModelFileError::Io(format!("cannot read the model {}: {e}", path.display()))
     })?;
-    if sha256_hex(&bytes) != card.sha256 {
+    from_bytes(card, &bytes, device, &path.display().to_string())
+}
+
+/// The weights' sha256 is the card's; `name` says which model in the message.
+pub fn verify(card: &ModelCard, weights: &[u8], name: &str) -> Result<(), ModelFileError> {
+    if sha256_hex(weights) != card.sha256 {
         return Err(ModelFileError::Invalid(format!(
-            "the model {} is corrupt (its sha256 does not match its card)",
-            path.display()
+            "the model {name} is corrupt (its sha256 does not match its card)"
         )));
     }
-    let built = build(&card.config, device)
-        .map_err(|e| ModelFileError::Invalid(format!("{}: {e}", path.display())))?;
-    weights::load_safetensors(&built.varmap, &bytes)
-        .map_err(|e| ModelFileError::Invalid(format!("{}: {e}", path.display())))?;
+    Ok(())
+}
+
+/// [`load`] from bytes already in memory (the bundled model): the same checks.
+pub fn from_bytes(
+    card: ModelCard,
+    weights: &[u8],
+    device: &Device,
+    name: &str,
+) -> Result<LoadedModel, ModelFileError> {
+    verify(&card, weights, name)?;
+    let built =
+        build(&card.config, device).map_err(|e| ModelFileError::Invalid(format!("{name}: {e}")))?;
+    weights::load_safetensors(&built.varmap, weights)
+        .map_err(|e| ModelFileError::Invalid(format!("{name}: {e}")))?;
     Ok(LoadedModel {
         net: built.net,
         varmap: built.varmap,
         card,
-        path: path.to_path_buf(),
     })
 }

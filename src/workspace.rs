@@ -29,6 +29,9 @@ pub struct Workspace {
     pub root: PathBuf,
 }
 
+/// The store's file in the home.
+pub const DB_FILE: &str = "needle.db";
+
 /// The lock file in a run folder, held while a process trains there.
 pub const RUN_LOCK: &str = ".lock";
 
@@ -67,8 +70,13 @@ impl Workspace {
         Ok(Store::open(&self.db_path()).await?)
     }
 
+    /// Whether `root` already holds a workspace store (opening one creates it).
+    pub fn has_store(root: &Path) -> bool {
+        root.join(DB_FILE).exists()
+    }
+
     pub fn db_path(&self) -> PathBuf {
-        self.root.join("needle.db")
+        self.root.join(DB_FILE)
     }
 
     /// Content-addressed image files: `images/ab/abcdef....png`.

@@ -16,19 +16,22 @@ use candle_core::Device;
 use needle::data::synth::{render_scene, SynthConfig};
 use needle::data::Frame;
 use needle::engine::{
-    register_file, CrashPoint, Engine, EngineEvent, EngineOptions, FolderSource, FrameSource,
-    JobEnd, PrototypeImage, SequenceSource, SynthSource, TrainOptions,
+    CrashPoint, Engine, EngineEvent, EngineOptions, FolderSource, FrameSource, JobEnd,
+    PrototypeImage, SequenceSource, SynthSource,
 };
+use needle::infer::BundledModel;
 use needle::model::net::init_weights;
 use needle::model::preset::{Channels, ModelConfig, Preset};
+use needle::model::Weighting;
 use needle::modelfile::{self, ModelCard};
 use needle::store::{ModelState, Origin, RunStatus};
+use needle::train::{register_file, TrainSettings};
 
 use common::*;
 
 fn opts() -> EngineOptions {
     EngineOptions {
-        bundled_model: None,
+        bundled_model: BundledModel::Off,
         default_preset: "tiny".into(),
         ..Default::default()
     }
@@ -206,11 +209,11 @@ async fn a_training_job_broadcasts_progress_can_be_cancelled_resumed_and_gated()
     import_fixture(tmp.path());
     let e = Engine::open(tmp.path(), opts()).await.unwrap();
     let (mut rx1, mut rx2) = (e.subscribe(), e.subscribe());
-    let train = TrainOptions {
+    let train = TrainSettings {
         iterations: 8,
         checkpoint_every: 4,
         lr: Some(0.002),
-        weighting: "equal".into(),
+        weighting: Weighting::Equal,
         ..Default::default()
     };
     let run = e.start_training(train.clone(), Origin::Tui).await.unwrap();
@@ -259,7 +262,7 @@ async fn a_training_job_broadcasts_progress_can_be_cancelled_resumed_and_gated()
     let mut rx = e.subscribe();
     let run2 = e
         .start_training(
-            TrainOptions {
+            TrainSettings {
                 iterations: 400,
                 ..train.clone()
             },

@@ -7,7 +7,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::{assert_clean_failure, fixture, needle, stdout};
+use common::{assert_clean_failure, fixture, needle, needle_in, stdout};
 
 /// One home with a tiny model trained for 5 iterations on the fixture, shared by the tests.
 fn home() -> &'static Path {
@@ -204,9 +204,10 @@ fn segment_bad_inputs_are_one_line_and_exit_2() {
         ],
     );
     assert_clean_failure(&o, 2, "nonexistent.png");
-    // No model anywhere: a fresh home (and no bundled model in the test's folder).
+    // No model anywhere: a fresh home, the bundled model switched off.
     let fresh = tmp.path().join("fresh");
-    let o = needle(
+    let o = needle_in(
+        tmp.path(),
         &fresh,
         &[
             "segment",
@@ -215,17 +216,10 @@ fn segment_bad_inputs_are_one_line_and_exit_2() {
             "--haystack",
             h.to_str().unwrap(),
         ],
+        &[("NEEDLE_BUNDLED", "off")],
     );
-    if !Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("datasets/bundled/model.safetensors")
-        .exists()
-    {
-        assert_clean_failure(&o, 2, "no model");
-        assert!(
-            !fresh.join("needle.db").exists(),
-            "segment must not create a workspace"
-        );
-    }
+    assert_clean_failure(&o, 2, "no model");
+    assert!(!fresh.exists(), "segment must not create a workspace");
     let o = needle(
         home(),
         &[
@@ -360,7 +354,8 @@ fn eval_json_report_and_bad_holdouts() {
     );
     assert_clean_failure(&o, 2, "no registered model");
     assert!(stdout(&o).contains("missing (78)"), "{}", stdout(&o));
-    let o = needle(
+    let o = needle_in(
+        tmp.path(),
         &tmp.path().join("fresh"),
         &[
             "eval",
@@ -369,22 +364,20 @@ fn eval_json_report_and_bad_holdouts() {
             "--holdout",
             "Axis,Bearing",
         ],
+        &[("NEEDLE_BUNDLED", "off")],
     );
-    if !Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("datasets/bundled/model.safetensors")
-        .exists()
-    {
-        assert_clean_failure(&o, 2, "no model");
-    }
+    assert_clean_failure(&o, 2, "no model");
 }
 
 #[test]
 fn a_fresh_machine_segments_with_the_bundled_model() {
-    // An empty home and no --model: the bundled model answers, and no workspace is made.
+    // An empty home and no --model: the bundled model (built into the binary) answers from
+    // any folder, and no workspace is made.
     let tmp = tempfile::tempdir().unwrap();
     let empty = tmp.path().join("nothing-here");
     let (n, h) = pair();
-    let o = needle(
+    let o = needle_in(
+        tmp.path(),
         &empty,
         &[
             "segment",
@@ -394,6 +387,7 @@ fn a_fresh_machine_segments_with_the_bundled_model() {
             h.to_str().unwrap(),
             "--json",
         ],
+        &[],
     );
     assert!(o.status.success(), "{}", common::stderr(&o));
     let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();

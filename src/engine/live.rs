@@ -1,7 +1,8 @@
 //! Live segmentation: a source thread polls a [`FrameSource`] into a single-slot mailbox
 //! (a newer frame replaces one not yet taken, so slow inference never queues stale
 //! frames), and an inference thread segments the newest frame and publishes the result on
-//! a `watch` channel (subscribers always see the latest answer, never a backlog).
+//! a `watch` channel (subscribers always see the latest answer, never a backlog). The
+//! shared camera ([`Engine::start_camera`]) is one such loop that the engine keeps.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -143,10 +144,58 @@ impl Drop for LiveHandle {
     }
 }
 
+/// The shared camera's state: the one live loop every front end reads, when started.
+#[derive(Default)]
+pub(super) struct Camera {
+    slot: Mutex<Option<Arc<LiveHandle>>>,
+}
+
 /// How long a thread waits before it looks at the stop flag again.
 const TICK: Duration = Duration::from_millis(50);
 
 impl Engine {
+    /// Starts the shared camera: the one live loop whose frames and results the terminal
+    /// app, the web page and the robot API all read. A camera already running is stopped
+    /// first (its threads end when the last reader drops its handle).
+    pub fn start_camera(
+        &self,
+        source: Box<dyn FrameSource>,
+        class_ids: Vec<i64>,
+    ) -> Result<Arc<LiveHandle>> {
+        let live = Arc::new(self.start_live(source, class_ids)?);
+        let old = self
+            .inner
+            .camera
+            .slot
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .replace(live.clone());
+        drop(old);
+        Ok(live)
+    }
+
+    /// The shared camera, when one was started.
+    pub fn camera(&self) -> Option<Arc<LiveHandle>> {
+        self.inner
+            .camera
+            .slot
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// Stops the shared camera (at shutdown).
+    pub fn stop_camera(&self) {
+        let old = self
+            .inner
+            .camera
+            .slot
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        drop(old);
+    }
+
     /// Starts live segmentation of `source` for the given classes (empty = all with a
     /// prototype), on two threads of its own.
     pub fn start_live(

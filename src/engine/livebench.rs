@@ -14,10 +14,12 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::{CropBox, Engine, EngineOptions, PrototypeImage, Result, SynthSource, TrainOptions};
+use super::{CropBox, Engine, EngineOptions, PrototypeImage, Result, SynthSource};
 use crate::data::synth::{render_scene, SynthConfig};
 use crate::data::Frame;
+use crate::infer::BundledModel;
 use crate::store::Origin;
+use crate::train::TrainSettings;
 
 /// One phase of the benchmark.
 #[derive(Debug, Clone, Serialize)]
@@ -92,22 +94,23 @@ fn needle_of(cfg: &SynthConfig, class: &str) -> Option<(Frame, CropBox)> {
     })
 }
 
-/// Runs the benchmark in `home` (which should be empty: it becomes a workspace) with the
-/// model file `model` as the bundled model; `fixture` (a needle dataset) gives the training
-/// job its labels. Each phase runs `seconds`.
+/// Runs the benchmark in `home` (which should be empty: it becomes a workspace) with
+/// `model` as the bundled model; `fixture` (a needle dataset) gives the training job its
+/// labels. Each phase runs `seconds`.
 pub async fn live_bench(
     home: &Path,
-    model: &Path,
+    model: BundledModel,
     fixture: &Path,
     seconds: f64,
 ) -> Result<LiveBench> {
+    let described = model.describe();
     let opts = EngineOptions {
-        bundled_model: Some(model.to_path_buf()),
+        bundled_model: model,
         ..Default::default()
     };
     let engine = Engine::open(home, opts).await?;
     let active = engine.active().ok_or(super::EngineError::NoModel)?;
-    let preset = active.model.card.config.preset.name.clone();
+    let preset = active.model.config().preset.name.clone();
     let cam = SynthSource::demo();
     let frame = (cam.config().width, cam.config().height);
     let (needle, crop) = needle_of(cam.config(), "M20").ok_or_else(|| {
@@ -148,7 +151,7 @@ pub async fn live_bench(
         .await?;
     let run = engine
         .start_training(
-            TrainOptions {
+            TrainSettings {
                 iterations: 1_000_000,
                 checkpoint_every: 1_000_000,
                 ..Default::default()
@@ -176,7 +179,7 @@ pub async fn live_bench(
     engine.stop_camera();
     drop(live);
     Ok(LiveBench {
-        model: model.display().to_string(),
+        model: described,
         preset,
         frame,
         phases,

@@ -1,9 +1,16 @@
 //! The live engine: the one object that the terminal app, the web page and the robot API
 //! share. It owns the workspace and its store, the device, the active model behind a
-//! lock-free swap, the needle vectors of the prototypes (computed once per model), the live
-//! frame sources, the one background training job, the gate that decides whether a freshly
-//! trained model replaces the active one, and a broadcast of [`EngineEvent`]s that every
-//! front end renders.
+//! lock-free swap, the prototypes and their needle vectors (computed once per model), the
+//! live frame sources, the one background training job, the gate that decides whether a
+//! freshly trained model replaces the active one, and a broadcast of [`EngineEvent`]s that
+//! every front end renders.
+//!
+//! Each concern keeps its state beside its methods: `registry` (the active model, its
+//! swaps and history, promote, rollback, the model at start, pruning), `prototypes` (the
+//! classes' needle images, capture), `segment` (a frame's answer through `infer`, keeping a
+//! frame), [`job`] (the background training job), `gate` (judging a candidate) and
+//! [`live`] (the live loops and the shared camera). This file holds what they share: the
+//! workspace, the store, the options, the events.
 //!
 //! What it must not do:
 //! - run heavy work (inference, training, image decoding, model loading) on the async
@@ -13,8 +20,8 @@
 //!   then changes the store, then swaps the in-memory pointer;
 //! - block readers: a request takes one snapshot of the active model ([`ModelHandle`]) and
 //!   finishes on it, whatever swaps happen meanwhile;
-//! - hold front-end logic, SQL (that is `store`'s) or copies of the training loop (it calls
-//!   [`crate::train::train`]).
+//! - hold front-end logic, SQL (that is `store`'s), inference steps (that is `infer`'s) or
+//!   copies of the training run (it calls [`crate::train::execute_run`]).
 //!
 //! Threads, channels and locks:
 //! - the active model: `ArcSwapOption<ModelHandle>`; readers `load_full()` once per request;
@@ -27,10 +34,11 @@
 //! - live inference: a frame-source thread feeding a single-slot mailbox (the latest frame
 //!   wins) and an inference thread publishing the newest result on a `watch` ([`live`]).
 
-mod instances;
+mod gate;
 pub mod job;
 pub mod live;
 pub mod livebench;
+mod prototypes;
 mod registry;
 mod segment;
 pub mod source;
@@ -38,31 +46,29 @@ pub mod source;
 #[cfg(test)]
 mod tests;
 
-use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicU64;
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime};
 
-use arc_swap::{ArcSwap, ArcSwapOption};
 use candle_core::Device;
 use serde::Serialize;
 use tokio::runtime::Handle;
 use tokio::sync::broadcast;
 
 use crate::data::{DataError, Frame};
+use crate::infer::{BundledModel, InferError};
 use crate::modelfile::ModelFileError;
 use crate::store::{Origin, Store, StoreError};
 use crate::train::{TrainError, TrainEvent};
 use crate::workspace::{Workspace, WorkspaceError};
 
-pub use job::{
-    execute_run, prepare_new_run, prepare_resume, register_file, EvalJudge, GateDecision, JobEnd,
-    Judge, Judgement, RunEnd, TrainData, TrainOptions, ValidationSet,
-};
+pub use crate::infer::CropBox;
+pub use gate::{EvalJudge, GateDecision, Judge, Judgement, ValidationSet};
+pub use job::JobEnd;
 pub use live::{LiveHandle, LiveResult};
+pub use prototypes::{PrototypeImage, PrototypeInfo};
 pub use registry::{ActiveRecord, ModelHandle};
-pub use segment::{CropBox, Detection, Instance, PrototypeImage, PrototypeInfo, Segmentation};
+pub use segment::{Detection, Instance, Segmentation};
 pub use source::{
     from_spec as camera_from_spec, FolderSource, FrameSource, SequenceSource, SourceFrame,
     SynthSource,
@@ -90,7 +96,11 @@ pub enum EngineError {
     #[error("{0}")]
     Data(#[from] DataError),
     #[error("{0}")]
-    Train(#[from] TrainError),
+    Train(TrainError),
+    /// Inference refused the input (no depth for an RGB-D model, a crop outside the frame)
+    /// or failed.
+    #[error("{0}")]
+    Infer(#[from] InferError),
     #[error("{0}")]
     Io(String),
     /// A test hook stopped the operation where a crash would have.
@@ -101,6 +111,18 @@ pub enum EngineError {
 impl From<ModelFileError> for EngineError {
     fn from(e: ModelFileError) -> Self {
         EngineError::Model(e.to_string())
+    }
+}
+
+impl From<TrainError> for EngineError {
+    /// The store's and the workspace's errors stay what they are (a missing row is the
+    /// same "not found" wherever it was met); the rest is training's.
+    fn from(e: TrainError) -> Self {
+        match e {
+            TrainError::Store(e) => EngineError::Store(e),
+            TrainError::Workspace(e) => EngineError::Workspace(e),
+            e => EngineError::Train(e),
+        }
     }
 }
 
@@ -248,7 +270,7 @@ impl CrashPoint {
 pub struct EngineOptions {
     pub device: Device,
     /// The model that serves when the workspace has none that loads.
-    pub bundled_model: Option<PathBuf>,
+    pub bundled_model: BundledModel,
     /// Models kept on disk: the active one and the newest retired ones up to this count;
     /// older retired and rejected files are pruned.
     pub keep_models: usize,
@@ -267,14 +289,11 @@ pub struct EngineOptions {
     pub crash_point: CrashPoint,
 }
 
-/// Where the bundled model lives in the source tree (relative to the working folder).
-pub const BUNDLED_MODEL: &str = "datasets/bundled/model.safetensors";
-
 impl Default for EngineOptions {
     fn default() -> Self {
         Self {
             device: Device::Cpu,
-            bundled_model: Some(PathBuf::from(BUNDLED_MODEL)),
+            bundled_model: BundledModel::Embedded,
             keep_models: 3,
             gate_margin: 0.01,
             validation_seed: 1,
@@ -299,22 +318,22 @@ struct Inner {
     store: Store,
     rt: Handle,
     opts: EngineOptions,
-    model: ArcSwapOption<ModelHandle>,
-    generation: AtomicU64,
-    history: Mutex<Vec<ActiveRecord>>,
-    prototypes: ArcSwap<HashMap<i64, Arc<segment::Prototype>>>,
-    prototypes_write: tokio::sync::Mutex<()>,
-    swap_lock: tokio::sync::Mutex<()>,
-    job: Mutex<Option<job::Job>>,
-    judge: Arc<dyn Judge>,
+    /// The active model, its swaps and history (`registry`).
+    models: registry::Registry,
+    /// The classes' needle images (`prototypes`).
+    prototypes: prototypes::Prototypes,
+    /// The one background training job (`job`).
+    jobs: job::Jobs,
+    /// Who judges a candidate (`gate`).
+    gate: gate::Gate,
+    /// The shared camera (`live`).
+    camera: live::Camera,
     events: broadcast::Sender<EngineEvent>,
     /// What happened while opening (before anyone could subscribe): load failures,
     /// fallbacks, "no model", recovery.
     startup: Mutex<Vec<EngineEvent>>,
     opening: std::sync::atomic::AtomicBool,
     started: Instant,
-    /// The shared camera: one live loop that every front end reads (see [`Engine::camera`]).
-    camera: Mutex<Option<Arc<LiveHandle>>>,
 }
 
 impl Engine {
@@ -342,19 +361,15 @@ impl Engine {
                 store,
                 rt: Handle::current(),
                 opts,
-                model: ArcSwapOption::empty(),
-                generation: AtomicU64::new(0),
-                history: Mutex::new(Vec::new()),
-                prototypes: ArcSwap::from_pointee(HashMap::new()),
-                prototypes_write: tokio::sync::Mutex::new(()),
-                swap_lock: tokio::sync::Mutex::new(()),
-                job: Mutex::new(None),
-                judge,
+                models: registry::Registry::new(),
+                prototypes: prototypes::Prototypes::new(),
+                jobs: job::Jobs::default(),
+                gate: gate::Gate { judge },
+                camera: live::Camera::default(),
                 events,
                 startup: Mutex::new(Vec::new()),
                 opening: std::sync::atomic::AtomicBool::new(true),
                 started: Instant::now(),
-                camera: Mutex::new(None),
             }),
         };
         engine.load_prototypes().await?;
@@ -459,45 +474,6 @@ impl Engine {
             origin,
         });
         Ok(f)
-    }
-
-    /// Starts the shared camera: the one live loop whose frames and results the terminal
-    /// app, the web page and the robot API all read. A camera already running is stopped
-    /// first (its threads end when the last reader drops its handle).
-    pub fn start_camera(
-        &self,
-        source: Box<dyn FrameSource>,
-        class_ids: Vec<i64>,
-    ) -> Result<Arc<LiveHandle>> {
-        let live = Arc::new(self.start_live(source, class_ids)?);
-        let old = self
-            .inner
-            .camera
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .replace(live.clone());
-        drop(old);
-        Ok(live)
-    }
-
-    /// The shared camera, when one was started.
-    pub fn camera(&self) -> Option<Arc<LiveHandle>> {
-        self.inner
-            .camera
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .clone()
-    }
-
-    /// Stops the shared camera (at shutdown).
-    pub fn stop_camera(&self) {
-        let old = self
-            .inner
-            .camera
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .take();
-        drop(old);
     }
 
     /// Seconds since the engine opened.

@@ -3,53 +3,122 @@
 //! rollback and pruning of old files.
 //!
 //! Every change of the active model goes: load the file (sha256, shapes, NaN: through
-//! [`modelfile::load`]) → change the store (one transaction, audit-logged) → swap the
-//! pointer. A broken file therefore never becomes active, and a crash between the store and
+//! `infer::Model::load_stored`) → change the store (one transaction, audit-logged) → swap
+//! the pointer. A broken file therefore never becomes active, and a crash between the store and
 //! the swap leaves a store whose active model loads.
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime};
 
-use candle_core::Tensor;
+use arc_swap::ArcSwapOption;
 use serde::Serialize;
 use serde_json::json;
 
+use super::prototypes::Prototype;
 use super::{unix_ms, CrashPoint, Engine, EngineError, EngineEvent, Result};
-use crate::modelfile::{self, LoadedModel};
+use crate::infer::{self, Model};
+use crate::modelfile;
 use crate::store::{ModelRow, ModelState, Origin};
 
-/// One loaded model as requests see it: the network, its store id (None for the bundled
-/// model), and the needle vectors computed with it.
+/// The registry's state: the active model behind the swap, the swap counter and history,
+/// and the lock that serialises changes of the active model (so the store's order and the
+/// pointer's order agree).
+pub(super) struct Registry {
+    model: ArcSwapOption<ModelHandle>,
+    generation: AtomicU64,
+    history: Mutex<Vec<ActiveRecord>>,
+    swap_lock: tokio::sync::Mutex<()>,
+}
+
+impl Registry {
+    pub(super) fn new() -> Self {
+        Self {
+            model: ArcSwapOption::empty(),
+            generation: AtomicU64::new(0),
+            history: Mutex::new(Vec::new()),
+            swap_lock: tokio::sync::Mutex::new(()),
+        }
+    }
+
+    fn active(&self) -> Option<Arc<ModelHandle>> {
+        self.model.load_full()
+    }
+
+    /// Points readers at `model`. Requests in flight keep the model they started with.
+    fn swap_in(&self, model: Model, id: Option<i64>) {
+        let generation = self.generation.fetch_add(1, Ordering::SeqCst) + 1;
+        let handle = Arc::new(ModelHandle::new(model, id, generation));
+        let mut h = self.history.lock().unwrap_or_else(|p| p.into_inner());
+        let at = Instant::now();
+        self.model.store(Some(handle));
+        h.push(ActiveRecord {
+            generation,
+            model_id: id,
+            at,
+            settled: Instant::now(),
+            at_ms: unix_ms(SystemTime::now()),
+        });
+        if h.len() > HISTORY_LEN {
+            let cut = h.len() - HISTORY_LEN;
+            h.drain(..cut);
+        }
+    }
+}
+
+/// One loaded model as requests see it: the model, its store id (None for the bundled
+/// model), and the prototypes computed with it.
 pub struct ModelHandle {
-    pub model: LoadedModel,
+    pub model: Model,
     /// The store's id; `None` for the bundled model.
     pub id: Option<i64>,
     pub sha256: String,
     /// Counts swaps: every model made active gets the next number.
     pub generation: u64,
-    /// Needle vectors `[1, V]` by prototype image sha256, computed with this model.
-    pub(super) vectors: Mutex<HashMap<String, Tensor>>,
-    pub(super) vectors_computed: AtomicUsize,
+    /// Prototypes by prototype image sha256, computed with this model.
+    prototypes: Mutex<HashMap<String, infer::Prototype>>,
+    prototypes_computed: AtomicUsize,
 }
 
 impl ModelHandle {
-    fn new(model: LoadedModel, id: Option<i64>, generation: u64) -> Self {
+    fn new(model: Model, id: Option<i64>, generation: u64) -> Self {
         Self {
-            sha256: model.card.sha256.clone(),
+            sha256: model.sha256().to_string(),
             model,
             id,
             generation,
-            vectors: Mutex::new(HashMap::new()),
-            vectors_computed: AtomicUsize::new(0),
+            prototypes: Mutex::new(HashMap::new()),
+            prototypes_computed: AtomicUsize::new(0),
         }
     }
 
-    /// How many needle vectors this model has computed (each prototype once).
+    /// How many prototypes (needle vectors) this model has computed (each prototype once).
     pub fn vectors_computed(&self) -> usize {
-        self.vectors_computed.load(Ordering::Relaxed)
+        self.prototypes_computed.load(Ordering::Relaxed)
+    }
+
+    /// The prototype of a class's needle image with this model: computed once, then cached.
+    pub(super) fn prototype(&self, proto: &Prototype) -> Result<infer::Prototype> {
+        if let Some(p) = self
+            .prototypes
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&proto.image_sha)
+        {
+            return Ok(p.clone());
+        }
+        let p = self.model.prototype(&proto.frame, None)?;
+        let mut cache = self.prototypes.lock().unwrap_or_else(|p| p.into_inner());
+        let p = cache
+            .entry(proto.image_sha.clone())
+            .or_insert_with(|| {
+                self.prototypes_computed.fetch_add(1, Ordering::Relaxed);
+                p
+            })
+            .clone();
+        Ok(p)
     }
 }
 
@@ -72,60 +141,34 @@ const HISTORY_LEN: usize = 10_000;
 impl Engine {
     /// The active model now (one atomic load; keep the `Arc` for the whole request).
     pub fn active(&self) -> Option<Arc<ModelHandle>> {
-        self.inner.model.load_full()
+        self.inner.models.active()
     }
 
     /// The store id of the active model (None: the bundled model, or none).
     pub fn active_model_id(&self) -> Option<i64> {
-        self.inner.model.load().as_ref().and_then(|m| m.id)
+        self.inner.models.model.load().as_ref().and_then(|m| m.id)
     }
 
     /// Which models were active, in order (the newest `HISTORY_LEN`).
     pub fn active_history(&self) -> Vec<ActiveRecord> {
         self.inner
+            .models
             .history
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone()
     }
 
-    /// Loads a model file off the executor.
-    async fn load_file(&self, path: std::path::PathBuf) -> Result<LoadedModel> {
-        self.blocking(move |e| Ok(modelfile::load(&path, e.device())?))
+    /// Loads a store row's model off the executor (its file, checked, and its hash the
+    /// one the store recorded).
+    pub(super) async fn load_row(&self, row: &ModelRow) -> Result<Model> {
+        let row = row.clone();
+        self.blocking(move |e| Ok(Model::load_stored(&e.inner.ws, &row, e.device())?))
             .await
     }
 
-    /// Loads a store row's file.
-    pub(super) async fn load_row(&self, row: &ModelRow) -> Result<LoadedModel> {
-        let path = self.inner.ws.path(&row.file)?;
-        let m = self.load_file(path).await?;
-        if m.card.sha256 != row.sha256 {
-            return Err(EngineError::Model(format!(
-                "the model file of model {} has sha256 {} but the workspace recorded {}",
-                row.id, m.card.sha256, row.sha256
-            )));
-        }
-        Ok(m)
-    }
-
-    /// Points readers at `model`. Requests in flight keep the model they started with.
-    fn swap_in(&self, model: LoadedModel, id: Option<i64>) {
-        let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
-        let handle = Arc::new(ModelHandle::new(model, id, generation));
-        let mut h = self.inner.history.lock().unwrap_or_else(|p| p.into_inner());
-        let at = Instant::now();
-        self.inner.model.store(Some(handle));
-        h.push(ActiveRecord {
-            generation,
-            model_id: id,
-            at,
-            settled: Instant::now(),
-            at_ms: unix_ms(SystemTime::now()),
-        });
-        if h.len() > HISTORY_LEN {
-            let cut = h.len() - HISTORY_LEN;
-            h.drain(..cut);
-        }
+    fn swap_in(&self, model: Model, id: Option<i64>) {
+        self.inner.models.swap_in(model, id)
     }
 
     /// Makes a candidate or retired model active: load, store, swap.
@@ -139,11 +182,11 @@ impl Engine {
     pub(super) async fn promote_loaded(
         &self,
         model_id: i64,
-        model: LoadedModel,
+        model: Model,
         origin: Origin,
         reason: &str,
     ) -> Result<ModelRow> {
-        let _g = self.inner.swap_lock.lock().await;
+        let _g = self.inner.models.swap_lock.lock().await;
         let previous = self.inner.store.active_model().await?.map(|m| m.id);
         let row = self
             .inner
@@ -180,7 +223,7 @@ impl Engine {
             )));
         }
         let model = self.load_row(&row).await?;
-        let _g = self.inner.swap_lock.lock().await;
+        let _g = self.inner.models.swap_lock.lock().await;
         let previous = self.inner.store.active_model().await?.map(|m| m.id);
         let row = self.inner.store.rollback(to_model_id, origin).await?;
         self.swap_in(model, Some(to_model_id));
@@ -198,7 +241,7 @@ impl Engine {
     /// rejected, so the next start does not try it again); then the bundled model; then
     /// none. Each step is an event and an audit entry.
     pub(super) async fn choose_startup_model(&self) -> Result<()> {
-        let _g = self.inner.swap_lock.lock().await;
+        let _g = self.inner.models.swap_lock.lock().await;
         let store = &self.inner.store;
         let active = store.active_model().await?;
         let mut failed: Option<(i64, String)> = None;
@@ -260,36 +303,34 @@ impl Engine {
                 }
             }
         }
-        if let Some(path) = self.inner.opts.bundled_model.clone() {
-            if path.exists() {
-                match self.load_file(path.clone()).await {
-                    Ok(m) => {
-                        self.swap_in(m, None);
-                        if let Some((broken, why)) = failed {
-                            let reason = format!(
-                                "the active model {broken} could not be loaded ({why}) and no earlier model loads; serving the bundled model"
-                            );
-                            self.audit(
-                                "model.fallback",
-                                Origin::Engine,
-                                &format!("model:{broken}"),
-                                json!({ "from": broken, "to": "bundled", "reason": reason }),
-                            )
-                            .await;
-                            self.emit(EngineEvent::FellBack {
-                                from: Some(broken),
-                                to: None,
-                                bundled: true,
-                                reason,
-                            });
-                        }
-                        return Ok(());
-                    }
-                    Err(e) => {
-                        self.load_failed(None, &path.display().to_string(), &e.to_string())
-                            .await
-                    }
+        let bundled = self.inner.opts.bundled_model.clone();
+        match self.blocking(move |e| Ok(bundled.load(e.device())?)).await {
+            Ok(Some(m)) => {
+                self.swap_in(m, None);
+                if let Some((broken, why)) = failed {
+                    let reason = format!(
+                        "the active model {broken} could not be loaded ({why}) and no earlier model loads; serving the bundled model"
+                    );
+                    self.audit(
+                        "model.fallback",
+                        Origin::Engine,
+                        &format!("model:{broken}"),
+                        json!({ "from": broken, "to": "bundled", "reason": reason }),
+                    )
+                    .await;
+                    self.emit(EngineEvent::FellBack {
+                        from: Some(broken),
+                        to: None,
+                        bundled: true,
+                        reason,
+                    });
                 }
+                return Ok(());
+            }
+            Ok(None) => {}
+            Err(e) => {
+                let what = self.inner.opts.bundled_model.describe();
+                self.load_failed(None, &what, &e.to_string()).await
             }
         }
         let message = match failed {

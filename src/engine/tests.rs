@@ -15,6 +15,7 @@ use crate::model::net::init_weights;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ImageSource, LabelState, ModelState};
+use crate::train::register_file;
 
 /// What a model file's weights are.
 #[derive(Clone, Copy)]
@@ -68,7 +69,7 @@ fn write_model_trained(
 
 fn opts() -> EngineOptions {
     EngineOptions {
-        bundled_model: None,
+        bundled_model: crate::infer::BundledModel::Off,
         default_preset: "tiny".into(),
         ..Default::default()
     }
@@ -337,6 +338,7 @@ async fn kept_frames_carry_the_model_answer_as_draft_labels() {
             y: 30.0,
             area: 50.0,
             score: 0.7,
+            peak: 0.8,
         });
     }
     let n = s.detections[0].instances.len();
@@ -577,7 +579,7 @@ async fn a_missing_or_corrupt_active_model_falls_back_without_a_crash_loop() {
     let e = Engine::open(
         tmp.path(),
         EngineOptions {
-            bundled_model: Some(bundled),
+            bundled_model: crate::infer::BundledModel::File(bundled),
             ..opts()
         },
     )
@@ -586,4 +588,36 @@ async fn a_missing_or_corrupt_active_model_falls_back_without_a_crash_loop() {
     let m = e.active().unwrap();
     assert_eq!(m.id, None);
     assert!(e.active_model_id().is_none());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fresh_home_serves_the_model_built_into_the_binary() {
+    // The default options: the bundled model is the binary's own copy, found whatever the
+    // working folder is.
+    if crate::infer::bundled::switched_off() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(
+        tmp.path(),
+        EngineOptions {
+            default_preset: "tiny".into(),
+            ..Default::default()
+        },
+    )
+    .await
+    .unwrap();
+    let m = e.active().expect("the bundled model serves");
+    assert_eq!(m.id, None);
+    use crate::infer::bundled;
+    let card = bundled::check(bundled::WEIGHTS, bundled::CARD).unwrap();
+    assert_eq!(m.sha256, card.sha256);
+    assert!(e.startup_events().iter().any(|ev| matches!(
+        ev,
+        EngineEvent::Ready {
+            bundled: true,
+            model_id: None,
+            ..
+        }
+    )));
 }

@@ -4,7 +4,8 @@
 //! as a table, JSON and a folder with pictures ([`report`]).
 //!
 //! The model is behind the small [`run::Segmenter`] trait, so the measuring code is tested
-//! with doubles whose right answers are known. This module reads files only through
+//! with doubles whose right answers are known; the real one is an `infer::Model`, and every
+//! input, prototype and map comes from `infer`. This module reads files only through
 //! `data`; it never touches the store (the CLI resolves models and runs).
 
 pub mod protocol;
@@ -30,6 +31,8 @@ pub enum EvalError {
     Data(String),
     #[error("model: {0}")]
     Model(String),
+    #[error("model: {0}")]
+    Infer(#[from] crate::infer::InferError),
     #[error("{0}")]
     Io(String),
     #[error("drawing: {0}")]

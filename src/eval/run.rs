@@ -1,96 +1,64 @@
 //! Running a model over a protocol's queries and scoring every answer.
 //!
-//! For each query: the needle's vector (computed once per needle image), the gated map of
-//! the haystack, and the haystack's ungated map (computed once per haystack: it ignores the
-//! needle, so it is the needle-agnostic baseline). Every map is scored with the same
+//! For each query: the needle's prototype (computed once per needle image), the haystack's
+//! map for it, and the haystack's needle-agnostic map (computed once per haystack: it
+//! ignores the needle, so it is the baseline). Every map is scored with the same
 //! metrics against the queried kind. The forward passes run in batches of
 //! [`EvalOptions::batch`] images. Deterministic: the same protocol, model and options give
 //! the same report.
 //!
-//! The model is a [`Segmenter`]: the network implements it, and so do the tests' doubles.
+//! The model is a [`Segmenter`]: `infer::Model` implements it, and so do the tests' doubles.
 
 use std::collections::{BTreeMap, HashMap};
 
-use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::protocol::{Mode, Protocol, QueryKind};
 use super::scenes::{EvalData, EvalScene};
 use super::EvalError;
 use crate::domain::geometry::{target_mask, Map};
-use crate::domain::instances::{find_instances, InstanceParams};
 use crate::domain::metrics::{
     self, code_decision, hard_iou, mean, paper_decision, pickup_success, px_at_256, px_to_cm,
     ratio, soft_iou, ClassMask, ClassScores, Confusion, Retrieval, SwitchTally,
 };
 use crate::domain::{ClassId, ClassTable};
+use crate::infer::{Input, InputSpec, Model, Prototype};
 use crate::model::net::OneShotNet;
-use crate::model::preset::Channels;
 
-/// What the evaluation needs of a model.
+/// What the evaluation needs of a model: `infer`'s steps, batched, on its scenes.
 pub trait Segmenter {
-    /// The needle vector of each scene (the needle pass, eval mode).
-    fn vectors(&self, needles: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError>;
-    /// The belief map (values in 0..1, at the scene's size) of each scene: gated by the
-    /// vector at the same position, or ungated (all filters on) when `gates` is `None`.
+    /// The prototype of each needle scene.
+    fn prototypes(&self, needles: &[&EvalScene]) -> Result<Vec<Prototype>, EvalError>;
+    /// The belief map (values in 0..1, at the scene's size) of each haystack for the
+    /// prototype at the same position.
     fn maps(
         &self,
         haystacks: &[&EvalScene],
-        gates: Option<&[&[f32]]>,
+        prototypes: &[&Prototype],
     ) -> Result<Vec<Map>, EvalError>;
+    /// The needle-agnostic map of each haystack (the baseline control).
+    fn baselines(&self, haystacks: &[&EvalScene]) -> Result<Vec<Map>, EvalError>;
 }
 
-fn batch_input(scenes: &[&EvalScene]) -> Result<Tensor, EvalError> {
-    let xs: Vec<&Tensor> = scenes.iter().map(|s| &s.input).collect();
-    Ok(Tensor::cat(&xs, 0)?)
+fn inputs<'a>(scenes: &[&'a EvalScene]) -> Vec<&'a Input> {
+    scenes.iter().map(|s| &s.input).collect()
 }
 
-impl Segmenter for OneShotNet {
-    fn vectors(&self, needles: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError> {
-        if needles.is_empty() {
-            return Ok(Vec::new());
-        }
-        let x = batch_input(needles)?;
-        Ok(self.needle_vector(&x, None)?.to_vec2::<f32>()?)
+impl Segmenter for Model {
+    fn prototypes(&self, needles: &[&EvalScene]) -> Result<Vec<Prototype>, EvalError> {
+        Ok(Model::prototypes(self, &inputs(needles))?)
     }
 
     fn maps(
         &self,
         haystacks: &[&EvalScene],
-        gates: Option<&[&[f32]]>,
+        prototypes: &[&Prototype],
     ) -> Result<Vec<Map>, EvalError> {
-        if haystacks.is_empty() {
-            return Ok(Vec::new());
-        }
-        let x = batch_input(haystacks)?;
-        let gate = match gates {
-            Some(g) => {
-                if g.len() != haystacks.len() {
-                    return Err(EvalError::Model(format!(
-                        "{} gates for {} haystacks",
-                        g.len(),
-                        haystacks.len()
-                    )));
-                }
-                let v = g.first().map(|r| r.len()).unwrap_or(0);
-                let flat: Vec<f32> = g.iter().flat_map(|r| r.iter().copied()).collect();
-                if flat.len() != v * g.len() {
-                    return Err(EvalError::Model("gates of different lengths".into()));
-                }
-                Some(Tensor::from_vec(flat, (g.len(), v), x.device())?)
-            }
-            None => None,
-        };
-        let out = self.segment(&x, gate.as_ref(), None)?;
-        let (b, _, h, w) = out.dims4()?;
-        let flat = out.flatten_all()?.to_vec1::<f32>()?;
-        Ok((0..b)
-            .map(|i| Map {
-                width: w,
-                height: h,
-                data: flat[i * h * w..(i + 1) * h * w].to_vec(),
-            })
-            .collect())
+        Ok(Model::maps(self, &inputs(haystacks), prototypes)?)
+    }
+
+    fn baselines(&self, haystacks: &[&EvalScene]) -> Result<Vec<Map>, EvalError> {
+        Ok(Model::baselines(self, &inputs(haystacks))?)
     }
 }
 
@@ -453,12 +421,10 @@ pub fn score_map(
     }
 }
 
-/// The best point of a map: the top instance's pickup point (threshold, default speck
-/// size), else the maximum; `None` for an empty map.
+/// The best point of a map: the top instance's pickup point (`infer::instances::regions`:
+/// the threshold, the default speck size), else the maximum; `None` for an empty map.
 pub fn best_point(map: &Map, threshold: f32) -> Option<(f32, f32)> {
-    let mut p = InstanceParams::for_map(map.width, map.height);
-    p.threshold = threshold;
-    find_instances(map, &p)
+    crate::infer::instances::regions(map, threshold)
         .first()
         .map(|i| (i.x, i.y))
         .or_else(|| metrics::argmax(map))
@@ -568,23 +534,23 @@ pub fn evaluate(
             .ok_or_else(|| EvalError::Data(format!("scene {i} of the protocol was not loaded")))
     };
     let bs = opts.batch.max(1);
-    // Needle vectors, once per needle image.
-    let mut vectors: HashMap<usize, Vec<f32>> = HashMap::new();
+    // Prototypes, once per needle image.
+    let mut prototypes: HashMap<usize, Prototype> = HashMap::new();
     for chunk in protocol.needles.chunks(bs) {
         let batch: Vec<&EvalScene> = chunk.iter().map(|&i| get(i)).collect::<Result<_, _>>()?;
-        let vs = model.vectors(&batch)?;
-        if vs.len() != chunk.len() {
+        let ps = model.prototypes(&batch)?;
+        if ps.len() != chunk.len() {
             return Err(EvalError::Model(
                 "the needle pass returned the wrong count".into(),
             ));
         }
-        vectors.extend(chunk.iter().copied().zip(vs));
+        prototypes.extend(chunk.iter().copied().zip(ps));
     }
-    // Ungated maps, once per haystack.
+    // Needle-agnostic maps, once per haystack.
     let mut ungated: HashMap<usize, Map> = HashMap::new();
     for chunk in protocol.haystacks.chunks(bs) {
         let batch: Vec<&EvalScene> = chunk.iter().map(|&i| get(i)).collect::<Result<_, _>>()?;
-        let ms = model.maps(&batch, None)?;
+        let ms = model.baselines(&batch)?;
         if ms.len() != chunk.len() {
             return Err(EvalError::Model(
                 "the haystack pass returned the wrong count".into(),
@@ -601,16 +567,15 @@ pub fn evaluate(
             .iter()
             .map(|q| get(q.haystack))
             .collect::<Result<_, _>>()?;
-        let gates: Vec<&[f32]> = chunk
+        let protos: Vec<&Prototype> = chunk
             .iter()
             .map(|q| {
-                vectors
+                prototypes
                     .get(&q.needle)
-                    .map(Vec::as_slice)
-                    .ok_or_else(|| EvalError::Data(format!("needle {} has no vector", q.needle)))
+                    .ok_or_else(|| EvalError::Data(format!("needle {} has no prototype", q.needle)))
             })
             .collect::<Result<_, _>>()?;
-        let maps = model.maps(&batch, Some(&gates))?;
+        let maps = model.maps(&batch, &protos)?;
         if maps.len() != chunk.len() {
             return Err(EvalError::Model(
                 "the gated pass returned the wrong count".into(),
@@ -645,11 +610,12 @@ pub fn evaluate(
         .iter()
         .filter(|r| r.kind == QueryKind::Known)
         .collect();
+    // The needle-vector retrieval: each prototype as one vector.
     let pool: Vec<Vec<f32>> = protocol
         .needles
         .iter()
-        .map(|i| vectors[i].clone())
-        .collect();
+        .map(|i| Ok(prototypes[i].vector()?))
+        .collect::<Result<_, EvalError>>()?;
     let kinds: Vec<ClassId> = protocol
         .needles
         .iter()
@@ -769,21 +735,19 @@ pub struct HookState {
     pub protocol: Protocol,
     pub classes: ClassTable,
     pub opts: EvalOptions,
+    pub device: candle_core::Device,
 }
 
 impl HookState {
     /// The hold-out protocol when `holdout` names two classes, else the re-training split
     /// (whose training side, [`super::split_80_20`]'s first part, is what training should
     /// use), capped at `max_queries` queries (24 to 64 keep it quick).
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         data: &EvalData,
         holdout: &[ClassId],
         seed: u64,
         max_queries: usize,
-        width: usize,
-        height: usize,
-        channels: Channels,
+        spec: &InputSpec,
         needle_crop: Option<f32>,
         device: &candle_core::Device,
     ) -> Result<Self, EvalError> {
@@ -797,17 +761,11 @@ impl HookState {
         } else {
             super::split_protocol(&infos, &data.ids(), seed, &opts)?
         };
-        let scenes = data.load(
-            &protocol.scenes(),
-            width,
-            height,
-            channels,
-            needle_crop,
-            device,
-        )?;
+        let scenes = data.load(&protocol.scenes(), spec, needle_crop, device)?;
         Ok(Self {
             scenes,
             protocol,
+            device: device.clone(),
             classes: data.classes().clone(),
             opts: EvalOptions {
                 examples: 0,
@@ -816,9 +774,17 @@ impl HookState {
         })
     }
 
-    /// One evaluation: [`EvalReport::summary`] plus the iteration.
+    /// One evaluation of the network as it stands at `iteration`: [`EvalReport::summary`]
+    /// plus the iteration.
     pub fn run(&self, iteration: u64, net: &OneShotNet) -> Result<serde_json::Value, EvalError> {
-        let out = evaluate(net, &self.scenes, &self.protocol, &self.classes, &self.opts)?;
+        let model = Model::unsaved(net, &self.device);
+        let out = evaluate(
+            &model,
+            &self.scenes,
+            &self.protocol,
+            &self.classes,
+            &self.opts,
+        )?;
         let mut s = out.report.summary();
         s["iteration"] = serde_json::json!(iteration);
         Ok(s)

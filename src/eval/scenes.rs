@@ -1,4 +1,4 @@
-//! The evaluation's images at network resolution: the input tensor, the colour pixels (for
+//! The evaluation's images at network resolution: the model's input, the colour pixels (for
 //! the example panels), the circles, the true instance mask where the data has one, and
 //! each part's distance from the camera (for errors in cm). Read from a needle dataset
 //! folder or from frames the workspace already decoded; only the scenes a protocol needs
@@ -7,22 +7,22 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 
 use super::EvalError;
 use crate::data::image_io::{self, DecodeLimits};
-use crate::data::prepare::{crop_around, prepare, Prepared};
+use crate::data::prepare::crop_around;
 use crate::data::{Dataset, Frame};
 use crate::domain::{Circle, ClassId, ClassTable};
-use crate::model::net::input_tensor;
+use crate::infer::{self, InferError, Input, InputSpec};
 use crate::model::preset::Channels;
 
 /// One image ready for the network and for scoring.
 #[derive(Debug, Clone)]
 pub struct EvalScene {
     pub id: String,
-    /// `[1, C, H, W]`, normalised for the network.
-    pub input: Tensor,
+    /// The network's input (`infer::prepare`).
+    pub input: Input,
     /// HWC u8 at network resolution (`width · height · 3`), for pictures.
     pub rgb: Vec<u8>,
     pub width: usize,
@@ -111,27 +111,23 @@ impl EvalData {
         }
     }
 
-    /// Loads the scenes at `indices` at `width` x `height`, keyed by index. With
+    /// Loads the scenes at `indices` as a model takes them (`spec`), keyed by index. With
     /// `needle_crop` (the model's training setting), single-part scenes (needles) are
     /// cropped around their part as the model's training needles were.
     pub fn load(
         &self,
         indices: &[usize],
-        width: usize,
-        height: usize,
-        channels: Channels,
+        spec: &InputSpec,
         needle_crop: Option<f32>,
         device: &Device,
     ) -> Result<BTreeMap<usize, EvalScene>, EvalError> {
-        let aspect = width as f32 / height.max(1) as f32;
+        let aspect = spec.width as f32 / spec.height.max(1) as f32;
         let mut wanted: Vec<usize> = indices.to_vec();
         wanted.sort_unstable();
         wanted.dedup();
         let load_one = |&i: &usize| -> Result<(usize, EvalScene), EvalError> {
             let scene = match self {
-                EvalData::Dataset(d) => {
-                    load_dataset_scene(d, i, width, height, channels, needle_crop, device)?
-                }
+                EvalData::Dataset(d) => load_dataset_scene(d, i, spec, needle_crop, device)?,
                 EvalData::Frames { frames, .. } => {
                     let (id, frame, circles) = frames.get(i).ok_or_else(|| {
                         EvalError::Data(format!("scene index {i} is out of range"))
@@ -139,21 +135,9 @@ impl EvalData {
                     match (needle_crop, circles.as_slice()) {
                         (Some(f), [c]) => {
                             let (crop, cc) = crop_around(frame, c, f, aspect);
-                            scene_from_frame(
-                                id,
-                                &crop,
-                                &[cc],
-                                None,
-                                None,
-                                width,
-                                height,
-                                channels,
-                                device,
-                            )?
+                            scene_from_frame(id, &crop, &[cc], None, None, spec, device)?
                         }
-                        _ => scene_from_frame(
-                            id, frame, circles, None, None, width, height, channels, device,
-                        )?,
+                        _ => scene_from_frame(id, frame, circles, None, None, spec, device)?,
                     }
                 }
             };
@@ -170,9 +154,7 @@ impl EvalData {
 fn load_dataset_scene(
     d: &Dataset,
     i: usize,
-    width: usize,
-    height: usize,
-    channels: Channels,
+    spec: &InputSpec,
     needle_crop: Option<f32>,
     device: &Device,
 ) -> Result<EvalScene, EvalError> {
@@ -184,7 +166,8 @@ fn load_dataset_scene(
     let limits = DecodeLimits::default();
     let data = |e: crate::data::DataError| EvalError::Data(e.to_string());
     let rgb = image_io::read_rgb(&d.path(&s.rgb), &limits).map_err(data)?;
-    let want_depth = channels == Channels::Rgbd || s.objects.iter().any(|o| o.depth_mm.is_none());
+    let want_depth =
+        spec.channels == Channels::Rgbd || s.objects.iter().any(|o| o.depth_mm.is_none());
     let depth = match (&s.depth, want_depth) {
         (Some(p), true) => {
             let (w, h, v) = image_io::read_depth(&d.path(p), &limits).map_err(data)?;
@@ -216,19 +199,9 @@ fn load_dataset_scene(
     let depth_mm: Vec<Option<f32>> = s.objects.iter().map(|o| o.depth_mm).collect();
     let frame = Frame { rgb, depth };
     if let (Some(f), [c]) = (needle_crop, circles.as_slice()) {
-        let aspect = width as f32 / height.max(1) as f32;
+        let aspect = spec.width as f32 / spec.height.max(1) as f32;
         let (crop, cc) = crop_around(&frame, c, f, aspect);
-        return scene_from_frame(
-            &s.id,
-            &crop,
-            &[cc],
-            None,
-            Some(&depth_mm),
-            width,
-            height,
-            channels,
-            device,
-        );
+        return scene_from_frame(&s.id, &crop, &[cc], None, Some(&depth_mm), spec, device);
     }
     scene_from_frame(
         &s.id,
@@ -236,38 +209,28 @@ fn load_dataset_scene(
         &circles,
         mask.as_ref(),
         Some(&depth_mm),
-        width,
-        height,
-        channels,
+        spec,
         device,
     )
 }
 
 /// One frame (circles in frame pixels) → a scene at network resolution. The depth of a part
 /// is its label's `depth_mm` when given, else the frame's depth reading at the pickup point.
-#[allow(clippy::too_many_arguments)]
 pub fn scene_from_frame(
     id: &str,
     frame: &Frame,
     circles: &[Circle],
     mask: Option<&image::GrayImage>,
     depth_mm: Option<&[Option<f32>]>,
-    width: usize,
-    height: usize,
-    channels: Channels,
+    spec: &InputSpec,
     device: &Device,
 ) -> Result<EvalScene, EvalError> {
-    let p: Prepared = prepare(frame, width, height);
-    let depth = match channels {
-        Channels::Rgbd => Some(p.depth.as_deref().ok_or_else(|| {
-            EvalError::Data(format!(
-                "scene {id} has no depth, but the model needs RGB-D input"
-            ))
-        })?),
-        Channels::Rgb => None,
-    };
-    let input = input_tensor(&p.rgb, depth, p.width, p.height, channels, device)
-        .map_err(|e| EvalError::Model(e.to_string()))?;
+    let (input, p) = infer::prepare(frame, spec, device).map_err(|e| match e {
+        InferError::NoDepth => EvalError::Data(format!(
+            "scene {id} has no depth, but the model needs RGB-D input"
+        )),
+        e => e.into(),
+    })?;
     let depth_cm = circles
         .iter()
         .enumerate()
@@ -279,7 +242,7 @@ pub fn scene_from_frame(
                 .map(|mm| mm / 10.0)
         })
         .collect();
-    let instances = mask.map(|m| resize_nearest(m, width, height));
+    let instances = mask.map(|m| resize_nearest(m, p.width, p.height));
     Ok(EvalScene {
         id: id.to_string(),
         input,

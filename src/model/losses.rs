@@ -231,8 +231,10 @@ pub fn pickup_distance(pred: &Tensor, points: &Tensor) -> Result<Tensor> {
     (diff.sqr()?.sum(1)? + 1e-12)?.sqrt()
 }
 
-/// Which of the four tasks are trained: `--tasks 1`, `1-3`, `1-4`, `1,2,4`.
+/// Which of the four tasks are trained: `--tasks 1`, `1-3`, `1-4`, `1,2,4`. Serialised as
+/// that text (its canonical form), so stored settings read as they were written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
 pub struct TaskSet {
     pub t1: bool,
     pub t2: bool,
@@ -290,6 +292,19 @@ impl FromStr for TaskSet {
             a[lo - 1..hi].iter_mut().for_each(|t| *t = true);
         }
         Ok(Self::from_array(a))
+    }
+}
+
+impl TryFrom<String> for TaskSet {
+    type Error = ModelError;
+    fn try_from(s: String) -> std::result::Result<Self, ModelError> {
+        s.parse()
+    }
+}
+
+impl From<TaskSet> for String {
+    fn from(t: TaskSet) -> String {
+        t.to_string()
     }
 }
 
@@ -675,6 +690,10 @@ mod tests {
             assert_eq!(canon.parse::<TaskSet>().unwrap(), t);
         }
         assert_eq!(TaskSet::default().to_string(), "1-4");
+        // Stored settings keep the text form, and read back any form the flag takes.
+        let t: TaskSet = serde_json::from_str("\"1,2,3\"").unwrap();
+        assert_eq!(serde_json::to_string(&t).unwrap(), "\"1-3\"");
+        assert!(serde_json::from_str::<TaskSet>("\"7\"").is_err());
         for bad in ["", "0", "5", "3-1", "1-", "a", "1,,2"] {
             assert!(bad.parse::<TaskSet>().is_err(), "{bad}");
         }

@@ -87,8 +87,9 @@ impl LossStats {
 }
 
 /// How the task losses are combined.
+/// Serialised lowercase; read back through [`FromStr`], so any case the flag took reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "lowercase", try_from = "String")]
 pub enum Weighting {
     /// The paper's auxiliary network, trained jointly.
     Aux,
@@ -109,6 +110,13 @@ impl FromStr for Weighting {
                 "unknown weighting '{s}', expected aux, kgc or equal"
             )),
         }
+    }
+}
+
+impl TryFrom<String> for Weighting {
+    type Error = ModelError;
+    fn try_from(s: String) -> Result<Self, ModelError> {
+        s.parse()
     }
 }
 

@@ -1,14 +1,18 @@
-//! Training: loading samples, pair sampling, the loop (the network's four tasks and their
-//! weighting), the saveable Adam, crash-safe checkpoints and exact resume. Progress is a
-//! stream of [`TrainEvent`]s given to a callback: this module never prints; the CLI, the
-//! terminal app and the web page all render the same events.
+//! Training: its settings and their one mapping to a configuration ([`settings`]), loading
+//! samples, pair sampling, the loop (the network's four tasks and their weighting), the
+//! saveable Adam, crash-safe checkpoints and exact resume, and a whole run in the workspace
+//! from prepared row to registered model file ([`runs`], shared by `needle train` and the
+//! engine's jobs). Progress is a stream of [`TrainEvent`]s given to a callback: this module
+//! never prints; the CLI, the terminal app and the web page all render the same events.
 
 pub mod adam;
 pub mod checkpoint;
 pub mod events;
 pub mod run;
+pub mod runs;
 pub mod sampler;
 pub mod samples;
+pub mod settings;
 
 use serde::{Deserialize, Serialize};
 
@@ -17,9 +21,15 @@ pub use events::TrainEvent;
 /// The run folder's event log, one JSON object per line (appended across resumes).
 pub const EVENTS_FILE: &str = "events.jsonl";
 pub use run::{train, EvalHook, TrainOutcome};
+pub use runs::{
+    execute_run, prepare_new_run, prepare_resume, register_file, RunEnd, RunParams, TrainData,
+};
 pub use samples::{Sample, TrainSet};
+pub use settings::TrainSettings;
 
+use crate::model::losses::TaskSet;
 use crate::model::preset::{Channels, Preset};
+use crate::model::weighting::Weighting;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -37,6 +47,15 @@ pub enum TrainError {
     Model(#[from] crate::model::ModelError),
     #[error("{0}")]
     Io(String),
+    /// A frame the model cannot take (see `infer`).
+    #[error("{0}")]
+    Infer(#[from] crate::infer::InferError),
+    #[error("{0}")]
+    Store(#[from] crate::store::StoreError),
+    #[error("{0}")]
+    Workspace(#[from] crate::workspace::WorkspaceError),
+    #[error("{0}")]
+    ModelFile(#[from] crate::modelfile::ModelFileError),
 }
 
 impl From<crate::data::DataError> for TrainError {
@@ -54,10 +73,11 @@ pub struct TrainConfig {
     pub iterations: u64,
     pub batch: usize,
     pub lr: f64,
-    /// "1", "1-3", "1-4", or a list like "1,2,4".
-    pub tasks: String,
-    /// "aux" (the paper's auxiliary network), "kgc" (the code's variance weighting) or "equal".
-    pub weighting: String,
+    /// Serialised as "1", "1-3", "1-4", or a list like "1,2,4".
+    pub tasks: TaskSet,
+    /// Serialised as "aux" (the paper's auxiliary network), "kgc" (the code's variance
+    /// weighting) or "equal".
+    pub weighting: Weighting,
     /// Class names held out of training.
     pub holdout: Vec<String>,
     pub seed: u64,
@@ -91,8 +111,8 @@ impl TrainConfig {
             preset,
             channels,
             iterations: 4000,
-            tasks: "1-4".into(),
-            weighting: "aux".into(),
+            tasks: TaskSet::default(),
+            weighting: Weighting::Aux,
             holdout: Vec::new(),
             seed: 1,
             checkpoint_every: 500,
@@ -125,15 +145,8 @@ impl TrainConfig {
                 "--checkpoint-every must be at least 1".into(),
             ));
         }
-        let tasks = self
-            .tasks
-            .parse::<crate::model::losses::TaskSet>()
-            .map_err(|e| TrainError::Config(format!("--tasks: {e}")))?;
-        self.weighting
-            .parse::<crate::model::weighting::Weighting>()
-            .map_err(|e| TrainError::Config(format!("--weighting: {e}")))?;
         self.preset.validate()?;
-        if self.preset.similarity_loss.is_some() && !tasks.t1 {
+        if self.preset.similarity_loss.is_some() && !self.tasks.t1 {
             return Err(TrainError::Config(
                 "--similarity-loss needs task 1: it is computed in Task 1's gated haystack pass"
                     .into(),

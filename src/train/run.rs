@@ -56,14 +56,8 @@ pub fn train(
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainOutcome, TrainError> {
     cfg.validate()?;
-    let tasks: TaskSet = cfg
-        .tasks
-        .parse()
-        .map_err(|e| TrainError::Config(format!("--tasks: {e}")))?;
-    let weighting: Weighting = cfg
-        .weighting
-        .parse()
-        .map_err(|e| TrainError::Config(format!("--weighting: {e}")))?;
+    let tasks: TaskSet = cfg.tasks;
+    let weighting: Weighting = cfg.weighting;
     let holdout: Vec<ClassId> = cfg
         .holdout
         .iter()

@@ -1,5 +1,6 @@
-//! Training samples in memory at the network's resolution: the input tensor and the
-//! circles in network pixels. Loaded from a dataset folder or from the workspace store.
+//! Training samples in memory at the network's resolution: the input tensor (made by
+//! `infer::prepare`, as every model input is) and the circles in network pixels. Loaded from
+//! a dataset folder or from the workspace store.
 
 use std::path::Path;
 
@@ -8,10 +9,9 @@ use candle_core::{Device, Tensor};
 use super::sampler::SampleClasses;
 use super::TrainError;
 use crate::data::image_io::{self, DecodeLimits};
-use crate::data::prepare::prepare;
 use crate::data::{Dataset, Frame};
 use crate::domain::{Circle, ClassTable};
-use crate::model::net::input_tensor;
+use crate::infer::{self, InferError, InputSpec};
 use crate::model::preset::{Channels, Preset};
 
 #[derive(Debug, Clone)]
@@ -179,19 +179,16 @@ pub fn sample_from_frame(
         }
         _ => None,
     };
-    let p = prepare(frame, preset.input_width, preset.input_height);
-    let depth = match channels {
-        Channels::Rgbd => Some(p.depth.as_deref().ok_or_else(|| {
-            TrainError::Data(format!(
-                "image {id} has no depth but --channels rgbd was asked for"
-            ))
-        })?),
-        Channels::Rgb => None,
-    };
-    let input = input_tensor(&p.rgb, depth, p.width, p.height, channels, device)?;
+    let spec = InputSpec::of_preset(preset, channels);
+    let (input, p) = infer::prepare(frame, &spec, device).map_err(|e| match e {
+        InferError::NoDepth => TrainError::Data(format!(
+            "image {id} has no depth but --channels rgbd was asked for"
+        )),
+        e => e.into(),
+    })?;
     Ok(Sample {
         id,
-        input,
+        input: input.into_tensor(),
         circles: circles.iter().map(|c| p.to_net(c)).collect(),
         needle,
     })

@@ -308,7 +308,7 @@ impl Runner {
                 Err(e) => failed("saving the labels", e),
             },
             Effect::StartTraining { iterations } => {
-                let opts = crate::engine::TrainOptions {
+                let opts = crate::train::TrainSettings {
                     iterations,
                     ..Default::default()
                 };

@@ -54,12 +54,14 @@ fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
                     y: 55.0,
                     area: 300.0,
                     score: 0.91,
+                    peak: 0.97,
                 },
                 Instance {
                     x: 120.0,
                     y: 20.0,
                     area: 100.0,
                     score: 0.55,
+                    peak: 0.6,
                 },
             ],
             model_id: Some(3),
@@ -1298,7 +1300,7 @@ async fn effects_keep_capture_and_save_through_the_engine_with_versions() {
     let engine = Engine::open(
         home.path(),
         EngineOptions {
-            bundled_model: None,
+            bundled_model: crate::infer::BundledModel::Off,
             ..Default::default()
         },
     )

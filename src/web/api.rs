@@ -24,9 +24,9 @@ use super::live::HeldResult;
 use super::{ApiError, AppState};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::Frame;
-use crate::domain::ClassId;
-use crate::engine::{CropBox, EngineEvent, PrototypeImage, Segmentation, TrainOptions};
+use crate::engine::{CropBox, EngineEvent, PrototypeImage, Segmentation};
 use crate::store::{ImageFilter, ImageOrder, ImageRow, LabelState, NewCircle, Origin};
+use crate::train::TrainSettings;
 
 type ApiResult<T> = Result<T, ApiError>;
 
@@ -64,8 +64,7 @@ pub fn upload_routes() -> Router<AppState> {
 /// The class colour as CSS, the same palette as the pictures and the terminal app (store
 /// ids count from 1, palette indices from 0).
 pub fn class_css_color(class_id: i64) -> String {
-    let i = (class_id - 1).clamp(0, u32::MAX as i64) as u32;
-    let [r, g, b] = crate::data::draw::class_color(ClassId(i));
+    let [r, g, b] = crate::data::draw::store_class_color(class_id);
     format!("#{r:02x}{g:02x}{b:02x}")
 }
 
@@ -77,7 +76,7 @@ async fn status(State(s): State<AppState>) -> ApiResult<Json<Value>> {
         "model_id": active.as_ref().and_then(|m| m.id),
         "model": active.as_ref().map(|m| json!({
             "id": m.id, "sha256": m.sha256, "generation": m.generation,
-            "preset": m.model.card.config.preset.name,
+            "preset": m.model.config().preset.name,
         })),
         "training_run": s.engine.training_run(),
         "camera": s.engine.camera().map(|c| c.describe().to_string()),
@@ -676,7 +675,7 @@ async fn start_training(
             .resume_training(None, body.iterations, Origin::Web)
             .await?
     } else {
-        let mut opts = TrainOptions::default();
+        let mut opts = TrainSettings::default();
         if let Some(n) = body.iterations {
             opts.iterations = n;
             opts.checkpoint_every = opts.checkpoint_every.min(n.max(1));

@@ -14,6 +14,7 @@ use serde_json::{json, Value};
 
 use crate::data::DataError;
 use crate::engine::EngineError;
+use crate::infer::InferError;
 use crate::store::StoreError;
 use crate::workspace::WorkspaceError;
 
@@ -132,6 +133,10 @@ impl From<EngineError> for ApiError {
             EngineError::Workspace(e) => e.into(),
             EngineError::Data(e) => e.into(),
             EngineError::Train(e) => ApiError::unprocessable(e.to_string()),
+            EngineError::Infer(InferError::NoDepth | InferError::Crop { .. }) => {
+                ApiError::unprocessable(e.to_string())
+            }
+            EngineError::Infer(_) => ApiError::internal(e),
             EngineError::Model(_) | EngineError::Io(_) | EngineError::Injected(_) => {
                 ApiError::internal(e)
             }

@@ -17,17 +17,18 @@ use tower::ServiceExt;
 use super::*;
 use crate::data::synth::{render_scene, SynthConfig};
 use crate::data::Frame;
-use crate::engine::{register_file, EngineOptions, PrototypeImage, SynthSource};
+use crate::engine::{EngineOptions, PrototypeImage, SynthSource};
 use crate::model::net::init_weights;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ImageSource, LabelState, NewImage, Origin};
+use crate::train::register_file;
 
 const HOST: &str = "127.0.0.1:8080";
 
 fn opts() -> EngineOptions {
     EngineOptions {
-        bundled_model: None,
+        bundled_model: crate::infer::BundledModel::Off,
         default_preset: "tiny".into(),
         ..Default::default()
     }

@@ -21,6 +21,21 @@ pub fn needle(home: &Path, args: &[&str]) -> Output {
         .expect("run needle")
 }
 
+/// [`needle`] with more environment, run from `dir` (`NEEDLE_BUNDLED=off`: no bundled
+/// model; another folder: nothing relative to the source tree).
+pub fn needle_in(dir: &Path, home: &Path, args: &[&str], envs: &[(&str, &str)]) -> Output {
+    Command::new(bin())
+        .current_dir(dir)
+        .arg("--home")
+        .arg(home)
+        .args(args)
+        .env_remove("NEEDLE_HOME")
+        .env("RUST_LOG", "warn")
+        .envs(envs.iter().copied())
+        .output()
+        .expect("run needle")
+}
+
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }

@@ -9,6 +9,7 @@ use super::*;
 use crate::domain::geometry::class_map;
 use crate::domain::Circle;
 use crate::eval::protocol::{holdout_protocol, ProtocolOptions};
+use crate::model::preset::Channels;
 
 const W: usize = 48;
 const H: usize = 36;
@@ -37,7 +38,10 @@ fn scene(id: &str, circles: Vec<Circle>, with_mask: bool) -> EvalScene {
     });
     EvalScene {
         id: id.into(),
-        input: Tensor::zeros((1, 3, 1, 1), DType::F32, &Device::Cpu).unwrap(),
+        input: Input::from_tensor(
+            Tensor::zeros((1, 3, 1, 1), DType::F32, &Device::Cpu).unwrap(),
+            (0.5, 0.5),
+        ),
         rgb: vec![128; W * H * 3],
         width: W,
         height: H,
@@ -111,27 +115,29 @@ fn setup(needles_per_query: usize) -> (BTreeMap<usize, EvalScene>, Protocol, Cla
 struct Oracle;
 
 impl Segmenter for Oracle {
-    fn vectors(&self, needles: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError> {
-        Ok(needles
+    fn prototypes(&self, needles: &[&EvalScene]) -> Result<Vec<Prototype>, EvalError> {
+        needles
             .iter()
             .map(|s| {
                 let mut v = vec![0.0; 5];
                 v[s.circles[0].class.index()] = 1.0;
-                v
+                Ok(Prototype::from_vector(v)?)
             })
-            .collect())
+            .collect()
     }
-    fn maps(&self, hs: &[&EvalScene], gates: Option<&[&[f32]]>) -> Result<Vec<Map>, EvalError> {
+    fn maps(&self, hs: &[&EvalScene], ps: &[&Prototype]) -> Result<Vec<Map>, EvalError> {
+        hs.iter()
+            .zip(ps)
+            .map(|(h, p)| {
+                let k = p.vector()?.iter().position(|&x| x > 0.5).unwrap() as u32;
+                Ok(target_mask(&h.circles, W, H, |c| c == ClassId(k)))
+            })
+            .collect()
+    }
+    fn baselines(&self, hs: &[&EvalScene]) -> Result<Vec<Map>, EvalError> {
         Ok(hs
             .iter()
-            .enumerate()
-            .map(|(i, h)| match gates {
-                Some(g) => {
-                    let k = g[i].iter().position(|&x| x > 0.5).unwrap() as u32;
-                    target_mask(&h.circles, W, H, |c| c == ClassId(k))
-                }
-                None => target_mask(&h.circles, W, H, |_| true),
-            })
+            .map(|h| target_mask(&h.circles, W, H, |_| true))
             .collect())
     }
 }
@@ -139,27 +145,34 @@ impl Segmenter for Oracle {
 /// Ignores the needle: always lights class 2 where present, else the first part.
 struct Blind;
 
-impl Segmenter for Blind {
-    fn vectors(&self, needles: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError> {
-        Ok(needles.iter().map(|_| vec![1.0, 0.0]).collect())
+impl Blind {
+    fn map(h: &EvalScene) -> Map {
+        let want = if h.classes().contains(&ClassId(2)) {
+            ClassId(2)
+        } else {
+            h.circles[0].class
+        };
+        let mut m = target_mask(&h.circles, W, H, |c| c == want);
+        // a faint glow elsewhere, so the map is not binary
+        for v in m.data.iter_mut() {
+            *v = v.max(0.05);
+        }
+        m
     }
-    fn maps(&self, hs: &[&EvalScene], _: Option<&[&[f32]]>) -> Result<Vec<Map>, EvalError> {
-        Ok(hs
+}
+
+impl Segmenter for Blind {
+    fn prototypes(&self, needles: &[&EvalScene]) -> Result<Vec<Prototype>, EvalError> {
+        needles
             .iter()
-            .map(|h| {
-                let want = if h.classes().contains(&ClassId(2)) {
-                    ClassId(2)
-                } else {
-                    h.circles[0].class
-                };
-                let mut m = target_mask(&h.circles, W, H, |c| c == want);
-                // a faint glow elsewhere, so the map is not binary
-                for v in m.data.iter_mut() {
-                    *v = v.max(0.05);
-                }
-                m
-            })
-            .collect())
+            .map(|_| Ok(Prototype::from_vector(vec![1.0, 0.0])?))
+            .collect()
+    }
+    fn maps(&self, hs: &[&EvalScene], _: &[&Prototype]) -> Result<Vec<Map>, EvalError> {
+        Ok(hs.iter().map(|h| Blind::map(h)).collect())
+    }
+    fn baselines(&self, hs: &[&EvalScene]) -> Result<Vec<Map>, EvalError> {
+        Ok(hs.iter().map(|h| Blind::map(h)).collect())
     }
 }
 
@@ -284,10 +297,15 @@ fn batch_size_does_not_change_the_report() {
 fn empty_maps_are_never_correct_and_missing_scenes_are_errors() {
     struct Dark;
     impl Segmenter for Dark {
-        fn vectors(&self, n: &[&EvalScene]) -> Result<Vec<Vec<f32>>, EvalError> {
-            Ok(n.iter().map(|_| vec![0.0]).collect())
+        fn prototypes(&self, n: &[&EvalScene]) -> Result<Vec<Prototype>, EvalError> {
+            n.iter()
+                .map(|_| Ok(Prototype::from_vector(vec![0.0])?))
+                .collect()
         }
-        fn maps(&self, hs: &[&EvalScene], _: Option<&[&[f32]]>) -> Result<Vec<Map>, EvalError> {
+        fn maps(&self, hs: &[&EvalScene], _: &[&Prototype]) -> Result<Vec<Map>, EvalError> {
+            Ok(hs.iter().map(|_| Map::zeros(W, H)).collect())
+        }
+        fn baselines(&self, hs: &[&EvalScene]) -> Result<Vec<Map>, EvalError> {
             Ok(hs.iter().map(|_| Map::zeros(W, H)).collect())
         }
     }
@@ -354,10 +372,16 @@ fn the_network_runs_through_the_trait_deterministically() {
         .into_iter()
         .map(|mut s| {
             let rgb: Vec<u8> = (0..w * h * 3).map(|_| rng.below(256) as u8).collect();
-            s.input =
-                crate::model::net::input_tensor(&rgb, None, w, h, Channels::Rgb, &Device::Cpu)
-                    .unwrap();
             let (sx, sy) = (w as f32 / W as f32, h as f32 / H as f32);
+            let prepared = crate::data::prepare::Prepared {
+                width: w,
+                height: h,
+                rgb: rgb.clone(),
+                depth: None,
+                sx,
+                sy,
+            };
+            s.input = Input::from_prepared(&prepared, &InputSpec::of(&cfg), &Device::Cpu).unwrap();
             s.circles = s.circles.iter().map(|c| c.scaled(sx, sy)).collect();
             s.instances = None;
             s.rgb = rgb;
@@ -376,8 +400,9 @@ fn the_network_runs_through_the_trait_deterministically() {
         &classes,
     )
     .unwrap();
+    let model = Model::unsaved(&built.net, &Device::Cpu);
     let a = evaluate(
-        &built.net,
+        &model,
         &scenes,
         &p,
         &classes,
@@ -388,7 +413,7 @@ fn the_network_runs_through_the_trait_deterministically() {
     )
     .unwrap();
     let b = evaluate(
-        &built.net,
+        &model,
         &scenes,
         &p,
         &classes,

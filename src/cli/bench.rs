@@ -1,0 +1,156 @@
+//! `needle bench`: this machine's training iteration, inference per frame and GFLOP/s, or
+//! (`--live`) the live engine's frame rate and a front end's latency.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+
+use needle::infer::BundledModel;
+use needle::model::preset::Preset;
+
+use super::{device, parse_channels, parse_wxh, runtime, BadInput};
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Presets to measure, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "cpu")]
+    pub preset: Vec<String>,
+    #[arg(long, default_value = "rgb")]
+    pub channels: String,
+    /// Also scaled variants of the paper's table, as WIDTH@WxH (e.g. 0.125@128x96), to choose
+    /// a preset by measurement.
+    #[arg(long, value_delimiter = ',')]
+    pub scaled: Vec<String>,
+    /// Timed training iterations (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub iterations: usize,
+    /// Timed inference frames.
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    /// Instead: the live engine's frame rate and a front end's request latency, alone and
+    /// while a training job runs (the bundled model, the synthetic camera, a throw-away home).
+    #[arg(long)]
+    pub live: bool,
+    /// Seconds per phase of --live.
+    #[arg(long, default_value_t = 15.0)]
+    pub live_seconds: f64,
+    /// The model file --live serves (default the bundled one, built into the binary).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub(super) fn run(a: BenchArgs) -> Result<()> {
+    if a.live {
+        return live(a);
+    }
+    let channels = parse_channels(&a.channels)?;
+    let dev = device()?;
+    needle::model::kernels::tune_allocator();
+    let mut presets = Vec::new();
+    for name in &a.preset {
+        presets.push(Preset::by_name(name).ok_or_else(|| {
+            BadInput(format!(
+                "unknown preset {name:?} (known: {})",
+                Preset::names().join(", ")
+            ))
+        })?);
+    }
+    for spec in &a.scaled {
+        let bad = || {
+            BadInput(format!(
+                "--scaled {spec:?}: expected WIDTH@WxH, e.g. 0.125@128x96"
+            ))
+        };
+        let (m, size) = spec.split_once('@').ok_or_else(bad)?;
+        let (w, h) = parse_wxh(size).ok_or_else(bad)?;
+        let m: f64 = m.parse().map_err(|_| bad())?;
+        let mut p = Preset::scaled(&format!("scaled-{spec}"), m, w, h);
+        p.lr = Preset::cpu().lr;
+        p.validate().map_err(|e| BadInput(e.to_string()))?;
+        presets.push(p);
+    }
+    // The machine's f32 matrix-product ceiling, measured now, beside the achieved figures.
+    let ceiling = needle::model::kernels::bench::matmul_ceiling_gflops();
+    if a.json {
+        println!("{}", serde_json::json!({"matmul_ceiling_gflops": ceiling}));
+    } else {
+        println!("f32 matrix-product ceiling of this machine (2048³, gemm): {ceiling:.0} GFLOP/s");
+    }
+    for preset in presets {
+        let r = needle::bench::run(&preset, channels, a.iterations.max(1), a.frames, &dev)?;
+
+        if a.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            println!(
+                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s, {:.2} of the ceiling)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, {:.2} of the ceiling; needle vector cached)\n  4000 iterations     {:>9.1} min",
+                r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch, r.kernels,
+                r.train_iteration_s, r.train_gflops, r.train_gflops / ceiling, r.inference_ms,
+                r.inference_gflops, r.inference_gflops / ceiling,
+                r.train_iteration_s * 4000.0 / 60.0
+            );
+        }
+    }
+    Ok(())
+}
+
+fn live(a: BenchArgs) -> Result<()> {
+    let model = match a.model.clone() {
+        Some(p) if !p.is_file() => {
+            return Err(BadInput(format!(
+                "{} not found: name a model file with --model",
+                p.display()
+            ))
+            .into())
+        }
+        Some(p) => BundledModel::File(p),
+        None if needle::infer::bundled::switched_off() => {
+            return Err(BadInput(format!(
+                "the bundled model is switched off ({}=off): name a model with --model",
+                needle::infer::bundled::ENV
+            ))
+            .into())
+        }
+        None => BundledModel::Embedded,
+    };
+    let fixture = PathBuf::from("datasets/fixture");
+    if !fixture.join("dataset.json").is_file() {
+        return Err(BadInput(
+            "datasets/fixture not found: run needle bench --live from the source tree".into(),
+        )
+        .into());
+    }
+    needle::model::kernels::tune_allocator();
+    let home = std::env::temp_dir().join(format!("needle-bench-live-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&home);
+    let rt = runtime()?;
+    let secs = a.live_seconds.clamp(1.0, 600.0);
+    let r = rt.block_on(needle::engine::livebench::live_bench(
+        &home, model, &fixture, secs,
+    ));
+    drop(rt);
+    let _ = std::fs::remove_dir_all(&home);
+    let r = r?;
+    if a.json {
+        println!("{}", serde_json::to_string(&r)?);
+        return Ok(());
+    }
+    println!(
+        "live engine: {} ({} preset), synthetic camera {}x{}, one prototype",
+        r.model, r.preset, r.frame.0, r.frame.1
+    );
+    for p in &r.phases {
+        let train = p
+            .train_iterations_per_s
+            .map(|t| format!(", training {t:.2} it/s"))
+            .unwrap_or_default();
+        println!(
+            "  {:<20} {:>6.1} frames/s segmented, {:.1} ms each ({} in, {} dropped as stale){train}\n  {:<20} front-end request p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms ({} requests)",
+            p.name, p.fps, p.segment_p50_ms, p.frames_in, p.frames_dropped, "", p.probe_p50_ms, p.probe_p99_ms, p.probe_max_ms, p.probes
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,225 @@
+//! The subcommands, one file each: parse what clap did not (names, sizes), call the
+//! library, render progress and results for people (a bar, a table) or for scripts
+//! (`--json`), and map failures to one clear line and an exit code. The work itself is done
+//! by the library; this file holds the command line's shape and what several subcommands
+//! share (the runtime, the device, the progress bar, the engine of the front ends).
+
+mod app;
+mod bench;
+mod eval;
+mod export;
+mod import;
+mod plot_losses;
+mod segment;
+mod serve;
+mod status;
+mod synth;
+mod train;
+mod tui;
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use needle::model::preset::Channels;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "needle",
+    version,
+    about = "Find a part from one example image, then learn it properly in the background.",
+    long_about = "needle: one-shot object segmentation for picking robots (Schnieders et al., AAMAS 2019).\n\
+                  Show it one image of a new part (the needle) and it finds that part among others\n\
+                  (the haystack) with a pickup point, then re-trains in the background."
+)]
+pub struct Cli {
+    /// The workspace folder: needle.db (SQLite), images, models, training runs.
+    #[arg(
+        long,
+        global = true,
+        env = "NEEDLE_HOME",
+        default_value = "./needle-home"
+    )]
+    pub home: PathBuf,
+    /// More log output on stderr (also RUST_LOG).
+    #[arg(long, short, global = true)]
+    pub verbose: bool,
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Render a synthetic RoboCup@Work-like RGB-D dataset (needles and haystacks).
+    Synth(synth::SynthArgs),
+    /// Bring a dataset folder into the workspace (images + labels).
+    Import(import::ImportArgs),
+    /// Write the workspace's labels to a file (COCO: circles as polygons and keypoints).
+    Export(export::ExportArgs),
+    /// Train or re-train the one-shot network.
+    Train(train::TrainArgs),
+    /// What the workspace holds: images, labels, models, training runs.
+    Status(status::StatusArgs),
+    /// Measure this machine: training iteration, inference per frame, GFLOP/s.
+    Bench(bench::BenchArgs),
+    /// Plot per-task training losses from run logs (events.jsonl or `train --json` output).
+    PlotLosses(plot_losses::PlotLossesArgs),
+    /// The paper's evaluation of a model: accuracy, IoU, pickup, controls; table, JSON, report.
+    Eval(eval::EvalArgs),
+    /// One-shot segmentation of two files: every instance of the needle's part in the haystack.
+    Segment(segment::SegmentArgs),
+    /// The floor terminal app: live view, prototype capture, label fixing, training, models.
+    Tui(tui::TuiArgs),
+    /// The browser labeling page and the robot's JSON API (see API.md).
+    Serve(serve::ServeArgs),
+    /// The whole app in one process (what `needle` alone runs): the terminal app and the
+    /// web page sharing one engine, the shared camera and the model.
+    App(app::AppArgs),
+}
+
+/// A failure caused by the user's input (a bad file, an unknown name): exit code 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadInput(pub String);
+
+/// The run was stopped by Ctrl-C after saving its state: exit code 130.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Interrupted(pub String);
+
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+pub(crate) fn device() -> Result<candle_core::Device> {
+    #[cfg(feature = "cuda")]
+    {
+        Ok(candle_core::Device::cuda_if_available(0)?)
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        Ok(candle_core::Device::Cpu)
+    }
+}
+
+pub(crate) fn bar(total: u64, what: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(total);
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}}, ETA {{eta}}]"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        None => app::run(&cli.home, app::AppArgs::embedded_default()),
+        Some(Command::App(a)) => app::run(&cli.home, a),
+        Some(Command::Synth(a)) => synth::run(a),
+        Some(Command::Import(a)) => import::run(&cli.home, a),
+        Some(Command::Export(a)) => export::run(&cli.home, a),
+        Some(Command::Train(a)) => train::run(&cli.home, a),
+        Some(Command::Status(a)) => status::run(&cli.home, a),
+        Some(Command::PlotLosses(a)) => plot_losses::run(a),
+        Some(Command::Bench(a)) => bench::run(a),
+        Some(Command::Eval(a)) => eval::run(&cli.home, a),
+        Some(Command::Segment(a)) => segment::run(&cli.home, a),
+        Some(Command::Tui(a)) => tui::run(&cli.home, a),
+        Some(Command::Serve(a)) => serve::run(&cli.home, a),
+    }
+}
+
+/// Where the log goes instead of stderr while a command owns the terminal (the TUI): a
+/// file in the home folder.
+pub fn log_file(cli: &Cli) -> Option<PathBuf> {
+    match &cli.command {
+        Some(Command::Tui(_)) => Some(cli.home.join("needle-tui.log")),
+        Some(Command::App(a)) if a.with_tui() => Some(cli.home.join("needle-tui.log")),
+        None if app::AppArgs::embedded_default().with_tui() => {
+            Some(cli.home.join("needle-tui.log"))
+        }
+        _ => None,
+    }
+}
+
+/// The engine the front-end commands (tui, serve, the default app) share: the device,
+/// the test crash hook, and what happened while opening, logged.
+pub(crate) async fn open_engine(home: &Path) -> Result<needle::engine::Engine> {
+    use needle::engine::{CrashPoint, Engine, EngineOptions};
+    let engine = Engine::open(
+        home,
+        EngineOptions {
+            device: device()?,
+            crash_point: CrashPoint::from_env(),
+            ..EngineOptions::default()
+        },
+    )
+    .await?;
+    for e in engine.startup_events() {
+        tracing::info!("{}", serde_json::to_string(&e).unwrap_or_default());
+    }
+    Ok(engine)
+}
+
+pub(crate) fn parse_channels(s: &str) -> Result<Channels> {
+    match s {
+        "rgb" => Ok(Channels::Rgb),
+        "rgbd" => Ok(Channels::Rgbd),
+        o => bail!(BadInput(format!(
+            "unknown --channels {o:?} (expected rgb or rgbd)"
+        ))),
+    }
+}
+
+/// "WxH" (e.g. 256x192) → (W, H).
+pub(crate) fn parse_wxh(s: &str) -> Option<(usize, usize)> {
+    let (w, h) = s.split_once(['x', 'X'])?;
+    Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
+}
+
+/// A belief threshold flag: at least 0 and below 1.
+pub(crate) fn check_threshold(t: f32) -> Result<()> {
+    if !(t.is_finite() && (0.0..1.0).contains(&t)) {
+        bail!(BadInput(
+            "--threshold must be at least 0 and below 1".into()
+        ));
+    }
+    Ok(())
+}
+
+/// Inference's errors: what the user named or gave exits 2, the rest 1.
+pub(crate) fn infer_err(e: needle::infer::InferError) -> anyhow::Error {
+    if e.is_bad_input() {
+        BadInput(e.to_string()).into()
+    } else {
+        e.into()
+    }
+}
+
+/// Ctrl-C, or (on Unix) SIGTERM from a service manager.
+pub(crate) async fn stop_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}

@@ -1,0 +1,48 @@
+//! `needle tui`: the floor terminal app on the shared camera.
+
+use std::io::IsTerminal;
+use std::path::Path;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+use super::{open_engine, runtime, BadInput};
+
+#[derive(Args, Debug)]
+pub struct TuiArgs {
+    /// The camera: synth (demo scenes), synth:SEED, folder:DIR (a camera program writes
+    /// into DIR), sequence:DIR or sequence:DIR@FPS (DIR's images in a loop).
+    #[arg(long, default_value = "synth")]
+    pub camera: String,
+    /// How the live frame is drawn: auto (sixel or kitty where the terminal answers, else
+    /// half blocks) or halfblocks.
+    #[arg(long, default_value = "auto")]
+    pub graphics: String,
+}
+
+pub(super) fn run(home: &Path, a: TuiArgs) -> Result<()> {
+    use needle::engine::camera_from_spec;
+    use needle::tui::{GraphicsMode, TuiOptions};
+    let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
+    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
+    if !std::io::stdout().is_terminal() || !std::io::stdin().is_terminal() {
+        bail!(BadInput(
+            "needle tui needs a terminal (stdin and stdout must be a TTY)".into()
+        ));
+    }
+    let rt = runtime()?;
+    let engine = rt.block_on(open_engine(home))?;
+    engine.start_camera(source, vec![])?;
+    let res = needle::tui::run(
+        engine.clone(),
+        rt.handle().clone(),
+        TuiOptions {
+            web_url: None,
+            graphics,
+        },
+    );
+    engine.stop_camera();
+    rt.block_on(engine.store().close());
+    res?;
+    Ok(())
+}

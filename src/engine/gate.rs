@@ -1,0 +1,411 @@
+//! The gate: whether a freshly trained candidate replaces the active model.
+//!
+//! It promotes a candidate only if it loads (sha256, shapes, no NaN), has the expected
+//! configuration (preset and channels), and scores at least as well as the active model
+//! (within a margin) on the same validation split, judged by a [`Judge`] (by default
+//! [`EvalJudge`]: the evaluation's metrics, the paper's accuracy compared). Otherwise the
+//! candidate is rejected with the reason. Both are events and audit entries.
+
+use std::sync::Arc;
+
+use serde::Serialize;
+use serde_json::json;
+
+use super::{Engine, EngineError, EngineEvent, Result};
+use crate::data::Frame;
+use crate::domain::Circle;
+use crate::eval::{
+    evaluate, split_protocol_with_needles, EvalData, EvalOptions, Protocol, ProtocolOptions,
+};
+use crate::infer::Model;
+use crate::model::preset::ModelConfig;
+use crate::store::{ModelState, Origin};
+
+/// What the gate decided about a candidate.
+#[derive(Debug, Clone, Serialize)]
+pub struct GateDecision {
+    pub model_id: i64,
+    pub promoted: bool,
+    pub reason: String,
+    pub candidate_score: Option<f64>,
+    pub active_score: Option<f64>,
+}
+
+/// The gate's state: who judges.
+pub(super) struct Gate {
+    pub(super) judge: Arc<dyn Judge>,
+}
+
+/// The gate's validation split: every confirmed frame of the store, and the evaluation
+/// protocol of the re-training case over them (`eval::split_protocol`: the fifth of
+/// [`crate::domain::split::split_80_20`] that training jobs leave out, by the engine's
+/// `validation_seed`; needles and haystacks both from that fifth). Frames are kept at
+/// their own size: each judged model prepares them at its input size.
+pub struct ValidationSet {
+    pub data: EvalData,
+    /// `None` when the split has no (haystack, needle) query to ask.
+    pub protocol: Option<Protocol>,
+    /// The store ids of the validation frames.
+    pub frame_ids: Vec<i64>,
+}
+
+impl ValidationSet {
+    pub fn is_empty(&self) -> bool {
+        self.protocol.as_ref().is_none_or(|p| p.queries.is_empty())
+    }
+}
+
+/// What a judge found: the score the gate compares (higher is better) and the metrics
+/// shown beside it (stored on the model row, sent with the `judged` event).
+#[derive(Clone, Serialize)]
+pub struct Judgement {
+    pub score: f64,
+    pub metrics: serde_json::Value,
+    /// The whole evaluation, for the report pictures (when the judge ran one).
+    #[serde(skip)]
+    pub outcome: Option<Arc<crate::eval::EvalOutcome>>,
+}
+
+/// Scores a model on a validation split.
+pub trait Judge: Send + Sync {
+    fn judge(&self, model: &Model, split: &ValidationSet) -> Result<Judgement>;
+}
+
+/// The evaluation's own metrics ([`crate::eval::evaluate`], as `needle eval` computes them
+/// without `--holdout`): the score is the paper's accuracy; the metrics are the report's
+/// summary (accuracy, the code's accuracy, IoU, pickup success, the needle-agnostic baseline
+/// and the switch test), so that every model considered for a swap is judged by them.
+pub struct EvalJudge;
+
+impl Judge for EvalJudge {
+    fn judge(&self, model: &Model, split: &ValidationSet) -> Result<Judgement> {
+        let protocol = split.protocol.as_ref().ok_or_else(|| {
+            EngineError::Invalid("the validation split has no (haystack, needle) query".into())
+        })?;
+        let ev = |e: crate::eval::EvalError| EngineError::Invalid(e.to_string());
+        let scenes = split
+            .data
+            .load(
+                &protocol.scenes(),
+                &model.input_spec(),
+                model.card().needle_crop(),
+                model.device(),
+            )
+            .map_err(ev)?;
+        // A few example panels for the report the model's page shows.
+        let opts = EvalOptions {
+            examples: 4,
+            ..Default::default()
+        };
+        let out = evaluate(model, &scenes, protocol, split.data.classes(), &opts).map_err(ev)?;
+        let metrics = out.report.summary();
+        let main = out
+            .report
+            .main()
+            .ok_or_else(|| EngineError::Invalid("the validation split asked no query".into()))?;
+        if main.soft_iou.is_some_and(|v| !v.is_finite()) {
+            return Err(EngineError::Model(
+                "the model's belief map contains NaN".into(),
+            ));
+        }
+        let score = main.accuracy.unwrap_or(0.0);
+        Ok(Judgement {
+            score,
+            metrics,
+            outcome: Some(Arc::new(out)),
+        })
+    }
+}
+
+impl Engine {
+    /// The validation split of the store's confirmed frames (blocking: decodes images).
+    fn validation_set_blocking(&self) -> Result<ValidationSet> {
+        let o = &self.inner.opts;
+        let (classes, frames) = self
+            .inner
+            .rt
+            .block_on(self.inner.ws.labeled_frames(&self.inner.store, true))?;
+        let store_ids: Vec<i64> = frames.iter().map(|f| f.0).collect();
+        let ids: Vec<String> = store_ids.iter().map(|id| format!("image {id}")).collect();
+        let (train_side, held) = crate::domain::split::split_80_20(&ids, o.validation_seed);
+        let frame_ids = held.iter().map(|&i| store_ids[i]).collect();
+        let mut scenes: Vec<(String, Frame, Vec<Circle>)> = frames
+            .into_iter()
+            .zip(&ids)
+            .map(|((_, f, c), id)| (id.clone(), f, c))
+            .collect();
+        // The prototypes are the operator's needles: one part each, asked with first.
+        let protos = self.inner.prototypes.snapshot();
+        let mut proto_idx = Vec::new();
+        for p in protos.values() {
+            let Some(k) = classes.id(&p.class_name) else {
+                continue;
+            };
+            let (w, h) = (p.frame.width() as f32, p.frame.height() as f32);
+            let circle = Circle {
+                class: k,
+                x: w / 2.0,
+                y: h / 2.0,
+                radius: w.min(h) / 2.0,
+            };
+            proto_idx.push(scenes.len());
+            scenes.push((
+                format!("prototype {}", p.image_id),
+                p.frame.clone(),
+                vec![circle],
+            ));
+        }
+        let data = EvalData::Frames {
+            classes,
+            frames: scenes,
+        };
+        let infos = data
+            .scene_classes()
+            .map_err(|e| EngineError::Invalid(e.to_string()))?;
+        let popts = ProtocolOptions {
+            max_queries: Some(o.max_validation_pairs.max(1)),
+            ..Default::default()
+        };
+        // Needles: the validation fifth's single-part frames and the prototypes; a workspace
+        // with neither for its kinds asks with training-side frames too. A split without a
+        // query (too few labelled frames) is not an error here: the gate says what that
+        // means for the candidate.
+        let protocol =
+            split_protocol_with_needles(&infos, &ids, o.validation_seed, &popts, &proto_idx)
+                .or_else(|_| {
+                    let mut pool = proto_idx.clone();
+                    pool.extend_from_slice(&train_side);
+                    split_protocol_with_needles(&infos, &ids, o.validation_seed, &popts, &pool)
+                })
+                .ok();
+        Ok(ValidationSet {
+            data,
+            protocol,
+            frame_ids,
+        })
+    }
+
+    /// Judges a candidate against the active model and promotes or rejects it.
+    pub async fn gate(&self, candidate_id: i64, origin: Origin) -> Result<GateDecision> {
+        self.gate_with(candidate_id, None, origin).await
+    }
+
+    pub(super) async fn gate_with(
+        &self,
+        candidate_id: i64,
+        expected: Option<ModelConfig>,
+        origin: Origin,
+    ) -> Result<GateDecision> {
+        let row = self.inner.store.model(candidate_id).await?;
+        if row.state != ModelState::Candidate {
+            return Err(EngineError::Invalid(format!(
+                "model {candidate_id} is {}; only a candidate goes through the gate",
+                row.state
+            )));
+        }
+        let cand = match self.load_row(&row).await {
+            Ok(m) => m,
+            Err(e) => {
+                return self
+                    .reject(candidate_id, format!("it does not load: {e}"), None, None)
+                    .await
+            }
+        };
+        let active = self.active();
+        let expected = expected.or_else(|| active.as_ref().map(|a| a.model.config().clone()));
+        if let Some(exp) = &expected {
+            let got = cand.config();
+            if got != exp {
+                let reason = if got.preset.name != exp.preset.name {
+                    format!(
+                        "it has the preset {} but {} was expected",
+                        got.preset.name, exp.preset.name
+                    )
+                } else if got.channels != exp.channels {
+                    format!(
+                        "it takes {} input but {} was expected",
+                        got.channels, exp.channels
+                    )
+                } else {
+                    format!(
+                        "its layer table differs from the expected preset {}",
+                        exp.preset.name
+                    )
+                };
+                return self.reject(candidate_id, reason, None, None).await;
+            }
+        }
+        if cand.card().classes.is_empty() {
+            return self
+                .reject(candidate_id, "its card lists no classes".into(), None, None)
+                .await;
+        }
+        let (cand, cand_j, active_j, n, report) = self
+            .blocking(move |e| {
+                let val = e.validation_set_blocking()?;
+                let n = val.frame_ids.len();
+                if val.is_empty() {
+                    return Ok((cand, None, None, n, None));
+                }
+                let judge = e.inner.gate.judge.clone();
+                let c = match judge.judge(&cand, &val) {
+                    Ok(j) => j,
+                    Err(err) => {
+                        tracing::warn!("judging candidate {candidate_id} failed: {err}");
+                        Judgement {
+                            score: f64::NAN,
+                            metrics: json!({ "error": err.to_string() }),
+                            outcome: None,
+                        }
+                    }
+                };
+                let a = active
+                    .as_ref()
+                    .and_then(|a| judge.judge(&a.model, &val).ok());
+                // The candidate's report (report.md, metrics.json, confusion matrix, example
+                // panels) under the home, for the front ends' model pages.
+                let mut report = None;
+                if let Some(o) = &c.outcome {
+                    let rel = format!("reports/model-{candidate_id}");
+                    let dir = e.inner.ws.root.join(&rel);
+                    match crate::eval::report::write_dir(&dir, o, val.data.classes(), None) {
+                        Ok(files) => {
+                            let pngs: Vec<String> = files
+                                .iter()
+                                .filter(|f| f.extension().is_some_and(|x| x == "png"))
+                                .filter_map(|f| f.file_name())
+                                .map(|f| format!("{rel}/{}", f.to_string_lossy()))
+                                .collect();
+                            report = Some(json!({ "report_dir": rel, "report_files": pngs }));
+                        }
+                        Err(err) => tracing::warn!(
+                            "could not write the report of model {candidate_id}: {err}"
+                        ),
+                    }
+                }
+                Ok((cand, Some(c), a, n, report))
+            })
+            .await?;
+        let cand_score = cand_j.as_ref().map(|j| j.score);
+        let active_score = active_j.as_ref().map(|j| j.score);
+        if let Some(j) = &cand_j {
+            // Beside what training recorded (iterations, final losses), not instead of it.
+            let mut m = match &row.metrics {
+                serde_json::Value::Object(o) => serde_json::Value::Object(o.clone()),
+                _ => json!({}),
+            };
+            m["validation"] = j.metrics.clone();
+            m["validation_frames"] = json!(n);
+            // Where the model pages find the report and its pictures.
+            if let Some(serde_json::Value::Object(r)) = &report {
+                for (k, v) in r {
+                    m[k] = v.clone();
+                }
+            }
+            if let Err(e) = self
+                .inner
+                .store
+                .set_model_metrics(candidate_id, &m.to_string())
+                .await
+            {
+                tracing::warn!("could not store the metrics of model {candidate_id}: {e}");
+            }
+        }
+        self.emit(EngineEvent::Judged {
+            model_id: candidate_id,
+            candidate_score: cand_score,
+            active_score,
+            candidate_metrics: cand_j.map(|j| j.metrics),
+            active_metrics: active_j.map(|j| j.metrics),
+            validation_frames: n,
+        });
+        let margin = self.inner.opts.gate_margin;
+        let has_active = self.active().is_some();
+        let reason = match (cand_score, active_score) {
+            (Some(c), _) if !c.is_finite() => {
+                return self
+                    .reject(
+                        candidate_id,
+                        "its validation metrics could not be computed (NaN or a failed evaluation)".into(),
+                        cand_score,
+                        active_score,
+                    )
+                    .await
+            }
+            (Some(c), Some(a)) if c < a - margin => {
+                return self
+                    .reject(
+                        candidate_id,
+                        format!(
+                            "its validation accuracy {c:.4} is below the active model's {a:.4} (margin {margin})"
+                        ),
+                        cand_score,
+                        active_score,
+                    )
+                    .await
+            }
+            (Some(c), Some(a)) => format!(
+                "its validation accuracy {c:.4} is at least the active model's {a:.4} (margin {margin})"
+            ),
+            (Some(c), None) if !has_active => {
+                format!("first model of this workspace (validation accuracy {c:.4})")
+            }
+            (Some(c), None) => format!(
+                "its validation accuracy is {c:.4}; the active model could not be judged on the validation split"
+            ),
+            (None, _) if !has_active => "first model of this workspace".into(),
+            (None, _) => {
+                return self
+                    .reject(
+                        candidate_id,
+                        "there are no labelled validation frames to compare it with the active model".into(),
+                        None,
+                        None,
+                    )
+                    .await
+            }
+        };
+        self.audit(
+            "gate.pass",
+            origin,
+            &format!("model:{candidate_id}"),
+            json!({ "candidate_score": cand_score, "active_score": active_score,
+                    "margin": margin, "validation_frames": n }),
+        )
+        .await;
+        self.promote_loaded(candidate_id, cand, origin, &reason)
+            .await?;
+        Ok(GateDecision {
+            model_id: candidate_id,
+            promoted: true,
+            reason,
+            candidate_score: cand_score,
+            active_score,
+        })
+    }
+
+    pub(super) async fn reject(
+        &self,
+        model_id: i64,
+        reason: String,
+        candidate_score: Option<f64>,
+        active_score: Option<f64>,
+    ) -> Result<GateDecision> {
+        self.inner
+            .store
+            .reject(model_id, &reason, Origin::Engine)
+            .await?;
+        self.emit(EngineEvent::Rejected {
+            model_id,
+            reason: reason.clone(),
+        });
+        self.prune().await;
+        Ok(GateDecision {
+            model_id,
+            promoted: false,
+            reason,
+            candidate_score,
+            active_score,
+        })
+    }
+}

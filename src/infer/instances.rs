@@ -1,0 +1,112 @@
+//! A belief map becomes instances: the regions `domain::instances` finds above a threshold
+//! (the rule the engine, `needle segment` and the evaluation's best point all use), and the
+//! same regions in the frame's pixels (pickup point, area, score). Pure; no tensors.
+
+use serde::Serialize;
+
+use crate::domain::geometry::Map;
+use crate::domain::instances::{find_instances, Instance as Region, InstanceParams};
+
+/// One found part, in the frame's pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Instance {
+    /// Pickup point (belief-weighted centroid).
+    pub x: f32,
+    pub y: f32,
+    /// Area in frame pixels.
+    pub area: f32,
+    /// The region's mean belief, 0..1.
+    pub score: f32,
+    /// The region's highest belief, 0..1 (`needle segment --json` prints it; the robot
+    /// API's answer does not carry it).
+    #[serde(skip)]
+    pub peak: f32,
+}
+
+/// The regions of `map` above `threshold` in map pixels, best first (specks dropped, see
+/// `InstanceParams::for_map`). Non-finite beliefs count as background; a malformed map
+/// (its length is not width · height) has none.
+pub fn regions(map: &Map, threshold: f32) -> Vec<Region> {
+    let (w, h) = (map.width, map.height);
+    if w == 0 || h == 0 || map.data.len() != w * h {
+        return Vec::new();
+    }
+    let clean = Map {
+        width: w,
+        height: h,
+        data: map
+            .data
+            .iter()
+            .map(|v| if v.is_finite() { *v } else { 0.0 })
+            .collect(),
+    };
+    let params = InstanceParams {
+        threshold,
+        ..InstanceParams::for_map(w, h)
+    };
+    find_instances(&clean, &params)
+}
+
+/// [`regions`] in frame pixels: `(sx, sy)` are map pixels per frame pixel (the input's
+/// scale). A scale that is not positive gives no instances, never a panic.
+pub fn in_frame(map: &Map, threshold: f32, (sx, sy): (f32, f32)) -> Vec<Instance> {
+    if !(sx > 0.0 && sy > 0.0) {
+        return Vec::new();
+    }
+    regions(map, threshold)
+        .into_iter()
+        .map(|i| Instance {
+            x: i.x / sx,
+            y: i.y / sy,
+            area: i.area as f32 / (sx * sy),
+            score: i.score,
+            peak: i.peak,
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map(w: usize, h: usize, data: Vec<f32>) -> Map {
+        Map {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    #[test]
+    fn regions_are_mapped_to_frame_pixels() {
+        let (w, h) = (10, 6);
+        let mut m = vec![0.0f32; w * h];
+        // A 2x2 blob, heavier on its right column.
+        m[w + 1] = 0.6;
+        m[w + 2] = 1.0;
+        m[2 * w + 1] = 0.6;
+        m[2 * w + 2] = 1.0;
+        let v = in_frame(&map(w, h, m), 0.5, (0.5, 0.5));
+        assert_eq!(v.len(), 1);
+        assert!((v[0].score - 0.8).abs() < 1e-6);
+        assert_eq!(v[0].peak, 1.0);
+        // Weighted x in map pixels: (0.6*1 + 1*2)*2 / 3.2 = 1.625 → frame = 3.25.
+        assert!((v[0].x - 3.25).abs() < 1e-4, "{:?}", v[0]);
+        assert!((v[0].y - 3.0).abs() < 1e-4);
+        assert_eq!(v[0].area, 16.0);
+        // The robot API's JSON keeps its four fields.
+        let j = serde_json::to_value(v[0]).unwrap();
+        assert_eq!(j.as_object().unwrap().len(), 4, "{j}");
+    }
+
+    #[test]
+    fn hostile_maps_give_nothing_not_a_panic() {
+        assert!(in_frame(&map(0, 0, vec![]), 0.5, (1.0, 1.0)).is_empty());
+        assert!(in_frame(&map(2, 2, vec![1.0; 3]), 0.5, (1.0, 1.0)).is_empty());
+        assert!(in_frame(&map(2, 2, vec![f32::NAN; 4]), 0.5, (1.0, 1.0)).is_empty());
+        assert!(in_frame(&map(2, 2, vec![f32::INFINITY; 4]), 0.5, (1.0, 1.0)).is_empty());
+        assert!(in_frame(&map(2, 2, vec![1.0; 4]), 0.5, (0.0, 1.0)).is_empty());
+        // A single hot pixel is noise.
+        assert!(in_frame(&map(2, 2, vec![0.0, 1.0, 0.0, 0.0]), 0.5, (1.0, 1.0)).is_empty());
+    }
+}
