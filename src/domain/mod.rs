@@ -7,6 +7,7 @@ pub mod geometry;
 pub mod instances;
 pub mod label;
 pub mod metrics;
+pub mod peaks;
 pub mod rng;
 pub mod split;
 

@@ -14,6 +14,7 @@
 //! - `aux.fc0`, `aux.fc1`, `aux.out`: the auxiliary weighting network ([`weighting::AuxNet`]),
 //!   meant for its own `VarMap` so that a network checkpoint holds the network alone.
 
+pub mod compare;
 pub mod kernels;
 pub mod losses;
 pub mod net;
@@ -24,7 +25,8 @@ pub mod weights;
 
 pub use losses::TaskSet;
 pub use net::{init_weights, input_tensor, OneShotNet};
-pub use preset::{Channels, GateNorm, ModelConfig, Preset};
+pub use compare::CompareNet;
+pub use preset::{Channels, CompareTable, GateNorm, Method, ModelConfig, Preset};
 pub use weighting::{combine, AuxNet, LossStats, Weighting};
 
 /// Errors of the model layer.

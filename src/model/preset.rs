@@ -163,6 +163,90 @@ pub struct Preset {
     /// Adam learning rate.
     pub lr: f64,
     pub batch: usize,
+    /// The compare method's layer table (`needle train --method compare`): when set, the
+    /// model is a [`super::compare::CompareNet`] and the paper-only fields above (`stacks`,
+    /// `head`, `vector_convs`, `decoder`, `gate_norm`, `similarity*`, `dropout`) are empty
+    /// and unused; `input_width`, `input_height`, `leaky_alpha`, `lr` and `batch` apply to
+    /// both methods. Absent in every model trained before it existed: those are `paper`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compare: Option<CompareTable>,
+}
+
+/// Which one-shot method a model implements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The paper's Siamese network: the needle vector gates the haystack's filters.
+    Paper,
+    /// Class-agnostic candidates from an objectness map, each compared with the needle by
+    /// the cosine of pooled embeddings: the decision is made by similarity alone.
+    Compare,
+}
+
+impl FromStr for Method {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, ModelError> {
+        match s {
+            "paper" => Ok(Method::Paper),
+            "compare" => Ok(Method::Compare),
+            _ => invalid(format!("unknown method '{s}', expected compare or paper")),
+        }
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Method::Paper => "paper",
+            Method::Compare => "compare",
+        })
+    }
+}
+
+/// The compare network's layers (see `compare.rs`): an encoder of 5 stages of 3x3 convs
+/// (a 2x2 max pool before each stage but the first, so stage k works at stride 2^(k-1)),
+/// a decoder back up to stride 8, 4 and 2 with skips from stages 4, 3 and 2, a centre head
+/// at stride 2, and an embedding MLP over features pooled in each candidate's disc.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CompareTable {
+    /// Conv output widths of each of the 5 encoder stages.
+    pub encoder: Vec<Vec<usize>>,
+    /// Decoder widths at stride 8, 4 and 2.
+    pub decoder: [usize; 3],
+    /// Hidden width of the embedding MLP.
+    pub embed_hidden: usize,
+    /// Embedding length D (L2-normalised).
+    pub embed_dim: usize,
+    /// Side of the square window, in network pixels, that a needle is seen through: the
+    /// needle's part at the haystack's scale with its surroundings, never resized.
+    pub needle_size: usize,
+    /// The input is folded into this many pixels per side (space to depth) before the
+    /// first stage: 2 runs every stage at half the resolution, at a quarter of the cost,
+    /// with the first conv still seeing every pixel.
+    #[serde(default = "one")]
+    pub space_to_depth: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+impl CompareTable {
+    /// Input sizes must be multiples of this.
+    pub fn stride(&self) -> usize {
+        16 * self.space_to_depth
+    }
+
+    /// Network pixels per cell of the centre head.
+    pub fn centre_stride(&self) -> usize {
+        2 * self.space_to_depth
+    }
+
+    /// Network pixels per cell of each pooled level, finest first (decoder at the
+    /// centre head's, stage 3's and stage 4's resolution, then encoder stage 5).
+    pub fn level_strides(&self) -> [usize; 4] {
+        [2, 4, 8, 16].map(|s| s * self.space_to_depth)
+    }
 }
 
 /// The similarity gate's default stack (1-based): stack 4 works at pool3's size, so one map
@@ -200,7 +284,127 @@ impl Preset {
             similarity_output: false,
             lr: 1e-5,
             batch: 6,
+            compare: None,
         }
+    }
+
+    /// The method this table builds.
+    pub fn method(&self) -> Method {
+        if self.compare.is_some() {
+            Method::Compare
+        } else {
+            Method::Paper
+        }
+    }
+
+    /// A compare-method preset: `table` at `input`, the paper-only fields empty.
+    fn compare_with(
+        name: &str,
+        (input_width, input_height): (usize, usize),
+        table: CompareTable,
+        lr: f64,
+        batch: usize,
+    ) -> Self {
+        Preset {
+            name: name.into(),
+            input_width,
+            input_height,
+            stacks: Vec::new(),
+            head: Vec::new(),
+            vector_convs: 0,
+            decoder: [0, 0],
+            dropout: 0.0,
+            leaky_alpha: 0.02,
+            gate_norm: GateNorm::UnitRms,
+            similarity: None,
+            similarity_stack: SIMILARITY_STACK,
+            similarity_loss: None,
+            similarity_output: false,
+            lr,
+            batch,
+            compare: Some(table),
+        }
+    }
+
+    /// The compare method at CPU size (`compare`): 256x192 so that the smallest parts are
+    /// still 6-8 px across, the centre head at stride 2 (128x96).
+    pub fn compare_cpu() -> Self {
+        Self::compare_with(
+            "compare",
+            (256, 192),
+            CompareTable {
+                encoder: vec![
+                    vec![16],
+                    vec![32, 32],
+                    vec![64, 64],
+                    vec![96, 96],
+                    vec![128, 128],
+                ],
+                decoder: [96, 64, 32],
+                embed_hidden: 128,
+                embed_dim: 64,
+                needle_size: 128,
+                space_to_depth: 2,
+            },
+            1e-3,
+            8,
+        )
+    }
+
+    /// The compare method for tests (`compare-tiny`): 64x48, a handful of filters.
+    pub fn compare_tiny() -> Self {
+        Self::compare_with(
+            "compare-tiny",
+            (64, 48),
+            CompareTable {
+                encoder: vec![vec![4], vec![6], vec![8], vec![12], vec![16]],
+                decoder: [12, 8, 6],
+                embed_hidden: 16,
+                embed_dim: 8,
+                needle_size: 32,
+                space_to_depth: 1,
+            },
+            1e-3,
+            2,
+        )
+    }
+
+    /// The compare method at GPU width (`compare-paper`), for a machine with CUDA.
+    pub fn compare_paper() -> Self {
+        Self::compare_with(
+            "compare-paper",
+            (256, 192),
+            CompareTable {
+                encoder: vec![
+                    vec![64, 64],
+                    vec![128, 128],
+                    vec![256, 256],
+                    vec![512, 512],
+                    vec![512, 512],
+                ],
+                decoder: [256, 128, 64],
+                embed_hidden: 512,
+                embed_dim: 256,
+                needle_size: 128,
+                space_to_depth: 1,
+            },
+            3e-4,
+            8,
+        )
+    }
+
+    /// The preset for a method and a size name: `--method compare --preset cpu` is
+    /// `compare`, `--method paper --preset tiny` is `tiny`; a full name (`compare-tiny`)
+    /// is taken as it is when its method agrees. `None` for an unknown name or a name of
+    /// the other method.
+    pub fn for_method(method: Method, name: &str) -> Option<Self> {
+        let p = match (method, name) {
+            (Method::Compare, "cpu") => Self::compare_cpu(),
+            (Method::Compare, "tiny") => Self::compare_tiny(),
+            (Method::Compare, "paper") => Self::compare_paper(),
+            _ => Self::by_name(name)?,
+        };
+        (p.method() == method).then_some(p)
     }
 
     /// The CPU default (provisional: see [`CPU_WIDTH`], [`CPU_INPUT`]).
@@ -218,7 +422,14 @@ impl Preset {
     }
 
     pub fn names() -> &'static [&'static str] {
-        &["paper", "cpu", "tiny"]
+        &[
+            "paper",
+            "cpu",
+            "tiny",
+            "compare",
+            "compare-tiny",
+            "compare-paper",
+        ]
     }
 
     pub fn by_name(name: &str) -> Option<Self> {
@@ -226,6 +437,9 @@ impl Preset {
             "paper" => Some(Self::paper()),
             "cpu" => Some(Self::cpu()),
             "tiny" => Some(Self::tiny()),
+            "compare" => Some(Self::compare_cpu()),
+            "compare-tiny" => Some(Self::compare_tiny()),
+            "compare-paper" => Some(Self::compare_paper()),
             _ => None,
         }
     }
@@ -318,6 +532,9 @@ impl Preset {
 
     /// Parameter count computed from the table (k_h·k_w·Cin·Cout + Cout per layer).
     pub fn parameter_count(&self, channels: Channels) -> usize {
+        if let Some(t) = &self.compare {
+            return super::compare::parameter_count(t, channels);
+        }
         let layer = |k: usize, cin: usize, cout: usize| k * cin * cout + cout;
         let mut n = 0;
         let mut cin = channels.in_channels();
@@ -348,6 +565,9 @@ impl Preset {
     /// head, decoder widths equal to the skips they are added to, sane hyperparameters.
     pub fn validate(&self) -> Result<(), ModelError> {
         let p = &self.name;
+        if let Some(t) = &self.compare {
+            return self.validate_compare(t);
+        }
         if self.stacks.len() != 6 {
             return invalid(format!(
                 "preset {p}: {} stacks, expected 6",
@@ -438,6 +658,45 @@ impl Preset {
         }
         if self.batch == 0 {
             return invalid(format!("preset {p}: batch must be at least 1"));
+        }
+        Ok(())
+    }
+
+    fn validate_compare(&self, t: &CompareTable) -> Result<(), ModelError> {
+        let p = &self.name;
+        if t.encoder.len() != 5 || t.encoder.iter().any(|s| s.is_empty() || s.contains(&0)) {
+            return invalid(format!(
+                "preset {p}: the compare encoder needs 5 stages of positive widths"
+            ));
+        }
+        if !(1..=4).contains(&t.space_to_depth) {
+            return invalid(format!("preset {p}: space_to_depth must be 1 to 4"));
+        }
+        if t.decoder.contains(&0) || t.embed_dim == 0 || t.embed_hidden == 0 {
+            return invalid(format!("preset {p}: zero decoder or embedding width"));
+        }
+        let stride = t.stride();
+        for (what, v) in [
+            ("input width", self.input_width),
+            ("input height", self.input_height),
+            ("needle size", t.needle_size),
+        ] {
+            if v < stride || v % stride != 0 || v > 4096 {
+                return invalid(format!(
+                    "preset {p}: {what} {v} must be a multiple of {stride} up to 4096"
+                ));
+            }
+        }
+        if !(0.0..1.0).contains(&self.leaky_alpha) {
+            return invalid(format!(
+                "preset {p}: leaky_alpha {} not in [0, 1)",
+                self.leaky_alpha
+            ));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) || self.batch == 0 {
+            return invalid(format!(
+                "preset {p}: learning rate must be positive and batch at least 1"
+            ));
         }
         Ok(())
     }

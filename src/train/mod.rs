@@ -7,6 +7,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod compare;
 pub mod events;
 pub mod run;
 pub mod runs;

@@ -1,0 +1,696 @@
+//! Training the compare method (`model::compare`) on one-shot episodes: a needle of one
+//! kind and a haystack that holds it (or, now and then, does not). One iteration = a batch
+//! of episodes; the losses are the centre head's focal loss and offset loss on the
+//! haystacks and on the needles' windows (class-agnostic objectness: every part is a
+//! centre), and the matching loss over the candidates (the needle's kind against the
+//! haystack's other parts and every other haystack's parts of other kinds, and against
+//! "absent"). During training the candidates are the true parts, jittered by a pixel or
+//! so, because the centre head is still learning where parts are; at inference they are
+//! its peaks.
+//!
+//! Where episodes come from is an [`EpisodeSource`]: a labelled set (a dataset folder or
+//! the station's frames, [`LabelledSource`]) or the procedural stream. Deterministic for
+//! a seed: every random choice comes from the run's saved [`Rng`] and the source's
+//! position, so a resumed run continues exactly.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+
+use super::adam::{Adam, AdamParams, NamedVars};
+use super::checkpoint::{self, CheckpointMeta};
+use super::{TrainConfig, TrainError, TrainEvent, TrainOutcome, TrainSet};
+use crate::model::weighting::LossStats;
+use crate::model::weights;
+use crate::domain::{ClassId, Rng};
+use crate::model::compare::{
+    self, centre_targets, cosine, focal_loss, match_loss, offset_loss, window, window_origin,
+    CompareNet, Disc,
+};
+use crate::model::preset::ModelConfig;
+
+/// One part in an image: its pickup point (network pixels) and its kind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Part {
+    pub x: f32,
+    pub y: f32,
+    pub kind: u32,
+}
+
+/// One training episode at network resolution.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// `[1, C, H, W]` at the preset's input size.
+    pub haystack: Tensor,
+    pub hay_parts: Vec<Part>,
+    /// The image the needle comes from, `[1, C, h, w]` at the haystack's scale (any size:
+    /// a window of it is cut around the needle's part).
+    pub needle: Tensor,
+    /// The needle's part (network pixels of `needle`).
+    pub needle_at: (f32, f32),
+    /// Every part of the needle image (for the centre head's targets in the window).
+    pub needle_parts: Vec<(f32, f32)>,
+    /// The needle's kind; the haystack's parts of this kind are the positives.
+    pub target: u32,
+}
+
+/// Where a run's episodes come from.
+pub trait EpisodeSource {
+    /// The next episode; `rng` is the run's generator (saved in checkpoints).
+    fn next(&mut self, rng: &mut Rng) -> Result<Episode, TrainError>;
+    /// Called once before the first `next` with the number of episodes a resumed run has
+    /// already used, so that a position-based source continues where it was.
+    fn skip_to(&mut self, _episodes: u64) {}
+    /// The names of the kinds it can show, for the run's `Started` event.
+    fn kinds(&self) -> Vec<String>;
+    /// How many distinct (needle kind, haystack) combinations it offers, for the event
+    /// (0 = unbounded, a stream).
+    fn pairs(&self) -> usize;
+}
+
+/// The share of labelled episodes whose haystack lacks the needle's kind.
+pub const ABSENT_SHARE: f32 = 0.1;
+
+/// Episodes drawn from a labelled set: a haystack with the kind (or, for
+/// [`ABSENT_SHARE`] of them, without it) and a needle cut from another image that shows
+/// the kind, preferring single-part images (the paper's needles). Images that show a
+/// held-out class are left out entirely, as the paper's sampler does.
+pub struct LabelledSource<'a> {
+    set: &'a TrainSet,
+    usable: Vec<usize>,
+    with: BTreeMap<ClassId, Vec<usize>>,
+    single: BTreeMap<ClassId, Vec<usize>>,
+    classes: Vec<ClassId>,
+}
+
+impl<'a> LabelledSource<'a> {
+    /// `skip[i]` true leaves image i out (the evaluation's fifth); `holdout` classes never
+    /// appear.
+    pub fn new(set: &'a TrainSet, skip: &[bool], holdout: &[ClassId]) -> Result<Self, TrainError> {
+        let mut usable = Vec::new();
+        let mut with: BTreeMap<ClassId, Vec<usize>> = BTreeMap::new();
+        let mut single: BTreeMap<ClassId, Vec<usize>> = BTreeMap::new();
+        for (i, s) in set.samples.iter().enumerate() {
+            if skip.get(i).copied().unwrap_or(false)
+                || s.circles.is_empty()
+                || s.circles.iter().any(|c| holdout.contains(&c.class))
+            {
+                continue;
+            }
+            usable.push(i);
+            let mut kinds: Vec<ClassId> = s.circles.iter().map(|c| c.class).collect();
+            kinds.sort();
+            kinds.dedup();
+            for k in &kinds {
+                with.entry(*k).or_default().push(i);
+            }
+            if s.circles.len() == 1 {
+                single.entry(s.circles[0].class).or_default().push(i);
+            }
+        }
+        // A kind needs two images: one to be the haystack, another for the needle.
+        let classes: Vec<ClassId> = with
+            .iter()
+            .filter(|(_, v)| v.len() >= 2)
+            .map(|(k, _)| *k)
+            .collect();
+        if classes.is_empty() {
+            return Err(TrainError::Data(
+                "no training episodes: every kind needs at least two labelled images (one \
+                 for the needle, one for the haystack)"
+                    .into(),
+            ));
+        }
+        Ok(Self {
+            set,
+            usable,
+            with,
+            single,
+            classes,
+        })
+    }
+}
+
+impl EpisodeSource for LabelledSource<'_> {
+    fn next(&mut self, rng: &mut Rng) -> Result<Episode, TrainError> {
+        let k = self.classes[rng.below(self.classes.len())];
+        let holders = &self.with[&k];
+        let without: Vec<usize>;
+        let hay = if rng.chance(ABSENT_SHARE) && self.usable.len() > holders.len() {
+            without = self
+                .usable
+                .iter()
+                .copied()
+                .filter(|i| !holders.contains(i))
+                .collect();
+            without[rng.below(without.len())]
+        } else {
+            // Prefer a haystack with other parts in it: that is where the choice is.
+            let multi: Vec<usize> = holders
+                .iter()
+                .copied()
+                .filter(|&i| self.set.samples[i].circles.len() > 1)
+                .collect();
+            let from = if multi.is_empty() { holders } else { &multi };
+            from[rng.below(from.len())]
+        };
+        let singles: Vec<usize> = self
+            .single
+            .get(&k)
+            .map(|v| v.iter().copied().filter(|&i| i != hay).collect())
+            .unwrap_or_default();
+        let needle_idx = if singles.is_empty() {
+            let others: Vec<usize> = holders.iter().copied().filter(|&i| i != hay).collect();
+            others[rng.below(others.len())]
+        } else {
+            singles[rng.below(singles.len())]
+        };
+        let h = &self.set.samples[hay];
+        let n = &self.set.samples[needle_idx];
+        let mine: Vec<_> = n.circles.iter().filter(|c| c.class == k).collect();
+        let at = mine[rng.below(mine.len())];
+        Ok(Episode {
+            haystack: h.input.clone(),
+            hay_parts: h
+                .circles
+                .iter()
+                .map(|c| Part {
+                    x: c.x,
+                    y: c.y,
+                    kind: c.class.0,
+                })
+                .collect(),
+            needle: n.input.clone(),
+            needle_at: (at.x, at.y),
+            needle_parts: n.circles.iter().map(|c| (c.x, c.y)).collect(),
+            target: k.0,
+        })
+    }
+
+    fn kinds(&self) -> Vec<String> {
+        self.classes
+            .iter()
+            .filter_map(|c| self.set.classes.name(*c).map(str::to_string))
+            .collect()
+    }
+
+    fn pairs(&self) -> usize {
+        self.classes
+            .iter()
+            .map(|k| self.with[k].len() * self.usable.len())
+            .sum()
+    }
+}
+
+/// The network and its variables.
+pub fn build(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, CompareNet), TrainError> {
+    let varmap = VarMap::new();
+    let net = CompareNet::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+    Ok((varmap, net))
+}
+
+/// What one iteration measured.
+#[derive(Debug, Clone)]
+pub struct StepLosses {
+    pub total: Tensor,
+    pub matching: f32,
+    pub centre_haystack: f32,
+    pub centre_needle: f32,
+    pub offset: f32,
+    /// Share of episodes with a positive whose best candidate (by cosine, among its own
+    /// haystack's parts) is of the needle's kind.
+    pub top1: f32,
+    /// Mean pickup-point error at the true centre cells, network pixels.
+    pub pickup_px: f32,
+}
+
+/// How far (network pixels, each axis, uniform) the needle's window is moved off its part,
+/// as a share of the window: the operator's box is never exactly centred.
+const WINDOW_JITTER: f32 = 0.125;
+/// Sigma of the candidates' jitter in training (network pixels).
+const CANDIDATE_JITTER: f32 = 1.0;
+
+/// The centre Gaussian's sigma for a label radius: a quarter of it.
+pub fn centre_sigma(radius: f32) -> f32 {
+    radius / 4.0
+}
+
+fn dims_hw(t: &Tensor) -> Result<(usize, usize), TrainError> {
+    let (_, _, h, w) = t.dims4()?;
+    Ok((h, w))
+}
+
+/// The losses of one batch of episodes (a forward pass of the haystacks and one of the
+/// needles' windows). `rng` draws the window and candidate jitter.
+pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLosses, TrainError> {
+    if eps.is_empty() {
+        return Err(TrainError::Data("an empty batch of episodes".into()));
+    }
+    let dev = eps[0].haystack.device().clone();
+    let radius = net.radius();
+    let size = net.table().needle_size;
+    let sigma = centre_sigma(radius);
+    let b = eps.len();
+
+    let hays: Vec<&Tensor> = eps.iter().map(|e| &e.haystack).collect();
+    let hay = Tensor::cat(&hays, 0)?;
+    let (hh, hw) = dims_hw(&hay)?;
+    let mut windows = Vec::with_capacity(b);
+    let mut needle_at = Vec::with_capacity(b);
+    let mut needle_pts = Vec::with_capacity(b);
+    for e in eps {
+        let j = WINDOW_JITTER * size as f32;
+        let cx = e.needle_at.0 + rng.range(-j, j);
+        let cy = e.needle_at.1 + rng.range(-j, j);
+        windows.push(window(&e.needle, cx, cy, size)?);
+        let (ox, oy) = window_origin(cx, cy, size);
+        needle_at.push((e.needle_at.0 - ox, e.needle_at.1 - oy));
+        needle_pts.push(
+            e.needle_parts
+                .iter()
+                .map(|&(x, y)| (x - ox, y - oy))
+                .collect::<Vec<_>>(),
+        );
+    }
+    let wins = Tensor::cat(&windows, 0)?;
+    let fh = net.forward(&hay)?;
+    let fnd = net.forward(&wins)?;
+
+    let centre_losses = |f: &compare::Features,
+                         pts: &[Vec<(f32, f32)>],
+                         (h, w): (usize, usize)|
+     -> Result<(Tensor, Tensor, f32), TrainError> {
+        let cs = net.table().centre_stride();
+        let (gh, gw) = (h / cs, w / cs);
+        let (heat, off, mask) = centre_targets(pts, gh, gw, cs, sigma);
+        let n = pts.len();
+        let heat = Tensor::from_vec(heat, (n, 1, gh, gw), &dev)?;
+        let off = Tensor::from_vec(off, (n, 2, gh, gw), &dev)?;
+        let mask = Tensor::from_vec(mask, (n, 1, gh, gw), &dev)?;
+        let focal = focal_loss(&f.centre, &heat)?;
+        let o = offset_loss(&f.offset, &off, &mask)?;
+        let o_px = o.to_scalar::<f32>()? * cs as f32;
+        Ok((focal, o, o_px))
+    };
+    let hay_pts: Vec<Vec<(f32, f32)>> = eps
+        .iter()
+        .map(|e| e.hay_parts.iter().map(|p| (p.x, p.y)).collect())
+        .collect();
+    let (focal_h, off_h, pickup_px) = centre_losses(&fh, &hay_pts, (hh, hw))?;
+    let (focal_n, off_n, _) = centre_losses(&fnd, &needle_pts, (size, size))?;
+
+    // Candidates: every part of every haystack.
+    let mut discs = Vec::new();
+    let mut owner = Vec::new();
+    let mut kind = Vec::new();
+    for (i, e) in eps.iter().enumerate() {
+        for p in &e.hay_parts {
+            discs.push(Disc {
+                image: i,
+                x: p.x + CANDIDATE_JITTER * rng.normal(),
+                y: p.y + CANDIDATE_JITTER * rng.normal(),
+            });
+            owner.push(i);
+            kind.push(p.kind);
+        }
+    }
+    let queries: Vec<Disc> = needle_at
+        .iter()
+        .enumerate()
+        .map(|(i, &(x, y))| Disc { image: i, x, y })
+        .collect();
+    let q = net.embed(&fnd, &queries, radius)?;
+    let (matching, top1) = if discs.is_empty() {
+        (Tensor::zeros((), DType::F32, &dev)?, 0.0)
+    } else {
+        let c = net.embed(&fh, &discs, radius)?;
+        let cos = cosine(&q, &c)?;
+        let n = discs.len();
+        let mut include = vec![0f32; b * n];
+        let mut positive = vec![0f32; b * n];
+        for (r, e) in eps.iter().enumerate() {
+            for k in 0..n {
+                let own = owner[k] == r;
+                let same = kind[k] == e.target;
+                // Another haystack's part of the same kind is neither right nor wrong
+                // for this needle: it is left out of the row.
+                include[r * n + k] = (own || !same) as u8 as f32;
+                positive[r * n + k] = (own && same) as u8 as f32;
+            }
+        }
+        let l = match_loss(&cos, &include, &positive, &net.tau()?, &net.margin()?)?;
+        let cv = cos.to_vec2::<f32>()?;
+        let (mut hit, mut rows) = (0usize, 0usize);
+        for r in 0..b {
+            let own: Vec<usize> = (0..n).filter(|&k| owner[k] == r).collect();
+            if !own.iter().any(|&k| positive[r * n + k] > 0.0) {
+                continue;
+            }
+            rows += 1;
+            let best = own
+                .iter()
+                .copied()
+                .max_by(|&a, &bb| cv[r][a].total_cmp(&cv[r][bb]));
+            if best.is_some_and(|k| positive[r * n + k] > 0.0) {
+                hit += 1;
+            }
+        }
+        (l, if rows > 0 { hit as f32 / rows as f32 } else { 0.0 })
+    };
+    let offset = (&off_h + &off_n)?;
+    let total = (((&matching + &focal_h)? + &focal_n)? + &offset)?;
+    Ok(StepLosses {
+        matching: matching.to_scalar::<f32>()?,
+        centre_haystack: focal_h.to_scalar::<f32>()?,
+        centre_needle: focal_n.to_scalar::<f32>()?,
+        offset: offset.to_scalar::<f32>()?,
+        total,
+        top1,
+        pickup_px,
+    })
+}
+
+/// What a compare run reports beside the shared [`TrainEvent`] fields: the four loss
+/// slots hold, in order, the matching loss, the haystacks' centre loss, the needles'
+/// centre loss and the offset loss (each weighted 1).
+pub const LOSS_NAMES: [&str; 4] = ["match", "centre (haystack)", "centre (needle)", "offset"];
+
+/// A periodic evaluation during a compare run.
+pub struct CompareEvalHook<'a> {
+    pub every: u64,
+    #[allow(clippy::type_complexity)]
+    pub run: &'a mut dyn FnMut(u64, &CompareNet) -> Result<serde_json::Value, TrainError>,
+}
+
+/// Trains (or resumes) a compare-method run in `run_dir`: `cfg.iterations` iterations of
+/// `cfg.batch` episodes from `source`; checkpoints every `cfg.checkpoint_every` and when
+/// `stop` is raised. `init` (a model's weights as safetensors) starts from a trained model
+/// instead of random weights: re-training.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    cfg: &TrainConfig,
+    source: &mut dyn EpisodeSource,
+    init: Option<&[u8]>,
+    run_dir: &Path,
+    resume: bool,
+    stop: &AtomicBool,
+    device: &Device,
+    mut eval: Option<CompareEvalHook<'_>>,
+    on_event: &mut dyn FnMut(TrainEvent),
+) -> Result<TrainOutcome, TrainError> {
+    cfg.validate()?;
+    if cfg.preset.compare.is_none() {
+        return Err(TrainError::Config(format!(
+            "preset {} is not a compare-method preset",
+            cfg.preset.name
+        )));
+    }
+    let mcfg = ModelConfig {
+        preset: cfg.preset.clone(),
+        channels: cfg.channels,
+    };
+    let (varmap, net) = build(&mcfg, device)?;
+    let vars: NamedVars = varmap
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Config("variable map lock poisoned".into()))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let params = AdamParams::with_lr(cfg.lr);
+    let mut rng = Rng::derive(cfg.seed, 0xC0A1);
+    let mut adam = Adam::new(params);
+    let mut start = 0u64;
+    let mut seconds_before = 0.0f64;
+    let mut last_losses = [None; 4];
+    if resume {
+        let (found, _skipped) = checkpoint::latest(run_dir)?;
+        let l = found.ok_or_else(|| {
+            TrainError::Checkpoint(format!(
+                "no usable checkpoint in {} to resume from",
+                run_dir.display()
+            ))
+        })?;
+        if l.meta.config.preset != cfg.preset || l.meta.config.channels != cfg.channels {
+            return Err(TrainError::Checkpoint(
+                "the checkpoint was made with another preset or channels".into(),
+            ));
+        }
+        weights::load_safetensors(&varmap, &l.weights)?;
+        let moments = candle_core::safetensors::load_buffer(&l.adam, device)?;
+        adam = Adam::restore(params, l.meta.adam_step, moments, &vars, device)?;
+        rng = l.meta.rng.clone();
+        start = l.meta.iteration;
+        seconds_before = l.meta.seconds;
+        last_losses = l.meta.last_losses;
+    } else {
+        compare::init_weights(&varmap, cfg.seed)?;
+        if let Some(bytes) = init {
+            weights::load_safetensors(&varmap, bytes)?;
+        }
+    }
+    source.skip_to(start * cfg.batch as u64);
+    let kinds = source.kinds();
+    on_event(TrainEvent::Started {
+        preset: cfg.preset.name.clone(),
+        iterations: cfg.iterations,
+        start_iteration: start,
+        pairs: source.pairs(),
+        classes: kinds.clone(),
+        parameters: weights::parameter_count(&varmap),
+    });
+    let save = |iteration: u64,
+                rng: &Rng,
+                adam: &Adam,
+                last: [Option<f32>; 4],
+                seconds: f64|
+     -> Result<PathBuf, TrainError> {
+        let w = weights::to_safetensors(&varmap)?;
+        let a = safetensors::serialize(adam.state_tensors(), None)
+            .map_err(|e| TrainError::Checkpoint(format!("cannot encode optimizer state: {e}")))?;
+        let meta = CheckpointMeta {
+            iteration,
+            config: cfg.clone(),
+            classes: kinds.clone(),
+            rng: rng.clone(),
+            loss_stats: LossStats::new(),
+            adam_step: adam.step,
+            weights_file: String::new(),
+            weights_sha256: String::new(),
+            adam_file: String::new(),
+            adam_sha256: String::new(),
+            last_losses: last,
+            seconds,
+        };
+        let side = checkpoint::save(run_dir, meta, &w, &a)?;
+        checkpoint::prune(run_dir, cfg.keep_checkpoints);
+        Ok(side)
+    };
+
+    let t0 = Instant::now();
+    let mut rate = 0.0f32;
+    let mut last_side = None;
+    let mut it = start;
+    while it < cfg.iterations {
+        if stop.load(Ordering::Relaxed) {
+            let secs = seconds_before + t0.elapsed().as_secs_f64();
+            let side = save(it, &rng, &adam, last_losses, secs)?;
+            on_event(TrainEvent::Stopped { iteration: it });
+            return Ok(TrainOutcome {
+                iterations_done: it,
+                stopped: true,
+                seconds: secs,
+                varmap,
+                last_losses,
+                checkpoint: side,
+                classes: kinds,
+            });
+        }
+        let step_start = Instant::now();
+        let eps = (0..cfg.batch)
+            .map(|_| source.next(&mut rng))
+            .collect::<Result<Vec<_>, _>>()?;
+        let s = step(&net, &eps, &mut rng)?;
+        let total = s.total.to_scalar::<f32>()?;
+        if !total.is_finite() {
+            return Err(TrainError::NotFinite(it + 1));
+        }
+        let grads = s.total.backward()?;
+        adam.step(&vars, &grads)?;
+        last_losses = [
+            Some(s.matching),
+            Some(s.centre_haystack),
+            Some(s.centre_needle),
+            Some(s.offset),
+        ];
+        it += 1;
+        let dt = step_start.elapsed().as_secs_f32().max(1e-6);
+        rate = if rate == 0.0 {
+            1.0 / dt
+        } else {
+            0.9 * rate + 0.1 / dt
+        };
+        on_event(TrainEvent::Iteration {
+            iteration: it,
+            total: cfg.iterations,
+            losses: last_losses,
+            weights: [1.0; 4],
+            total_loss: total,
+            similarity_loss: None,
+            pickup_px: s.pickup_px,
+            iterations_per_second: rate,
+            eta_seconds: (cfg.iterations - it) as f32 / rate.max(1e-6),
+        });
+        if let Some(hook) = eval.as_mut() {
+            if hook.every > 0 && (it.is_multiple_of(hook.every) || it == cfg.iterations) {
+                let metrics = (hook.run)(it, &net)?;
+                on_event(TrainEvent::Eval {
+                    iteration: it,
+                    metrics,
+                });
+            }
+        }
+        if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
+            let secs = seconds_before + t0.elapsed().as_secs_f64();
+            let side = save(it, &rng, &adam, last_losses, secs)?;
+            on_event(TrainEvent::Checkpoint {
+                iteration: it,
+                file: side.display().to_string(),
+            });
+            last_side = Some(side);
+        }
+    }
+    let seconds = seconds_before + t0.elapsed().as_secs_f64();
+    let checkpoint = match last_side {
+        Some(s) => s,
+        None => save(it, &rng, &adam, last_losses, seconds)?,
+    };
+    on_event(TrainEvent::Finished {
+        iterations: it,
+        seconds,
+        file: checkpoint.display().to_string(),
+    });
+    Ok(TrainOutcome {
+        iterations_done: it,
+        stopped: false,
+        seconds,
+        varmap,
+        last_losses,
+        checkpoint,
+        classes: kinds,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::domain::{Circle, ClassTable};
+    use crate::model::preset::{Channels, Preset};
+    use crate::train::Sample;
+
+    fn square_image(squares: &[(usize, usize, f32)]) -> Tensor {
+        // 64x48, dark background, bright or mid squares of 8 px.
+        let (w, h) = (64, 48);
+        let mut v = vec![-1.0f32; 3 * w * h];
+        for &(cx, cy, val) in squares {
+            for ch in 0..3 {
+                for y in cy - 4..cy + 4 {
+                    for x in cx - 4..cx + 4 {
+                        v[ch * w * h + y * w + x] = val * (1.0 + ch as f32 * 0.1);
+                    }
+                }
+            }
+        }
+        Tensor::from_vec(v, (1, 3, h, w), &Device::Cpu).unwrap()
+    }
+
+    fn sample(id: &str, squares: &[(usize, usize, f32, u32)]) -> Sample {
+        let sq: Vec<_> = squares.iter().map(|&(x, y, v, _)| (x, y, v)).collect();
+        Sample {
+            id: id.into(),
+            input: square_image(&sq),
+            circles: squares
+                .iter()
+                .map(|&(x, y, _, k)| Circle {
+                    class: ClassId(k),
+                    x: x as f32,
+                    y: y as f32,
+                    radius: 3.75,
+                })
+                .collect(),
+            needle: None,
+        }
+    }
+
+    fn set() -> TrainSet {
+        TrainSet {
+            classes: ClassTable::new(vec!["bright".into(), "mid".into(), "held".into()]),
+            samples: vec![
+                sample("n0", &[(20, 20, 2.0, 0)]),
+                sample("n1", &[(40, 24, 0.5, 1)]),
+                sample("h0", &[(12, 12, 2.0, 0), (44, 30, 0.5, 1)]),
+                sample("h1", &[(48, 12, 2.0, 0), (16, 32, 0.5, 1)]),
+                sample("x", &[(30, 30, 1.0, 2), (10, 10, 2.0, 0)]),
+            ],
+        }
+    }
+
+    #[test]
+    fn labelled_episodes_follow_the_rules() {
+        let set = set();
+        let mut src = LabelledSource::new(&set, &[false; 5], &[ClassId(2)]).unwrap();
+        assert_eq!(src.kinds(), vec!["bright".to_string(), "mid".to_string()]);
+        let mut rng = Rng::new(3);
+        let mut absent = 0;
+        for _ in 0..400 {
+            let e = src.next(&mut rng).unwrap();
+            // The held-out class never shows, in either image.
+            assert!(e.hay_parts.iter().all(|p| p.kind != 2));
+            let has = e.hay_parts.iter().any(|p| p.kind == e.target);
+            absent += !has as usize;
+            // The needle's part is of the target kind and lies in the needle image.
+            assert!(e.needle_parts.contains(&e.needle_at));
+        }
+        // About ABSENT_SHARE of the episodes lack the kind (400 draws: 40 ± 18).
+        assert!((15..=70).contains(&absent), "{absent}");
+        // Skipping images removes them; too little data is a clear error.
+        let none = LabelledSource::new(&set, &[true, true, true, true, false], &[]);
+        assert!(none.is_err());
+    }
+
+    #[test]
+    fn a_few_steps_lower_the_loss_on_tiny_episodes() {
+        let set = set();
+        let mut src = LabelledSource::new(&set, &[false; 5], &[ClassId(2)]).unwrap();
+        let cfg = ModelConfig {
+            preset: Preset::compare_tiny(),
+            channels: Channels::Rgb,
+        };
+        let (vm, net) = build(&cfg, &Device::Cpu).unwrap();
+        compare::init_weights(&vm, 5).unwrap();
+        let vars = crate::train::adam::NamedVars::from_iter(
+            vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())),
+        );
+        let mut adam =
+            crate::train::adam::Adam::new(crate::train::adam::AdamParams::with_lr(3e-3));
+        let mut rng = Rng::new(9);
+        let mut first = None;
+        let mut last = 0.0;
+        for _ in 0..40 {
+            let eps: Vec<Episode> = (0..4).map(|_| src.next(&mut rng).unwrap()).collect();
+            let s = step(&net, &eps, &mut rng).unwrap();
+            let t = s.total.to_scalar::<f32>().unwrap();
+            assert!(t.is_finite());
+            first.get_or_insert(t);
+            last = t;
+            let g = s.total.backward().unwrap();
+            adam.step(&vars, &g).unwrap();
+        }
+        let first = first.unwrap();
+        assert!(last < first * 0.8, "{first} → {last}");
+    }
+}
