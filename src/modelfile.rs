@@ -10,7 +10,9 @@ use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::data::{sha256_hex, write_atomic};
+use crate::model::compare::CompareNet;
 use crate::model::net::OneShotNet;
+use crate::model::preset::Method;
 use crate::model::preset::ModelConfig;
 use crate::model::weighting::AuxNet;
 use crate::model::weights;
@@ -129,8 +131,15 @@ impl Built {
 
 /// A model file's network, loaded and checked. `infer::Model` is what inference uses; this
 /// is the file layer's part of it.
+/// A loaded network of either method (the card's preset says which).
+#[derive(Debug, Clone)]
+pub enum Network {
+    Paper(OneShotNet),
+    Compare(CompareNet),
+}
+
 pub struct LoadedModel {
-    pub net: OneShotNet,
+    pub net: Network,
     pub varmap: VarMap,
     pub card: ModelCard,
 }
@@ -212,13 +221,13 @@ pub fn from_bytes(
     name: &str,
 ) -> Result<LoadedModel, ModelFileError> {
     verify(&card, weights, name)?;
-    let built =
-        build(&card.config, device).map_err(|e| ModelFileError::Invalid(format!("{name}: {e}")))?;
-    weights::load_safetensors(&built.varmap, weights)
-        .map_err(|e| ModelFileError::Invalid(format!("{name}: {e}")))?;
-    Ok(LoadedModel {
-        net: built.net,
-        varmap: built.varmap,
-        card,
-    })
+    let bad = |e: crate::model::ModelError| ModelFileError::Invalid(format!("{name}: {e}"));
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    let net = match card.config.preset.method() {
+        Method::Paper => Network::Paper(OneShotNet::new(&card.config, vb).map_err(bad)?),
+        Method::Compare => Network::Compare(CompareNet::new(&card.config, vb).map_err(bad)?),
+    };
+    weights::load_safetensors(&varmap, weights).map_err(bad)?;
+    Ok(LoadedModel { net, varmap, card })
 }

@@ -137,6 +137,7 @@ fn eval_one(
         batch: a.batch.max(1),
         threshold: a.threshold,
         examples: 6,
+        controls: true,
     };
     let mut out =
         ev::evaluate(model, &scenes, &protocol, data.classes(), &opts).map_err(eval_err)?;

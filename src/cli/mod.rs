@@ -124,6 +124,8 @@ pub(crate) fn bar(total: u64, what: &str) -> ProgressBar {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    // Before any thread starts: the tensor code's allocator and thread count.
+    needle::model::kernels::tune_runtime();
     match cli.command {
         None => app::run(&cli.home, app::AppArgs::embedded_default()),
         Some(Command::App(a)) => app::run(&cli.home, a),

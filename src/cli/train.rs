@@ -10,8 +10,8 @@ use clap::Args;
 use indicatif::ProgressBar;
 
 use needle::infer::InputSpec;
+use needle::infer::Model;
 use needle::model::losses::TaskSet;
-use needle::model::net::OneShotNet;
 use needle::model::preset::Channels;
 use needle::model::weighting::Weighting;
 use needle::store::Origin;
@@ -27,9 +27,19 @@ use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Interrupt
 pub struct TrainArgs {
     #[arg(long)]
     pub iterations: Option<u64>,
-    /// paper (GPU only), cpu (the CPU default), tiny (tests).
+    /// The one-shot method: compare (candidates compared with the needle by the cosine of
+    /// their embeddings) or paper (the paper's gated network). Default: the preset's.
+    #[arg(long)]
+    pub method: Option<String>,
+    /// The network's size: paper (GPU only), cpu (the CPU default), tiny (tests); with
+    /// --method, that method's table of that size; or a full name (compare, compare-tiny,
+    /// compare-paper, cpu, tiny, paper).
     #[arg(long, default_value = "cpu")]
     pub preset: String,
+    /// Start from this model file's weights (a compare-method model of the same preset):
+    /// re-training fine-tunes instead of starting from random weights.
+    #[arg(long, value_name = "MODEL")]
+    pub init_from: Option<PathBuf>,
     /// rgb (the paper's headline) or rgbd.
     #[arg(long, default_value = "rgb")]
     pub channels: String,
@@ -138,7 +148,21 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
         ),
         None => None,
     };
+    let method = match &a.method {
+        Some(m) => Some(m.parse().map_err(|e| BadInput(format!("--method: {e}")))?),
+        None => None,
+    };
+    let init_weights = match &a.init_from {
+        Some(p) => {
+            let abs = std::fs::canonicalize(p)
+                .map_err(|e| BadInput(format!("--init-from {}: {e}", p.display())))?;
+            Some(abs.to_string_lossy().into_owned())
+        }
+        None => None,
+    };
     Ok(TrainSettings {
+        method,
+        init_weights,
         preset: Some(a.preset.clone()),
         channels: parse_channels(&a.channels)?,
         iterations: a.iterations.unwrap_or(4000),
@@ -293,7 +317,7 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
     } else {
         None
     };
-    let mut hook_fn = |it: u64, net: &OneShotNet| {
+    let mut hook_fn = |it: u64, net: &Model| {
         hook_state
             .as_ref()
             .map(|h| h.run(it, net))

@@ -63,7 +63,8 @@ pub fn find_peaks(map: &Map, params: &PeakParams) -> Vec<Peak> {
     for r in 0..h as isize {
         for c in 0..w as isize {
             let v = at(c, r);
-            if !(v > params.threshold) {
+            // Non-finite values were mapped to −∞ above, so this is a plain comparison.
+            if v <= params.threshold {
                 continue;
             }
             let mut best = true;
@@ -198,6 +199,8 @@ mod tests {
         };
         assert!(find_peaks(&bad, &params(0.0, 0.0)).is_empty());
         let nan = map(3, 3, &[(1, 1, f32::NAN)]);
-        assert!(find_peaks(&nan, &params(-1.0, 0.0)).iter().all(|p| p.score.is_finite()));
+        assert!(find_peaks(&nan, &params(-1.0, 0.0))
+            .iter()
+            .all(|p| p.score.is_finite()));
     }
 }

@@ -93,8 +93,10 @@ impl Judge for EvalJudge {
             )
             .map_err(ev)?;
         // A few example panels for the report the model's page shows.
+        // The gate needs the accuracy, not the controls.
         let opts = EvalOptions {
             examples: 4,
+            controls: false,
             ..Default::default()
         };
         let out = evaluate(model, &scenes, protocol, split.data.classes(), &opts).map_err(ev)?;

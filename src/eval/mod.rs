@@ -8,6 +8,7 @@
 //! input, prototype and map comes from `infer`. This module reads files only through
 //! `data`; it never touches the store (the CLI resolves models and runs).
 
+pub mod controls;
 pub mod protocol;
 pub mod report;
 pub mod run;

@@ -87,12 +87,49 @@ pub fn read_curves(events: &Path) -> Result<Vec<CurvePoint>, EvalError> {
     Ok(out)
 }
 
+/// "  (95 % 61.2–74.0)" or nothing.
+fn ci(v: Option<[f64; 2]>) -> String {
+    v.map(|[lo, hi]| format!("  (95 % {:.1}–{:.1})", 100.0 * lo, 100.0 * hi))
+        .unwrap_or_default()
+}
+
+/// The controls' rows: one line per (control, group).
+fn control_lines(r: &EvalReport) -> Vec<(String, String)> {
+    r.controls
+        .iter()
+        .map(|c| {
+            let name = match c.control.as_str() {
+                "needle_shuffle" => "needle shuffle (another kind's needle)",
+                "histogram_matcher" => "no-learning matcher (colour histogram)",
+                "oracle_candidates" => "oracle candidates (the true parts)",
+                "same_instance" => "same instance (needle cut from the haystack)",
+                other => other,
+            };
+            let group = if c.group == "held_out" {
+                "held-out kinds"
+            } else {
+                "known kinds"
+            };
+            (
+                format!("{name}, {group}"),
+                format!("{}{} of {} queries", pct(c.accuracy), ci(c.ci95), c.queries),
+            )
+        })
+        .collect()
+}
+
 fn group_rows(out: &mut String, name: &str, g: &GroupMetrics, md: bool) {
     let rows: Vec<(&str, String)> = vec![
         ("queries", g.queries.to_string()),
-        ("accuracy (paper)", pct(g.accuracy)),
+        (
+            "accuracy (paper)",
+            format!("{}{}", pct(g.accuracy), ci(g.accuracy_ci95)),
+        ),
         ("accuracy (code)", pct(g.accuracy_code)),
-        ("baseline accuracy (ungated)", pct(g.baseline_accuracy)),
+        (
+            "baseline accuracy (ungated)",
+            format!("{}{}", pct(g.baseline_accuracy), ci(g.baseline_ci95)),
+        ),
         (
             "baseline accuracy (code, ungated)",
             pct(g.baseline_accuracy_code),
@@ -181,10 +218,11 @@ pub fn text_table(r: &EvalReport) -> String {
     let _ = writeln!(s, "\ncontrols");
     let _ = writeln!(
         s,
-        "  switch test (best point on the queried kind)  {} of {} queries = {}   baseline (ungated) {}",
+        "  switch test (best point on the queried kind)  {} of {} queries = {}{}   baseline (ungated) {}",
         sw.gated.hits,
         sw.gated.queries,
         pct(sw.share),
+        ci(r.switch_ci95),
         pct(sw.baseline_share)
     );
     let _ = writeln!(
@@ -211,6 +249,9 @@ pub fn text_table(r: &EvalReport) -> String {
         pct(a.chance),
         a.queries
     );
+    for (name, value) in control_lines(r) {
+        let _ = writeln!(s, "  {name:<58} {value}");
+    }
     if let Some(g) = r.main() {
         let _ = writeln!(
             s,
@@ -382,6 +423,9 @@ pub fn markdown(r: &EvalReport, classes: &ClassTable, pictures: &[&str]) -> Stri
         pct(r.retrieval.all.share),
         pct(r.retrieval.all.chance)
     );
+    for (name, value) in control_lines(r) {
+        let _ = writeln!(s, "| {name} | {value} | – |");
+    }
 
     let _ = writeln!(s, "\n## Metrics");
     if let Some(g) = &r.one_shot {

@@ -13,6 +13,7 @@ use std::collections::{BTreeMap, HashMap};
 
 use serde::{Deserialize, Serialize};
 
+use super::controls::{self, ControlFigure};
 use super::protocol::{Mode, Protocol, QueryKind};
 use super::scenes::{EvalData, EvalScene};
 use super::EvalError;
@@ -22,8 +23,7 @@ use crate::domain::metrics::{
     ratio, soft_iou, ClassMask, ClassScores, Confusion, Retrieval, SwitchTally,
 };
 use crate::domain::{ClassId, ClassTable};
-use crate::infer::{Input, InputSpec, Model, Prototype};
-use crate::model::net::OneShotNet;
+use crate::infer::{Input, InputSpec, MapAndPoint, Model, Prototype};
 
 /// What the evaluation needs of a model: `infer`'s steps, batched, on its scenes.
 pub trait Segmenter {
@@ -38,6 +38,52 @@ pub trait Segmenter {
     ) -> Result<Vec<Map>, EvalError>;
     /// The needle-agnostic map of each haystack (the baseline control).
     fn baselines(&self, haystacks: &[&EvalScene]) -> Result<Vec<Map>, EvalError>;
+    /// [`Segmenter::maps`] and, where the method decides its best point itself (the compare
+    /// method's best candidate), that point in network pixels; `None` reads it off the map.
+    fn answers(
+        &self,
+        haystacks: &[&EvalScene],
+        prototypes: &[&Prototype],
+    ) -> Result<Vec<MapAndPoint>, EvalError> {
+        Ok(self
+            .maps(haystacks, prototypes)?
+            .into_iter()
+            .map(|m| (m, None))
+            .collect())
+    }
+    /// The class-agnostic candidate parts of each scene (network pixels), best first: what
+    /// the no-learning matcher ranks. By default the baseline map's regions.
+    fn candidates(&self, scenes: &[&EvalScene]) -> Result<Vec<Vec<(f32, f32)>>, EvalError> {
+        Ok(self
+            .baselines(scenes)?
+            .iter()
+            .map(|m| {
+                crate::infer::instances::regions(m, crate::infer::MATCH_THRESHOLD)
+                    .into_iter()
+                    .map(|r| (r.x, r.y))
+                    .collect()
+            })
+            .collect())
+    }
+    /// The prototype's match score of the discs at `points` of one haystack (the oracle
+    /// candidates: the true parts); `None` where the method has no candidates to score.
+    fn oracle_scores(
+        &self,
+        _haystack: &EvalScene,
+        _points: &[(f32, f32)],
+        _prototype: &Prototype,
+    ) -> Result<Option<Vec<f32>>, EvalError> {
+        Ok(None)
+    }
+    /// The prototype of a needle cut from `scene` itself around `at` (network pixels): the
+    /// same-instance upper bound; `None` where the method cannot take one.
+    fn prototype_at(
+        &self,
+        _scene: &EvalScene,
+        _at: (f32, f32),
+    ) -> Result<Option<Prototype>, EvalError> {
+        Ok(None)
+    }
 }
 
 fn inputs<'a>(scenes: &[&'a EvalScene]) -> Vec<&'a Input> {
@@ -60,6 +106,70 @@ impl Segmenter for Model {
     fn baselines(&self, haystacks: &[&EvalScene]) -> Result<Vec<Map>, EvalError> {
         Ok(Model::baselines(self, &inputs(haystacks))?)
     }
+
+    fn answers(
+        &self,
+        haystacks: &[&EvalScene],
+        prototypes: &[&Prototype],
+    ) -> Result<Vec<MapAndPoint>, EvalError> {
+        Ok(Model::maps_and_points(
+            self,
+            &inputs(haystacks),
+            prototypes,
+        )?)
+    }
+
+    fn candidates(&self, scenes: &[&EvalScene]) -> Result<Vec<Vec<(f32, f32)>>, EvalError> {
+        Ok(Model::candidates(self, &inputs(scenes))?)
+    }
+
+    fn oracle_scores(
+        &self,
+        haystack: &EvalScene,
+        points: &[(f32, f32)],
+        prototype: &Prototype,
+    ) -> Result<Option<Vec<f32>>, EvalError> {
+        Ok(Model::score_points(
+            self,
+            &haystack.input,
+            points,
+            prototype,
+        )?)
+    }
+
+    fn prototype_at(
+        &self,
+        scene: &EvalScene,
+        at: (f32, f32),
+    ) -> Result<Option<Prototype>, EvalError> {
+        // The scene's own pixels at network resolution, and a box of one label circle
+        // around the point: the needle is the same part, seen the same way.
+        if self.needs_depth() {
+            return Ok(None);
+        }
+        let Some(rgb) =
+            image::RgbImage::from_raw(scene.width as u32, scene.height as u32, scene.rgb.clone())
+        else {
+            return Ok(None);
+        };
+        let frame = crate::data::Frame { rgb, depth: None };
+        let r = crate::domain::Circle::default_radius(scene.width as u32);
+        let (x0, y0) = ((at.0 - r).max(0.0), (at.1 - r).max(0.0));
+        let (x1, y1) = (
+            (at.0 + r).min(scene.width as f32),
+            (at.1 + r).min(scene.height as f32),
+        );
+        if x1 - x0 < 1.0 || y1 - y0 < 1.0 {
+            return Ok(None);
+        }
+        let part = crate::infer::CropBox {
+            x: x0 as u32,
+            y: y0 as u32,
+            width: ((x1 - x0) as u32).max(1),
+            height: ((y1 - y0) as u32).max(1),
+        };
+        Ok(Some(Model::prototype(self, &frame, Some(&part))?))
+    }
 }
 
 /// Settings of one evaluation.
@@ -71,6 +181,15 @@ pub struct EvalOptions {
     pub threshold: f32,
     /// How many example panels to keep (maps of the first queries).
     pub examples: usize,
+    /// Whether to run the controls of `controls.rs` (needle shuffle, the no-learning
+    /// matcher, oracle candidates, same instance): about three times the passes, so
+    /// learning curves during training leave them out.
+    #[serde(default = "yes")]
+    pub controls: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for EvalOptions {
@@ -79,6 +198,7 @@ impl Default for EvalOptions {
             batch: 8,
             threshold: 0.5,
             examples: 6,
+            controls: true,
         }
     }
 }
@@ -156,6 +276,11 @@ pub struct GroupMetrics {
     pub baseline_accuracy_code: Option<f64>,
     /// accuracy − baseline_accuracy: the one-shot ability.
     pub gap: Option<f64>,
+    /// The 95 % (Wilson) intervals of accuracy and baseline_accuracy.
+    #[serde(default)]
+    pub accuracy_ci95: Option<[f64; 2]>,
+    #[serde(default)]
+    pub baseline_ci95: Option<[f64; 2]>,
     pub soft_iou: Option<f64>,
     pub hard_iou: Option<f64>,
     pub baseline_soft_iou: Option<f64>,
@@ -242,6 +367,13 @@ pub struct EvalReport {
     pub known: Option<GroupMetrics>,
     pub switch: SwitchReport,
     pub retrieval: RetrievalReport,
+    /// The controls beside the accuracy (`controls.rs`): each with its query count and
+    /// 95 % interval, per query group; a control the method cannot run is absent.
+    #[serde(default)]
+    pub controls: Vec<ControlFigure>,
+    /// The 95 % interval of the switch test's share.
+    #[serde(default)]
+    pub switch_ci95: Option<[f64; 2]>,
     /// What every metric means.
     pub definitions: BTreeMap<String, String>,
     pub queries: Vec<QueryResult>,
@@ -287,6 +419,11 @@ pub fn definitions() -> BTreeMap<String, String> {
         ("point_hit", "Share of queries whose best point lands inside a circle of the queried kind. The best point is the pickup point of the top instance of the map (regions above the threshold, see needle segment), or the map's maximum when there is no instance."),
         ("switch", "The switch test: every evaluation haystack is queried once per part kind it contains, each time with a needle of that kind; the share of those queries whose best point lands on the queried kind (gated). Its baseline is the same share from the ungated map, which cannot follow the needle."),
         ("retrieval", "Needle-vector retrieval: for each needle (of a held-out kind, or any), whether the nearest other needle vector of the evaluation (highest cosine) is of the same kind; chance = the mean share of same-kind vectors among the others."),
+        ("needle_shuffle", "Control: every query asked again with a needle of another kind (drawn by a generator seeded with the query), scored against the queried kind. A model that follows the needle falls to about its needle-agnostic baseline; one that ignores it does not move."),
+        ("histogram_matcher", "Control, no learning: the method's own class-agnostic candidates (the compare method's centre peaks; the paper's network: the regions of its ungated map) ranked by the intersection of each candidate disc's colour histogram (4x4x4 bins of the pixels unlike the disc's surrounding ring) with the needle part's, times min/max of the two foreground areas; the best candidate's disc is the map. The floor a learned comparison must clear."),
+        ("oracle_candidates", "Control: the true parts (their label circles) as the candidates, scored by the method's own comparison; separates proposal errors from matching errors. Only for methods that score candidates (compare)."),
+        ("same_instance", "Control, an upper bound: the needle cut from the haystack itself (a box of one label circle around the asked-for part), then the query as usual."),
+        ("ci95", "The 95 % interval of a share (Wilson score interval) over the queries it counts."),
         ("confusion", "Rows: the needle's (queried) class; columns: the class predicted by the paper's rule, and a last column for no prediction. precision = M[c,c] / column sum, recall = M[c,c] / row sum; null where the sum is 0."),
     ]
     .into_iter()
@@ -311,13 +448,17 @@ pub struct EvalOutcome {
     pub examples: Vec<Example>,
 }
 
-/// Scores one map of `hay` against the queried `class`.
+/// Scores one map of `hay` against the queried `class`. `point` is the method's own best
+/// point (network pixels) where it decides one (the compare method's best candidate): it
+/// is then the pickup point and the best point; otherwise both are read off the map (its
+/// weighted centroid, and its top region).
 pub fn score_map(
     map: &Map,
     hay: &EvalScene,
     class: ClassId,
     threshold: f32,
     classes: &ClassTable,
+    point: Option<(f32, f32)>,
 ) -> MapScore {
     let (w, h) = (hay.width, hay.height);
     let name = |c: ClassId| classes.name(c).map(str::to_string);
@@ -376,7 +517,7 @@ pub fn score_map(
         _ => (None, None),
     };
 
-    let centroid = metrics::weighted_centroid(map);
+    let centroid = point.or_else(|| metrics::weighted_centroid(map));
     let mine: Vec<(usize, &crate::domain::Circle)> = hay
         .circles
         .iter()
@@ -400,7 +541,7 @@ pub fn score_map(
             pickup_cm = Some(px_to_cm(px_at_256(d, w), depth));
         }
     }
-    let best = best_point(map, threshold);
+    let best = point.or_else(|| best_point(map, threshold));
     let point_hit = best.is_some_and(|(x, y)| mine.iter().any(|(_, c)| c.contains(x, y)));
     MapScore {
         predicted: paper.predicted.and_then(name),
@@ -471,6 +612,8 @@ fn group(results: &[&QueryResult], classes: &ClassTable) -> Option<GroupMetrics>
         baseline_accuracy: baseline,
         baseline_accuracy_code: ratio(count(&|r| r.ungated.correct_code), n),
         gap: accuracy.zip(baseline).map(|(a, b)| a - b),
+        accuracy_ci95: controls::wilson(count(&|r| r.gated.correct) as usize, n as usize),
+        baseline_ci95: controls::wilson(count(&|r| r.ungated.correct) as usize, n as usize),
         soft_iou: mean(results.iter().map(|r| r.gated.soft_iou)),
         hard_iou: mean(results.iter().map(|r| r.gated.hard_iou)),
         baseline_soft_iou: mean(results.iter().map(|r| r.ungated.soft_iou)),
@@ -575,13 +718,13 @@ pub fn evaluate(
                     .ok_or_else(|| EvalError::Data(format!("needle {} has no prototype", q.needle)))
             })
             .collect::<Result<_, _>>()?;
-        let maps = model.maps(&batch, &protos)?;
+        let maps = model.answers(&batch, &protos)?;
         if maps.len() != chunk.len() {
             return Err(EvalError::Model(
                 "the gated pass returned the wrong count".into(),
             ));
         }
-        for (q, map) in chunk.iter().zip(maps) {
+        for (q, (map, point)) in chunk.iter().zip(maps) {
             let hay = get(q.haystack)?;
             let needle = get(q.needle)?;
             let base = &ungated[&q.haystack];
@@ -590,8 +733,8 @@ pub fn evaluate(
                 haystack: hay.id.clone(),
                 class: classes.name(q.class).unwrap_or("?").to_string(),
                 kind: q.kind,
-                gated: score_map(&map, hay, q.class, opts.threshold, classes),
-                ungated: score_map(base, hay, q.class, opts.threshold, classes),
+                gated: score_map(&map, hay, q.class, opts.threshold, classes, point),
+                ungated: score_map(base, hay, q.class, opts.threshold, classes, None),
                 class_id: q.class,
                 haystack_index: q.haystack,
             };
@@ -602,6 +745,11 @@ pub fn evaluate(
         }
     }
 
+    let control_figures = if opts.controls {
+        run_controls(model, &get, protocol, &prototypes, &results, classes, opts)?
+    } else {
+        Vec::new()
+    };
     let held: Vec<&QueryResult> = results
         .iter()
         .filter(|r| r.kind == QueryKind::HeldOut)
@@ -683,12 +831,177 @@ pub fn evaluate(
         },
         one_shot: group(&held, classes),
         known: group(&known, classes),
+        switch_ci95: {
+            let sw = switch(&results);
+            controls::wilson(sw.gated.hits as usize, sw.gated.queries as usize)
+        },
         switch: switch(&results),
+        controls: control_figures,
         retrieval,
         definitions: definitions(),
         queries: results,
     };
     Ok(EvalOutcome { report, examples })
+}
+
+/// The controls of `controls.rs` over the protocol's queries, per query group (held-out
+/// and known kinds). Each control's map is scored exactly as the method's own, against the
+/// queried kind.
+fn run_controls<'a>(
+    model: &dyn Segmenter,
+    get: &dyn Fn(usize) -> Result<&'a EvalScene, EvalError>,
+    protocol: &Protocol,
+    prototypes: &HashMap<usize, Prototype>,
+    results: &[QueryResult],
+    classes: &ClassTable,
+    opts: &EvalOptions,
+) -> Result<Vec<ControlFigure>, EvalError> {
+    let bs = opts.batch.max(1);
+    let queries = &protocol.queries;
+    let disc = |scene: &EvalScene, (x, y): (f32, f32)| -> Map {
+        let r = crate::domain::Circle::default_radius(scene.width as u32);
+        crate::infer::compare::paint(&[(x, y, 1.0)], r, scene.width, scene.height)
+    };
+    let score = |qi: usize, map: &Map, point: Option<(f32, f32)>| -> Result<MapScore, EvalError> {
+        let q = &queries[qi];
+        Ok(score_map(
+            map,
+            get(q.haystack)?,
+            q.class,
+            opts.threshold,
+            classes,
+            point,
+        ))
+    };
+    // (control, query index, score)
+    let mut out: Vec<(&str, usize, MapScore)> = Vec::new();
+
+    // Needle shuffle: a needle of another kind, drawn by a generator seeded by the query.
+    let needle_class = |i: usize| -> Result<Option<ClassId>, EvalError> {
+        Ok(get(i)?.circles.first().map(|c| c.class))
+    };
+    let mut shuffled: Vec<(usize, usize)> = Vec::new();
+    for (qi, q) in queries.iter().enumerate() {
+        let others: Vec<usize> = protocol
+            .needles
+            .iter()
+            .copied()
+            .filter(|&n| needle_class(n).ok().flatten().is_some_and(|c| c != q.class))
+            .collect();
+        if others.is_empty() {
+            continue;
+        }
+        let mut rng = crate::domain::Rng::derive(protocol.seed ^ 0x5_4FF1E, qi as u64);
+        shuffled.push((qi, others[rng.below(others.len())]));
+    }
+    for chunk in shuffled.chunks(bs) {
+        let hays: Vec<&EvalScene> = chunk
+            .iter()
+            .map(|&(qi, _)| get(queries[qi].haystack))
+            .collect::<Result<_, _>>()?;
+        let protos: Vec<&Prototype> = chunk
+            .iter()
+            .map(|(_, n)| {
+                prototypes
+                    .get(n)
+                    .ok_or_else(|| EvalError::Data(format!("needle {n} has no prototype")))
+            })
+            .collect::<Result<_, _>>()?;
+        for (&(qi, _), (map, point)) in chunk.iter().zip(model.answers(&hays, &protos)?) {
+            out.push(("needle_shuffle", qi, score(qi, &map, point)?));
+        }
+    }
+
+    // The no-learning matcher on the method's own candidates.
+    let mut cands: HashMap<usize, Vec<(f32, f32)>> = HashMap::new();
+    let mut wanted: Vec<usize> = protocol.haystacks.clone();
+    wanted.extend(protocol.needles.iter().copied());
+    wanted.sort_unstable();
+    wanted.dedup();
+    for chunk in wanted.chunks(bs) {
+        let scenes: Vec<&EvalScene> = chunk.iter().map(|&i| get(i)).collect::<Result<_, _>>()?;
+        cands.extend(chunk.iter().copied().zip(model.candidates(&scenes)?));
+    }
+    for (qi, q) in queries.iter().enumerate() {
+        let (hay, needle) = (get(q.haystack)?, get(q.needle)?);
+        let r = crate::domain::Circle::default_radius(hay.width as u32);
+        let at = cands
+            .get(&q.needle)
+            .and_then(|c| c.first().copied())
+            .unwrap_or((needle.width as f32 / 2.0, needle.height as f32 / 2.0));
+        let sig = controls::signature(&needle.rgb, needle.width, needle.height, at.0, at.1, r);
+        let hc = cands.get(&q.haystack).cloned().unwrap_or_default();
+        let scores: Vec<f32> = hc
+            .iter()
+            .map(|&(x, y)| {
+                let c = controls::signature(&hay.rgb, hay.width, hay.height, x, y, r);
+                controls::histogram_score(&sig, &c)
+            })
+            .collect();
+        let (map, point) = match controls::argmax(&scores) {
+            Some(b) => (disc(hay, hc[b]), Some(hc[b])),
+            None => (Map::zeros(hay.width, hay.height), None),
+        };
+        out.push(("histogram_matcher", qi, score(qi, &map, point)?));
+    }
+
+    // Oracle candidates (the true parts) and the same instance (the needle cut from the
+    // haystack), where the method can run them.
+    for (qi, q) in queries.iter().enumerate() {
+        let hay = get(q.haystack)?;
+        let proto = prototypes
+            .get(&q.needle)
+            .ok_or_else(|| EvalError::Data(format!("needle {} has no prototype", q.needle)))?;
+        let points: Vec<(f32, f32)> = hay.circles.iter().map(|c| (c.x, c.y)).collect();
+        if let Some(sc) = model.oracle_scores(hay, &points, proto)? {
+            let (map, point) = match controls::argmax(&sc) {
+                Some(b) => (disc(hay, points[b]), Some(points[b])),
+                None => (Map::zeros(hay.width, hay.height), None),
+            };
+            out.push(("oracle_candidates", qi, score(qi, &map, point)?));
+        }
+        if let Some(c) = hay.circles.iter().find(|c| c.class == q.class) {
+            if let Some(p) = model.prototype_at(hay, (c.x, c.y))? {
+                if let Some((map, point)) = model.answers(&[hay], &[&p])?.pop() {
+                    out.push(("same_instance", qi, score(qi, &map, point)?));
+                }
+            }
+        }
+    }
+
+    let mut figures = Vec::new();
+    for control in [
+        "needle_shuffle",
+        "histogram_matcher",
+        "oracle_candidates",
+        "same_instance",
+    ] {
+        for (group, kind) in [
+            ("held_out", QueryKind::HeldOut),
+            ("known", QueryKind::Known),
+        ] {
+            let rows: Vec<&MapScore> = out
+                .iter()
+                .filter(|(c, qi, _)| *c == control && results[*qi].kind == kind)
+                .map(|(_, _, s)| s)
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let n = rows.len();
+            let k = rows.iter().filter(|s| s.correct).count();
+            let hits = rows.iter().filter(|s| s.point_hit).count();
+            figures.push(ControlFigure {
+                control: control.into(),
+                group: group.into(),
+                queries: n,
+                accuracy: Some(k as f64 / n as f64),
+                ci95: controls::wilson(k, n),
+                point_hit: Some(hits as f64 / n as f64),
+            });
+        }
+    }
+    Ok(figures)
 }
 
 /// Up to `n` examples among the kept maps: held-out queries first, about half correct and
@@ -769,6 +1082,7 @@ impl HookState {
             classes: data.classes().clone(),
             opts: EvalOptions {
                 examples: 0,
+                controls: false,
                 ..Default::default()
             },
         })
@@ -776,10 +1090,9 @@ impl HookState {
 
     /// One evaluation of the network as it stands at `iteration`: [`EvalReport::summary`]
     /// plus the iteration.
-    pub fn run(&self, iteration: u64, net: &OneShotNet) -> Result<serde_json::Value, EvalError> {
-        let model = Model::unsaved(net, &self.device);
+    pub fn run(&self, iteration: u64, model: &Model) -> Result<serde_json::Value, EvalError> {
         let out = evaluate(
-            &model,
+            model,
             &self.scenes,
             &self.protocol,
             &self.classes,

@@ -18,6 +18,7 @@
 //! end; train (the training loop owns the network's training passes); print.
 
 pub mod bundled;
+pub mod compare;
 pub mod instances;
 mod paper;
 mod resolve;
@@ -31,10 +32,11 @@ use serde::{Deserialize, Serialize};
 use crate::data::prepare::Prepared;
 use crate::data::Frame;
 use crate::domain::geometry::Map;
+use crate::model::compare::CompareNet;
 use crate::model::net::OneShotNet;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::model::ModelError;
-use crate::modelfile::{self, LoadedModel, ModelCard, ModelFileError};
+use crate::modelfile::{self, LoadedModel, ModelCard, ModelFileError, Network};
 use crate::store::{ModelRow, StoreError};
 use crate::workspace::{Workspace, WorkspaceError};
 
@@ -223,6 +225,9 @@ pub struct Prototype(Proto);
 enum Proto {
     /// The paper's needle vector, `[1, V]`.
     Vector(Tensor),
+    /// The compare method's embeddings of the needle's part, `[P, D]`: one row per
+    /// example of the class (few-shot), a candidate scored by its best row.
+    Embedding(Tensor),
 }
 
 impl Prototype {
@@ -236,10 +241,42 @@ impl Prototype {
         )?)))
     }
 
-    /// The prototype as one vector (what the evaluation's retrieval compares).
+    /// The prototype as one vector (what the evaluation's retrieval compares): the
+    /// paper's needle vector, or the compare method's embedding (the first example's).
     pub fn vector(&self) -> Result<Vec<f32>> {
         match &self.0 {
             Proto::Vector(t) => Ok(t.flatten_all()?.to_vec1::<f32>()?),
+            Proto::Embedding(t) => Ok(t.get(0)?.to_vec1::<f32>()?),
+        }
+    }
+
+    /// How many examples it holds (1 unless [`Prototype::combine`]d).
+    pub fn examples(&self) -> usize {
+        match &self.0 {
+            Proto::Vector(_) => 1,
+            Proto::Embedding(t) => t.dim(0).unwrap_or(1),
+        }
+    }
+
+    /// One prototype from several examples of a class (few-shot, the paper's future work):
+    /// the compare method scores a candidate by its best match among them; the paper's
+    /// network, which has one needle vector per query, keeps the newest (the last).
+    /// `None` for no examples or a mix of methods.
+    pub fn combine(examples: &[&Prototype]) -> Option<Prototype> {
+        let last = examples.last()?;
+        match &last.0 {
+            Proto::Vector(_) => Some((*last).clone()),
+            Proto::Embedding(_) => {
+                let rows: Option<Vec<&Tensor>> = examples
+                    .iter()
+                    .map(|p| match &p.0 {
+                        Proto::Embedding(t) => Some(t),
+                        Proto::Vector(_) => None,
+                    })
+                    .collect();
+                let t = Tensor::cat(&rows?, 0).ok()?;
+                Some(Prototype(Proto::Embedding(t)))
+            }
         }
     }
 }
@@ -289,6 +326,9 @@ impl fmt::Display for Source {
 enum Net {
     /// The paper's gated Siamese network.
     Paper(OneShotNet),
+    /// Candidates from a class-agnostic centre head, compared with the needle by the
+    /// cosine of pooled embeddings (`compare.rs`).
+    Compare(CompareNet),
 }
 
 /// A loaded model: the method's network, its card, where it came from, its device.
@@ -302,7 +342,10 @@ pub struct Model {
 impl Model {
     pub(crate) fn from_loaded(m: LoadedModel, source: Source, device: &Device) -> Self {
         Self {
-            net: Net::Paper(m.net),
+            net: match m.net {
+                Network::Paper(n) => Net::Paper(n),
+                Network::Compare(n) => Net::Compare(n),
+            },
             card: m.card,
             source,
             device: device.clone(),
@@ -344,10 +387,19 @@ impl Model {
     /// The paper's network as it stands, in no file (training's learning curves, the
     /// benchmark): a card with its configuration only, no hash.
     pub fn unsaved(net: &OneShotNet, device: &Device) -> Self {
+        Self::unsaved_network(Network::Paper(net.clone()), device)
+    }
+
+    /// A network of either method as it stands, in no file (see [`Model::unsaved`]).
+    pub fn unsaved_network(net: Network, device: &Device) -> Self {
+        let config = match &net {
+            Network::Paper(n) => n.config().clone(),
+            Network::Compare(n) => n.config().clone(),
+        };
         let card = ModelCard {
             format: modelfile::CARD_FORMAT.into(),
             version: 1,
-            config: net.config().clone(),
+            config,
             classes: Vec::new(),
             iterations: 0,
             training: serde_json::Value::Null,
@@ -356,11 +408,19 @@ impl Model {
             created_ms: 0,
         };
         Self {
-            net: Net::Paper(net.clone()),
+            net: match net {
+                Network::Paper(n) => Net::Paper(n),
+                Network::Compare(n) => Net::Compare(n),
+            },
             card,
             source: Source::Unsaved,
             device: device.clone(),
         }
+    }
+
+    /// Which method it implements.
+    pub fn method(&self) -> crate::model::Method {
+        self.card.config.preset.method()
     }
 
     pub fn card(&self) -> &ModelCard {
@@ -406,6 +466,27 @@ impl Model {
     /// A needle image's prototype: with `part`, the needle is first cropped to it as
     /// [`crop_needle`] does.
     pub fn prototype(&self, needle: &Frame, part: Option<&CropBox>) -> Result<Prototype> {
+        if let Net::Compare(net) = &self.net {
+            // The needle stays at the camera's scale: the whole frame is the input, the box
+            // only says where the part is.
+            if let Some(c) = part {
+                c.check(needle)?;
+            }
+            let x = self.input(needle)?;
+            let (sx, sy) = x.scale();
+            let hint = part.map(|c| {
+                (
+                    (c.x as f32 + c.width as f32 / 2.0) * sx,
+                    (c.y as f32 + c.height as f32 / 2.0) * sy,
+                )
+            });
+            let e = compare::embeddings(net, x.tensor(), &[hint])?;
+            return e
+                .into_iter()
+                .next()
+                .map(|t| Prototype(Proto::Embedding(t)))
+                .ok_or_else(|| InferError::Mismatch("the needle pass returned nothing".into()));
+        }
         let cropped;
         let needle = match part {
             Some(c) => {
@@ -431,7 +512,23 @@ impl Model {
                 .into_iter()
                 .map(|v| Prototype(Proto::Vector(v)))
                 .collect()),
+            Net::Compare(net) => Ok(compare::embeddings(net, &x, &vec![None; needles.len()])?
+                .into_iter()
+                .map(|e| Prototype(Proto::Embedding(e)))
+                .collect()),
         }
+    }
+
+    fn embeddings_of<'a>(prototypes: &[&'a Prototype]) -> Result<Vec<&'a Tensor>> {
+        prototypes
+            .iter()
+            .map(|p| match &p.0 {
+                Proto::Embedding(t) => Ok(t),
+                Proto::Vector(_) => Err(InferError::Mismatch(
+                    "a prototype of the paper's network given to a compare model".into(),
+                )),
+            })
+            .collect()
     }
 
     /// The belief map of each input for the prototype at the same position, in batches of
@@ -453,11 +550,22 @@ impl Model {
                 let vs: Vec<&Tensor> = prototypes
                     .iter()
                     .map(|p| match &p.0 {
-                        Proto::Vector(v) => v,
+                        Proto::Vector(v) => Ok(v),
+                        Proto::Embedding(_) => Err(InferError::Mismatch(
+                            "a prototype of a compare model given to the paper's network".into(),
+                        )),
                     })
-                    .collect();
+                    .collect::<Result<_>>()?;
                 let gates = Tensor::cat(&vs, 0)?.to_device(&self.device)?;
                 paper::maps(net, &x, Some(&gates))
+            }
+            Net::Compare(net) => {
+                let (_, _, h, w) = x.dims4()?;
+                let scored = compare::score(net, &x, &Self::embeddings_of(prototypes)?)?;
+                Ok(scored
+                    .iter()
+                    .map(|s| compare::belief(s, MATCH_THRESHOLD, net.radius(), w, h))
+                    .collect())
             }
         }
     }
@@ -471,6 +579,23 @@ impl Model {
         prototypes: &[&Prototype],
         threshold: f32,
     ) -> Result<Vec<Answer>> {
+        if let Net::Compare(net) = &self.net {
+            // One pass of the haystack for every prototype: the candidates do not depend
+            // on the needle, only their scores do.
+            let embs = Self::embeddings_of(prototypes)?;
+            let f = net.forward(input.tensor())?;
+            let (_, _, h, w) = input.tensor().dims4()?;
+            return embs
+                .iter()
+                .map(|e| {
+                    let s = compare::score_features(net, &f, 0, e)?;
+                    Ok(Answer {
+                        belief: compare::belief(&s, threshold, net.radius(), w, h),
+                        instances: compare::instances(&s, threshold, net.radius(), input.scale()),
+                    })
+                })
+                .collect();
+        }
         prototypes
             .iter()
             .map(|p| {
@@ -480,10 +605,131 @@ impl Model {
                     .ok_or_else(|| InferError::Mismatch("the pass returned no map".into()))?;
                 let instances = match &self.net {
                     Net::Paper(_) => instances::in_frame(&belief, threshold, input.scale()),
+                    Net::Compare(_) => unreachable!("answered above"),
                 };
                 Ok(Answer { belief, instances })
             })
             .collect()
+    }
+
+    /// The best point of each input's answer for the prototype at the same position, in
+    /// network pixels, where the method decides one itself (the compare method: its best
+    /// candidate); `None` for a method whose point is read off its map (the paper's).
+    pub fn best_points(
+        &self,
+        inputs: &[&Input],
+        prototypes: &[&Prototype],
+    ) -> Result<Vec<Option<(f32, f32)>>> {
+        match &self.net {
+            Net::Paper(_) => Ok(vec![None; inputs.len()]),
+            Net::Compare(net) => {
+                if inputs.is_empty() {
+                    return Ok(Vec::new());
+                }
+                let x = batch(inputs)?;
+                let scored = compare::score(net, &x, &Self::embeddings_of(prototypes)?)?;
+                Ok(scored
+                    .iter()
+                    .map(|s| compare::best(s).map(|c| (c.candidate.x, c.candidate.y)))
+                    .collect())
+            }
+        }
+    }
+
+    /// Each input's map for the prototype at the same position and, where the method
+    /// decides one itself, its best point in network pixels (the compare method: its best
+    /// candidate; the paper's network: `None`, its point is read off the map). One pass.
+    pub fn maps_and_points(
+        &self,
+        inputs: &[&Input],
+        prototypes: &[&Prototype],
+    ) -> Result<Vec<MapAndPoint>> {
+        match &self.net {
+            Net::Paper(_) => Ok(self
+                .maps(inputs, prototypes)?
+                .into_iter()
+                .map(|m| (m, None))
+                .collect()),
+            Net::Compare(net) => {
+                if inputs.len() != prototypes.len() {
+                    return Err(InferError::Mismatch(format!(
+                        "{} prototypes for {} inputs",
+                        prototypes.len(),
+                        inputs.len()
+                    )));
+                }
+                if inputs.is_empty() {
+                    return Ok(Vec::new());
+                }
+                let x = batch(inputs)?;
+                let (_, _, h, w) = x.dims4()?;
+                let scored = compare::score(net, &x, &Self::embeddings_of(prototypes)?)?;
+                Ok(scored
+                    .iter()
+                    .map(|s| {
+                        (
+                            compare::belief(s, MATCH_THRESHOLD, net.radius(), w, h),
+                            compare::best(s).map(|c| (c.candidate.x, c.candidate.y)),
+                        )
+                    })
+                    .collect())
+            }
+        }
+    }
+
+    /// The class-agnostic candidate parts of each input, network pixels, best first: the
+    /// compare method's centre peaks, or the paper's ungated map's regions (their pickup
+    /// points). What the evaluation's no-learning matcher ranks.
+    pub fn candidates(&self, inputs: &[&Input]) -> Result<Vec<Vec<(f32, f32)>>> {
+        if inputs.is_empty() {
+            return Ok(Vec::new());
+        }
+        match &self.net {
+            Net::Paper(net) => {
+                let x = batch(inputs)?;
+                Ok(paper::maps(net, &x, None)?
+                    .iter()
+                    .map(|m| {
+                        instances::regions(m, MATCH_THRESHOLD)
+                            .into_iter()
+                            .map(|r| (r.x, r.y))
+                            .collect()
+                    })
+                    .collect())
+            }
+            Net::Compare(net) => Ok(compare::candidates(net, &batch(inputs)?)?
+                .into_iter()
+                .map(|c| c.into_iter().map(|c| (c.x, c.y)).collect())
+                .collect()),
+        }
+    }
+
+    /// The compare method's cosine of the prototype to the discs at `points` (network
+    /// pixels) of one input: the evaluation's oracle candidates (the true parts). `None`
+    /// for the paper's network, which has no candidates to score.
+    pub fn score_points(
+        &self,
+        input: &Input,
+        points: &[(f32, f32)],
+        prototype: &Prototype,
+    ) -> Result<Option<Vec<f32>>> {
+        let Net::Compare(net) = &self.net else {
+            return Ok(None);
+        };
+        if points.is_empty() {
+            return Ok(Some(Vec::new()));
+        }
+        let e = Self::embeddings_of(&[prototype])?[0];
+        let f = net.forward(input.tensor())?;
+        let discs: Vec<crate::model::compare::Disc> = points
+            .iter()
+            .map(|&(x, y)| crate::model::compare::Disc { image: 0, x, y })
+            .collect();
+        let c = net.embed(&f, &discs, net.radius())?;
+        let cos = crate::model::compare::cosine(&e.to_device(c.device())?, &c)?
+            .max(0)?
+            .to_vec1::<f32>()?;
+        Ok(Some(cos))
     }
 
     /// The needle-agnostic map of a frame (the evaluation's baseline control: it cannot
@@ -502,9 +748,23 @@ impl Model {
         let x = batch(inputs)?;
         match &self.net {
             Net::Paper(net) => paper::maps(net, &x, None),
+            Net::Compare(net) => {
+                let (_, _, h, w) = x.dims4()?;
+                Ok(compare::candidates(net, &x)?
+                    .iter()
+                    .map(|c| compare::baseline(c, net.radius(), w, h))
+                    .collect())
+            }
         }
     }
 }
+
+/// A belief map and, where the method decides one itself, its best point (network pixels).
+pub type MapAndPoint = (Map, Option<(f32, f32)>);
+
+/// The compare method's belief maps for the evaluation show the candidates whose match
+/// score is above this (the engine passes its own threshold to [`Model::answer`]).
+pub const MATCH_THRESHOLD: f32 = 0.5;
 
 fn batch(inputs: &[&Input]) -> Result<Tensor> {
     let xs: Vec<&Tensor> = inputs.iter().map(|i| &i.tensor).collect();
@@ -524,6 +784,8 @@ pub fn crop_needle(frame: &Frame, part: &CropBox, model: Option<&Model>) -> Resu
     };
     match &m.net {
         Net::Paper(_) => Ok(paper::crop_needle(frame, part, &m.card).unwrap_or_else(plain)),
+        // The compare method needs no crop: [`Model::prototype`] takes the frame and the box.
+        Net::Compare(_) => Ok(plain()),
     }
 }
 

@@ -29,7 +29,7 @@ fn model(channels: Channels, training: serde_json::Value) -> Model {
     };
     Model::from_loaded(
         LoadedModel {
-            net: built.net,
+            net: modelfile::Network::Paper(built.net),
             varmap: built.varmap,
             card,
         },
@@ -51,6 +51,7 @@ fn frame(seed: u64, w: u32, h: u32, depth: bool) -> Frame {
 fn paper(m: &Model) -> &OneShotNet {
     match &m.net {
         Net::Paper(n) => n,
+        Net::Compare(_) => panic!("not the paper's network"),
     }
 }
 

@@ -123,7 +123,12 @@ pub struct CompareNet {
 /// Widths of the pooled levels, in [`CompareTable::level_strides`] order.
 fn level_widths(t: &CompareTable) -> [usize; 4] {
     let last = |s: &Vec<usize>| s.last().copied().unwrap_or(0);
-    [t.decoder[2], t.decoder[1], t.decoder[0], last(&t.encoder[4])]
+    [
+        t.decoder[2],
+        t.decoder[1],
+        t.decoder[0],
+        last(&t.encoder[4]),
+    ]
 }
 
 /// Space to depth: x `[B, C, H, W]` → `[B, C·f², H/f, W/f]`, each f×f block of pixels
@@ -313,7 +318,7 @@ impl CompareNet {
         let alpha = self.cfg.preset.leaky_alpha;
         let hdn = ops::leaky_relu(&self.fc0.forward(&p)?, alpha)?;
         let z = self.fc1.forward(&hdn)?;
-        Ok(super::net::l2_normalize(&z)?)
+        Ok(ops::l2_normalize(&z)?)
     }
 
     /// The softmax temperature e^log_tau, kept in [1, 100]: a scalar tensor.
@@ -613,7 +618,11 @@ pub fn focal_loss(logits: &Tensor, target: &Tensor) -> Result<Tensor, ModelError
     let pos_term = (one_m_p.sqr()? * log_p)?.mul(&pos)?;
     let wneg = target.affine(-1.0, 1.0)?.sqr()?.sqr()?;
     let neg_term = (p.sqr()? * log_1p)?.mul(&wneg)?.mul(&neg)?;
-    let n = pos.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?.max(1.0);
+    let n = pos
+        .sum_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?
+        .max(1.0);
     Ok(((pos_term + neg_term)?.sum_all()?.neg()? / n)?)
 }
 
@@ -623,7 +632,11 @@ pub fn offset_loss(offset: &Tensor, target: &Tensor, mask: &Tensor) -> Result<Te
     if offset.dims() != target.dims() {
         return invalid("offset loss: shapes differ");
     }
-    let n = mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?.max(1.0);
+    let n = mask
+        .sum_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?
+        .max(1.0);
     let e = (offset - target)?.abs()?.broadcast_mul(mask)?;
     Ok((e.sum_all()? / n)?)
 }
@@ -725,9 +738,21 @@ mod tests {
         let fn_ = net.forward(&n).unwrap();
         assert_eq!(fn_.centre.dims(), &[1, 1, 16, 16]);
         let discs = [
-            Disc { image: 0, x: 10.0, y: 10.0 },
-            Disc { image: 1, x: 40.0, y: 30.0 },
-            Disc { image: 1, x: 63.0, y: 47.0 },
+            Disc {
+                image: 0,
+                x: 10.0,
+                y: 10.0,
+            },
+            Disc {
+                image: 1,
+                x: 40.0,
+                y: 30.0,
+            },
+            Disc {
+                image: 1,
+                x: 63.0,
+                y: 47.0,
+            },
         ];
         let e = net.embed(&f, &discs, 3.75).unwrap();
         assert_eq!(e.dims(), &[3, t.embed_dim]);
@@ -736,10 +761,22 @@ mod tests {
             assert!((norm - 1.0).abs() < 1e-4, "{norm}");
         }
         // Bad inputs are errors, not panics.
-        assert!(net.forward(&uniform(&[1, 3, 40, 64], 0.0, 1.0, 1, DType::F32)).is_err());
-        assert!(net.forward(&uniform(&[1, 4, 48, 64], 0.0, 1.0, 1, DType::F32)).is_err());
         assert!(net
-            .embed(&f, &[Disc { image: 2, x: 1.0, y: 1.0 }], 3.0)
+            .forward(&uniform(&[1, 3, 40, 64], 0.0, 1.0, 1, DType::F32))
+            .is_err());
+        assert!(net
+            .forward(&uniform(&[1, 4, 48, 64], 0.0, 1.0, 1, DType::F32))
+            .is_err());
+        assert!(net
+            .embed(
+                &f,
+                &[Disc {
+                    image: 2,
+                    x: 1.0,
+                    y: 1.0
+                }],
+                3.0
+            )
             .is_err());
         assert!(net.embed(&f, &[], 3.0).is_err());
         let tau = net.tau().unwrap().to_scalar::<f32>().unwrap();
@@ -764,7 +801,15 @@ mod tests {
         let x2 = Tensor::cat(&[&x, &x], 0).unwrap();
         let f2 = net.forward(&x2).unwrap();
         let e2 = net
-            .embed(&f2, &[Disc { image: 1, x: 20.0, y: 20.0 }], 4.0)
+            .embed(
+                &f2,
+                &[Disc {
+                    image: 1,
+                    x: 20.0,
+                    y: 20.0,
+                }],
+                4.0,
+            )
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
@@ -776,7 +821,18 @@ mod tests {
     #[test]
     fn disc_weights_cover_the_disc_and_sum_to_one() {
         // One disc of radius 4 at (8, 8) on a 4x4 grid of 4-px cells.
-        let w = disc_weights(&[Disc { image: 0, x: 8.0, y: 8.0 }], 4.0, 1, 4, 4, 4);
+        let w = disc_weights(
+            &[Disc {
+                image: 0,
+                x: 8.0,
+                y: 8.0,
+            }],
+            4.0,
+            1,
+            4,
+            4,
+            4,
+        );
         assert_eq!(w.len(), 16);
         assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         // Symmetric about (8, 8): cells (1,1), (1,2), (2,1), (2,2) equal and largest.
@@ -785,11 +841,33 @@ mod tests {
         assert_eq!(at(1, 2), at(2, 1));
         assert!(at(1, 1) > 0.2 && at(0, 0) == 0.0 && at(3, 3) == 0.0);
         // In a batch of 2, image 1's disc leaves image 0's cells at zero.
-        let w2 = disc_weights(&[Disc { image: 1, x: 8.0, y: 8.0 }], 4.0, 2, 4, 4, 4);
+        let w2 = disc_weights(
+            &[Disc {
+                image: 1,
+                x: 8.0,
+                y: 8.0,
+            }],
+            4.0,
+            2,
+            4,
+            4,
+            4,
+        );
         assert!(w2[..16].iter().all(|&v| v == 0.0));
         assert_eq!(&w2[16..], &w[..]);
         // Off the image: the nearest cell.
-        let off = disc_weights(&[Disc { image: 0, x: -50.0, y: 100.0 }], 2.0, 1, 4, 4, 4);
+        let off = disc_weights(
+            &[Disc {
+                image: 0,
+                x: -50.0,
+                y: 100.0,
+            }],
+            2.0,
+            1,
+            4,
+            4,
+            4,
+        );
         assert_eq!(off[3 * 4], 1.0);
     }
 
@@ -808,7 +886,15 @@ mod tests {
         assert_eq!(c1[1][1], 25.0);
         // Wholly outside: all zeros.
         let far = window(&x, 100.0, 100.0, 4).unwrap();
-        assert_eq!(far.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(
+            far.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+            0.0
+        );
     }
 
     #[test]
@@ -852,7 +938,10 @@ mod tests {
         assert!(err < 1e-6, "{err}");
         // Large logits stay finite.
         let big = Tensor::new(&[[[[80.0f64, -80.0]]]], &Device::Cpu).unwrap();
-        let v = focal_loss(&big, &target).unwrap().to_scalar::<f64>().unwrap();
+        let v = focal_loss(&big, &target)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
         assert!(v.is_finite());
     }
 
@@ -902,8 +991,14 @@ mod tests {
         let c = Var::from_tensor(&cos).unwrap();
         let tv = Var::from_tensor(&tau).unwrap();
         let mv = Var::from_tensor(&margin).unwrap();
-        let loss = match_loss(c.as_tensor(), &include, &positive, tv.as_tensor(), mv.as_tensor())
-            .unwrap();
+        let loss = match_loss(
+            c.as_tensor(),
+            &include,
+            &positive,
+            tv.as_tensor(),
+            mv.as_tensor(),
+        )
+        .unwrap();
         let g = loss.backward().unwrap();
         let gc = vec_f64(g.get(c.as_tensor()).unwrap());
         // The positive's cosine is pushed up, the others down; the excluded gets nothing.
@@ -940,7 +1035,18 @@ mod tests {
         }
         let hay = Tensor::from_vec(hay, (1, 3, 48, 64), &dev).unwrap();
         let needle = window(&hay, 12.0, 20.0, 32).unwrap();
-        let discs = [Disc { image: 0, x: 12.0, y: 20.0 }, Disc { image: 0, x: 44.0, y: 20.0 }];
+        let discs = [
+            Disc {
+                image: 0,
+                x: 12.0,
+                y: 20.0,
+            },
+            Disc {
+                image: 0,
+                x: 44.0,
+                y: 20.0,
+            },
+        ];
         let vars = vm.all_vars();
         let mut opt = candle_nn::AdamW::new(
             vars,
@@ -956,7 +1062,17 @@ mod tests {
             let fh = net.forward(&hay).unwrap();
             let fnd = net.forward(&needle).unwrap();
             let c = net.embed(&fh, &discs, 4.0).unwrap();
-            let q = net.embed(&fnd, &[Disc { image: 0, x: 16.0, y: 16.0 }], 4.0).unwrap();
+            let q = net
+                .embed(
+                    &fnd,
+                    &[Disc {
+                        image: 0,
+                        x: 16.0,
+                        y: 16.0,
+                    }],
+                    4.0,
+                )
+                .unwrap();
             let cos = cosine(&q, &c).unwrap();
             match_loss(
                 &cos,

@@ -23,9 +23,9 @@ pub mod preset;
 pub mod weighting;
 pub mod weights;
 
+pub use compare::CompareNet;
 pub use losses::TaskSet;
 pub use net::{init_weights, input_tensor, OneShotNet};
-pub use compare::CompareNet;
 pub use preset::{Channels, CompareTable, GateNorm, Method, ModelConfig, Preset};
 pub use weighting::{combine, AuxNet, LossStats, Weighting};
 

@@ -23,15 +23,15 @@ use candle_nn::{VarBuilder, VarMap};
 
 use super::adam::{Adam, AdamParams, NamedVars};
 use super::checkpoint::{self, CheckpointMeta};
-use super::{TrainConfig, TrainError, TrainEvent, TrainOutcome, TrainSet};
-use crate::model::weighting::LossStats;
-use crate::model::weights;
+use super::{EvalHook, TrainConfig, TrainError, TrainEvent, TrainOutcome, TrainSet};
 use crate::domain::{ClassId, Rng};
 use crate::model::compare::{
     self, centre_targets, cosine, focal_loss, match_loss, offset_loss, window, window_origin,
     CompareNet, Disc,
 };
 use crate::model::preset::ModelConfig;
+use crate::model::weighting::LossStats;
+use crate::model::weights;
 
 /// One part in an image: its pickup point (network pixels) and its kind.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -359,7 +359,14 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
                 hit += 1;
             }
         }
-        (l, if rows > 0 { hit as f32 / rows as f32 } else { 0.0 })
+        (
+            l,
+            if rows > 0 {
+                hit as f32 / rows as f32
+            } else {
+                0.0
+            },
+        )
     };
     let offset = (&off_h + &off_n)?;
     let total = (((&matching + &focal_h)? + &focal_n)? + &offset)?;
@@ -379,13 +386,6 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
 /// centre loss and the offset loss (each weighted 1).
 pub const LOSS_NAMES: [&str; 4] = ["match", "centre (haystack)", "centre (needle)", "offset"];
 
-/// A periodic evaluation during a compare run.
-pub struct CompareEvalHook<'a> {
-    pub every: u64,
-    #[allow(clippy::type_complexity)]
-    pub run: &'a mut dyn FnMut(u64, &CompareNet) -> Result<serde_json::Value, TrainError>,
-}
-
 /// Trains (or resumes) a compare-method run in `run_dir`: `cfg.iterations` iterations of
 /// `cfg.batch` episodes from `source`; checkpoints every `cfg.checkpoint_every` and when
 /// `stop` is raised. `init` (a model's weights as safetensors) starts from a trained model
@@ -399,7 +399,7 @@ pub fn train(
     resume: bool,
     stop: &AtomicBool,
     device: &Device,
-    mut eval: Option<CompareEvalHook<'_>>,
+    mut eval: Option<EvalHook<'_>>,
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainOutcome, TrainError> {
     cfg.validate()?;
@@ -547,7 +547,11 @@ pub fn train(
         });
         if let Some(hook) = eval.as_mut() {
             if hook.every > 0 && (it.is_multiple_of(hook.every) || it == cfg.iterations) {
-                let metrics = (hook.run)(it, &net)?;
+                let model = crate::infer::Model::unsaved_network(
+                    crate::modelfile::Network::Compare(net.clone()),
+                    device,
+                );
+                let metrics = (hook.run)(it, &model)?;
                 on_event(TrainEvent::Eval {
                     iteration: it,
                     metrics,
@@ -673,10 +677,13 @@ mod tests {
         let (vm, net) = build(&cfg, &Device::Cpu).unwrap();
         compare::init_weights(&vm, 5).unwrap();
         let vars = crate::train::adam::NamedVars::from_iter(
-            vm.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())),
+            vm.data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone())),
         );
-        let mut adam =
-            crate::train::adam::Adam::new(crate::train::adam::AdamParams::with_lr(3e-3));
+        let mut adam = crate::train::adam::Adam::new(crate::train::adam::AdamParams::with_lr(3e-3));
         let mut rng = Rng::new(9);
         let mut first = None;
         let mut last = 0.0;

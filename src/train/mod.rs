@@ -98,6 +98,11 @@ pub struct TrainConfig {
     /// two kinds it holds; `false` is the paper's independent pairs.
     #[serde(default)]
     pub switch_pairs: bool,
+    /// A model file (a path, relative to the home or absolute) whose weights the run starts
+    /// from instead of random ones: re-training fine-tunes the active model. Its network
+    /// must be this run's (same preset and channels). Compare method only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_weights: Option<String>,
 }
 
 fn default_split_seed() -> Option<u64> {
@@ -121,6 +126,7 @@ impl TrainConfig {
             split_seed: default_split_seed(),
             needle_crop: None,
             switch_pairs: false,
+            init_weights: None,
         }
     }
 

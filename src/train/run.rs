@@ -17,7 +17,7 @@ use super::{TrainConfig, TrainError, TrainEvent, TrainSet};
 use crate::domain::geometry::target_mask;
 use crate::domain::{ClassId, Rng};
 use crate::model::losses::{self, TaskSet};
-use crate::model::net::{init_weights, OneShotNet};
+use crate::model::net::init_weights;
 use crate::model::preset::ModelConfig;
 use crate::model::weighting::{self, LossStats, Weighting};
 use crate::model::weights;
@@ -37,11 +37,12 @@ pub struct TrainOutcome {
 }
 
 /// A periodic evaluation during training (`needle train --eval-every N`): called with the
-/// iteration and the network in eval mode; its JSON result becomes a [`TrainEvent::Eval`].
+/// iteration and the network as it stands (an unsaved `infer::Model`, eval mode); its JSON
+/// result becomes a [`TrainEvent::Eval`]. Both methods' loops call it.
 pub struct EvalHook<'a> {
     pub every: u64,
     #[allow(clippy::type_complexity)]
-    pub run: &'a mut dyn FnMut(u64, &OneShotNet) -> Result<serde_json::Value, TrainError>,
+    pub run: &'a mut dyn FnMut(u64, &crate::infer::Model) -> Result<serde_json::Value, TrainError>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -58,23 +59,14 @@ pub fn train(
     cfg.validate()?;
     let tasks: TaskSet = cfg.tasks;
     let weighting: Weighting = cfg.weighting;
-    let holdout: Vec<ClassId> = cfg
-        .holdout
-        .iter()
-        .map(|n| {
-            set.classes.id(n).ok_or_else(|| {
-                TrainError::Config(format!(
-                    "unknown class {n:?} in --holdout (known: {})",
-                    set.classes.names().join(", ")
-                ))
-            })
-        })
-        .collect::<Result<_, _>>()?;
+    let holdout = set.class_ids(&cfg.holdout)?;
     let mut per_sample = set.sample_classes();
-    if let (true, Some(seed)) = (holdout.is_empty(), cfg.split_seed) {
-        let ids: Vec<&str> = set.samples.iter().map(|s| s.id.as_str()).collect();
-        let (_, held) = crate::domain::split::split_80_20(&ids, seed);
-        for i in held {
+    for (i, skip) in set
+        .split_skip(&holdout, cfg.split_seed)
+        .into_iter()
+        .enumerate()
+    {
+        if skip {
             per_sample[i].classes.clear();
         }
     }
@@ -218,7 +210,8 @@ pub fn train(
         });
         if let Some(hook) = eval.as_mut() {
             if hook.every > 0 && (it.is_multiple_of(hook.every) || it == cfg.iterations) {
-                let metrics = (hook.run)(it, &built.net)?;
+                let model = crate::infer::Model::unsaved(&built.net, device);
+                let metrics = (hook.run)(it, &model)?;
                 on_event(TrainEvent::Eval {
                     iteration: it,
                     metrics,

@@ -17,7 +17,7 @@ use tokio::runtime::Handle;
 use super::{EvalHook, TrainConfig, TrainError, TrainEvent, TrainSet};
 use crate::data::Frame;
 use crate::domain::Circle;
-use crate::model::preset::{Channels, ModelConfig};
+use crate::model::preset::{Channels, Method, ModelConfig};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ModelRow, NewModel, Origin, RunRow, RunStatus, Store};
 use crate::workspace::{RunLock, Workspace};
@@ -210,7 +210,31 @@ fn execute_inner(
         }
         on_event(e);
     };
-    let outcome = super::train(cfg, &set, &run_dir, resume, stop, device, eval, &mut events)?;
+    let outcome = match cfg.preset.method() {
+        Method::Paper => {
+            super::train(cfg, &set, &run_dir, resume, stop, device, eval, &mut events)?
+        }
+        Method::Compare => {
+            let holdout = set.class_ids(&cfg.holdout)?;
+            let skip = set.split_skip(&holdout, cfg.split_seed);
+            let mut source = super::compare::LabelledSource::new(&set, &skip, &holdout)?;
+            let init = match &cfg.init_weights {
+                Some(file) if !resume => Some(init_bytes(ws, file, cfg, device)?),
+                _ => None,
+            };
+            super::compare::train(
+                cfg,
+                &mut source,
+                init.as_deref(),
+                &run_dir,
+                resume,
+                stop,
+                device,
+                eval,
+                &mut events,
+            )?
+        }
+    };
     if outcome.stopped {
         rt.block_on(store.update_run_progress(
             run.id,
@@ -250,6 +274,34 @@ fn execute_inner(
         seconds: outcome.seconds,
         classes: outcome.classes,
     })
+}
+
+/// The weights of the model file a run starts from, checked (sha256, shapes) and of the
+/// run's own network.
+fn init_bytes(
+    ws: &Workspace,
+    file: &str,
+    cfg: &TrainConfig,
+    device: &Device,
+) -> Result<Vec<u8>, TrainError> {
+    let p = Path::new(file);
+    let path = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        ws.path(file)?
+    };
+    let m = modelfile::load(&path, device)?;
+    if m.card.config.preset != cfg.preset || m.card.config.channels != cfg.channels {
+        return Err(TrainError::Config(format!(
+            "the model {} to start from is another network (preset {}, {}) than this run's ({}, {})",
+            path.display(),
+            m.card.config.preset.name,
+            m.card.config.channels,
+            cfg.preset.name,
+            cfg.channels
+        )));
+    }
+    Ok(crate::model::weights::to_safetensors(&m.varmap)?)
 }
 
 /// Registers a model file under the home as a candidate (its card gives the rest).

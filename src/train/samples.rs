@@ -10,7 +10,7 @@ use super::sampler::SampleClasses;
 use super::TrainError;
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::{Dataset, Frame};
-use crate::domain::{Circle, ClassTable};
+use crate::domain::{Circle, ClassId, ClassTable};
 use crate::infer::{self, InferError, InputSpec};
 use crate::model::preset::{Channels, Preset};
 
@@ -40,6 +40,36 @@ pub struct TrainSet {
 }
 
 impl TrainSet {
+    /// The ids of held-out class names; an unknown name is an error that lists the known.
+    pub fn class_ids(&self, names: &[String]) -> Result<Vec<ClassId>, TrainError> {
+        names
+            .iter()
+            .map(|n| {
+                self.classes.id(n).ok_or_else(|| {
+                    TrainError::Config(format!(
+                        "unknown class {n:?} in --holdout (known: {})",
+                        self.classes.names().join(", ")
+                    ))
+                })
+            })
+            .collect()
+    }
+
+    /// Which images training leaves out: without a hold-out and with a split seed, the
+    /// fixed-seed 1/5 that `needle eval` and the swap gate judge on; with a hold-out, none
+    /// here (the samplers drop the images that show a held-out class).
+    pub fn split_skip(&self, holdout: &[ClassId], split_seed: Option<u64>) -> Vec<bool> {
+        let mut skip = vec![false; self.samples.len()];
+        if let (true, Some(seed)) = (holdout.is_empty(), split_seed) {
+            let ids: Vec<&str> = self.samples.iter().map(|s| s.id.as_str()).collect();
+            let (_, held) = crate::domain::split::split_80_20(&ids, seed);
+            for i in held {
+                skip[i] = true;
+            }
+        }
+        skip
+    }
+
     pub fn sample_classes(&self) -> Vec<SampleClasses> {
         self.samples
             .iter()

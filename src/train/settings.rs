@@ -5,15 +5,21 @@
 
 use super::{TrainConfig, TrainError};
 use crate::model::losses::TaskSet;
-use crate::model::preset::{Channels, GateNorm, Preset, SIMILARITY_STACK};
+use crate::model::preset::{Channels, GateNorm, Method, Preset, SIMILARITY_STACK};
 use crate::model::weighting::Weighting;
 
 /// A run's settings before they are checked. `Default` is `needle train`'s defaults.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainSettings {
+    /// The one-shot method; `None`: the preset's (a full preset name such as `compare`
+    /// or `cpu` says it), else the caller's default preset's.
+    pub method: Option<Method>,
     /// A preset name; `None`: the caller's default (the engine: the active model's preset,
-    /// else its default preset).
+    /// else its default preset). With a method, a size (`cpu`, `tiny`, `paper`) picks
+    /// that method's table of that size.
     pub preset: Option<String>,
+    /// See [`TrainConfig::init_weights`].
+    pub init_weights: Option<String>,
     pub channels: Channels,
     pub iterations: u64,
     /// Class names held out of training.
@@ -49,7 +55,9 @@ pub struct TrainSettings {
 impl Default for TrainSettings {
     fn default() -> Self {
         Self {
+            method: None,
             preset: None,
+            init_weights: None,
             channels: Channels::Rgb,
             iterations: 4000,
             holdout: Vec::new(),
@@ -78,12 +86,42 @@ impl TrainSettings {
     pub fn config(&self, default_preset: &str) -> Result<TrainConfig, TrainError> {
         let bad = |m: String| TrainError::Config(m);
         let name = self.preset.as_deref().unwrap_or(default_preset);
-        let mut preset = Preset::by_name(name).ok_or_else(|| {
-            bad(format!(
-                "unknown preset {name:?} (known: {})",
-                Preset::names().join(", ")
-            ))
-        })?;
+        let mut preset = match self.method {
+            Some(m) => Preset::for_method(m, name).ok_or_else(|| {
+                bad(format!(
+                    "preset {name:?} is not a {m} preset (sizes: cpu, tiny, paper; names: {})",
+                    Preset::names().join(", ")
+                ))
+            })?,
+            None => Preset::by_name(name).ok_or_else(|| {
+                bad(format!(
+                    "unknown preset {name:?} (known: {})",
+                    Preset::names().join(", ")
+                ))
+            })?,
+        };
+        if preset.method() == Method::Compare {
+            let paper_only = [
+                (self.needle_crop.is_some(), "--needle-crop"),
+                (self.switch_pairs, "--switch-pairs"),
+                (self.gate_norm.is_some(), "--gate-norm"),
+                (self.similarity_gate, "--similarity-gate"),
+                (self.similarity_loss.is_some(), "--similarity-loss"),
+                (self.similarity_output, "--similarity-output"),
+                (self.tasks != TaskSet::default(), "--tasks"),
+                (self.weighting != Weighting::Aux, "--weighting"),
+            ];
+            if let Some((_, flag)) = paper_only.iter().find(|(set, _)| *set) {
+                return Err(bad(format!(
+                    "{flag} is an option of the paper's method; the compare method has no gates, tasks or crops (use --method paper)"
+                )));
+            }
+        } else if self.init_weights.is_some() {
+            return Err(bad(
+                "--init-from fine-tunes a compare-method model; the paper's method trains from scratch"
+                    .into(),
+            ));
+        }
         if let Some(g) = self.gate_norm {
             preset.gate_norm = g;
         }
@@ -139,6 +177,7 @@ impl TrainSettings {
         cfg.split_seed = self.split_seed;
         cfg.needle_crop = self.needle_crop;
         cfg.switch_pairs = self.switch_pairs;
+        cfg.init_weights = self.init_weights.clone();
         if let Some(b) = self.batch {
             cfg.batch = b;
         }

@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Tensor};
 use super::*;
 use crate::domain::geometry::class_map;
 use crate::domain::Circle;
+use crate::eval::controls::ControlFigure;
 use crate::eval::protocol::{holdout_protocol, ProtocolOptions};
 use crate::model::preset::Channels;
 
@@ -23,6 +24,15 @@ fn circle(class: u32, x: f32, y: f32) -> Circle {
     }
 }
 
+/// One colour per class, far apart in every channel's 4 bins.
+const CLASS_COLOURS: [[u8; 3]; 5] = [
+    [230, 20, 20],
+    [20, 230, 20],
+    [20, 20, 230],
+    [230, 230, 20],
+    [20, 230, 230],
+];
+
 fn scene(id: &str, circles: Vec<Circle>, with_mask: bool) -> EvalScene {
     let instances = with_mask.then(|| {
         let mut owner = vec![0u8; W * H];
@@ -36,13 +46,24 @@ fn scene(id: &str, circles: Vec<Circle>, with_mask: bool) -> EvalScene {
         }
         owner
     });
+    // Grey, each part's circle in its class's colour (what the histogram matcher sees).
+    let mut rgb = vec![128u8; W * H * 3];
+    for c in &circles {
+        let m = crate::domain::geometry::disk_mask(c, W, H);
+        let colour = CLASS_COLOURS[c.class.index()];
+        for (i, v) in m.data.iter().enumerate() {
+            if *v > 0.0 {
+                rgb[3 * i..3 * i + 3].copy_from_slice(&colour);
+            }
+        }
+    }
     EvalScene {
         id: id.into(),
         input: Input::from_tensor(
             Tensor::zeros((1, 3, 1, 1), DType::F32, &Device::Cpu).unwrap(),
             (0.5, 0.5),
         ),
-        rgb: vec![128; W * H * 3],
+        rgb,
         width: W,
         height: H,
         depth_cm: vec![Some(60.0); circles.len()],
@@ -336,7 +357,7 @@ fn score_map_by_hand() {
     let h = &v[10]; // h0: C0 at (8,8), C1 at (30,8), C2 at (20,26)
                     // a map exactly on C1's disk, asked for C0: wrong, predicted C1
     let m = target_mask(&h.circles, W, H, |c| c == ClassId(1));
-    let s = score_map(&m, h, ClassId(0), 0.5, &classes);
+    let s = score_map(&m, h, ClassId(0), 0.5, &classes, None);
     assert_eq!(s.predicted.as_deref(), Some("C1"));
     assert!(!s.correct && !s.correct_code && !s.point_hit);
     assert_eq!(s.soft_iou, 0.0);
@@ -347,11 +368,11 @@ fn score_map_by_hand() {
     assert!((s.pickup_cm.unwrap() - cm).abs() < 1e-3);
     assert_eq!(s.best_point, Some([30.0, 8.0]));
     // the same map asked for C1: right
-    let s = score_map(&m, h, ClassId(1), 0.5, &classes);
+    let s = score_map(&m, h, ClassId(1), 0.5, &classes, None);
     assert!(s.correct && s.correct_code && s.point_hit);
     assert_eq!(s.soft_iou_mask, Some(1.0));
     // a class missing from the haystack: never correct, no pickup error
-    let s = score_map(&m, h, ClassId(4), 0.5, &classes);
+    let s = score_map(&m, h, ClassId(4), 0.5, &classes, None);
     assert!(!s.correct && !s.point_hit && s.pickup_px.is_none());
     let _ = class_map;
 }
@@ -471,4 +492,85 @@ fn the_report_folder_holds_every_file() {
     assert_eq!(back.counts, out.report.counts);
     let table = crate::eval::report::text_table(&out.report);
     assert!(table.contains("switch test") && table.contains("baseline"));
+}
+
+fn control<'a>(r: &'a EvalReport, name: &str, group: &str) -> Option<&'a ControlFigure> {
+    r.controls
+        .iter()
+        .find(|c| c.control == name && c.group == group)
+}
+
+#[test]
+fn needle_shuffle_drops_a_needle_follower_and_leaves_a_needle_ignorer() {
+    let (scenes, p, classes) = setup(1);
+    let truth = evaluate(&Oracle, &scenes, &p, &classes, &EvalOptions::default()).unwrap();
+    let r = &truth.report;
+    // Every query with another kind's needle lights that kind's parts: never right.
+    for group in ["held_out", "known"] {
+        let c = control(r, "needle_shuffle", group).unwrap();
+        assert_eq!(c.accuracy, Some(0.0), "{group}");
+        assert_eq!(c.point_hit, Some(0.0), "{group}");
+    }
+    let held = control(r, "needle_shuffle", "held_out").unwrap();
+    assert_eq!(held.queries, r.one_shot.as_ref().unwrap().queries);
+    let [lo, hi] = held.ci95.unwrap();
+    assert!(lo == 0.0 && hi > 0.0 && hi < 0.5, "{lo} {hi}");
+    // A model that ignores the needle scores its own accuracy whatever the needle.
+    let blind = evaluate(&Blind, &scenes, &p, &classes, &EvalOptions::default()).unwrap();
+    let r = &blind.report;
+    assert_eq!(
+        control(r, "needle_shuffle", "held_out").unwrap().accuracy,
+        r.one_shot.as_ref().unwrap().accuracy
+    );
+    assert_eq!(
+        control(r, "needle_shuffle", "known").unwrap().accuracy,
+        Some(0.75)
+    );
+}
+
+#[test]
+fn the_histogram_matcher_ranks_the_models_own_candidates_by_colour() {
+    let (scenes, p, classes) = setup(1);
+    // The truth-copying double's candidates are every part (its baseline lights them all):
+    // the colour of the needle's part picks the right one every time.
+    let truth = evaluate(&Oracle, &scenes, &p, &classes, &EvalOptions::default()).unwrap();
+    for group in ["held_out", "known"] {
+        let c = control(&truth.report, "histogram_matcher", group).unwrap();
+        assert_eq!(c.accuracy, Some(1.0), "{group}");
+    }
+    // The needle-ignoring double offers one candidate (the part it lights): the matcher
+    // can only take it, so it scores what that double scores.
+    let blind = evaluate(&Blind, &scenes, &p, &classes, &EvalOptions::default()).unwrap();
+    let r = &blind.report;
+    assert_eq!(
+        control(r, "histogram_matcher", "held_out")
+            .unwrap()
+            .accuracy,
+        Some(0.0)
+    );
+    assert_eq!(
+        control(r, "histogram_matcher", "known").unwrap().accuracy,
+        Some(0.75)
+    );
+    // Neither double scores candidates or takes a cut-out needle: those controls are absent.
+    assert!(control(r, "oracle_candidates", "known").is_none());
+    assert!(control(r, "same_instance", "known").is_none());
+    // The intervals are reported beside the accuracies.
+    let g = r.known.as_ref().unwrap();
+    let [lo, hi] = g.accuracy_ci95.unwrap();
+    assert!(lo < 0.75 && hi > 0.75);
+    assert!(r.switch_ci95.is_some());
+    // Without controls (learning curves), none are run.
+    let quick = evaluate(
+        &Blind,
+        &scenes,
+        &p,
+        &classes,
+        &EvalOptions {
+            controls: false,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(quick.report.controls.is_empty());
 }

@@ -58,6 +58,23 @@ pub fn is_available() -> bool {
 /// every 4 KiB of them (measured: `bench/KERNELS.md`). This raises the mmap threshold to
 /// 32 MiB (glibc's maximum) and the trim threshold to 1 GiB. Call it once at start-up of a
 /// process that trains or benchmarks; the cost is that the process keeps its peak heap.
+/// What every needle process does first, before it starts a thread: [`tune_allocator`], and
+/// the tensor code's thread count fixed once. candle asks for its thread count on every
+/// parallel op and, unless `RAYON_NUM_THREADS` is set, recounts the physical cores by
+/// reading `/proc/cpuinfo` each time (5 % of a training iteration measured here); the
+/// count is set to the available parallelism when the user has not set it.
+pub fn tune_runtime() {
+    tune_allocator();
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        // SAFETY (of the environment): called at the start of main, before any other
+        // thread exists, so nothing reads the environment concurrently.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+}
+
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; it is thread-safe in glibc.
