@@ -1,7 +1,7 @@
 //! The arithmetic of the network (multiply-accumulates per pass, from the preset's table),
 //! so that benchmarks can state achieved GFLOP/s against the machine's ceiling.
 
-use crate::model::preset::{Channels, Preset};
+use crate::model::preset::{Channels, CompareTable, Method, Preset};
 
 /// Multiply-accumulates of one image through each pass.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -29,7 +29,44 @@ impl Macs {
     }
 }
 
+/// The compare method's arithmetic at input (H, W): the encoder, the decoder with its
+/// centre head (`decoder`), and no needle head (a needle is the same pass on a window).
+pub fn compare_macs(t: &CompareTable, (h, w): (usize, usize), channels: Channels) -> Macs {
+    let f = t.space_to_depth;
+    let mut cin = (channels.in_channels() * f * f) as u64;
+    let (mut hh, mut ww) = (h / f, w / f);
+    let mut encoder = 0u64;
+    let mut outs = Vec::new();
+    for (k, stage) in t.encoder.iter().enumerate() {
+        if k > 0 {
+            (hh, ww) = (hh / 2, ww / 2);
+        }
+        for &c in stage {
+            encoder += 9 * cin * c as u64 * (hh * ww) as u64;
+            cin = c as u64;
+        }
+        outs.push((cin, hh * ww));
+    }
+    let mut decoder = 0u64;
+    let mut d = cin;
+    for (i, skip) in [3usize, 2, 1].into_iter().enumerate() {
+        let (sc, area) = outs[skip];
+        let wd = t.decoder[i] as u64;
+        decoder += (d + sc) * wd * area as u64 + 9 * wd * wd * area as u64;
+        d = wd;
+    }
+    decoder += d * 3 * outs[1].1 as u64;
+    Macs {
+        encoder,
+        head: 0,
+        decoder,
+    }
+}
+
 pub fn macs(p: &Preset, channels: Channels) -> Macs {
+    if let Some(t) = &p.compare {
+        return compare_macs(t, (p.input_height, p.input_width), channels);
+    }
     let sizes = p.stack_sizes();
     let mut cin = channels.in_channels() as u64;
     let mut encoder = 0u64;
@@ -99,6 +136,10 @@ pub struct BenchReport {
     pub train_iteration_s: f64,
     /// Median milliseconds of one haystack frame with a cached needle vector.
     pub inference_ms: f64,
+    /// Median milliseconds of the live path for one 320x240 camera frame and one cached
+    /// prototype: the frame resized to the input, the pass, the instances.
+    #[serde(default)]
+    pub frame_320x240_ms: f64,
     pub train_gflops: f64,
     pub inference_gflops: f64,
     pub macs: Macs,
@@ -175,40 +216,62 @@ pub fn run(
     let mut times = Vec::new();
     let mut last = std::time::Instant::now();
     let mut parameters = 0;
-    let result = crate::train::train(&cfg, &set, &dir, false, &stop, device, None, &mut |e| {
-        match e {
-            TrainEvent::Started { parameters: p, .. } => {
-                parameters = p;
-                last = std::time::Instant::now();
-            }
-            TrainEvent::Iteration { iteration, .. } => {
-                // The first iteration pays for allocation warm-up.
-                if iteration > 1 {
-                    times.push(last.elapsed().as_secs_f64());
-                }
-                last = std::time::Instant::now();
-            }
-            _ => {}
+    let mut on_event = |e: TrainEvent| match e {
+        TrainEvent::Started { parameters: p, .. } => {
+            parameters = p;
+            last = std::time::Instant::now();
         }
-    });
+        TrainEvent::Iteration { iteration, .. } => {
+            // The first iteration pays for allocation warm-up.
+            if iteration > 1 {
+                times.push(last.elapsed().as_secs_f64());
+            }
+            last = std::time::Instant::now();
+        }
+        _ => {}
+    };
+    let result = match preset.method() {
+        Method::Paper => {
+            crate::train::train(&cfg, &set, &dir, false, &stop, device, None, &mut on_event)
+        }
+        Method::Compare => {
+            let mut source = crate::train::compare::LabelledSource::new(&set, &[], &[])?;
+            crate::train::compare::train(
+                &cfg,
+                &mut source,
+                None,
+                &dir,
+                false,
+                &stop,
+                device,
+                None,
+                &mut on_event,
+            )
+        }
+    };
     let _ = std::fs::remove_dir_all(&dir);
     let outcome = result?;
 
-    let built = crate::modelfile::build(
-        &crate::model::preset::ModelConfig {
-            preset: preset.clone(),
-            channels,
-        },
-        device,
-    )?;
-    crate::model::weights::load_safetensors(
-        &built.varmap,
-        &crate::model::weights::to_safetensors(&outcome.varmap)?,
-    )?;
+    let mcfg = crate::model::preset::ModelConfig {
+        preset: preset.clone(),
+        channels,
+    };
+    let trained = crate::model::weights::to_safetensors(&outcome.varmap)?;
     // Inference as every caller runs it (`infer`): a needle's prototype once, then the
     // haystack's map for it, frame after frame.
-    let model = crate::infer::Model::unsaved(&built.net, device);
-    let rand_frame = |rng: &mut Rng| crate::data::Frame {
+    let model = match preset.method() {
+        Method::Paper => {
+            let built = crate::modelfile::build(&mcfg, device)?;
+            crate::model::weights::load_safetensors(&built.varmap, &trained)?;
+            crate::infer::Model::unsaved(&built.net, device)
+        }
+        Method::Compare => {
+            let (varmap, net) = crate::train::compare::build(&mcfg, device)?;
+            crate::model::weights::load_safetensors(&varmap, &trained)?;
+            crate::infer::Model::unsaved_network(crate::modelfile::Network::Compare(net), device)
+        }
+    };
+    let rand_frame = |rng: &mut Rng, w: usize, h: usize| crate::data::Frame {
         rgb: image::RgbImage::from_fn(w as u32, h as u32, |_, _| {
             image::Rgb([
                 rng.below(256) as u8,
@@ -219,8 +282,8 @@ pub fn run(
         depth: (channels == Channels::Rgbd)
             .then(|| (0..w * h).map(|_| 400 + rng.below(400) as u16).collect()),
     };
-    let proto = model.prototype(&rand_frame(&mut rng), None)?;
-    let frame = model.input(&rand_frame(&mut rng))?;
+    let proto = model.prototype(&rand_frame(&mut rng, w, h), None)?;
+    let frame = model.input(&rand_frame(&mut rng, w, h))?;
     let _ = model.maps(&[&frame], &[&proto])?;
     let mut infer = Vec::new();
     for _ in 0..infer_frames.max(1) {
@@ -228,7 +291,23 @@ pub fn run(
         let _ = model.maps(&[&frame], &[&proto])?;
         infer.push(t.elapsed().as_secs_f64());
     }
+    let camera = rand_frame(&mut rng, 320, 240);
+    let mut live = Vec::new();
+    for _ in 0..infer_frames.max(1) {
+        let t = std::time::Instant::now();
+        let x = model.input(&camera)?;
+        let _ = model.answer(&x, &[&proto], crate::infer::MATCH_THRESHOLD)?;
+        live.push(t.elapsed().as_secs_f64());
+    }
     let macs = macs(preset, channels);
+    let train_flops = match &preset.compare {
+        None => macs.train_iteration_flops(cfg.batch),
+        // A haystack pass and a needle window's pass per episode, forward and backward.
+        Some(t) => {
+            let win = compare_macs(t, (t.needle_size, t.needle_size), channels);
+            6.0 * (macs.gated_pass() + win.gated_pass()) as f64 * cfg.batch as f64
+        }
+    };
     let train_s = median(times);
     let infer_s = median(infer);
     Ok(BenchReport {
@@ -239,7 +318,8 @@ pub fn run(
         parameters,
         train_iteration_s: train_s,
         inference_ms: infer_s * 1e3,
-        train_gflops: macs.train_iteration_flops(cfg.batch) / train_s / 1e9,
+        frame_320x240_ms: median(live) * 1e3,
+        train_gflops: train_flops / train_s / 1e9,
         inference_gflops: 2.0 * macs.gated_pass() as f64 / infer_s / 1e9,
         macs,
         kernels: match crate::model::ops::backend() {

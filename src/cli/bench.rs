@@ -86,10 +86,10 @@ pub(super) fn run(a: BenchArgs) -> Result<()> {
             println!("{}", serde_json::to_string(&r)?);
         } else {
             println!(
-                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s, {:.2} of the ceiling)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, {:.2} of the ceiling; needle vector cached)\n  4000 iterations     {:>9.1} min",
+                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s, {:.2} of the ceiling)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, {:.2} of the ceiling; prototype cached)\n  320x240 camera frame{:>9.2} ms  (resize, pass, instances; one prototype)\n  4000 iterations     {:>9.1} min",
                 r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch, r.kernels,
                 r.train_iteration_s, r.train_gflops, r.train_gflops / ceiling, r.inference_ms,
-                r.inference_gflops, r.inference_gflops / ceiling,
+                r.inference_gflops, r.inference_gflops / ceiling, r.frame_320x240_ms,
                 r.train_iteration_s * 4000.0 / 60.0
             );
         }

@@ -46,6 +46,11 @@ pub enum Mode {
     Holdout,
     /// The re-training case: all classes known, a 4:1 split of the images.
     Split,
+    /// A dataset's own one-shot episodes (`needle synth --episodes`): each names its needle,
+    /// its haystack and the wanted kind, plus a needle per other kind of the haystack (the
+    /// switch test). Every kind counts as held out: an episode set is made of kinds the
+    /// model was not trained on.
+    Episodes,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -86,6 +91,10 @@ pub struct Protocol {
     pub skipped: usize,
     /// Evaluation haystacks before the `max_queries` cap.
     pub haystacks_available: usize,
+    /// Episodes whose haystack holds no part of the needle's kind (needle, haystack): a
+    /// right answer finds nothing. Only in [`Mode::Episodes`].
+    #[serde(default)]
+    pub absent: Vec<(usize, usize)>,
 }
 
 impl Protocol {
@@ -256,6 +265,7 @@ fn build(
         queries: chosen.into_iter().flat_map(|(_, q, _)| q).collect(),
         needles: used,
         haystacks_available: available,
+        absent: Vec::new(),
     }
 }
 
@@ -603,5 +613,148 @@ mod tests {
         assert!(parse_holdout(Some("M20,M20"), &t).is_err());
         assert!(parse_holdout(Some("M20,M30,Axis"), &t).is_err());
         assert_eq!(all_pairs(&t).len(), 78);
+    }
+}
+
+/// One episode of a dataset, by scene index: the wanted kind's needle and haystack, a
+/// needle of each other kind in the haystack, and whether the haystack lacks the kind.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EpisodeRef {
+    pub class: ClassId,
+    pub needle: usize,
+    pub haystack: usize,
+    pub switch_needles: Vec<(ClassId, usize)>,
+    pub absent: bool,
+}
+
+/// The protocol of a dataset's episodes: one query per episode (its needle in its
+/// haystack) and one per switch needle (the same haystack asked for each other kind it
+/// holds), all counted as held-out kinds; episodes without the kind go to
+/// [`Protocol::absent`]. A haystack shared by several episodes is asked once per (kind,
+/// needle). `max_queries` caps as elsewhere (never splitting a haystack's queries).
+pub fn episode_protocol(
+    episodes: &[EpisodeRef],
+    seed: u64,
+    opts: &ProtocolOptions,
+) -> Result<Protocol, EvalError> {
+    let mut by_hay: std::collections::BTreeMap<usize, Vec<Query>> = Default::default();
+    let mut absent = Vec::new();
+    for e in episodes {
+        if e.absent {
+            absent.push((e.needle, e.haystack));
+            continue;
+        }
+        let qs = by_hay.entry(e.haystack).or_default();
+        let mut push = |class: ClassId, needle: usize| {
+            let q = Query {
+                needle,
+                haystack: e.haystack,
+                class,
+                kind: QueryKind::HeldOut,
+            };
+            if !qs.contains(&q) {
+                qs.push(q);
+            }
+        };
+        push(e.class, e.needle);
+        for &(c, n) in &e.switch_needles {
+            push(c, n);
+        }
+    }
+    let available = by_hay.len();
+    // Haystacks in a seeded order until the cap, then back in ascending order.
+    let mut order: Vec<usize> = by_hay.keys().copied().collect();
+    Rng::derive(seed, 0xE915_0DE5).shuffle(&mut order);
+    let mut taken = Vec::new();
+    let mut count = 0usize;
+    for h in order {
+        let n = by_hay[&h].len();
+        if opts.max_queries.is_some_and(|m| count + n > m) {
+            break;
+        }
+        count += n;
+        taken.push(h);
+    }
+    taken.sort_unstable();
+    let mut queries = Vec::new();
+    for h in &taken {
+        let mut qs = by_hay[h].clone();
+        qs.sort_by_key(|q| (q.class, q.needle));
+        queries.extend(qs);
+    }
+    if queries.is_empty() && absent.is_empty() {
+        return Err(EvalError::Data(
+            "the dataset's episodes ask no query (every haystack lacks its kind, or the cap is 0)"
+                .into(),
+        ));
+    }
+    let mut needles: Vec<usize> = queries.iter().map(|q| q.needle).collect();
+    needles.extend(absent.iter().map(|a| a.0));
+    needles.sort_unstable();
+    needles.dedup();
+    let mut haystacks = taken;
+    haystacks.extend(absent.iter().map(|a| a.1));
+    haystacks.sort_unstable();
+    haystacks.dedup();
+    Ok(Protocol {
+        mode: Mode::Episodes,
+        holdout: Vec::new(),
+        seed,
+        queries,
+        haystacks,
+        needles,
+        skipped: 0,
+        haystacks_available: available,
+        absent,
+    })
+}
+
+#[cfg(test)]
+mod episode_tests {
+    use super::*;
+
+    fn ep(class: u32, needle: usize, haystack: usize, switch: &[(u32, usize)], absent: bool) -> EpisodeRef {
+        EpisodeRef {
+            class: ClassId(class),
+            needle,
+            haystack,
+            switch_needles: switch.iter().map(|&(c, n)| (ClassId(c), n)).collect(),
+            absent,
+        }
+    }
+
+    #[test]
+    fn episodes_give_their_queries_and_the_switch_queries() {
+        let eps = [
+            ep(0, 10, 1, &[(1, 11), (2, 12)], false),
+            ep(3, 13, 2, &[(4, 14)], false),
+            ep(5, 15, 3, &[], true),
+        ];
+        let p = episode_protocol(&eps, 1, &ProtocolOptions::default()).unwrap();
+        assert_eq!(p.mode, Mode::Episodes);
+        assert_eq!(p.queries.len(), 5);
+        assert!(p.queries.iter().all(|q| q.kind == QueryKind::HeldOut));
+        // Grouped by haystack, kinds ascending.
+        let firsts: Vec<(usize, u32)> = p.queries.iter().map(|q| (q.haystack, q.class.0)).collect();
+        assert_eq!(firsts, vec![(1, 0), (1, 1), (1, 2), (2, 3), (2, 4)]);
+        assert_eq!(p.absent, vec![(15, 3)]);
+        assert_eq!(p.needles, vec![10, 11, 12, 13, 14, 15]);
+        assert_eq!(p.haystacks, vec![1, 2, 3]);
+        assert_eq!(p.haystacks_available, 2);
+        // A cap keeps whole haystacks: 3 queries fit one haystack of 3 or of 2, not both.
+        let capped = episode_protocol(
+            &eps,
+            1,
+            &ProtocolOptions {
+                max_queries: Some(3),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert!(capped.queries.len() == 3 || capped.queries.len() == 2);
+        let hs: std::collections::BTreeSet<usize> = capped.queries.iter().map(|q| q.haystack).collect();
+        assert_eq!(hs.len(), 1);
+        // Nothing to ask is an error.
+        assert!(episode_protocol(&[], 1, &ProtocolOptions::default()).is_err());
     }
 }

@@ -252,6 +252,16 @@ pub fn text_table(r: &EvalReport) -> String {
     for (name, value) in control_lines(r) {
         let _ = writeln!(s, "  {name:<58} {value}");
     }
+    if let Some(a) = &r.absent {
+        let _ = writeln!(
+            s,
+            "  needle absent: nothing found in {} of {} haystacks = {}{}",
+            a.rejected,
+            a.episodes,
+            pct(a.share),
+            ci(a.ci95)
+        );
+    }
     if let Some(g) = r.main() {
         let _ = writeln!(
             s,
@@ -425,6 +435,15 @@ pub fn markdown(r: &EvalReport, classes: &ClassTable, pictures: &[&str]) -> Stri
     );
     for (name, value) in control_lines(r) {
         let _ = writeln!(s, "| {name} | {value} | – |");
+    }
+    if let Some(a) = &r.absent {
+        let _ = writeln!(
+            s,
+            "| needle absent: nothing found | {}{} of {} haystacks | – |",
+            pct(a.share),
+            ci(a.ci95),
+            a.episodes
+        );
     }
 
     let _ = writeln!(s, "\n## Metrics");

@@ -317,6 +317,16 @@ pub struct SwitchReport {
     pub all_hit_share: Option<f64>,
 }
 
+/// The needle-absent episodes: a right answer finds no part (no belief above the threshold).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AbsentReport {
+    pub episodes: usize,
+    /// Episodes where the method found nothing.
+    pub rejected: usize,
+    pub share: Option<f64>,
+    pub ci95: Option<[f64; 2]>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RetrievalReport {
     /// Queries are the needles of held-out kinds (null without hold-out).
@@ -374,6 +384,10 @@ pub struct EvalReport {
     /// The 95 % interval of the switch test's share.
     #[serde(default)]
     pub switch_ci95: Option<[f64; 2]>,
+    /// Episodes whose haystack lacks the needle's kind (episode data only): how often the
+    /// method found nothing there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub absent: Option<AbsentReport>,
     /// What every metric means.
     pub definitions: BTreeMap<String, String>,
     pub queries: Vec<QueryResult>,
@@ -745,6 +759,36 @@ pub fn evaluate(
         }
     }
 
+    let absent = if protocol.absent.is_empty() {
+        None
+    } else {
+        let mut rejected = 0;
+        for chunk in protocol.absent.chunks(bs) {
+            let hays: Vec<&EvalScene> = chunk
+                .iter()
+                .map(|&(_, h)| get(h))
+                .collect::<Result<_, _>>()?;
+            let protos: Vec<&Prototype> = chunk
+                .iter()
+                .map(|(n, _)| {
+                    prototypes
+                        .get(n)
+                        .ok_or_else(|| EvalError::Data(format!("needle {n} has no prototype")))
+                })
+                .collect::<Result<_, _>>()?;
+            for (map, _) in model.answers(&hays, &protos)? {
+                let found = map.data.iter().any(|&v| v > opts.threshold);
+                rejected += !found as usize;
+            }
+        }
+        let n = protocol.absent.len();
+        Some(AbsentReport {
+            episodes: n,
+            rejected,
+            share: Some(rejected as f64 / n as f64),
+            ci95: controls::wilson(rejected, n),
+        })
+    };
     let control_figures = if opts.controls {
         run_controls(model, &get, protocol, &prototypes, &results, classes, opts)?
     } else {
@@ -808,6 +852,7 @@ pub fn evaluate(
             mode: match protocol.mode {
                 Mode::Holdout => "holdout".into(),
                 Mode::Split => "split".into(),
+                Mode::Episodes => "episodes".into(),
             },
             holdout: protocol
                 .holdout
@@ -837,6 +882,7 @@ pub fn evaluate(
         },
         switch: switch(&results),
         controls: control_figures,
+        absent,
         retrieval,
         definitions: definitions(),
         queries: results,
