@@ -69,25 +69,35 @@ impl Engine {
             return Err(EngineError::Invalid("the frame is empty".into()));
         }
         let input = handle.model.input(frame)?;
-        let mut detections = Vec::with_capacity(chosen.len());
-        for proto in chosen {
-            let p = handle.prototype(&proto)?;
-            let answer = handle
-                .model
-                .answer(&input, &[&p], self.inner.opts.threshold)?
-                .pop()
-                .ok_or_else(|| EngineError::Model("the model gave no answer".into()))?;
-            let size = (answer.belief.width, answer.belief.height);
-            detections.push(Detection {
-                class_id: proto.class_id,
-                class_name: proto.class_name.clone(),
-                prototype_image_id: proto.image_id,
-                instances: answer.instances,
-                model_id: handle.id,
-                belief: Arc::new(answer.belief.data),
-                belief_size: size,
-            });
+        let protos = chosen
+            .iter()
+            .map(|p| handle.prototype(p))
+            .collect::<Result<Vec<_>>>()?;
+        let refs: Vec<&crate::infer::Prototype> = protos.iter().collect();
+        // All prototypes in one call: a method whose candidates do not depend on the needle
+        // (compare) passes the frame through the network once for all of them.
+        let answers = handle
+            .model
+            .answer(&input, &refs, self.inner.opts.threshold)?;
+        if answers.len() != chosen.len() {
+            return Err(EngineError::Model("the model gave no answer".into()));
         }
+        let detections = chosen
+            .iter()
+            .zip(answers)
+            .map(|(proto, answer)| {
+                let size = (answer.belief.width, answer.belief.height);
+                Detection {
+                    class_id: proto.class_id,
+                    class_name: proto.class_name.clone(),
+                    prototype_image_id: proto.image_id,
+                    instances: answer.instances,
+                    model_id: handle.id,
+                    belief: Arc::new(answer.belief.data),
+                    belief_size: size,
+                }
+            })
+            .collect();
         Ok(Segmentation {
             model_id: handle.id,
             model_sha256: handle.sha256.clone(),

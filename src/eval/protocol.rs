@@ -713,7 +713,13 @@ pub fn episode_protocol(
 mod episode_tests {
     use super::*;
 
-    fn ep(class: u32, needle: usize, haystack: usize, switch: &[(u32, usize)], absent: bool) -> EpisodeRef {
+    fn ep(
+        class: u32,
+        needle: usize,
+        haystack: usize,
+        switch: &[(u32, usize)],
+        absent: bool,
+    ) -> EpisodeRef {
         EpisodeRef {
             class: ClassId(class),
             needle,
@@ -752,7 +758,8 @@ mod episode_tests {
         )
         .unwrap();
         assert!(capped.queries.len() == 3 || capped.queries.len() == 2);
-        let hs: std::collections::BTreeSet<usize> = capped.queries.iter().map(|q| q.haystack).collect();
+        let hs: std::collections::BTreeSet<usize> =
+            capped.queries.iter().map(|q| q.haystack).collect();
         assert_eq!(hs.len(), 1);
         // Nothing to ask is an error.
         assert!(episode_protocol(&[], 1, &ProtocolOptions::default()).is_err());

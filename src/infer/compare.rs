@@ -237,7 +237,7 @@ mod tests {
     fn paint_draws_discs_with_the_maximum_where_they_overlap() {
         let m = paint(&[(2.0, 2.0, 0.5), (3.0, 2.0, 0.8)], 1.0, 6, 4);
         // Pixel (1, 1) centre (1.5, 1.5): 0.71 from (2, 2), inside the first disc only.
-        assert_eq!(m.data[4 + 1], 0.5);
+        assert_eq!(m.data[6 + 1], 0.5);
         // Pixel (2, 1) centre (2.5, 1.5): inside both discs.
         assert_eq!(m.data[6 + 2], 0.8);
         assert_eq!(m.data[0], 0.0);

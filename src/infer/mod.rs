@@ -579,37 +579,40 @@ impl Model {
         prototypes: &[&Prototype],
         threshold: f32,
     ) -> Result<Vec<Answer>> {
-        if let Net::Compare(net) = &self.net {
-            // One pass of the haystack for every prototype: the candidates do not depend
-            // on the needle, only their scores do.
-            let embs = Self::embeddings_of(prototypes)?;
-            let f = net.forward(input.tensor())?;
-            let (_, _, h, w) = input.tensor().dims4()?;
-            return embs
-                .iter()
-                .map(|e| {
-                    let s = compare::score_features(net, &f, 0, e)?;
-                    Ok(Answer {
-                        belief: compare::belief(&s, threshold, net.radius(), w, h),
-                        instances: compare::instances(&s, threshold, net.radius(), input.scale()),
+        match &self.net {
+            Net::Compare(net) => {
+                // One pass of the haystack for every prototype: the candidates do not
+                // depend on the needle, only their scores do.
+                let embs = Self::embeddings_of(prototypes)?;
+                let f = net.forward(input.tensor())?;
+                let (_, _, h, w) = input.tensor().dims4()?;
+                embs.iter()
+                    .map(|e| {
+                        let s = compare::score_features(net, &f, 0, e)?;
+                        Ok(Answer {
+                            belief: compare::belief(&s, threshold, net.radius(), w, h),
+                            instances: compare::instances(
+                                &s,
+                                threshold,
+                                net.radius(),
+                                input.scale(),
+                            ),
+                        })
                     })
+                    .collect()
+            }
+            Net::Paper(_) => prototypes
+                .iter()
+                .map(|p| {
+                    let belief = self
+                        .maps(&[input], &[p])?
+                        .pop()
+                        .ok_or_else(|| InferError::Mismatch("the pass returned no map".into()))?;
+                    let instances = instances::in_frame(&belief, threshold, input.scale());
+                    Ok(Answer { belief, instances })
                 })
-                .collect();
+                .collect(),
         }
-        prototypes
-            .iter()
-            .map(|p| {
-                let belief = self
-                    .maps(&[input], &[p])?
-                    .pop()
-                    .ok_or_else(|| InferError::Mismatch("the pass returned no map".into()))?;
-                let instances = match &self.net {
-                    Net::Paper(_) => instances::in_frame(&belief, threshold, input.scale()),
-                    Net::Compare(_) => unreachable!("answered above"),
-                };
-                Ok(Answer { belief, instances })
-            })
-            .collect()
     }
 
     /// The best point of each input's answer for the prototype at the same position, in
