@@ -41,21 +41,31 @@ pub struct Part {
     pub kind: u32,
 }
 
-/// One training episode at network resolution.
+/// One needle of an episode.
+#[derive(Debug, Clone)]
+pub struct Needle {
+    /// The image the needle comes from, `[1, C, h, w]` at the haystack's scale (any size:
+    /// a window of it is cut around the needle's part).
+    pub image: Tensor,
+    /// The needle's part (network pixels of `image`).
+    pub at: (f32, f32),
+    /// Every part of the needle image (for the centre head's targets in the window).
+    pub parts: Vec<(f32, f32)>,
+    /// The needle's kind; the haystack's parts of this kind are its positives.
+    pub kind: u32,
+}
+
+/// One training episode at network resolution: a haystack and the needles it is asked
+/// for. Asking one haystack for several kinds (the switch test as a training signal) costs
+/// one haystack pass for several comparisons, and makes the same candidates right for one
+/// needle and wrong for another.
 #[derive(Debug, Clone)]
 pub struct Episode {
     /// `[1, C, H, W]` at the preset's input size.
     pub haystack: Tensor,
     pub hay_parts: Vec<Part>,
-    /// The image the needle comes from, `[1, C, h, w]` at the haystack's scale (any size:
-    /// a window of it is cut around the needle's part).
-    pub needle: Tensor,
-    /// The needle's part (network pixels of `needle`).
-    pub needle_at: (f32, f32),
-    /// Every part of the needle image (for the centre head's targets in the window).
-    pub needle_parts: Vec<(f32, f32)>,
-    /// The needle's kind; the haystack's parts of this kind are the positives.
-    pub target: u32,
+    /// At least one.
+    pub needles: Vec<Needle>,
 }
 
 /// Where a run's episodes come from.
@@ -74,6 +84,9 @@ pub trait EpisodeSource {
 
 /// The share of labelled episodes whose haystack lacks the needle's kind.
 pub const ABSENT_SHARE: f32 = 0.1;
+/// Needles per haystack in a training episode: the first of the wanted kind (or, now and
+/// then, of a kind the haystack lacks), the others of other kinds it holds.
+pub const NEEDLES_PER_HAYSTACK: usize = 2;
 
 /// Episodes drawn from a labelled set: a haystack with the kind (or, for
 /// [`ABSENT_SHARE`] of them, without it) and a needle cut from another image that shows
@@ -135,6 +148,39 @@ impl<'a> LabelledSource<'a> {
     }
 }
 
+impl LabelledSource<'_> {
+    /// A needle of kind `k` from an image other than `hay`, preferring single-part images
+    /// (the paper's needles).
+    fn needle(&self, rng: &mut Rng, k: ClassId, hay: usize) -> Option<Needle> {
+        let singles: Vec<usize> = self
+            .single
+            .get(&k)
+            .map(|v| v.iter().copied().filter(|&i| i != hay).collect())
+            .unwrap_or_default();
+        let idx = if singles.is_empty() {
+            let others: Vec<usize> = self
+                .with
+                .get(&k)?
+                .iter()
+                .copied()
+                .filter(|&i| i != hay)
+                .collect();
+            *rng.choose(&others)?
+        } else {
+            singles[rng.below(singles.len())]
+        };
+        let n = &self.set.samples[idx];
+        let mine: Vec<_> = n.circles.iter().filter(|c| c.class == k).collect();
+        let at = mine[rng.below(mine.len())];
+        Some(Needle {
+            image: n.input.clone(),
+            at: (at.x, at.y),
+            parts: n.circles.iter().map(|c| (c.x, c.y)).collect(),
+            kind: k.0,
+        })
+    }
+}
+
 impl EpisodeSource for LabelledSource<'_> {
     fn next(&mut self, rng: &mut Rng) -> Result<Episode, TrainError> {
         let k = self.classes[rng.below(self.classes.len())];
@@ -158,21 +204,30 @@ impl EpisodeSource for LabelledSource<'_> {
             let from = if multi.is_empty() { holders } else { &multi };
             from[rng.below(from.len())]
         };
-        let singles: Vec<usize> = self
-            .single
-            .get(&k)
-            .map(|v| v.iter().copied().filter(|&i| i != hay).collect())
-            .unwrap_or_default();
-        let needle_idx = if singles.is_empty() {
-            let others: Vec<usize> = holders.iter().copied().filter(|&i| i != hay).collect();
-            others[rng.below(others.len())]
-        } else {
-            singles[rng.below(singles.len())]
-        };
         let h = &self.set.samples[hay];
-        let n = &self.set.samples[needle_idx];
-        let mine: Vec<_> = n.circles.iter().filter(|c| c.class == k).collect();
-        let at = mine[rng.below(mine.len())];
+        let mut needles: Vec<Needle> = self.needle(rng, k, hay).into_iter().collect();
+        // Then other kinds the haystack holds, while there are any with a needle.
+        let mut others: Vec<ClassId> = h
+            .circles
+            .iter()
+            .map(|c| c.class)
+            .filter(|c| *c != k && self.classes.contains(c))
+            .collect();
+        others.sort();
+        others.dedup();
+        rng.shuffle(&mut others);
+        for c in others {
+            if needles.len() >= NEEDLES_PER_HAYSTACK {
+                break;
+            }
+            needles.extend(self.needle(rng, c, hay));
+        }
+        if needles.is_empty() {
+            return Err(TrainError::Data(format!(
+                "no needle for the haystack {} (every kind needs two images)",
+                h.id
+            )));
+        }
         Ok(Episode {
             haystack: h.input.clone(),
             hay_parts: h
@@ -184,10 +239,7 @@ impl EpisodeSource for LabelledSource<'_> {
                     kind: c.class.0,
                 })
                 .collect(),
-            needle: n.input.clone(),
-            needle_at: (at.x, at.y),
-            needle_parts: n.circles.iter().map(|c| (c.x, c.y)).collect(),
-            target: k.0,
+            needles,
         })
     }
 
@@ -254,28 +306,38 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
     let radius = net.radius();
     let size = net.table().needle_size;
     let sigma = centre_sigma(radius);
-    let b = eps.len();
 
     let hays: Vec<&Tensor> = eps.iter().map(|e| &e.haystack).collect();
     let hay = Tensor::cat(&hays, 0)?;
     let (hh, hw) = dims_hw(&hay)?;
-    let mut windows = Vec::with_capacity(b);
-    let mut needle_at = Vec::with_capacity(b);
-    let mut needle_pts = Vec::with_capacity(b);
-    for e in eps {
-        let j = WINDOW_JITTER * size as f32;
-        let cx = e.needle_at.0 + rng.range(-j, j);
-        let cy = e.needle_at.1 + rng.range(-j, j);
-        windows.push(window(&e.needle, cx, cy, size)?);
-        let (ox, oy) = window_origin(cx, cy, size);
-        needle_at.push((e.needle_at.0 - ox, e.needle_at.1 - oy));
-        needle_pts.push(
-            e.needle_parts
-                .iter()
-                .map(|&(x, y)| (x - ox, y - oy))
-                .collect::<Vec<_>>(),
-        );
+    // One row per needle: its window, its part in the window, its haystack and kind.
+    let mut windows = Vec::new();
+    let mut needle_at = Vec::new();
+    let mut needle_pts = Vec::new();
+    let mut row_hay = Vec::new();
+    let mut row_kind = Vec::new();
+    for (i, e) in eps.iter().enumerate() {
+        if e.needles.is_empty() {
+            return Err(TrainError::Data("an episode without a needle".into()));
+        }
+        for n in &e.needles {
+            let j = WINDOW_JITTER * size as f32;
+            let cx = n.at.0 + rng.range(-j, j);
+            let cy = n.at.1 + rng.range(-j, j);
+            windows.push(window(&n.image, cx, cy, size)?);
+            let (ox, oy) = window_origin(cx, cy, size);
+            needle_at.push((n.at.0 - ox, n.at.1 - oy));
+            needle_pts.push(
+                n.parts
+                    .iter()
+                    .map(|&(x, y)| (x - ox, y - oy))
+                    .collect::<Vec<_>>(),
+            );
+            row_hay.push(i);
+            row_kind.push(n.kind);
+        }
     }
+    let rows = windows.len();
     let wins = Tensor::cat(&windows, 0)?;
     let fh = net.forward(&hay)?;
     let fnd = net.forward(&wins)?;
@@ -330,12 +392,12 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
         let c = net.embed(&fh, &discs, radius)?;
         let cos = cosine(&q, &c)?;
         let n = discs.len();
-        let mut include = vec![0f32; b * n];
-        let mut positive = vec![0f32; b * n];
-        for (r, e) in eps.iter().enumerate() {
+        let mut include = vec![0f32; rows * n];
+        let mut positive = vec![0f32; rows * n];
+        for r in 0..rows {
             for k in 0..n {
-                let own = owner[k] == r;
-                let same = kind[k] == e.target;
+                let own = owner[k] == row_hay[r];
+                let same = kind[k] == row_kind[r];
                 // Another haystack's part of the same kind is neither right nor wrong
                 // for this needle: it is left out of the row.
                 include[r * n + k] = (own || !same) as u8 as f32;
@@ -344,13 +406,13 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
         }
         let l = match_loss(&cos, &include, &positive, &net.tau()?, &net.margin()?)?;
         let cv = cos.to_vec2::<f32>()?;
-        let (mut hit, mut rows) = (0usize, 0usize);
-        for r in 0..b {
-            let own: Vec<usize> = (0..n).filter(|&k| owner[k] == r).collect();
+        let (mut hit, mut asked) = (0usize, 0usize);
+        for r in 0..rows {
+            let own: Vec<usize> = (0..n).filter(|&k| owner[k] == row_hay[r]).collect();
             if !own.iter().any(|&k| positive[r * n + k] > 0.0) {
                 continue;
             }
-            rows += 1;
+            asked += 1;
             let best = own
                 .iter()
                 .copied()
@@ -361,8 +423,8 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
         }
         (
             l,
-            if rows > 0 {
-                hit as f32 / rows as f32
+            if asked > 0 {
+                hit as f32 / asked as f32
             } else {
                 0.0
             },
@@ -654,10 +716,19 @@ mod tests {
             let e = src.next(&mut rng).unwrap();
             // The held-out class never shows, in either image.
             assert!(e.hay_parts.iter().all(|p| p.kind != 2));
-            let has = e.hay_parts.iter().any(|p| p.kind == e.target);
+            let first = &e.needles[0];
+            let has = e.hay_parts.iter().any(|p| p.kind == first.kind);
             absent += !has as usize;
-            // The needle's part is of the target kind and lies in the needle image.
-            assert!(e.needle_parts.contains(&e.needle_at));
+            // Each needle's part is of its kind and lies in its image; the needles after
+            // the first are of other kinds the haystack holds.
+            for n in &e.needles {
+                assert!(n.parts.contains(&n.at));
+            }
+            for n in &e.needles[1..] {
+                assert_ne!(n.kind, first.kind);
+                assert!(e.hay_parts.iter().any(|p| p.kind == n.kind));
+            }
+            assert!(e.needles.len() <= NEEDLES_PER_HAYSTACK);
         }
         // About ABSENT_SHARE of the episodes lack the kind (400 draws: 40 ± 18).
         assert!((15..=70).contains(&absent), "{absent}");
