@@ -394,6 +394,7 @@ mod tests {
             classes: vec!["Axis".into(), "M20".into()],
             source: "test".into(),
             scenes,
+            episodes: Vec::new(),
         };
         Dataset::write_meta(dir, &meta).unwrap();
     }

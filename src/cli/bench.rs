@@ -79,6 +79,21 @@ pub(super) fn run(a: BenchArgs) -> Result<()> {
     } else {
         println!("f32 matrix-product ceiling of this machine (2048³, gemm): {ceiling:.0} GFLOP/s");
     }
+    // How fast one-shot episodes render, beside the training iterations they feed.
+    for (w, h) in [(128, 96), (256, 192)] {
+        let r = needle::data::synth::episode_rate(w, h, false, 100);
+        if a.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            println!(
+                "episodes {w}x{h} (needle + haystack, RGB): {:.0}/s on 1 thread ({:.1} ms each), {:.0}/s streamed on {} threads",
+                r.one_thread,
+                1e3 / r.one_thread,
+                r.stream,
+                r.threads
+            );
+        }
+    }
     for preset in presets {
         let r = needle::bench::run(&preset, channels, a.iterations.max(1), a.frames, &dev)?;
 
@@ -86,9 +101,9 @@ pub(super) fn run(a: BenchArgs) -> Result<()> {
             println!("{}", serde_json::to_string(&r)?);
         } else {
             println!(
-                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.1} GFLOP/s, {:.2} of the ceiling)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, {:.2} of the ceiling; prototype cached)\n  320x240 camera frame{:>9.2} ms  (resize, pass, instances; one prototype)\n  4000 iterations     {:>9.1} min",
+                "{} ({}x{}, {}, {} parameters, batch {}, {} kernels):\n  training iteration  {:>9.3} s   ({:.2} iterations/s, {:.1} GFLOP/s, {:.2} of the ceiling)\n  one haystack frame  {:>9.2} ms  ({:.1} GFLOP/s, {:.2} of the ceiling; prototype cached)\n  320x240 camera frame{:>9.2} ms  (resize, pass, instances; one prototype)\n  4000 iterations     {:>9.1} min",
                 r.preset, r.input.0, r.input.1, r.channels, r.parameters, r.batch, r.kernels,
-                r.train_iteration_s, r.train_gflops, r.train_gflops / ceiling, r.inference_ms,
+                r.train_iteration_s, 1.0 / r.train_iteration_s, r.train_gflops, r.train_gflops / ceiling, r.inference_ms,
                 r.inference_gflops, r.inference_gflops / ceiling, r.frame_320x240_ms,
                 r.train_iteration_s * 4000.0 / 60.0
             );

@@ -3,6 +3,7 @@
 //! mask, and every part's class and pickup point. Paths inside are relative to the folder
 //! and are checked never to leave it.
 
+use std::collections::BTreeMap;
 use std::path::{Component, Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -25,6 +26,35 @@ pub struct DatasetMeta {
     #[serde(default)]
     pub source: String,
     pub scenes: Vec<SceneMeta>,
+    /// One-shot episodes over the scenes (`needle synth --episodes`); absent in older
+    /// files and in plain datasets.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub episodes: Vec<EpisodeMeta>,
+}
+
+/// One episode: a needle scene, a haystack scene, and which kind is wanted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMeta {
+    pub id: String,
+    /// The wanted class: the needle's kind.
+    pub target: String,
+    /// Scene ids.
+    pub haystack: String,
+    pub needle: String,
+    /// A needle scene per other class of the haystack, for the switch test.
+    #[serde(default)]
+    pub switch_needles: BTreeMap<String, String>,
+    /// The haystack holds no instance of the target.
+    #[serde(default)]
+    pub absent: bool,
+    /// Every instance has a random colour, so only shape tells kinds apart.
+    #[serde(default)]
+    pub random_colour: bool,
+    /// What each haystack object is to the target, in object order: `target`,
+    /// `same_shape` (the target's shape in another colour, class `KIND.vK`),
+    /// `same_colour` (another kind in the target's colour) or `distractor`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub roles: Vec<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -135,6 +165,7 @@ impl Dataset {
                 )));
             }
         }
+        check_episodes(&meta, &classes)?;
         Ok(Self {
             root: root.to_path_buf(),
             meta,
@@ -156,6 +187,47 @@ impl Dataset {
             .map_err(|e| DataError::Invalid(format!("cannot encode the index: {e}")))?;
         crate::data::write_atomic(&root.join(DATASET_FILE), text.as_bytes())
     }
+}
+
+/// Every episode names scenes the dataset holds and classes it lists.
+fn check_episodes(meta: &DatasetMeta, classes: &ClassTable) -> Result<(), DataError> {
+    if meta.episodes.is_empty() {
+        return Ok(());
+    }
+    let scenes: std::collections::HashMap<&str, &SceneMeta> =
+        meta.scenes.iter().map(|s| (s.id.as_str(), s)).collect();
+    let scene = |e: &EpisodeMeta, what: &str, id: &str| {
+        scenes.get(id).copied().ok_or_else(|| {
+            DataError::Invalid(format!(
+                "episode {} names a {what} scene {id:?} that the dataset does not hold",
+                e.id
+            ))
+        })
+    };
+    for e in &meta.episodes {
+        for class in std::iter::once(&e.target).chain(e.switch_needles.keys()) {
+            if classes.id(class).is_none() {
+                return Err(DataError::Invalid(format!(
+                    "episode {} names an unknown class {class:?}",
+                    e.id
+                )));
+            }
+        }
+        let hay = scene(e, "haystack", &e.haystack)?;
+        scene(e, "needle", &e.needle)?;
+        for id in e.switch_needles.values() {
+            scene(e, "switch needle", id)?;
+        }
+        if !e.roles.is_empty() && e.roles.len() != hay.objects.len() {
+            return Err(DataError::Invalid(format!(
+                "episode {} lists {} roles for {} haystack objects",
+                e.id,
+                e.roles.len(),
+                hay.objects.len()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// A path from an index file must be relative and must not climb out of its folder.
@@ -220,11 +292,65 @@ mod tests {
             classes: vec!["Axis".into()],
             source: String::new(),
             scenes: vec![scene],
+            episodes: Vec::new(),
         };
         let e = Dataset::from_meta(Path::new("/tmp"), meta.clone()).unwrap_err();
         assert!(e.to_string().contains("unknown class"), "{e}");
-        let mut m2 = meta;
+        let mut m2 = meta.clone();
         m2.format = "coco".into();
         assert!(Dataset::from_meta(Path::new("/tmp"), m2).is_err());
+    }
+
+    #[test]
+    fn episodes_must_name_existing_scenes_and_old_files_still_read() {
+        let scene = |id: &str| SceneMeta {
+            id: id.into(),
+            rgb: format!("rgb/{id}.png"),
+            depth: None,
+            mask: None,
+            width: 64,
+            height: 48,
+            objects: vec![ObjectMeta {
+                class: "Axis".into(),
+                x: 1.0,
+                y: 1.0,
+                radius: 3.0,
+                depth_mm: None,
+            }],
+        };
+        let mut meta = DatasetMeta {
+            format: "needle".into(),
+            version: 1,
+            classes: vec!["Axis".into()],
+            source: String::new(),
+            scenes: vec![scene("h"), scene("n")],
+            episodes: vec![EpisodeMeta {
+                id: "0".into(),
+                target: "Axis".into(),
+                haystack: "h".into(),
+                needle: "n".into(),
+                switch_needles: BTreeMap::new(),
+                absent: false,
+                random_colour: false,
+                roles: vec!["target".into()],
+            }],
+        };
+        assert!(Dataset::from_meta(Path::new("/tmp"), meta.clone()).is_ok());
+        let text = serde_json::to_string(&meta).unwrap();
+        assert!(text.contains("\"episodes\""));
+        meta.episodes[0].needle = "x".into();
+        let e = Dataset::from_meta(Path::new("/tmp"), meta.clone()).unwrap_err();
+        assert!(e.to_string().contains("needle scene \"x\""), "{e}");
+        meta.episodes.clear();
+        let text = serde_json::to_string(&meta).unwrap();
+        assert!(
+            !text.contains("episodes"),
+            "no field when there are none: {text}"
+        );
+        let old: DatasetMeta = serde_json::from_str(
+            r#"{"format":"needle","version":1,"classes":["Axis"],"scenes":[]}"#,
+        )
+        .unwrap();
+        assert!(old.episodes.is_empty());
     }
 }

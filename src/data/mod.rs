@@ -14,7 +14,7 @@ pub mod synth;
 use std::io::Write;
 use std::path::Path;
 
-pub use dataset::{Dataset, DatasetMeta, ObjectMeta, SceneMeta};
+pub use dataset::{Dataset, DatasetMeta, EpisodeMeta, ObjectMeta, SceneMeta};
 pub use image_io::{DecodeLimits, Frame};
 
 #[derive(Debug, thiserror::Error)]

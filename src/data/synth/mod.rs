@@ -6,10 +6,29 @@
 //!
 //! Every scene is a pure function of (config, seed, index): the demo camera can stream any
 //! scene alone, and a dataset written twice with one seed is byte-identical.
+//!
+//! Beside the 13 RoboCup@Work parts (`parts`, `render`: the paper's protocol, unchanged),
+//! thousands of procedural kinds (`procedural`, `kinds`), randomised scenes (`scene`,
+//! `surface`) and one-shot episodes over them (`episode`), streamed for training
+//! (`stream`) or written as a dataset with an episode index (`write_episodes`).
 
+mod episode;
+mod jpeg;
+mod kinds;
 mod noise;
 mod parts;
+pub mod procedural;
 mod render;
+mod scene;
+mod stream;
+mod surface;
+
+pub use episode::{
+    parse_parts, render_episode, render_needle, Episode, EpisodeConfig, EpisodeOptions, Role,
+    MAX_PARTS,
+};
+pub use kinds::{KindRef, KindSet, KindSpec, Pool, DEFAULT_PROCEDURAL_KINDS, MAX_PROCEDURAL_KINDS};
+pub use stream::EpisodeStream;
 
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -18,7 +37,7 @@ use image::codecs::png::PngEncoder;
 use image::{ExtendedColorType, ImageEncoder};
 
 use super::dataset::{FORMAT_NAME, FORMAT_VERSION};
-use super::{DataError, Dataset, DatasetMeta, ObjectMeta, SceneMeta};
+use super::{DataError, Dataset, DatasetMeta, EpisodeMeta, ObjectMeta, SceneMeta};
 use crate::domain::ROBOCUP_CLASSES;
 
 /// What `needle synth` renders.
@@ -154,6 +173,7 @@ pub fn write_dataset(
         classes: ROBOCUP_CLASSES.iter().map(|s| s.to_string()).collect(),
         source: format!("needle synth --seed {seed} --scenes {scenes}"),
         scenes: metas.into_iter().flatten().collect(),
+        episodes: Vec::new(),
     };
     Dataset::write_meta(out, &meta)?;
     Ok(meta)
@@ -161,8 +181,13 @@ pub fn write_dataset(
 
 fn write_scene(out: &Path, cfg: &SynthConfig, seed: u64, i: usize) -> Result<SceneMeta, DataError> {
     let scene = render_scene(cfg, seed, i as u64);
+    save_scene(out, &format!("{i:06}"), scene)
+}
+
+/// Writes one scene's images under `out` as rgb/ID.png, mask/ID.png and depth/ID.png.
+fn save_scene(out: &Path, id: &str, scene: SynthScene) -> Result<SceneMeta, DataError> {
     let (w, h) = scene.rgb.dimensions();
-    let id = format!("{i:06}");
+    let id = id.to_string();
     let rgb = format!("rgb/{id}.png");
     let mask = format!("mask/{id}.png");
     write_png(
@@ -198,6 +223,218 @@ fn write_scene(out: &Path, cfg: &SynthConfig, seed: u64, i: usize) -> Result<Sce
     })
 }
 
+/// Writes `episodes` episodes into `out` in needle's dataset format: per episode the
+/// haystack (scene `NNNNNN-h`), the needle (`NNNNNN-n`) and, when the config asks, a
+/// switch needle per other class (`NNNNNN-s1`, ...), with `dataset.json` (written last)
+/// listing them under `episodes` and every class name used under `classes`. Renders on all
+/// cores; each episode's files depend on its index only, so output is byte-identical for
+/// a seed. Calls progress(done, total).
+pub fn write_episodes(
+    out: &Path,
+    cfg: &EpisodeConfig,
+    seed: u64,
+    episodes: usize,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<DatasetMeta, DataError> {
+    cfg.validate()?;
+    let mut dirs = vec!["rgb", "mask"];
+    if cfg.depth {
+        dirs.push("depth");
+    }
+    for d in dirs {
+        let p = out.join(d);
+        std::fs::create_dir_all(&p)
+            .map_err(|e| DataError::Io(format!("cannot create {}: {e}", p.display())))?;
+    }
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .clamp(1, episodes.max(1));
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    type Written = (Vec<SceneMeta>, EpisodeMeta);
+    let mut done_eps: Vec<Option<Written>> = vec![None; episodes];
+    let mut first_err: Option<DataError> = None;
+    progress(0, episodes);
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Written, DataError>)>();
+        for _ in 0..threads {
+            let tx = tx.clone();
+            let (next, stop) = (&next, &stop);
+            s.spawn(move || loop {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= episodes {
+                    break;
+                }
+                if tx.send((i, write_episode(out, cfg, seed, i))).is_err() {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        let mut done = 0;
+        for (i, r) in rx {
+            match r {
+                Ok(m) => {
+                    done_eps[i] = Some(m);
+                    done += 1;
+                    progress(done, episodes);
+                }
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+    });
+    if let Some(e) = first_err {
+        return Err(e);
+    }
+    let mut scenes = Vec::new();
+    let mut eps = Vec::new();
+    for (s, e) in done_eps.into_iter().flatten() {
+        scenes.extend(s);
+        eps.push(e);
+    }
+    let meta = DatasetMeta {
+        format: FORMAT_NAME.to_string(),
+        version: FORMAT_VERSION,
+        classes: class_list(&scenes),
+        source: format!(
+            "needle synth --episodes {episodes} --seed {seed} --width {} --height {} {} --parts {}-{} \
+             --absent-share {} --random-colour-share {} --hard-share {}{}{}",
+            cfg.width,
+            cfg.height,
+            cfg.pool.about(),
+            cfg.parts.0,
+            cfg.parts.1,
+            cfg.absent_share,
+            cfg.random_colour_share,
+            cfg.hard_share,
+            if cfg.switch_needles { "" } else { " --no-switch-needles" },
+            if cfg.depth { "" } else { " --no-depth" },
+        ),
+        scenes,
+        episodes: eps,
+    };
+    Dataset::write_meta(out, &meta)?;
+    Ok(meta)
+}
+
+/// Every class name the scenes use, RoboCup@Work kinds first in the authors' order, then
+/// procedural kinds by id, each kind's colour variants right after it.
+fn class_list(scenes: &[SceneMeta]) -> Vec<String> {
+    let mut names: Vec<&str> = scenes
+        .iter()
+        .flat_map(|s| s.objects.iter().map(|o| o.class.as_str()))
+        .collect();
+    names.sort_by_key(|n| {
+        (
+            KindRef::parse_class(n).is_none(),
+            KindRef::parse_class(n),
+            *n,
+        )
+    });
+    names.dedup();
+    names.into_iter().map(str::to_string).collect()
+}
+
+fn write_episode(
+    out: &Path,
+    cfg: &EpisodeConfig,
+    seed: u64,
+    i: usize,
+) -> Result<(Vec<SceneMeta>, EpisodeMeta), DataError> {
+    let e = render_episode(cfg, seed, i as u64);
+    let id = format!("{i:06}");
+    let mut scenes = vec![
+        save_scene(out, &format!("{id}-h"), e.haystack)?,
+        save_scene(out, &format!("{id}-n"), e.needle)?,
+    ];
+    let mut switch = std::collections::BTreeMap::new();
+    for (k, (class, s)) in e.switch_needles.into_iter().enumerate() {
+        let sid = format!("{id}-s{}", k + 1);
+        scenes.push(save_scene(out, &sid, s)?);
+        switch.insert(class, sid);
+    }
+    let roles = e
+        .roles
+        .iter()
+        .map(|r| {
+            serde_json::to_value(r)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default()
+        })
+        .collect();
+    let meta = EpisodeMeta {
+        id: id.clone(),
+        target: e.target,
+        haystack: format!("{id}-h"),
+        needle: format!("{id}-n"),
+        switch_needles: switch,
+        absent: e.absent,
+        random_colour: e.random_colour,
+        roles,
+    };
+    Ok((scenes, meta))
+}
+
+/// How fast episodes render on this machine.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EpisodeRate {
+    pub width: u32,
+    pub height: u32,
+    pub depth: bool,
+    /// Episodes per second from `render_episode` on one thread.
+    pub one_thread: f64,
+    /// Episodes per second from an [`EpisodeStream`] with `threads` renderers.
+    pub stream: f64,
+    pub threads: usize,
+}
+
+/// Times `episodes` episodes (needle + haystack, procedural kinds, no switch needles) at
+/// `width` x `height`, on one thread and through the stream on all cores. The figures
+/// belong in a benchmark, never in a timed test.
+pub fn episode_rate(width: u32, height: u32, depth: bool, episodes: usize) -> EpisodeRate {
+    let cfg = EpisodeConfig {
+        width,
+        height,
+        depth,
+        ..EpisodeConfig::default()
+    };
+    let n = episodes.max(1) as u64;
+    // A few episodes first, so that page faults of fresh buffers are not timed.
+    for i in 0..2 {
+        std::hint::black_box(render_episode(&cfg, 1, 10_000 + i));
+    }
+    let t = std::time::Instant::now();
+    for i in 0..n {
+        std::hint::black_box(render_episode(&cfg, 1, i));
+    }
+    let one = n as f64 / t.elapsed().as_secs_f64();
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let t = std::time::Instant::now();
+    let mut s = EpisodeStream::start(cfg, 2, threads);
+    for _ in 0..n {
+        std::hint::black_box(s.next_episode());
+    }
+    let stream = n as f64 / t.elapsed().as_secs_f64();
+    EpisodeRate {
+        width,
+        height,
+        depth,
+        one_thread: one,
+        stream,
+        threads,
+    }
+}
+
 /// Plain writes for the images: `dataset.json`, written last and atomically, is what
 /// makes a dataset exist, so a crash leaves at worst unreferenced files.
 fn write_png(
@@ -215,5 +452,7 @@ fn write_png(
         .map_err(|e| DataError::Io(format!("cannot write {}: {e}", path.display())))
 }
 
+#[cfg(test)]
+mod episode_tests;
 #[cfg(test)]
 mod tests;

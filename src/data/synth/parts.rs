@@ -21,7 +21,7 @@ pub(super) const S40_40_G: usize = 12;
 pub(super) const CLASS_COUNT: usize = 13;
 
 pub(super) type V3 = [f32; 3];
-const UP: V3 = [0.0, 0.0, 1.0];
+pub(super) const UP: V3 = [0.0, 0.0, 1.0];
 const SQRT3: f32 = 1.732_050_8;
 
 /// The surface of a part at one point, in the part's frame.
@@ -150,27 +150,27 @@ pub(super) struct Part {
     tex: u32,
 }
 
-fn mul(c: V3, f: f32) -> V3 {
+pub(super) fn mul(c: V3, f: f32) -> V3 {
     [c[0] * f, c[1] * f, c[2] * f]
 }
 
 /// A normal tilted from straight up toward the unit direction (du, dv) by `amount` (0..1).
-fn tilt(du: f32, dv: f32, amount: f32) -> V3 {
+pub(super) fn tilt(du: f32, dv: f32, amount: f32) -> V3 {
     let s = amount.clamp(0.0, 1.0) * 0.9;
     [du * s, dv * s, (1.0 - s * s).sqrt()]
 }
 
 /// Normal of a cylinder whose axis lies along the other coordinate, at cross position x.
-fn cyl(x: f32, r: f32) -> (f32, f32) {
+pub(super) fn cyl(x: f32, r: f32) -> (f32, f32) {
     let s = (x / r.max(1e-3)).clamp(-0.97, 0.97);
     (s, (1.0 - s * s).sqrt())
 }
 
-fn cyl_h(x: f32, r: f32) -> f32 {
+pub(super) fn cyl_h(x: f32, r: f32) -> f32 {
     r + (r * r - x * x).max(0.0).sqrt()
 }
 
-fn sd_box(u: f32, v: f32, hu: f32, hv: f32) -> f32 {
+pub(super) fn sd_box(u: f32, v: f32, hu: f32, hv: f32) -> f32 {
     let qx = u.abs() - hu;
     let qy = v.abs() - hv;
     let ox = qx.max(0.0);
@@ -178,13 +178,13 @@ fn sd_box(u: f32, v: f32, hu: f32, hv: f32) -> f32 {
     (ox * ox + oy * oy).sqrt() + qx.max(qy).min(0.0)
 }
 
-fn sd_rbox(u: f32, v: f32, hu: f32, hv: f32, r: f32) -> f32 {
+pub(super) fn sd_rbox(u: f32, v: f32, hu: f32, hv: f32, r: f32) -> f32 {
     let r = r.min(hu).min(hv);
     sd_box(u, v, hu - r, hv - r) - r
 }
 
 /// Hexagon with inradius `r`, flats facing ±v.
-fn sd_hex(u: f32, v: f32, r: f32) -> f32 {
+pub(super) fn sd_hex(u: f32, v: f32, r: f32) -> f32 {
     const K: [f32; 3] = [-0.866_025_4, 0.5, 0.577_350_26];
     let (mut x, mut y) = (u.abs(), v.abs());
     let d = 2.0 * (K[0] * x + K[1] * y).min(0.0);
@@ -508,6 +508,12 @@ impl Part {
             }
         }
         p
+    }
+
+    /// The body material: main albedo, specular strength, shininess, brushed streaks and
+    /// mirrored bands, so that other parts can be drawn in this part's colour.
+    pub(super) fn material(&self) -> (V3, f32, i32, f32, f32) {
+        (self.col, self.spec, self.shininess, self.streak, self.env)
     }
 
     /// The highest point of the part above its resting plane, in mm.

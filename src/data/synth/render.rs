@@ -652,7 +652,7 @@ fn shadows(rng: &mut Rng, look: &Look, w: usize, h: usize, height: &[f32], rgb: 
 }
 
 /// Separable box blur with radius r, clamped at the borders.
-fn box_blur(buf: &mut [f32], w: usize, h: usize, r: usize) {
+pub(super) fn box_blur(buf: &mut [f32], w: usize, h: usize, r: usize) {
     if r == 0 || w == 0 || h == 0 {
         return;
     }
@@ -752,7 +752,7 @@ fn finish_rgb(
     out
 }
 
-fn blur3(rgb: &mut [[f32; 3]], w: usize, h: usize, b: f32) {
+pub(super) fn blur3(rgb: &mut [[f32; 3]], w: usize, h: usize, b: f32) {
     let m = 1.0 - 2.0 * b;
     let mut tmp = rgb.to_vec();
     for y in 0..h {
