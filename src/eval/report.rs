@@ -103,12 +103,14 @@ fn control_lines(r: &EvalReport) -> Vec<(String, String)> {
                 "histogram_matcher" => "no-learning matcher (colour histogram)",
                 "oracle_candidates" => "oracle candidates (the true parts)",
                 "same_instance" => "same instance (needle cut from the haystack)",
+                "step0_oracle_candidates" => "step 0: encoder features on the true parts",
+                "step0_ungated_regions" => "step 0: encoder features on the ungated regions",
                 other => other,
             };
-            let group = if c.group == "held_out" {
-                "held-out kinds"
-            } else {
-                "known kinds"
+            let group = match c.group.as_str() {
+                "held_out" => "held-out kinds",
+                "known" => "known kinds",
+                _ => "all queries",
             };
             (
                 format!("{name}, {group}"),

@@ -418,6 +418,15 @@ impl Model {
         }
     }
 
+    /// The paper's network, for the diagnostics that look inside it (`needle eval
+    /// --step0`); `None` for another method.
+    pub fn paper_net(&self) -> Option<&OneShotNet> {
+        match &self.net {
+            Net::Paper(n) => Some(n),
+            Net::Compare(_) => None,
+        }
+    }
+
     /// Which method it implements.
     pub fn method(&self) -> crate::model::Method {
         self.card.config.preset.method()

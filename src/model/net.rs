@@ -263,6 +263,25 @@ impl OneShotNet {
         })
     }
 
+    /// The encoder's plain (ungated, eval-mode) output after each stack's pool, with the
+    /// input pixels per cell of each: x `[B, C, H, W]` → `[(B, C_k, H_k, W_k), stride]` for
+    /// stacks 1-6. What the compare path's "step 0" pools (the paper's features, compared
+    /// over candidates, before any comparison training).
+    pub fn encoder_features(&self, x: &Tensor) -> Result<Vec<(Tensor, usize)>, ModelError> {
+        self.check_input(x)?;
+        let alpha = self.cfg.preset.leaky_alpha;
+        let mut h = x.clone();
+        let mut out = Vec::with_capacity(self.stacks.len());
+        for (k, convs) in self.stacks.iter().enumerate() {
+            for c in convs {
+                h = ops::conv3x3_lrelu(&h, &c.w, &c.b, alpha)?;
+            }
+            h = ops::max_pool2x2(&h)?;
+            out.push((h.clone(), 2usize << k));
+        }
+        Ok(out)
+    }
+
     /// Needle pass, no gates: x `[B, C, H, W]` (normalised input, see [`input_tensor`]) →
     /// needle vector `[B, V]`, L2-normalised then scaled per [`GateNorm`]. `rng` Some =
     /// training (dropout on), None = eval.
