@@ -46,6 +46,11 @@ pub struct EvalArgs {
     /// The hard IoU's and the instances' threshold.
     #[arg(long, default_value_t = 0.5)]
     pub threshold: f32,
+    /// Also score the paper network's own encoder features, pooled over candidate parts
+    /// (the true parts, and its ungated map's regions), by cosine with the needle part's:
+    /// the compare method's "step 0", for a model of the paper's method.
+    #[arg(long)]
+    pub step0: bool,
     /// The training run's event log for the learning curves; default the model's run
     /// (runs/run-N/events.jsonl in the home) when the model is a registered one.
     #[arg(long)]
@@ -117,7 +122,12 @@ fn eval_one(
         max_queries: a.max_queries,
         ..Default::default()
     };
+    let episodes = data.episodes().map_err(eval_err)?;
     let protocol = match spec {
+        // A set of episodes is judged on its own episodes unless a pair is named.
+        HoldoutSpec::None if !episodes.is_empty() => {
+            ev::episode_protocol(&episodes, a.seed, &popts)
+        }
         HoldoutSpec::Pair(x, y) => {
             ev::holdout_protocol(&infos, &[*x, *y], a.seed, &popts, data.classes())
         }
@@ -141,6 +151,16 @@ fn eval_one(
     };
     let mut out =
         ev::evaluate(model, &scenes, &protocol, data.classes(), &opts).map_err(eval_err)?;
+    if a.step0 {
+        let net = model.paper_net().ok_or_else(|| {
+            BadInput(
+                "--step0 looks inside the paper's network; this model is of the compare method"
+                    .into(),
+            )
+        })?;
+        let figures = ev::step0::step0(net, &scenes, &protocol).map_err(eval_err)?;
+        out.report.controls.extend(figures);
+    }
     let s = &mut out.report.settings;
     s.model = model.label();
     s.data = data_label.to_string();
@@ -167,8 +187,10 @@ pub(super) fn run(home: &Path, a: EvalArgs) -> Result<()> {
             &dev,
         ))
         .map_err(infer_err)?;
-    if spec == HoldoutSpec::None {
-        // A model trained with a hold-out is judged on it unless told otherwise.
+    let has_episodes = !data.episodes().map_err(eval_err)?.is_empty();
+    if spec == HoldoutSpec::None && !has_episodes {
+        // A model trained with a hold-out is judged on it unless told otherwise (an
+        // episode set is judged on its own episodes).
         let trained = trained_holdout(model.card());
         if trained.len() == 2 {
             spec = ev::parse_holdout(Some(&trained.join(",")), data.classes()).map_err(eval_err)?;

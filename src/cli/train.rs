@@ -15,6 +15,7 @@ use needle::model::losses::TaskSet;
 use needle::model::preset::Channels;
 use needle::model::weighting::Weighting;
 use needle::store::Origin;
+use needle::train::stream::StreamSpec;
 use needle::train::{
     execute_run, prepare_new_run, prepare_resume, EvalHook, RunEnd, RunParams, TrainData,
     TrainError, TrainEvent, TrainSettings,
@@ -61,9 +62,27 @@ pub struct TrainArgs {
     pub lr: Option<f64>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Train on a dataset folder instead of the workspace's labels.
-    #[arg(long)]
-    pub data: Option<PathBuf>,
+    /// Train on a dataset folder instead of the workspace's labels, or on a stream of
+    /// freshly rendered one-shot episodes: synth:procedural, synth:mixed or synth:robocup,
+    /// optionally with the stream's seed (synth:procedural:7). Streams train the compare
+    /// method; every episode is rendered once, in the background.
+    #[arg(long, value_name = "DIR|synth:KINDS[:SEED]")]
+    pub data: Option<String>,
+    /// With --data synth:..., how many procedural kinds exist (ids 0 to N-1).
+    #[arg(long, value_name = "N")]
+    pub procedural_kinds: Option<u32>,
+    /// With --data synth:..., kinds that never appear in any training episode, as a list
+    /// like p03700-p03999,Axis,M20 (--holdout class names are added to it).
+    #[arg(long, value_name = "SPEC")]
+    pub holdout_kinds: Option<String>,
+    /// With --data synth:..., parts per haystack, MIN-MAX.
+    #[arg(long, value_name = "MIN-MAX")]
+    pub parts: Option<String>,
+    /// The dataset folder --eval-every evaluates on (default: the --data folder, or the
+    /// workspace's labels). A stream run needs one: for example a `needle synth
+    /// --episodes` set of held-out kinds.
+    #[arg(long, value_name = "DIR")]
+    pub eval_data: Option<PathBuf>,
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: u64,
     /// Continue the last interrupted or stopped run from its last checkpoint.
@@ -160,7 +179,37 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
         }
         None => None,
     };
+    let stream = match a.data.as_deref().and_then(StreamSpec::parse_data) {
+        Some(spec) => {
+            let mut spec = spec.map_err(|e| BadInput(e.to_string()))?;
+            if let Some(n) = a.procedural_kinds {
+                spec.procedural_kinds = n;
+            }
+            spec.holdout_kinds = a.holdout_kinds.clone();
+            if let Some(p) = &a.parts {
+                spec.parts = p.clone();
+            }
+            Some(spec)
+        }
+        None => {
+            if a.procedural_kinds.is_some() || a.holdout_kinds.is_some() || a.parts.is_some() {
+                return Err(BadInput(
+                    "--procedural-kinds, --holdout-kinds and --parts shape a rendered stream: add --data synth:procedural"
+                        .into(),
+                )
+                .into());
+            }
+            None
+        }
+    };
+    // A stream trains the compare method unless told otherwise.
+    let method = method.or_else(|| {
+        stream
+            .as_ref()
+            .map(|_| needle::model::preset::Method::Compare)
+    });
     Ok(TrainSettings {
+        stream,
         method,
         init_weights,
         preset: Some(a.preset.clone()),
@@ -283,7 +332,18 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
     };
 
     let hook_state = if a.eval_every > 0 {
-        let data = match a.data.as_deref() {
+        let dir = match (&a.eval_data, dataset_dir(&a)) {
+            (Some(d), _) => Some(d.clone()),
+            (None, Some(d)) => Some(d),
+            (None, None) if cfg.stream.is_some() => {
+                bail!(BadInput(
+                    "--eval-every on a synth: stream needs --eval-data DIR (a needle synth --episodes set)"
+                        .into()
+                ))
+            }
+            (None, None) => None,
+        };
+        let data = match dir.as_deref() {
             Some(dir) => needle::eval::EvalData::open_dataset(dir)?,
             None => {
                 let (classes, frames) =
@@ -328,7 +388,8 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
         every: a.eval_every,
         run: &mut hook_fn,
     });
-    let data = match a.data.as_deref() {
+    let data_dir = dataset_dir(&a);
+    let data = match data_dir.as_deref() {
         Some(dir) => TrainData::Dataset(dir),
         None => TrainData::Store { exclude: &[] },
     };
@@ -402,4 +463,12 @@ fn install_ctrlc(stop: Arc<AtomicBool>) {
         eprintln!("\nneedle: stopping after this iteration (Ctrl-C again to quit at once)");
         stop.store(true, Ordering::SeqCst);
     });
+}
+
+/// `--data` when it names a folder (not a `synth:` stream).
+fn dataset_dir(a: &TrainArgs) -> Option<PathBuf> {
+    a.data
+        .as_deref()
+        .filter(|d| StreamSpec::parse_data(d).is_none())
+        .map(PathBuf::from)
 }

@@ -13,10 +13,12 @@ pub mod protocol;
 pub mod report;
 pub mod run;
 pub mod scenes;
+pub mod step0;
 
 pub use protocol::{
-    all_pairs, holdout_protocol, parse_holdout, split_80_20, split_protocol,
-    split_protocol_with_needles, HoldoutSpec, Mode, Protocol, ProtocolOptions, Query, QueryKind,
+    all_pairs, episode_protocol, holdout_protocol, parse_holdout, split_80_20, split_protocol,
+    split_protocol_with_needles, EpisodeRef, HoldoutSpec, Mode, Protocol, ProtocolOptions, Query,
+    QueryKind,
 };
 pub use run::{evaluate, EvalOptions, EvalOutcome, EvalReport, HookState, Segmenter};
 pub use scenes::{EvalData, EvalScene};

@@ -81,6 +81,52 @@ impl EvalData {
         self.len() == 0
     }
 
+    /// The dataset's one-shot episodes (`needle synth --episodes`) by scene index; empty
+    /// for plain datasets and frames.
+    pub fn episodes(&self) -> Result<Vec<super::protocol::EpisodeRef>, EvalError> {
+        let EvalData::Dataset(d) = self else {
+            return Ok(Vec::new());
+        };
+        let index: std::collections::HashMap<&str, usize> = d
+            .meta
+            .scenes
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.id.as_str(), i))
+            .collect();
+        let scene = |id: &str, e: &str| {
+            index.get(id).copied().ok_or_else(|| {
+                EvalError::Data(format!(
+                    "episode {e} names the scene {id:?}, which the dataset lacks"
+                ))
+            })
+        };
+        let class = |name: &str, e: &str| {
+            d.classes.id(name).ok_or_else(|| {
+                EvalError::Data(format!(
+                    "episode {e} names the class {name:?}, which the dataset lacks"
+                ))
+            })
+        };
+        d.meta
+            .episodes
+            .iter()
+            .map(|e| {
+                Ok(super::protocol::EpisodeRef {
+                    class: class(&e.target, &e.id)?,
+                    needle: scene(&e.needle, &e.id)?,
+                    haystack: scene(&e.haystack, &e.id)?,
+                    switch_needles: e
+                        .switch_needles
+                        .iter()
+                        .map(|(c, n)| Ok((class(c, &e.id)?, scene(n, &e.id)?)))
+                        .collect::<Result<_, EvalError>>()?,
+                    absent: e.absent,
+                })
+            })
+            .collect()
+    }
+
     /// Scene ids, in order.
     pub fn ids(&self) -> Vec<String> {
         match self {

@@ -14,6 +14,7 @@ pub mod runs;
 pub mod sampler;
 pub mod samples;
 pub mod settings;
+pub mod stream;
 
 use serde::{Deserialize, Serialize};
 
@@ -103,6 +104,10 @@ pub struct TrainConfig {
     /// must be this run's (same preset and channels). Compare method only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_weights: Option<String>,
+    /// Train on a stream of freshly rendered episodes (`--data synth:KINDS`) instead of
+    /// labelled frames. Compare method only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stream: Option<stream::StreamSpec>,
 }
 
 fn default_split_seed() -> Option<u64> {
@@ -127,6 +132,7 @@ impl TrainConfig {
             needle_crop: None,
             switch_pairs: false,
             init_weights: None,
+            stream: None,
         }
     }
 

@@ -17,6 +17,7 @@ use tokio::runtime::Handle;
 use super::{EvalHook, TrainConfig, TrainError, TrainEvent, TrainSet};
 use crate::data::Frame;
 use crate::domain::Circle;
+use crate::infer::InputSpec;
 use crate::model::preset::{Channels, Method, ModelConfig};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ModelRow, NewModel, Origin, RunRow, RunStatus, Store};
@@ -163,10 +164,16 @@ fn execute_inner(
         device,
         origin,
     } = p;
+    // A stream run renders its own episodes: no labelled set to read.
     let set = match data {
-        TrainData::Dataset(dir) => {
-            TrainSet::from_dataset(dir, &cfg.preset, cfg.channels, cfg.needle_crop, device)?
-        }
+        _ if cfg.stream.is_some() => None,
+        TrainData::Dataset(dir) => Some(TrainSet::from_dataset(
+            dir,
+            &cfg.preset,
+            cfg.channels,
+            cfg.needle_crop,
+            device,
+        )?),
         TrainData::Store { exclude } => {
             let with_depth = cfg.channels == Channels::Rgbd;
             let (classes, frames) = rt.block_on(ws.labeled_frames(store, with_depth))?;
@@ -181,14 +188,14 @@ fn execute_inner(
                 .filter(|(id, _, _)| !exclude.contains(id))
                 .map(|(id, f, c)| (format!("image {id}"), f, c))
                 .collect();
-            TrainSet::from_frames(
+            Some(TrainSet::from_frames(
                 classes,
                 &frames,
                 &cfg.preset,
                 cfg.channels,
                 cfg.needle_crop,
                 device,
-            )?
+            )?)
         }
     };
     let run_dir = ws.path(&run.checkpoint_dir)?;
@@ -210,21 +217,40 @@ fn execute_inner(
         }
         on_event(e);
     };
-    let outcome = match cfg.preset.method() {
-        Method::Paper => {
-            super::train(cfg, &set, &run_dir, resume, stop, device, eval, &mut events)?
+    let outcome = match (cfg.preset.method(), &set) {
+        (Method::Paper, Some(set)) => {
+            super::train(cfg, set, &run_dir, resume, stop, device, eval, &mut events)?
         }
-        Method::Compare => {
-            let holdout = set.class_ids(&cfg.holdout)?;
-            let skip = set.split_skip(&holdout, cfg.split_seed);
-            let mut source = super::compare::LabelledSource::new(&set, &skip, &holdout)?;
+        (Method::Paper, None) => {
+            return Err(TrainError::Config(
+                "the paper's method trains on labelled frames, not on a synth: stream".into(),
+            ))
+        }
+        (Method::Compare, set) => {
+            let spec = InputSpec::of_preset(&cfg.preset, cfg.channels);
+            let mut labelled;
+            let mut streamed;
+            let source: &mut dyn super::compare::EpisodeSource = match (set, &cfg.stream) {
+                (_, Some(stream)) => {
+                    let ecfg = stream.episode_config(&spec, &cfg.holdout)?;
+                    streamed = super::stream::StreamSource::new(ecfg, stream.seed, 1, spec, device);
+                    &mut streamed
+                }
+                (Some(set), None) => {
+                    let holdout = set.class_ids(&cfg.holdout)?;
+                    let skip = set.split_skip(&holdout, cfg.split_seed);
+                    labelled = super::compare::LabelledSource::new(set, &skip, &holdout)?;
+                    &mut labelled
+                }
+                (None, None) => return Err(TrainError::Data("no training data was given".into())),
+            };
             let init = match &cfg.init_weights {
                 Some(file) if !resume => Some(init_bytes(ws, file, cfg, device)?),
                 _ => None,
             };
             super::compare::train(
                 cfg,
-                &mut source,
+                source,
                 init.as_deref(),
                 &run_dir,
                 resume,

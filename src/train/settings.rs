@@ -20,6 +20,8 @@ pub struct TrainSettings {
     pub preset: Option<String>,
     /// See [`TrainConfig::init_weights`].
     pub init_weights: Option<String>,
+    /// See [`TrainConfig::stream`].
+    pub stream: Option<super::stream::StreamSpec>,
     pub channels: Channels,
     pub iterations: u64,
     /// Class names held out of training.
@@ -58,6 +60,7 @@ impl Default for TrainSettings {
             method: None,
             preset: None,
             init_weights: None,
+            stream: None,
             channels: Channels::Rgb,
             iterations: 4000,
             holdout: Vec::new(),
@@ -116,6 +119,11 @@ impl TrainSettings {
                     "{flag} is an option of the paper's method; the compare method has no gates, tasks or crops (use --method paper)"
                 )));
             }
+        } else if self.stream.is_some() {
+            return Err(bad(
+                "--data synth:KINDS trains the compare method on rendered episodes; add --method compare"
+                    .into(),
+            ));
         } else if self.init_weights.is_some() {
             return Err(bad(
                 "--init-from fine-tunes a compare-method model; the paper's method trains from scratch"
@@ -178,6 +186,7 @@ impl TrainSettings {
         cfg.needle_crop = self.needle_crop;
         cfg.switch_pairs = self.switch_pairs;
         cfg.init_weights = self.init_weights.clone();
+        cfg.stream = self.stream.clone();
         if let Some(b) = self.batch {
             cfg.batch = b;
         }
