@@ -144,11 +144,19 @@ impl Engine {
                 continue;
             };
             let (w, h) = (p.frame.width() as f32, p.frame.height() as f32);
-            let circle = Circle {
-                class: k,
-                x: w / 2.0,
-                y: h / 2.0,
-                radius: w.min(h) / 2.0,
+            let circle = match &p.part {
+                Some(c) => Circle {
+                    class: k,
+                    x: c.x as f32 + c.width as f32 / 2.0,
+                    y: c.y as f32 + c.height as f32 / 2.0,
+                    radius: c.width.min(c.height) as f32 / 2.0,
+                },
+                None => Circle {
+                    class: k,
+                    x: w / 2.0,
+                    y: h / 2.0,
+                    radius: w.min(h) / 2.0,
+                },
             };
             proto_idx.push(scenes.len());
             scenes.push((

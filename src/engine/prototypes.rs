@@ -1,4 +1,5 @@
-//! Prototypes: each class's needle image, as the engine holds it (decoded, by class id, in
+//! Prototypes: each class's needle image and where its part is, as the engine holds it
+//! (decoded, by class id, in
 //! an immutable table behind a lock-free swap that a capture replaces), reading them at
 //! open, listing them, and capturing a new one (stored content-addressed, audit-logged).
 //! Their prototypes for a model (needle vectors) are computed on first use and cached per
@@ -14,7 +15,7 @@ use serde_json::json;
 use super::{encode_frame, Engine, EngineError, EngineEvent, Result};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::Frame;
-use crate::infer::{crop_needle, CropBox};
+use crate::infer::CropBox;
 use crate::store::{ImageSource, NewImage, Origin};
 
 /// A class's needle image, decoded, as the engine holds it.
@@ -24,6 +25,25 @@ pub(super) struct Prototype {
     pub image_id: i64,
     pub image_sha: String,
     pub frame: Frame,
+    /// Where the part is in `frame` (the operator's box), when the needle was captured
+    /// from a frame: each model makes its prototype from the frame and the box (the
+    /// paper's network from a crop, the compare network from the frame at the camera's
+    /// scale). `None`: the whole image is the needle.
+    pub part: Option<CropBox>,
+}
+
+impl Prototype {
+    /// What a model's prototype of it is cached under: the image and the box (one frame
+    /// can be the needle of several classes, one box each).
+    pub fn cache_key(&self) -> String {
+        match &self.part {
+            Some(c) => format!(
+                "{}@{},{},{}x{}",
+                self.image_sha, c.x, c.y, c.width, c.height
+            ),
+            None => self.image_sha.clone(),
+        }
+    }
 }
 
 /// A prototype as front ends list it.
@@ -38,7 +58,8 @@ pub struct PrototypeInfo {
 pub enum PrototypeImage {
     /// An uploaded PNG or JPEG file.
     Bytes(Vec<u8>),
-    /// A camera frame, optionally cropped to the part (see `infer::crop_needle`).
+    /// A camera frame, optionally with the box of the part. The whole frame is kept, with
+    /// the box as a label of the class on it, so that any model can make its prototype.
     Frame { frame: Frame, crop: Option<CropBox> },
 }
 
@@ -99,6 +120,14 @@ impl Engine {
             };
             let row = self.inner.store.image(image_id).await?;
             let sha = row.sha256.clone();
+            let part = self
+                .inner
+                .store
+                .labels_for_image(image_id)
+                .await?
+                .iter()
+                .find(|l| l.class_id == class.id)
+                .map(|l| circle_box(l.x, l.y, l.radius, row.width as u32, row.height as u32));
             match self
                 .blocking(move |e| Ok(e.inner.ws.read_frame(&row, true)?))
                 .await
@@ -112,6 +141,7 @@ impl Engine {
                             image_id,
                             image_sha: sha,
                             frame,
+                            part,
                         }),
                     );
                 }
@@ -168,13 +198,10 @@ impl Engine {
                     Ok((frame, bytes, ext, None, None))
                 }
                 PrototypeImage::Frame { frame, crop } => {
-                    let frame = match &crop {
-                        Some(c) => {
-                            let active = engine.active();
-                            crop_needle(&frame, c, active.as_deref().map(|h| &h.model))?
-                        }
-                        None => frame,
-                    };
+                    if let Some(c) = &crop {
+                        c.check(&frame)?;
+                    }
+                    let _ = engine;
                     let (rgb, depth) = encode_frame(&frame)?;
                     Ok((frame, rgb, "png", depth, crop))
                 }
@@ -208,6 +235,29 @@ impl Engine {
             .await?;
         let class = store.ensure_class(class_name, origin).await?;
         let class = store.set_prototype(class.id, row.id, origin).await?;
+        // The box as a circle of the class on the needle frame: it survives a restart and is
+        // what an operator would label there.
+        if let Some(c) = crop.as_ref().filter(|_| origin.is_label_origin()) {
+            let has = store
+                .labels_for_image(row.id)
+                .await?
+                .iter()
+                .any(|l| l.class_id == class.id);
+            if !has {
+                store
+                    .add_label(
+                        crate::store::NewLabel {
+                            image_id: row.id,
+                            class_id: class.id,
+                            x: c.x as f64 + c.width as f64 / 2.0,
+                            y: c.y as f64 + c.height as f64 / 2.0,
+                            radius: c.width.min(c.height).max(2) as f64 / 2.0,
+                        },
+                        origin,
+                    )
+                    .await?;
+            }
+        }
         self.audit(
             "prototype.capture",
             origin,
@@ -227,6 +277,7 @@ impl Engine {
                     image_id: row.id,
                     image_sha: sha,
                     frame,
+                    part: crop,
                 }),
             );
             self.inner.prototypes.table.store(Arc::new(table));
@@ -242,5 +293,19 @@ impl Engine {
             class_name: class.name,
             image_id: row.id,
         })
+    }
+}
+
+/// The box of a label circle, inside a `width`x`height` image.
+fn circle_box(x: f64, y: f64, r: f64, width: u32, height: u32) -> CropBox {
+    let x0 = (x - r).floor().clamp(0.0, width.saturating_sub(1) as f64) as u32;
+    let y0 = (y - r).floor().clamp(0.0, height.saturating_sub(1) as f64) as u32;
+    let x1 = ((x + r).ceil() as u32).clamp(x0 + 1, width.max(1));
+    let y1 = ((y + r).ceil() as u32).clamp(y0 + 1, height.max(1));
+    CropBox {
+        x: x0,
+        y: y0,
+        width: x1 - x0,
+        height: y1 - y0,
     }
 }

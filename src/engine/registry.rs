@@ -105,14 +105,14 @@ impl ModelHandle {
             .prototypes
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .get(&proto.image_sha)
+            .get(&proto.cache_key())
         {
             return Ok(p.clone());
         }
-        let p = self.model.prototype(&proto.frame, None)?;
+        let p = self.model.prototype(&proto.frame, proto.part.as_ref())?;
         let mut cache = self.prototypes.lock().unwrap_or_else(|p| p.into_inner());
         let p = cache
-            .entry(proto.image_sha.clone())
+            .entry(proto.cache_key())
             .or_insert_with(|| {
                 self.prototypes_computed.fetch_add(1, Ordering::Relaxed);
                 p
