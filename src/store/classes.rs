@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 use serde_json::json;
+use sqlx::SqliteConnection;
 
 use super::events::append_event;
 use super::{check_text, invalid, now_ms, Origin, Result, Store, StoreError};
@@ -17,6 +18,39 @@ pub struct ClassRow {
 
 const MAX_CLASS_NAME: usize = 64;
 
+/// [`Store::ensure_class`] in the caller's write transaction.
+pub(super) async fn ensure_class_on(
+    conn: &mut SqliteConnection,
+    name: &str,
+    origin: Origin,
+) -> Result<ClassRow> {
+    let name = name.trim();
+    check_text("class name", name, MAX_CLASS_NAME)?;
+    // The column's NOCASE collation makes `=` case-insensitive.
+    let existing: Option<ClassRow> = sqlx::query_as("SELECT * FROM classes WHERE name = ?")
+        .bind(name)
+        .fetch_optional(&mut *conn)
+        .await?;
+    if let Some(row) = existing {
+        return Ok(row);
+    }
+    let row: ClassRow =
+        sqlx::query_as("INSERT INTO classes (name, created_at) VALUES (?, ?) RETURNING *")
+            .bind(name)
+            .bind(now_ms())
+            .fetch_one(&mut *conn)
+            .await?;
+    append_event(
+        conn,
+        "class.create",
+        origin,
+        &format!("class:{}", row.id),
+        &json!({ "name": row.name }),
+    )
+    .await?;
+    Ok(row)
+}
+
 impl Store {
     /// The class of this name (any case), created if missing. The name is trimmed; the
     /// first spelling stored is kept.
@@ -27,28 +61,7 @@ impl Store {
             return Ok(row);
         }
         let mut tx = self.write().await?;
-        // The column's NOCASE collation makes `=` case-insensitive.
-        let existing: Option<ClassRow> = sqlx::query_as("SELECT * FROM classes WHERE name = ?")
-            .bind(name)
-            .fetch_optional(&mut *tx)
-            .await?;
-        if let Some(row) = existing {
-            return Ok(row);
-        }
-        let row: ClassRow =
-            sqlx::query_as("INSERT INTO classes (name, created_at) VALUES (?, ?) RETURNING *")
-                .bind(name)
-                .bind(now_ms())
-                .fetch_one(&mut *tx)
-                .await?;
-        append_event(
-            &mut tx,
-            "class.create",
-            origin,
-            &format!("class:{}", row.id),
-            &json!({ "name": row.name }),
-        )
-        .await?;
+        let row = ensure_class_on(&mut tx, name, origin).await?;
         tx.commit().await?;
         Ok(row)
     }

@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 use serde_json::json;
+use sqlx::SqliteConnection;
 
 use super::events::append_event;
 use super::{
@@ -68,22 +69,61 @@ pub struct ImageFilter {
     pub offset: u32,
 }
 
+/// A new image's fields, checked (and its sha256 lowercased).
+pub(super) fn check_new_image(new: &mut NewImage) -> Result<()> {
+    new.sha256.make_ascii_lowercase();
+    check_sha256(&new.sha256)?;
+    check_relative_path("image file", &new.file)?;
+    if let Some(depth) = &new.depth_file {
+        check_relative_path("depth file", depth)?;
+    }
+    if new.width == 0 || new.height == 0 {
+        return Err(invalid(format!(
+            "an image of {}x{} pixels is empty",
+            new.width, new.height
+        )));
+    }
+    Ok(())
+}
+
+/// Inserts a checked new image and its audit event, in the caller's write transaction.
+pub(super) async fn insert_image_on(
+    conn: &mut SqliteConnection,
+    new: &NewImage,
+    origin: Origin,
+) -> Result<ImageRow> {
+    let row: ImageRow = sqlx::query_as(
+        "INSERT INTO images (sha256, file, width, height, has_depth, depth_file, source,
+                             created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?)
+         RETURNING *",
+    )
+    .bind(&new.sha256)
+    .bind(&new.file)
+    .bind(i64::from(new.width))
+    .bind(i64::from(new.height))
+    .bind(new.has_depth)
+    .bind(&new.depth_file)
+    .bind(new.source)
+    .bind(now_ms())
+    .fetch_one(&mut *conn)
+    .await?;
+    append_event(
+        conn,
+        "image.add",
+        origin,
+        &format!("image:{}", row.id),
+        &json!({ "sha256": row.sha256, "file": row.file, "source": row.source }),
+    )
+    .await?;
+    Ok(row)
+}
+
 impl Store {
     /// Adds an image, or returns the one with the same sha256 (`false`: not created). The
     /// caller has already written the file under the home.
     pub async fn put_image(&self, mut new: NewImage, origin: Origin) -> Result<(ImageRow, bool)> {
-        new.sha256.make_ascii_lowercase();
-        check_sha256(&new.sha256)?;
-        check_relative_path("image file", &new.file)?;
-        if let Some(depth) = &new.depth_file {
-            check_relative_path("depth file", depth)?;
-        }
-        if new.width == 0 || new.height == 0 {
-            return Err(invalid(format!(
-                "an image of {}x{} pixels is empty",
-                new.width, new.height
-            )));
-        }
+        check_new_image(&mut new)?;
         // Re-imports are common: answer them without taking the write lock.
         if let Some(row) = self.image_by_sha(&new.sha256).await? {
             return Ok((row, false));
@@ -96,30 +136,7 @@ impl Store {
         if let Some(row) = existing {
             return Ok((row, false));
         }
-        let row: ImageRow = sqlx::query_as(
-            "INSERT INTO images (sha256, file, width, height, has_depth, depth_file, source,
-                                 created_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)
-             RETURNING *",
-        )
-        .bind(&new.sha256)
-        .bind(&new.file)
-        .bind(i64::from(new.width))
-        .bind(i64::from(new.height))
-        .bind(new.has_depth)
-        .bind(&new.depth_file)
-        .bind(new.source)
-        .bind(now_ms())
-        .fetch_one(&mut *tx)
-        .await?;
-        append_event(
-            &mut tx,
-            "image.add",
-            origin,
-            &format!("image:{}", row.id),
-            &json!({ "sha256": row.sha256, "file": row.file, "source": row.source }),
-        )
-        .await?;
+        let row = insert_image_on(&mut tx, &new, origin).await?;
         tx.commit().await?;
         Ok((row, true))
     }

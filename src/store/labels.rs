@@ -177,7 +177,7 @@ async fn insert_label(
 
 /// Replaces all labels of a frame and sets its state, in the caller's transaction; the
 /// version checks are the caller's.
-async fn replace_frame_on(
+pub(super) async fn replace_frame_on(
     conn: &mut SqliteConnection,
     image: &ImageRow,
     circles: &[NewCircle],

@@ -21,10 +21,12 @@
 mod classes;
 mod events;
 mod images;
+mod import;
 mod labels;
 mod models;
 mod runs;
 mod states;
+mod watch;
 
 #[cfg(test)]
 mod tests;
@@ -42,10 +44,12 @@ use sqlx::{Sqlite, Transaction};
 pub use classes::ClassRow;
 pub use events::{append_event, EventRow};
 pub use images::{ImageFilter, ImageOrder, ImageRow, NewImage};
+pub use import::{ImportCircle, ImportedImage};
 pub use labels::{FrameLabels, LabelEdit, LabelRow, NewCircle, NewLabel};
 pub use models::{ModelRow, NewModel};
 pub use runs::RunRow;
 pub use states::{ImageSource, LabelState, ModelState, Origin, RunStatus, UnknownState};
+pub use watch::StoreWatch;
 
 static MIGRATOR: Migrator = sqlx::migrate!("src/store/migrations");
 
@@ -119,6 +123,8 @@ impl From<sqlx::migrate::MigrateError> for StoreError {
 pub struct Store {
     pool: SqlitePool,
     path: PathBuf,
+    /// For connections outside the pool ([`Store::watch`]).
+    options: SqliteConnectOptions,
 }
 
 impl Store {
@@ -126,6 +132,7 @@ impl Store {
     /// The parent folder must exist. Never an in-memory database: a pooled
     /// `sqlite::memory:` gives every connection its own empty database.
     pub async fn open(db_path: &Path) -> Result<Store> {
+        private_file(db_path)?;
         let options = SqliteConnectOptions::new()
             .filename(db_path)
             .create_if_missing(true)
@@ -138,13 +145,14 @@ impl Store {
         let pool = SqlitePoolOptions::new()
             .max_connections(POOL_SIZE)
             .acquire_timeout(ACQUIRE_TIMEOUT)
-            .connect_with(options)
+            .connect_with(options.clone())
             .await
             .map_err(|e| StoreError::Db(format!("could not open {}: {e}", db_path.display())))?;
         MIGRATOR.run(&pool).await?;
         Ok(Store {
             pool,
             path: db_path.to_path_buf(),
+            options,
         })
     }
 
@@ -171,6 +179,45 @@ impl Store {
     pub async fn close(&self) {
         self.pool.close().await;
     }
+}
+
+/// The database readable by its owner only: a new file is created 0600 before SQLite opens
+/// it (SQLite gives its `-wal` and `-shm` files the database's mode), an existing one (and
+/// its companions) is narrowed to 0600.
+fn private_file(db_path: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+        let io = |e: std::io::Error| StoreError::Db(format!("{}: {e}", db_path.display()));
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(db_path)
+        {
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                for suffix in ["", "-wal", "-shm"] {
+                    let mut p = db_path.as_os_str().to_owned();
+                    p.push(suffix);
+                    let p = PathBuf::from(p);
+                    if let Ok(m) = std::fs::metadata(&p) {
+                        if m.permissions().mode() & 0o077 != 0 {
+                            // Not ours to change (another user's file): SQLite says so later.
+                            let _ = std::fs::set_permissions(
+                                &p,
+                                std::fs::Permissions::from_mode(0o600),
+                            );
+                        }
+                    }
+                }
+            }
+            Err(e) => return Err(io(e)),
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = db_path;
+    Ok(())
 }
 
 /// Now, in unix milliseconds: the store's one clock.
@@ -201,7 +248,23 @@ fn check_text(field: &str, value: &str, max_chars: usize) -> Result<()> {
             "the {field} must not contain control characters"
         )));
     }
+    if value.chars().any(is_bidi_control) {
+        return Err(invalid(format!(
+            "the {field} must not contain bidirectional-text controls (they reorder what \
+             terminals and pages show)"
+        )));
+    }
     Ok(())
+}
+
+/// The Unicode bidirectional controls (embeddings, overrides, isolates, marks): a class
+/// named with one can show as another name in a terminal or on the page (CVE-2021-42574's
+/// trick).
+fn is_bidi_control(c: char) -> bool {
+    matches!(
+        c,
+        '\u{061C}' | '\u{200E}' | '\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}'
+    )
 }
 
 /// A JSON text field: it must parse, since the schema's `json_valid` CHECK would otherwise

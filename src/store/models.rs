@@ -142,6 +142,33 @@ impl Store {
             reason,
             "model.promote",
             &[ModelState::Candidate, ModelState::Retired],
+            None,
+        )
+        .await
+        .map(|r| r.expect("an unconditional swap always happens"))
+    }
+
+    /// [`Store::promote`], but only while the active model is still `expected_active`
+    /// (checked inside the same transaction): `None`, and nothing changed, when someone
+    /// else made another model active meanwhile. What the gate uses, so that an
+    /// operator's promote during its evaluation is never undone.
+    pub async fn promote_if_active_is(
+        &self,
+        id: i64,
+        expected_active: Option<i64>,
+        origin: Origin,
+        reason: Option<&str>,
+    ) -> Result<Option<ModelRow>> {
+        if let Some(r) = reason {
+            check_reason(r)?;
+        }
+        self.swap_active(
+            id,
+            origin,
+            reason,
+            "model.promote",
+            &[ModelState::Candidate, ModelState::Retired],
+            Some(expected_active),
         )
         .await
     }
@@ -154,8 +181,10 @@ impl Store {
             None,
             "model.rollback",
             &[ModelState::Retired],
+            None,
         )
         .await
+        .map(|r| r.expect("an unconditional swap always happens"))
     }
 
     async fn swap_active(
@@ -165,8 +194,18 @@ impl Store {
         reason: Option<&str>,
         kind: &str,
         allowed: &[ModelState],
-    ) -> Result<ModelRow> {
+        expect_active: Option<Option<i64>>,
+    ) -> Result<Option<ModelRow>> {
         let mut tx = self.write().await?;
+        if let Some(expected) = expect_active {
+            let now: Option<i64> =
+                sqlx::query_scalar("SELECT id FROM models WHERE state = 'active'")
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if now != expected {
+                return Ok(None);
+            }
+        }
         let target = model_on(&mut tx, id).await?;
         if !allowed.contains(&target.state) {
             let allowed: Vec<&str> = allowed.iter().map(|s| s.as_str()).collect();
@@ -199,7 +238,7 @@ impl Store {
         )
         .await?;
         tx.commit().await?;
-        Ok(row)
+        Ok(Some(row))
     }
 
     /// Marks a model as refused (by the gate or a person). The active model cannot be
