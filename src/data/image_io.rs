@@ -1,6 +1,10 @@
 //! Image decoding that a hostile or broken file cannot crash: the format is sniffed (PNG
-//! and JPEG only), the dimensions are read and checked before any pixel is decoded, the
-//! decoder gets an allocation limit, and a decoder panic becomes an error.
+//! and JPEG only), the dimensions are read and checked before any pixel is decoded (a
+//! decompression bomb is `TooLarge`, a broken file `Invalid`), a JPEG without its end
+//! marker is refused as truncated, the decoder gets an allocation limit, and a decoder
+//! panic becomes an error. [`decode_rgb_within`] downscales while it decodes, so a large
+//! upload costs memory for its small copy, not for its full frame (PNG row by row; JPEG
+//! frees the full frame as soon as it is reduced).
 
 use std::io::Cursor;
 use std::path::Path;
@@ -8,6 +12,10 @@ use std::path::Path;
 use image::{DynamicImage, ImageFormat, ImageReader, RgbImage};
 
 use super::DataError;
+
+/// The longest side an uploaded image is reduced to while it is decoded (the networks
+/// take a few hundred pixels; pickup points are mapped back to the full image).
+pub const REDUCE_SIDE: u32 = 2048;
 
 /// Limits applied to every decode.
 #[derive(Debug, Clone, Copy)]
@@ -81,15 +89,12 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<DynamicImage, DataE
     }
     let fmt = sniff(bytes)?;
     let (w, h) = dimensions(bytes)?;
-    if w == 0 || h == 0 {
-        return Err(DataError::Invalid("the image has a zero size".into()));
-    }
-    if w > limits.max_side || h > limits.max_side || (w as u64 * h as u64) > limits.max_pixels {
-        return Err(DataError::TooLarge(format!(
-            "the image is {w}x{h}, larger than the limit of {} px per side and {} MP",
-            limits.max_side,
-            limits.max_pixels / 1_000_000
-        )));
+    decode_checks(bytes, limits, w, h)?;
+    if fmt == ImageFormat::Jpeg && !jpeg_is_complete(bytes) {
+        // The decoder would fill the missing part with grey and call it a frame.
+        return Err(DataError::Invalid(
+            "the JPEG is truncated (its end-of-image marker is missing)".into(),
+        ));
     }
     let mut reader = ImageReader::with_format(Cursor::new(bytes), fmt);
     let mut l = image::Limits::default();
@@ -102,6 +107,174 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<DynamicImage, DataE
             DataError::TooLarge(format!("the image exceeds a limit: {e}"))
         }
         e => DataError::Invalid(format!("the image is corrupt or truncated: {e}")),
+    })
+}
+
+/// Whether a JPEG's last scan is followed by its end-of-image marker (`FF D9`). Inside
+/// entropy-coded data an `FF` byte is always stuffed (`FF 00`) or a restart marker, so an
+/// `FF D9` after the last start-of-scan (`FF DA`) is the real end.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let last_sos = bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]);
+    match last_sos {
+        Some(i) => bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]),
+        None => false,
+    }
+}
+
+/// An RGB image no larger than `max_side` on either side (an image within it as it is,
+/// a larger one reduced by the smallest whole factor that fits, each pixel the mean of its
+/// block), with the size of the full image. The same checks as [`decode`].
+pub fn decode_rgb_within(
+    bytes: &[u8],
+    limits: &DecodeLimits,
+    max_side: u32,
+) -> Result<(RgbImage, (u32, u32)), DataError> {
+    let fmt = sniff(bytes)?;
+    let (w, h) = dimensions(bytes)?;
+    let k = w.max(h).div_ceil(max_side.max(1)).max(1);
+    if k == 1 || fmt == ImageFormat::Jpeg || png_is_interlaced(bytes) {
+        let full = decode(bytes, limits)?.into_rgb8();
+        let small = if k == 1 { full } else { box_reduce(&full, k) };
+        return Ok((small, (w, h)));
+    }
+    // Everything `decode` checks before decoding, then the rows one at a time.
+    decode_checks(bytes, limits, w, h)?;
+    let small = guarded(|| png_reduced(bytes, limits, k))??;
+    Ok((small, (w, h)))
+}
+
+fn png_is_interlaced(bytes: &[u8]) -> bool {
+    // IHDR is the first chunk: 8 signature + 8 length/type + 13 data; interlace is last.
+    bytes.len() > 28 && bytes[28] != 0
+}
+
+fn decode_checks(bytes: &[u8], limits: &DecodeLimits, w: u32, h: u32) -> Result<(), DataError> {
+    if bytes.len() as u64 > limits.max_file_bytes {
+        return Err(DataError::TooLarge(format!(
+            "the file is {} bytes, more than the limit of {}",
+            bytes.len(),
+            limits.max_file_bytes
+        )));
+    }
+    if w == 0 || h == 0 {
+        return Err(DataError::Invalid("the image has a zero size".into()));
+    }
+    if w > limits.max_side || h > limits.max_side || (w as u64 * h as u64) > limits.max_pixels {
+        return Err(DataError::TooLarge(format!(
+            "the image is {w}x{h}, larger than the limit of {} px per side and {} MP",
+            limits.max_side,
+            limits.max_pixels / 1_000_000
+        )));
+    }
+    Ok(())
+}
+
+/// A non-interlaced PNG decoded row by row into `k`x`k` block means: memory for one row
+/// and the reduced image only. 16-bit samples are cut to 8, palettes and grey expanded.
+fn png_reduced(bytes: &[u8], limits: &DecodeLimits, k: u32) -> Result<RgbImage, DataError> {
+    let bad = |e: png::DecodingError| match e {
+        png::DecodingError::LimitsExceeded => {
+            DataError::TooLarge("the image exceeds the decoder's memory limit".into())
+        }
+        e => DataError::Invalid(format!("the image is corrupt or truncated: {e}")),
+    };
+    let mut dec = png::Decoder::new_with_limits(
+        Cursor::new(bytes),
+        png::Limits {
+            bytes: limits.max_alloc as usize,
+        },
+    );
+    dec.set_transformations(png::Transformations::normalize_to_color8());
+    let mut reader = dec.read_info().map_err(bad)?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    let channels = match reader.output_color_type().0 {
+        png::ColorType::Grayscale => 1,
+        png::ColorType::GrayscaleAlpha => 2,
+        png::ColorType::Rgb => 3,
+        png::ColorType::Rgba => 4,
+        png::ColorType::Indexed => {
+            return Err(DataError::Invalid(
+                "the PNG's palette could not be expanded".into(),
+            ))
+        }
+    };
+    let (ow, oh) = (w.div_ceil(k), h.div_ceil(k));
+    let mut out = RgbImage::new(ow, oh);
+    let mut sums = vec![0u32; ow as usize * 3];
+    let mut counts = vec![0u32; ow as usize];
+    let mut y = 0u32;
+    let flush = |sums: &mut Vec<u32>, counts: &mut Vec<u32>, out: &mut RgbImage, oy: u32| {
+        for ox in 0..ow as usize {
+            let n = counts[ox].max(1);
+            let px = [
+                ((sums[ox * 3] + n / 2) / n) as u8,
+                ((sums[ox * 3 + 1] + n / 2) / n) as u8,
+                ((sums[ox * 3 + 2] + n / 2) / n) as u8,
+            ];
+            out.put_pixel(ox as u32, oy, image::Rgb(px));
+        }
+        sums.iter_mut().for_each(|v| *v = 0);
+        counts.iter_mut().for_each(|v| *v = 0);
+    };
+    while let Some(row) = reader.next_row().map_err(bad)? {
+        let data = row.data();
+        if data.len() < w as usize * channels {
+            return Err(DataError::Invalid(
+                "a PNG row is shorter than the image".into(),
+            ));
+        }
+        for x in 0..w as usize {
+            let p = &data[x * channels..];
+            let (r, g, b) = match channels {
+                1 | 2 => (p[0], p[0], p[0]),
+                _ => (p[0], p[1], p[2]),
+            };
+            let ox = x / k as usize;
+            sums[ox * 3] += r as u32;
+            sums[ox * 3 + 1] += g as u32;
+            sums[ox * 3 + 2] += b as u32;
+            counts[ox] += 1;
+        }
+        y += 1;
+        if y > h {
+            return Err(DataError::Invalid(
+                "the PNG has more rows than it says".into(),
+            ));
+        }
+        if y % k == 0 || y == h {
+            flush(&mut sums, &mut counts, &mut out, (y - 1) / k);
+        }
+    }
+    if y != h {
+        return Err(DataError::Invalid(
+            "the image is corrupt or truncated: rows are missing".into(),
+        ));
+    }
+    Ok(out)
+}
+
+/// Each `k`x`k` block's mean (partial blocks at the right and bottom edges).
+fn box_reduce(img: &RgbImage, k: u32) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let (ow, oh) = (w.div_ceil(k), h.div_ceil(k));
+    RgbImage::from_fn(ow, oh, |ox, oy| {
+        let (x0, y0) = (ox * k, oy * k);
+        let (x1, y1) = ((x0 + k).min(w), (y0 + k).min(h));
+        let mut s = [0u32; 3];
+        for y in y0..y1 {
+            for x in x0..x1 {
+                let p = img.get_pixel(x, y).0;
+                s[0] += p[0] as u32;
+                s[1] += p[1] as u32;
+                s[2] += p[2] as u32;
+            }
+        }
+        let n = (x1 - x0) * (y1 - y0);
+        image::Rgb([
+            ((s[0] + n / 2) / n) as u8,
+            ((s[1] + n / 2) / n) as u8,
+            ((s[2] + n / 2) / n) as u8,
+        ])
     })
 }
 

@@ -41,10 +41,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    // Unique per process and call: two threads writing the same content-addressed file
+    // must not share a temp file.
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = dir.join(format!(".{name}.tmp-{}-{seq}", std::process::id()));
     let io = |e: std::io::Error| DataError::Io(format!("cannot write {}: {e}", path.display()));
     {
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        let mut o = std::fs::OpenOptions::new();
+        o.write(true).create_new(true);
+        // Readable by the owner only from the first byte (tokens, labels' images, models).
+        #[cfg(unix)]
+        std::os::unix::fs::OpenOptionsExt::mode(&mut o, 0o600);
+        let mut f = o.open(&tmp).map_err(io)?;
         f.write_all(bytes).map_err(io)?;
         f.sync_all().map_err(io)?;
     }

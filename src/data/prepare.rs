@@ -62,6 +62,29 @@ pub fn prepare(frame: &Frame, width: usize, height: usize) -> Prepared {
     }
 }
 
+/// The frame resized as [`prepare`] resizes it (colour by the same filter, depth by the same
+/// hole-aware rule), still a frame: [`prepare`] of the result at the same size gives exactly
+/// what it gives of the original. What the engine keeps of a needle image: its copy at the
+/// model's input size, not the full frame.
+pub fn resize_frame(frame: &Frame, width: usize, height: usize) -> Frame {
+    let (fw, fh) = (frame.width(), frame.height());
+    if (fw as usize, fh as usize) == (width, height) {
+        return frame.clone();
+    }
+    let rgb = imageops::resize(
+        &frame.rgb,
+        width as u32,
+        height as u32,
+        FilterType::Triangle,
+    );
+    let depth = frame
+        .depth
+        .as_ref()
+        .filter(|d| d.len() == (fw * fh) as usize)
+        .map(|d| resize_depth(d, fw as usize, fh as usize, width, height));
+    Frame { rgb, depth }
+}
+
 /// Nearest-neighbour resize that prefers a valid reading: averaging across a hole (0)
 /// would invent depths that no surface has.
 fn resize_depth(d: &[u16], fw: usize, fh: usize, w: usize, h: usize) -> Vec<u16> {
