@@ -10,13 +10,16 @@ use crate::data::import::{ImportItem, ItemResult};
 use crate::data::{sha256_hex, write_atomic, DataError, Frame};
 use crate::domain::{Circle, ClassId, ClassTable};
 use crate::store::{
-    ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError,
+    ImageRow, ImageSource, ImportCircle, LabelState, NewImage, Origin, Store, StoreError,
 };
 
 #[derive(Debug, thiserror::Error)]
 pub enum WorkspaceError {
     #[error("{0}")]
     Io(String),
+    /// Another process holds a lock on the home for what was asked (training, pruning).
+    #[error("{0}")]
+    Busy(String),
     #[error("{0}")]
     Data(#[from] DataError),
     #[error("{0}")]
@@ -41,6 +44,56 @@ pub struct RunLock {
     _file: std::fs::File,
 }
 
+/// A lock on the whole home for one task that must run once per home (the training job
+/// runner, the pruning of model files): held until dropped, released by the OS when the
+/// process ends however it ends.
+#[derive(Debug)]
+pub struct HomeLock {
+    _file: std::fs::File,
+}
+
+/// What a home lock guards: each is its own file in the home.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HomeTask {
+    /// Training (a `needle train`, or a front end's background job): one at a time.
+    Training,
+    /// Deleting old model files.
+    Pruning,
+}
+
+impl HomeTask {
+    fn file(self) -> &'static str {
+        match self {
+            HomeTask::Training => ".training.lock",
+            HomeTask::Pruning => ".pruning.lock",
+        }
+    }
+
+    fn doing(self) -> &'static str {
+        match self {
+            HomeTask::Training => "training",
+            HomeTask::Pruning => "pruning model files",
+        }
+    }
+}
+
+/// Creates a folder (and its missing parents) readable by its owner only; an existing one
+/// is left as it is.
+pub fn create_private_dir(path: &Path) -> std::io::Result<()> {
+    let mut b = std::fs::DirBuilder::new();
+    b.recursive(true);
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut b, 0o700);
+    b.create(path)
+}
+
+/// Makes a newly created folder entry durable: fsync of the folder that holds it.
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
 /// What an import did.
 #[derive(Debug, Default, Clone, serde::Serialize)]
 pub struct ImportSummary {
@@ -51,10 +104,35 @@ pub struct ImportSummary {
 }
 
 impl Workspace {
+    /// Opens (creating) the home: readable by its owner only (0700; an existing home that
+    /// others may read is narrowed to that), with its images, models and runs folders.
     pub fn open(root: &Path) -> Result<Self, WorkspaceError> {
         let ws = Self {
             root: root.to_path_buf(),
         };
+        create_private_dir(root).map_err(|e| {
+            WorkspaceError::Io(format!(
+                "cannot create the workspace folder {}: {e}",
+                root.display()
+            ))
+        })?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            if let Ok(m) = std::fs::metadata(root) {
+                if m.permissions().mode() & 0o077 != 0 {
+                    // The token, the labels and the models are the owner's alone.
+                    if let Err(e) =
+                        std::fs::set_permissions(root, std::fs::Permissions::from_mode(0o700))
+                    {
+                        tracing::warn!(
+                            "the home {} is readable by others and cannot be narrowed: {e}",
+                            root.display()
+                        );
+                    }
+                }
+            }
+        }
         for d in [ws.images_dir(), ws.models_dir(), ws.runs_dir()] {
             std::fs::create_dir_all(&d).map_err(|e| {
                 WorkspaceError::Io(format!(
@@ -115,6 +193,42 @@ impl Workspace {
         }
     }
 
+    /// Takes the home's lock for `task`, or says in one sentence which process holds it.
+    pub fn lock_home(&self, task: HomeTask) -> Result<HomeLock, WorkspaceError> {
+        use std::io::{Read, Seek, Write};
+        let path = self.root.join(task.file());
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .read(true)
+            .write(true)
+            .open(&path)
+            .map_err(|e| WorkspaceError::Io(format!("cannot open {}: {e}", path.display())))?;
+        match f.try_lock() {
+            Ok(()) => {
+                // Who holds it, for the next one's message.
+                let _ = f.set_len(0);
+                let _ = f.rewind();
+                let _ = write!(f, "{}", std::process::id());
+                Ok(HomeLock { _file: f })
+            }
+            Err(_) => {
+                let mut pid = String::new();
+                let _ = f.read_to_string(&mut pid);
+                let who = match pid.trim().parse::<u32>() {
+                    Ok(p) if p == std::process::id() => "this process".to_string(),
+                    Ok(p) => format!("another needle process (pid {p})"),
+                    Err(_) => "another needle process".to_string(),
+                };
+                Err(WorkspaceError::Busy(format!(
+                    "{who} is already {} on the home {}; wait for it to finish",
+                    task.doing(),
+                    self.root.display()
+                )))
+            }
+        }
+    }
+
     /// Marks every `running` run whose process is gone as `interrupted`; live runs (their
     /// lock held by another process) are left alone. Returns the runs marked.
     pub async fn recover_runs(
@@ -156,17 +270,25 @@ impl Workspace {
         let abs = self.root.join(&rel);
         if !abs.exists() {
             if let Some(p) = abs.parent() {
-                std::fs::create_dir_all(p).map_err(|e| {
-                    WorkspaceError::Io(format!("cannot create {}: {e}", p.display()))
-                })?;
+                if !p.exists() {
+                    std::fs::create_dir_all(p).map_err(|e| {
+                        WorkspaceError::Io(format!("cannot create {}: {e}", p.display()))
+                    })?;
+                    // The new folder's entry must survive a power cut before the file in
+                    // it (which `write_atomic` syncs) and the row naming it do.
+                    if let Some(up) = p.parent() {
+                        sync_dir(up);
+                    }
+                }
             }
             write_atomic(&abs, bytes)?;
         }
         Ok((sha, rel))
     }
 
-    /// Stores one item: its files, its image row and, when the image is new, its labels as
-    /// confirmed. Returns (created, labels written).
+    /// Stores one item: its files, then its image row and, when the image has no labels of
+    /// its own, its labels as confirmed, in one transaction. Returns (created, labels
+    /// written).
     pub async fn import_item(
         &self,
         store: &Store,
@@ -179,8 +301,19 @@ impl Workspace {
             Some(d) => Some(self.put_file(d, "png")?.1),
             None => None,
         };
-        let (row, created) = store
-            .put_image(
+        let circles: Vec<ImportCircle> = item
+            .objects
+            .iter()
+            .map(|o| ImportCircle {
+                class: o.class.clone(),
+                x: o.x as f64,
+                y: o.y as f64,
+                radius: o.radius as f64,
+            })
+            .collect();
+        // The image, its classes and its labels in one transaction.
+        let done = store
+            .import_image(
                 NewImage {
                     sha256: sha,
                     file,
@@ -190,32 +323,11 @@ impl Workspace {
                     depth_file,
                     source,
                 },
-                origin,
-            )
-            .await?;
-        if !created || item.objects.is_empty() {
-            return Ok((created, 0));
-        }
-        let mut circles = Vec::with_capacity(item.objects.len());
-        for o in &item.objects {
-            let class = store.ensure_class(&o.class, origin).await?;
-            circles.push(NewCircle {
-                class_id: class.id,
-                x: o.x as f64,
-                y: o.y as f64,
-                radius: o.radius as f64,
-            });
-        }
-        store
-            .save_frame_labels(
-                row.id,
-                row.labels_version,
                 &circles,
-                LabelState::Confirmed,
                 origin,
             )
             .await?;
-        Ok((true, circles.len()))
+        Ok((done.created, done.labels))
     }
 
     /// Imports every item; a bad file is a problem line, not a failure of the whole import.
@@ -235,7 +347,10 @@ impl Workspace {
                         s.imported += 1;
                         s.labels += n;
                     }
-                    Ok((false, _)) => s.duplicates += 1,
+                    Ok((false, n)) => {
+                        s.duplicates += 1;
+                        s.labels += n;
+                    }
                     Err(WorkspaceError::Store(e @ StoreError::Db(_))) => return Err(e.into()),
                     Err(e) => s.problems.push(format!("skipped {}: {e}", item.source)),
                 },
