@@ -190,6 +190,18 @@ impl Engine {
         self.gate_with(candidate_id, None, origin).await
     }
 
+    /// [`Engine::gate`] of a candidate trained with `expected` (its preset and channels,
+    /// as a training run knows them): what `needle train --promote gate` and the
+    /// background jobs call.
+    pub async fn gate_expecting(
+        &self,
+        candidate_id: i64,
+        expected: Option<ModelConfig>,
+        origin: Origin,
+    ) -> Result<GateDecision> {
+        self.gate_with(candidate_id, expected, origin).await
+    }
+
     pub(super) async fn gate_with(
         &self,
         candidate_id: i64,
@@ -212,6 +224,9 @@ impl Engine {
             }
         };
         let active = self.active();
+        // What the candidate is judged against; the promotion below happens only while
+        // the store's active model is still this one.
+        let judged_against = active.as_ref().and_then(|a| a.id);
         let expected = expected.or_else(|| active.as_ref().map(|a| a.model.config().clone()));
         if let Some(exp) = &expected {
             let got = cand.config();
@@ -373,8 +388,32 @@ impl Engine {
                     "margin": margin, "validation_frames": n }),
         )
         .await;
-        self.promote_loaded(candidate_id, cand, origin, &reason)
+        let promoted = self
+            .promote_loaded_if(candidate_id, cand, origin, &reason, Some(judged_against))
             .await?;
+        if promoted.is_none() {
+            let now = self.inner.store.active_model().await?.map(|m| m.id);
+            let reason = format!(
+                "not promoted: the active model changed from {} to {} while it was judged, \
+                 and that choice stands (it stays a candidate)",
+                judged_against.map_or("the bundled model".into(), |i| format!("model {i}")),
+                now.map_or("none".into(), |i| format!("model {i}")),
+            );
+            self.audit(
+                "gate.superseded",
+                origin,
+                &format!("model:{candidate_id}"),
+                json!({ "judged_against": judged_against, "active": now, "reason": reason }),
+            )
+            .await;
+            return Ok(GateDecision {
+                model_id: candidate_id,
+                promoted: false,
+                reason,
+                candidate_score: cand_score,
+                active_score,
+            });
+        }
         Ok(GateDecision {
             model_id: candidate_id,
             promoted: true,

@@ -20,7 +20,7 @@ use crate::train::{
     execute_run, prepare_new_run, prepare_resume, RunEnd, RunParams, TrainConfig, TrainData,
     TrainEvent, TrainSettings,
 };
-use crate::workspace::RunLock;
+use crate::workspace::{HomeLock, HomeTask, RunLock};
 
 /// How a job ended.
 #[derive(Debug, Clone, Serialize)]
@@ -80,8 +80,10 @@ impl Engine {
             .unwrap_or_else(|| self.inner.opts.default_preset.clone());
         let mut cfg = settings.config(&default_preset)?;
         cfg.split_seed = Some(self.inner.opts.validation_seed);
+        // One training per home, across processes (a scripted `needle train` included).
+        let home = self.inner.ws.lock_home(HomeTask::Training)?;
         let (run, lock) = prepare_new_run(&self.inner.ws, &self.inner.store, &cfg, origin).await?;
-        self.spawn_job(run.clone(), cfg, false, lock, origin)?;
+        self.spawn_job(run.clone(), cfg, false, (home, lock), origin)?;
         Ok(run)
     }
 
@@ -96,6 +98,7 @@ impl Engine {
         if let Some(id) = self.training_run() {
             return Err(EngineError::Busy(id));
         }
+        let home = self.inner.ws.lock_home(HomeTask::Training)?;
         let (run, cfg, lock) = prepare_resume(
             &self.inner.ws,
             &self.inner.store,
@@ -104,7 +107,7 @@ impl Engine {
             origin,
         )
         .await?;
-        self.spawn_job(run.clone(), cfg, true, lock, origin)?;
+        self.spawn_job(run.clone(), cfg, true, (home, lock), origin)?;
         Ok(run)
     }
 
@@ -158,7 +161,7 @@ impl Engine {
         run: RunRow,
         cfg: TrainConfig,
         resume: bool,
-        lock: RunLock,
+        lock: (HomeLock, RunLock),
         origin: Origin,
     ) -> Result<()> {
         let stop = Arc::new(AtomicBool::new(false));

@@ -217,6 +217,12 @@ pub enum EngineEvent {
         previous: Option<i64>,
         origin: Origin,
     },
+    /// Another process on the same home changed the store's active model; this one now
+    /// serves it too.
+    Followed {
+        model_id: i64,
+        previous: Option<i64>,
+    },
     Pruned {
         model_id: i64,
         file: String,
@@ -285,6 +291,10 @@ pub struct EngineOptions {
     pub threshold: f32,
     /// The preset a training job uses when none is given and no model is active.
     pub default_preset: String,
+    /// How often the engine looks whether another process changed the store (a promote
+    /// by a scripted `needle train`, a second server on the home), to follow its active
+    /// model and prototypes; `None`: never.
+    pub follow_every: Option<std::time::Duration>,
     #[doc(hidden)]
     pub crash_point: CrashPoint,
 }
@@ -300,6 +310,7 @@ impl Default for EngineOptions {
             max_validation_pairs: 64,
             threshold: 0.5,
             default_preset: "cpu".into(),
+            follow_every: Some(std::time::Duration::from_millis(500)),
             crash_point: CrashPoint::Never,
         }
     }
@@ -353,6 +364,15 @@ impl Engine {
     ) -> Result<Engine> {
         let ws = Workspace::open(home)?;
         let store = ws.store().await?;
+        // The baseline before anything is read: a change made by another process while this
+        // one opens is seen by the first poll.
+        let mut watch = match opts.follow_every {
+            Some(_) => Some(store.watch().await?),
+            None => None,
+        };
+        if let Some(w) = watch.as_mut() {
+            w.changed().await?;
+        }
         let interrupted = ws.recover_runs(&store).await?;
         let (events, _) = broadcast::channel(EVENT_CAPACITY);
         let engine = Engine {
@@ -372,8 +392,9 @@ impl Engine {
                 started: Instant::now(),
             }),
         };
-        engine.load_prototypes().await?;
+        // The model first: prototypes are kept at its input size.
         engine.choose_startup_model().await?;
+        engine.load_prototypes().await?;
         let active = engine.active();
         engine.emit(EngineEvent::Ready {
             model_id: active.as_ref().and_then(|m| m.id),
@@ -384,7 +405,34 @@ impl Engine {
             .inner
             .opening
             .store(false, std::sync::atomic::Ordering::SeqCst);
+        if let (Some(w), Some(every)) = (watch, engine.inner.opts.follow_every) {
+            engine.spawn_follower(w, every);
+        }
         Ok(engine)
+    }
+
+    /// Polls the store's watch; on a change, [`Engine::follow_store`]. The task holds the
+    /// engine weakly: it ends (and closes its connection) once the engine is dropped.
+    fn spawn_follower(&self, mut watch: crate::store::StoreWatch, every: std::time::Duration) {
+        let weak = Arc::downgrade(&self.inner);
+        self.inner.rt.spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tick.tick().await;
+                let Some(inner) = weak.upgrade() else { break };
+                let engine = Engine { inner };
+                match watch.changed().await {
+                    Ok(true) => {
+                        if let Err(e) = engine.follow_store().await {
+                            tracing::warn!("following the store's active model failed: {e}");
+                        }
+                    }
+                    Ok(false) => {}
+                    Err(e) => tracing::debug!("watching the store failed: {e}"),
+                }
+            }
+        });
     }
 
     pub fn workspace(&self) -> &Workspace {

@@ -1,8 +1,13 @@
-//! Prototypes: each class's needle image, as the engine holds it (decoded, by class id, in
-//! an immutable table behind a lock-free swap that a capture replaces), reading them at
-//! open, listing them, and capturing a new one (stored content-addressed, audit-logged).
-//! Their prototypes for a model (needle vectors) are computed on first use and cached per
-//! model ([`super::ModelHandle`]).
+//! Prototypes: each class's needle image, as the engine holds it (by class id, in an
+//! immutable table behind a lock-free swap that a capture replaces), reading them at open
+//! (and again when another process changed them), listing them, and capturing a new one
+//! (stored content-addressed, audit-logged). Their prototypes for a model (needle vectors)
+//! are computed on first use and cached per model ([`super::ModelHandle`]).
+//!
+//! Memory is bounded: the table keeps each needle at the active model's input size (what
+//! `infer` would reduce it to anyway, so its vector is the same), never the full frame, and
+//! holds at most [`MAX_PROTOTYPES`] classes. A model of another input size reads the stored
+//! file once when it first needs the vector.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -15,15 +20,32 @@ use super::{encode_frame, Engine, EngineError, EngineEvent, Result};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::Frame;
 use crate::infer::{crop_needle, CropBox};
-use crate::store::{ImageSource, NewImage, Origin};
+use crate::store::{ImageRow, ImageSource, NewImage, Origin};
 
-/// A class's needle image, decoded, as the engine holds it.
+/// At most this many classes have a prototype in the engine.
+pub const MAX_PROTOTYPES: usize = 512;
+
+/// Without a model, a needle is kept at most this large on its longer side.
+const KEEP_SIDE: u32 = 640;
+
+/// A class's needle image as the engine holds it: reduced to the model's input size.
 pub(super) struct Prototype {
     pub class_id: i64,
     pub class_name: String,
     pub image_id: i64,
     pub image_sha: String,
+    /// The stored image, to read the needle again at another model's size.
+    pub row: ImageRow,
+    /// The needle at the active model's input size when it was taken (or at most
+    /// [`KEEP_SIDE`] when no model was active).
     pub frame: Frame,
+}
+
+impl Prototype {
+    /// Whether `frame` is this needle as a model of input `size` prepares it.
+    pub(super) fn is_at(&self, size: (usize, usize)) -> bool {
+        (self.frame.width() as usize, self.frame.height() as usize) == size
+    }
 }
 
 /// A prototype as front ends list it.
@@ -90,17 +112,68 @@ impl Prototypes {
 }
 
 impl Engine {
-    /// Reads the classes' prototypes from the store (at open).
+    /// The size needles are kept at: the active model's input (None: no model).
+    fn keep_size(&self) -> Option<(usize, usize)> {
+        self.active().map(|a| {
+            let s = a.model.input_spec();
+            (s.width, s.height)
+        })
+    }
+
+    /// A needle reduced to what the engine keeps of it.
+    pub(super) fn keep_needle(frame: Frame, size: Option<(usize, usize)>) -> Frame {
+        match size {
+            Some((w, h)) => crate::data::prepare::resize_frame(&frame, w, h),
+            None if frame.width().max(frame.height()) > KEEP_SIDE => {
+                let k = frame.width().max(frame.height()) as f32 / KEEP_SIDE as f32;
+                let w = ((frame.width() as f32 / k).round() as usize).max(1);
+                let h = ((frame.height() as f32 / k).round() as usize).max(1);
+                crate::data::prepare::resize_frame(&frame, w, h)
+            }
+            None => frame,
+        }
+    }
+
+    /// Whether the store's prototypes are the ones in the table (same classes, same
+    /// images): false after another process captured one.
+    pub(super) async fn prototypes_current(&self) -> Result<bool> {
+        let table = self.inner.prototypes.snapshot();
+        let classes = self.inner.store.classes().await?;
+        let with: Vec<_> = classes
+            .iter()
+            .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
+            .collect();
+        Ok(with.len() == table.len()
+            && with
+                .iter()
+                .all(|(c, i)| table.get(c).is_some_and(|p| p.image_id == *i)))
+    }
+
+    /// Reads the classes' prototypes from the store (at open, and when another process
+    /// changed them).
     pub(super) async fn load_prototypes(&self) -> Result<()> {
+        let _w = self.inner.prototypes.write.lock().await;
         let mut table = HashMap::new();
+        let size = self.keep_size();
         for class in self.inner.store.classes().await? {
             let Some(image_id) = class.prototype_image_id else {
                 continue;
             };
+            if table.len() >= MAX_PROTOTYPES {
+                tracing::warn!(
+                    "more than {MAX_PROTOTYPES} classes have a prototype; class {} is left out",
+                    class.name
+                );
+                continue;
+            }
             let row = self.inner.store.image(image_id).await?;
             let sha = row.sha256.clone();
+            let read = row.clone();
             match self
-                .blocking(move |e| Ok(e.inner.ws.read_frame(&row, true)?))
+                .blocking(move |e| {
+                    let full = e.inner.ws.read_frame(&read, true)?;
+                    Ok(Self::keep_needle(full, size))
+                })
                 .await
             {
                 Ok(frame) => {
@@ -111,6 +184,7 @@ impl Engine {
                             class_name: class.name.clone(),
                             image_id,
                             image_sha: sha,
+                            row,
                             frame,
                         }),
                     );
@@ -152,20 +226,38 @@ impl Engine {
         image: PrototypeImage,
         origin: Origin,
     ) -> Result<PrototypeInfo> {
-        let (frame, rgb_bytes, ext, depth_bytes, crop) = self
+        {
+            let table = self.inner.prototypes.snapshot();
+            let known = self
+                .inner
+                .store
+                .class_by_name(class_name)
+                .await?
+                .is_some_and(|c| table.contains_key(&c.id));
+            if !known && table.len() >= MAX_PROTOTYPES {
+                return Err(EngineError::Invalid(format!(
+                    "at most {MAX_PROTOTYPES} classes can have a prototype"
+                )));
+            }
+        }
+        let size = self.keep_size();
+        let (frame, full, rgb_bytes, ext, depth_bytes, crop) = self
             .blocking(move |engine| match image {
                 PrototypeImage::Bytes(bytes) => {
                     let fmt = image_io::sniff(&bytes)?;
-                    let frame = Frame {
-                        rgb: image_io::decode(&bytes, &DecodeLimits::default())?.to_rgb8(),
-                        depth: None,
-                    };
+                    // Reduced while decoding: a large upload never sits in memory whole.
+                    let (rgb, full) = image_io::decode_rgb_within(
+                        &bytes,
+                        &DecodeLimits::default(),
+                        image_io::REDUCE_SIDE,
+                    )?;
+                    let frame = Frame { rgb, depth: None };
                     let ext = if fmt == image::ImageFormat::Jpeg {
                         "jpg"
                     } else {
                         "png"
                     };
-                    Ok((frame, bytes, ext, None, None))
+                    Ok((Self::keep_needle(frame, size), full, bytes, ext, None, None))
                 }
                 PrototypeImage::Frame { frame, crop } => {
                     let frame = match &crop {
@@ -176,7 +268,15 @@ impl Engine {
                         None => frame,
                     };
                     let (rgb, depth) = encode_frame(&frame)?;
-                    Ok((frame, rgb, "png", depth, crop))
+                    let full = (frame.width(), frame.height());
+                    Ok((
+                        Self::keep_needle(frame, size),
+                        full,
+                        rgb,
+                        "png",
+                        depth,
+                        crop,
+                    ))
                 }
             })
             .await?;
@@ -197,8 +297,8 @@ impl Engine {
                 NewImage {
                     sha256: sha.clone(),
                     file,
-                    width: frame.width(),
-                    height: frame.height(),
+                    width: full.0,
+                    height: full.1,
                     has_depth: depth_file.is_some(),
                     depth_file,
                     source,
@@ -226,6 +326,7 @@ impl Engine {
                     class_name: class.name.clone(),
                     image_id: row.id,
                     image_sha: sha,
+                    row: row.clone(),
                     frame,
                 }),
             );

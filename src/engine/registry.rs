@@ -22,6 +22,7 @@ use super::{unix_ms, CrashPoint, Engine, EngineError, EngineEvent, Result};
 use crate::infer::{self, Model};
 use crate::modelfile;
 use crate::store::{ModelRow, ModelState, Origin};
+use crate::workspace::HomeTask;
 
 /// The registry's state: the active model behind the swap, the swap counter and history,
 /// and the lock that serialises changes of the active model (so the store's order and the
@@ -100,7 +101,13 @@ impl ModelHandle {
     }
 
     /// The prototype of a class's needle image with this model: computed once, then cached.
-    pub(super) fn prototype(&self, proto: &Prototype) -> Result<infer::Prototype> {
+    /// The engine keeps needles at the active model's input size; a model of another size
+    /// computes its vector from the stored file (`reload`), once.
+    pub(super) fn prototype(
+        &self,
+        proto: &Prototype,
+        reload: impl FnOnce() -> Result<crate::data::Frame>,
+    ) -> Result<infer::Prototype> {
         if let Some(p) = self
             .prototypes
             .lock()
@@ -109,7 +116,12 @@ impl ModelHandle {
         {
             return Ok(p.clone());
         }
-        let p = self.model.prototype(&proto.frame, None)?;
+        let spec = self.model.input_spec();
+        let p = if proto.is_at((spec.width, spec.height)) {
+            self.model.prototype(&proto.frame, None)?
+        } else {
+            self.model.prototype(&reload()?, None)?
+        };
         let mut cache = self.prototypes.lock().unwrap_or_else(|p| p.into_inner());
         let p = cache
             .entry(proto.image_sha.clone())
@@ -178,7 +190,7 @@ impl Engine {
         self.promote_loaded(model_id, model, origin, reason).await
     }
 
-    /// Promote with the model already loaded (the gate's path: it loaded it to judge it).
+    /// Promote with the model already loaded.
     pub(super) async fn promote_loaded(
         &self,
         model_id: i64,
@@ -186,13 +198,45 @@ impl Engine {
         origin: Origin,
         reason: &str,
     ) -> Result<ModelRow> {
+        self.promote_loaded_if(model_id, model, origin, reason, None)
+            .await?
+            .ok_or_else(|| EngineError::Invalid("the active model changed meanwhile".into()))
+    }
+
+    /// Promote with the model already loaded, and with `expected_active: Some(x)` only
+    /// while the store's active model is still `x` (the gate's path: it judged the
+    /// candidate against `x`). Checked under the swap lock and inside the store's
+    /// transaction, so a promote by an operator (here or in another process) during the
+    /// gate's evaluation stands: `None`, nothing changed.
+    pub(super) async fn promote_loaded_if(
+        &self,
+        model_id: i64,
+        model: Model,
+        origin: Origin,
+        reason: &str,
+        expected_active: Option<Option<i64>>,
+    ) -> Result<Option<ModelRow>> {
         let _g = self.inner.models.swap_lock.lock().await;
         let previous = self.inner.store.active_model().await?.map(|m| m.id);
-        let row = self
-            .inner
-            .store
-            .promote(model_id, origin, Some(reason))
-            .await?;
+        let row = match expected_active {
+            Some(expected) => {
+                match self
+                    .inner
+                    .store
+                    .promote_if_active_is(model_id, expected, origin, Some(reason))
+                    .await?
+                {
+                    Some(row) => row,
+                    None => return Ok(None),
+                }
+            }
+            None => {
+                self.inner
+                    .store
+                    .promote(model_id, origin, Some(reason))
+                    .await?
+            }
+        };
         if self.inner.opts.crash_point == CrashPoint::AbortAfterStorePromote {
             std::process::abort();
         }
@@ -210,7 +254,46 @@ impl Engine {
             origin,
         });
         self.prune().await;
-        Ok(row)
+        Ok(Some(row))
+    }
+
+    /// Follows the store: when its active model is not the one this process serves (a
+    /// promote or rollback made by another process on the same home), loads it and swaps
+    /// it in; the classes' prototypes likewise. Called by the engine's watch on the store
+    /// (every [`super::EngineOptions::follow_every`]) when the store changed.
+    pub async fn follow_store(&self) -> Result<()> {
+        if !self.prototypes_current().await? {
+            self.load_prototypes().await?;
+        }
+        let Some(row) = self.inner.store.active_model().await? else {
+            // No stored model is active: what serves (the bundled model, or none) stays.
+            return Ok(());
+        };
+        if self.active_model_id() == Some(row.id) {
+            return Ok(());
+        }
+        let model = match self.load_row(&row).await {
+            Ok(m) => m,
+            Err(e) => {
+                self.load_failed(Some(row.id), &row.file, &e.to_string())
+                    .await;
+                return Ok(());
+            }
+        };
+        let _g = self.inner.models.swap_lock.lock().await;
+        // Loading took a while: swap only if that is still the store's choice.
+        let now = self.inner.store.active_model().await?.map(|m| m.id);
+        let previous = self.active_model_id();
+        if now != Some(row.id) || previous == Some(row.id) {
+            return Ok(());
+        }
+        self.swap_in(model, Some(row.id));
+        drop(_g);
+        self.emit(EngineEvent::Followed {
+            model_id: row.id,
+            previous,
+        });
+        Ok(())
     }
 
     /// Makes a previously active (retired) model active again: load, store, swap.
@@ -372,9 +455,19 @@ impl Engine {
     /// their file). Never a candidate (a gate may be judging it), never the serving model.
     /// Failures are logged, not raised.
     pub async fn prune(&self) {
+        // Once per home: a second process pruning at the same time could delete a file
+        // the first just decided to keep.
+        let lock = match self.inner.ws.lock_home(HomeTask::Pruning) {
+            Ok(l) => l,
+            Err(e) => {
+                tracing::info!("pruning skipped: {e}");
+                return;
+            }
+        };
         if let Err(e) = self.prune_inner().await {
             tracing::warn!("pruning old models failed: {e}");
         }
+        drop(lock);
     }
 
     async fn prune_inner(&self) -> Result<()> {

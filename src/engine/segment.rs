@@ -71,7 +71,8 @@ impl Engine {
         let input = handle.model.input(frame)?;
         let mut detections = Vec::with_capacity(chosen.len());
         for proto in chosen {
-            let p = handle.prototype(&proto)?;
+            let p =
+                handle.prototype(&proto, || Ok(self.inner.ws.read_frame(&proto.row, true)?))?;
             let answer = handle
                 .model
                 .answer(&input, &[&p], self.inner.opts.threshold)?
@@ -97,6 +98,39 @@ impl Engine {
             detections,
             elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
+    }
+
+    /// Whether [`Engine::segment`] of these classes can run now (a model is active, each
+    /// class has a prototype): what a request checks before it decodes its image.
+    pub fn can_segment(&self, class_ids: &[i64]) -> Result<()> {
+        self.active().ok_or(EngineError::NoModel)?;
+        self.inner.prototypes.chosen(class_ids)?;
+        Ok(())
+    }
+
+    /// [`Engine::segment_async`] of a frame reduced from an image of `full` size (see
+    /// `data::image_io::decode_rgb_within`): the answer in the full image's pixels.
+    pub async fn segment_reduced_async(
+        &self,
+        frame: Arc<Frame>,
+        full: (u32, u32),
+        class_ids: Vec<i64>,
+    ) -> Result<Segmentation> {
+        let (w, h) = (frame.width(), frame.height());
+        let mut seg = self.segment_async(frame, class_ids).await?;
+        if (w, h) != full && w > 0 && h > 0 {
+            let (sx, sy) = (full.0 as f32 / w as f32, full.1 as f32 / h as f32);
+            for d in &mut seg.detections {
+                for i in &mut d.instances {
+                    i.x = (i.x * sx).min(full.0 as f32);
+                    i.y = (i.y * sy).min(full.1 as f32);
+                    i.area *= sx * sy;
+                }
+            }
+            seg.width = full.0;
+            seg.height = full.1;
+        }
+        Ok(seg)
     }
 
     /// [`Engine::segment`] on the blocking pool.

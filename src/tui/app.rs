@@ -1424,6 +1424,14 @@ impl App {
                 self.info(format!("rolled back: model {model_id} is active"));
                 fx.push(Effect::LoadModels);
             }
+            EngineEvent::Followed { model_id, .. } => {
+                self.models.active = Some(model_id);
+                self.models.bundled = false;
+                self.info(format!(
+                    "model {model_id} is active (made so by another process on this home)"
+                ));
+                fx.push(Effect::LoadModels);
+            }
             EngineEvent::Pruned { .. } => {}
             EngineEvent::PrototypeCaptured { .. } => {
                 fx.push(Effect::LoadPrototypes);
