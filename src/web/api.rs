@@ -337,21 +337,47 @@ async fn read_fields(mut mp: Multipart) -> ApiResult<Upload> {
     Ok(up)
 }
 
-/// Decodes an uploaded image off the executor, at most `max_decodes` at once. Sizes are
-/// checked from the header before any pixel is decoded (`data::image_io`).
-async fn decode_upload(s: &AppState, bytes: Bytes) -> ApiResult<Frame> {
-    let _permit = s
-        .decodes
+/// A decode slot: held from before an image is decoded until the answer computed from it
+/// is done, so at most `max_decodes` decoded images (and their inference) are in memory.
+async fn decode_slot(s: &AppState) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
+    s.decodes
         .clone()
         .acquire_owned()
         .await
-        .map_err(ApiError::internal)?;
-    let rgb = tokio::task::spawn_blocking(move || {
-        image_io::decode(&bytes, &DecodeLimits::default()).map(|i| i.to_rgb8())
+        .map_err(ApiError::internal)
+}
+
+/// Room for an upload's body in memory: its size in MiB (the largest upload's when it does
+/// not say) from the server's upload budget, held until the request is done.
+async fn upload_room(
+    s: &AppState,
+    headers: &axum::http::HeaderMap,
+) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    let mib = declared
+        .map(|n| n.div_ceil(1 << 20))
+        .unwrap_or(u64::MAX)
+        .clamp(1, s.upload_budget_mib as u64) as u32;
+    s.uploads
+        .clone()
+        .acquire_many_owned(mib)
+        .await
+        .map_err(ApiError::internal)
+}
+
+/// Decodes an uploaded image off the executor, reduced while it decodes (at most
+/// `image_io::REDUCE_SIDE` per side); returns the frame and the full image's size. The
+/// caller holds a decode slot.
+async fn decode_upload(bytes: Bytes) -> ApiResult<(Frame, (u32, u32))> {
+    let (rgb, full) = tokio::task::spawn_blocking(move || {
+        image_io::decode_rgb_within(&bytes, &DecodeLimits::default(), image_io::REDUCE_SIDE)
     })
     .await
     .map_err(ApiError::internal)??;
-    Ok(Frame { rgb, depth: None })
+    Ok((Frame { rgb, depth: None }, full))
 }
 
 /// Checks an uploaded image's header (type and size) without decoding its pixels.
@@ -369,7 +395,12 @@ fn check_upload_header(bytes: &[u8]) -> ApiResult<()> {
     Ok(())
 }
 
-async fn upload_prototype(State(s): State<AppState>, mp: Multipart) -> ApiResult<Response> {
+async fn upload_prototype(
+    State(s): State<AppState>,
+    headers: axum::http::HeaderMap,
+    mp: Multipart,
+) -> ApiResult<Response> {
+    let _room = upload_room(&s, &headers).await?;
     let up = read_upload(&s, mp).await?;
     let name = up
         .text("class_name")
@@ -379,18 +410,11 @@ async fn upload_prototype(State(s): State<AppState>, mp: Multipart) -> ApiResult
         .to_string();
     let bytes = up
         .image
-        .clone()
         .ok_or_else(|| ApiError::bad_request("attach the image (field image)"))?;
     check_upload_header(&bytes)?;
-    // Decode once here (bounded, off the executor) so a bomb or corrupt file is refused
-    // before the engine stores anything.
-    decode_upload(&s, bytes.clone()).await?;
-    let _permit = s
-        .decodes
-        .clone()
-        .acquire_owned()
-        .await
-        .map_err(ApiError::internal)?;
+    // The engine decodes (reduced, bounded) before it stores anything, so a bomb or a
+    // corrupt file is refused first; the slot bounds how many decode at once.
+    let _slot = decode_slot(&s).await?;
     let info = s
         .engine
         .capture_prototype(&name, PrototypeImage::Bytes(bytes.to_vec()), Origin::Web)
@@ -473,7 +497,12 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
         .and_then(|v| v.to_str().ok())
         .unwrap_or("")
         .to_ascii_lowercase();
-    let (frame, class_ids, image_id) = if ty.starts_with("multipart/form-data") {
+    let room = if ty.starts_with("multipart/form-data") {
+        Some(upload_room(&s, req.headers()).await?)
+    } else {
+        None
+    };
+    let (frame, full, class_ids, image_id, slot) = if ty.starts_with("multipart/form-data") {
         let mp = Multipart::from_request(req, &s)
             .await
             .map_err(|e| ApiError::new(e.status(), e.body_text()))?;
@@ -486,25 +515,32 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
         let bytes = up
             .image
             .ok_or_else(|| ApiError::bad_request("attach the image (field image)"))?;
+        // Cheap refusals first: no model or no prototype costs no decode.
+        s.engine.can_segment(&ids)?;
         check_upload_header(&bytes)?;
-        (decode_upload(&s, bytes).await?, ids, None)
+        let slot = decode_slot(&s).await?;
+        let (frame, full) = decode_upload(bytes).await?;
+        (frame, full, ids, None, slot)
     } else {
         let ApiJson(body) = ApiJson::<SegmentJson>::from_request(req, &s).await?;
         let ids = classes_from(body.class_id, body.class_ids)?;
+        s.engine.can_segment(&ids)?;
         let row = s.engine.store().image(body.image_id).await?;
-        let _permit = s
-            .decodes
-            .clone()
-            .acquire_owned()
-            .await
-            .map_err(ApiError::internal)?;
+        let slot = decode_slot(&s).await?;
         let ws = s.engine.workspace().clone();
         let frame = tokio::task::spawn_blocking(move || ws.read_frame(&row, true))
             .await
             .map_err(ApiError::internal)??;
-        (frame, ids, Some(body.image_id))
+        let full = (frame.width(), frame.height());
+        (frame, full, ids, Some(body.image_id), slot)
     };
-    let seg = s.engine.segment_async(Arc::new(frame), class_ids).await?;
+    // The body's bytes are gone; the decoded frame stays until the answer is done.
+    drop(room);
+    let seg = s
+        .engine
+        .segment_reduced_async(Arc::new(frame), full, class_ids)
+        .await?;
+    drop(slot);
     let mut v = serde_json::to_value(&seg).map_err(ApiError::internal)?;
     v["image_id"] = json!(image_id);
     Ok(Json(v).into_response())

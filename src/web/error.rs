@@ -118,6 +118,7 @@ impl From<WorkspaceError> for ApiError {
             WorkspaceError::Store(e) => e.into(),
             WorkspaceError::Data(e) => e.into(),
             WorkspaceError::Io(m) => ApiError::internal(m),
+            WorkspaceError::Busy(m) => ApiError::new(StatusCode::CONFLICT, m),
         }
     }
 }

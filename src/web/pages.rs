@@ -3,16 +3,17 @@
 
 use askama::Template;
 use askama_web::WebTemplate;
-use axum::extract::{Path, State};
+use axum::extract::{FromRequest, Path, Request, State};
 use axum::http::header;
 use axum::response::{IntoResponse, Redirect, Response};
-use axum::routing::get;
+use axum::routing::{get, post};
 use axum::{Form, Router};
 use serde::Deserialize;
 
 use super::api::{class_list, ClassJson, FrameQuery};
+use super::conn::Peer;
 use super::error::{parse_id, ApiQuery};
-use super::security::login_cookie;
+use super::security::{session_clear_cookie, session_cookie, session_set_cookie};
 use super::{ApiError, AppState};
 use crate::store::{ImageOrder, LabelState};
 
@@ -25,7 +26,17 @@ pub fn routes() -> Router<AppState> {
         .route("/prototypes", get(prototypes))
         .route("/training", get(training))
         .route("/models", get(models))
-        .route("/login", get(login_form).post(login))
+        .route(
+            "/login",
+            get(login_form)
+                .post(login)
+                // A guessing script gets a burst of five tries, then one every three seconds.
+                .layer(super::security::login_limiter(
+                    5,
+                    std::time::Duration::from_secs(3),
+                )),
+        )
+        .route("/logout", post(logout))
 }
 
 /// One thumbnail of the frames page.
@@ -264,14 +275,32 @@ struct LoginForm {
     token: String,
 }
 
-async fn login(State(s): State<AppState>, Form(f): Form<LoginForm>) -> Response {
+/// The login form: the token, read within the body timeout, exchanged for a session.
+async fn login(State(s): State<AppState>, req: Request) -> Response {
     if !s.security.token_required() {
         return Redirect::to("/").into_response();
     }
+    let secure = s
+        .security
+        .is_https(req.headers(), req.extensions().get::<Peer>());
+    let f = match tokio::time::timeout(s.body_timeout, Form::<LoginForm>::from_request(req, &s))
+        .await
+    {
+        Ok(Ok(Form(f))) => f,
+        Ok(Err(e)) => {
+            return ApiError::new(e.status(), "the login form is not valid").into_response()
+        }
+        Err(_) => return super::error::body_timeout().into_response(),
+    };
     let token = f.token.trim();
     if s.security.token_matches(token) {
+        let id = match s.security.sessions.create() {
+            Ok(id) => id,
+            Err(e) => return e.into_response(),
+        };
         let mut r = Redirect::to("/frames").into_response();
-        if let Ok(v) = login_cookie(token).parse() {
+        let cookie = session_set_cookie(&id, s.security.sessions.ttl(), secure);
+        if let Ok(v) = cookie.parse() {
             r.headers_mut().insert(header::SET_COOKIE, v);
         }
         return r;
@@ -282,5 +311,20 @@ async fn login(State(s): State<AppState>, Form(f): Form<LoginForm>) -> Response 
     }
     .into_response();
     *r.status_mut() = axum::http::StatusCode::UNAUTHORIZED;
+    r
+}
+
+/// Ends the session of the request's cookie (if any) and clears the cookie.
+async fn logout(State(s): State<AppState>, req: Request) -> Response {
+    if let Some(id) = session_cookie(req.headers()) {
+        s.security.sessions.end(id);
+    }
+    let secure = s
+        .security
+        .is_https(req.headers(), req.extensions().get::<Peer>());
+    let mut r = Redirect::to("/login").into_response();
+    if let Ok(v) = session_clear_cookie(secure).parse() {
+        r.headers_mut().insert(header::SET_COOKIE, v);
+    }
     r
 }
