@@ -82,8 +82,12 @@ pub(super) fn run(home: &Path, a: AppArgs) -> Result<()> {
         Err(e) => return Err(e.into()),
     };
     let url = server.url();
-    if let Some(t) = server.token() {
-        tracing::info!("web page access token: {t}");
+    if server.token().is_some() {
+        // Never the token itself: logs are read by more people than the home is.
+        tracing::info!(
+            "the web page needs the access token in {}",
+            home.join(web::TOKEN_FILE).display()
+        );
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let serving = rt.spawn(server.run(async move {

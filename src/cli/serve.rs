@@ -25,6 +25,31 @@ pub struct ServeArgs {
     /// Further host names the server answers to (the machine's name on the network).
     #[arg(long, value_delimiter = ',')]
     pub allow_host: Vec<String>,
+    /// Require the access token on loopback too (the home's web-token file unless --token).
+    #[arg(long)]
+    pub require_token: bool,
+    /// The address browsers use when a proxy in front of needle terminates TLS, e.g.
+    /// https://needle.example: writes must come from this origin. Implies the token.
+    #[arg(long, value_name = "URL")]
+    pub public_url: Option<String>,
+    /// A proxy's address whose X-Forwarded-Proto is believed (repeat or comma-separate).
+    /// Implies the token.
+    #[arg(long, value_delimiter = ',', value_name = "IP")]
+    pub trusted_proxy: Vec<std::net::IpAddr>,
+    /// Speak TLS with this certificate chain (PEM; needs --tls-key), when needle is
+    /// reached without a proxy.
+    #[arg(long, value_name = "PEM", requires = "tls_key")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, value_name = "PEM", requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
+    /// At most this many open connections (more wait).
+    #[arg(long, default_value_t = 1024)]
+    pub max_connections: usize,
+    /// Seconds a client has to send a request's head (and between requests on an idle
+    /// connection) before the connection is closed.
+    #[arg(long, default_value_t = 10)]
+    pub header_timeout_s: u64,
 }
 
 pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
@@ -42,10 +67,28 @@ pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
             let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
             engine.start_camera(source, vec![])?;
         }
+        if a.max_connections == 0 || a.header_timeout_s == 0 {
+            bail!(BadInput(
+                "--max-connections and --header-timeout-s must be at least 1".into()
+            ));
+        }
+        let tls = match (&a.tls_cert, &a.tls_key) {
+            (Some(cert), Some(key)) => Some(web::TlsFiles {
+                cert: cert.clone(),
+                key: key.clone(),
+            }),
+            _ => None,
+        };
         let opts = ServeOptions {
             addr: a.addr,
             token: a.token.clone(),
+            require_token: a.require_token,
+            public_url: a.public_url.clone(),
+            trusted_proxies: a.trusted_proxy.clone(),
+            tls,
             max_upload_bytes: a.max_upload_mb * 1024 * 1024,
+            max_connections: a.max_connections,
+            header_timeout: std::time::Duration::from_secs(a.header_timeout_s),
             allowed_hosts: a.allow_host.clone(),
             ..ServeOptions::default()
         };
@@ -56,12 +99,13 @@ pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
             e => anyhow::Error::new(e),
         })?;
         println!("needle serves {}", server.url());
-        if let Some(t) = server.token() {
+        // Never the token itself: stdout ends up in service logs.
+        if server.token().is_some() {
             if a.token.is_some() {
                 println!("access token: the one given with --token / NEEDLE_TOKEN");
             } else {
                 println!(
-                    "access token: {t} (stored in {})",
+                    "access token: in {} (readable by you only)",
                     home.join(web::TOKEN_FILE).display()
                 );
             }

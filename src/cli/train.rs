@@ -19,7 +19,7 @@ use needle::train::{
     execute_run, prepare_new_run, prepare_resume, EvalHook, RunEnd, RunParams, TrainData,
     TrainError, TrainEvent, TrainSettings,
 };
-use needle::workspace::Workspace;
+use needle::workspace::{HomeTask, Workspace};
 
 use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Interrupted};
 
@@ -109,6 +109,12 @@ pub struct TrainArgs {
     /// paper's resolution.
     #[arg(long, value_name = "WxH")]
     pub input: Option<String>,
+    /// What happens to the trained model: gate (the default: the same gate as the app's
+    /// re-training, which promotes it only if it scores at least as well as the active
+    /// model on the store's validation fifth), always (make it active), never (leave it a
+    /// candidate).
+    #[arg(long, default_value = "gate", value_parser = ["gate", "always", "never"])]
+    pub promote: String,
     /// One JSON object per line on stdout instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -163,6 +169,9 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
 
 pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
     let ws = Workspace::open(home)?;
+    // One training per home (a running app's background job included): a second one says
+    // so in one line instead of racing it.
+    let _home_lock = ws.lock_home(HomeTask::Training)?;
     let rt = runtime()?;
     let store = rt.block_on(ws.store())?;
     rt.block_on(ws.recover_runs(&store))?;
@@ -339,23 +348,52 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
             ..
         } => (row, iterations, seconds),
     };
-    // A fresh workspace gets its first model active at once; later models wait for the
-    // gate (the engine's comparison against the active one).
-    let promoted = rt.block_on(async {
-        if store.active_model().await?.is_none() {
-            store
-                .promote(row.id, Origin::Cli, Some("first model of this workspace"))
-                .await?;
-            anyhow::Ok(true)
-        } else {
-            anyhow::Ok(false)
+    // The same gate as the app's re-training, unless asked otherwise; a running app on
+    // this home follows what the store decides within its poll interval.
+    let (state, reason) = match a.promote.as_str() {
+        "never" => (
+            "candidate",
+            "left a candidate (--promote never): promote it from the app, or with --promote always"
+                .to_string(),
+        ),
+        "always" => {
+            let why = "promoted by needle train --promote always";
+            rt.block_on(store.promote(row.id, Origin::Cli, Some(why)))?;
+            ("active", why.to_string())
         }
-    })?;
-    let state = if promoted { "active" } else { "candidate" };
+        _ => {
+            let expected = needle::model::preset::ModelConfig {
+                preset: cfg.preset.clone(),
+                channels: cfg.channels,
+            };
+            let d = rt.block_on(async {
+                let engine = needle::engine::Engine::open(
+                    home,
+                    needle::engine::EngineOptions {
+                        device: dev.clone(),
+                        follow_every: None,
+                        ..Default::default()
+                    },
+                )
+                .await?;
+                let d = engine
+                    .gate_expecting(row.id, Some(expected), Origin::Cli)
+                    .await?;
+                engine.store().close().await;
+                anyhow::Ok(d)
+            })?;
+            let state = if d.promoted { "active" } else { "candidate" };
+            let state = match rt.block_on(store.model(row.id)) {
+                Ok(r) => r.state.as_str(),
+                Err(_) => state,
+            };
+            (state, format!("gate: {}", d.reason))
+        }
+    };
     if json {
         println!(
             "{}",
-            serde_json::json!({"event": "model", "id": row.id, "file": row.file, "sha256": row.sha256, "state": state})
+            serde_json::json!({"event": "model", "id": row.id, "file": row.file, "sha256": row.sha256, "state": state, "promote": a.promote, "decision": reason})
         );
     } else {
         println!(
@@ -363,6 +401,7 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
             row.id,
             ws.root.join(&row.file).display()
         );
+        println!("{reason}");
     }
     Ok(())
 }
