@@ -555,4 +555,69 @@ mod tests {
         assert!(ws.path(&row.file).unwrap().exists());
         assert!(ws.path("../etc/passwd").is_err());
     }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn labels_of_a_dataset_reach_images_imported_before_without_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        write_dataset(&data);
+        let ws = Workspace::open(&tmp.path().join("home")).unwrap();
+        let store = ws.store().await.unwrap();
+        // The images first as a plain folder (no labels), then the dataset.
+        let items = read_dir(&data.join("rgb"), Format::Folder, &DecodeLimits::default()).unwrap();
+        let s = ws
+            .import(&store, items, ImageSource::Import, &mut |_| {})
+            .await
+            .unwrap();
+        assert_eq!((s.imported, s.labels), (2, 0));
+        let items = read_dir(&data, Format::Needle, &DecodeLimits::default()).unwrap();
+        let s = ws
+            .import(&store, items, ImageSource::Import, &mut |_| {})
+            .await
+            .unwrap();
+        assert_eq!((s.imported, s.duplicates, s.labels), (0, 2, 3));
+        let (_, frames) = ws.labeled_frames(&store, false).await.unwrap();
+        assert_eq!(frames.iter().map(|f| f.2.len()).sum::<usize>(), 3);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn the_home_is_private_and_its_locks_name_the_holder() {
+        use std::os::unix::fs::PermissionsExt;
+        let tmp = tempfile::tempdir().unwrap();
+        let home = tmp.path().join("home");
+        let ws = Workspace::open(&home).unwrap();
+        let mode = std::fs::metadata(&home).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o700, "{mode:o}");
+        // A home others could read is narrowed.
+        std::fs::set_permissions(&home, std::fs::Permissions::from_mode(0o755)).unwrap();
+        Workspace::open(&home).unwrap();
+        let mode = std::fs::metadata(&home).unwrap().permissions().mode();
+        assert_eq!(mode & 0o077, 0, "{mode:o}");
+        // Files written under it are the owner's only from the start.
+        let (_, rel) = ws.put_file(b"some bytes", "png").unwrap();
+        let mode = std::fs::metadata(home.join(rel))
+            .unwrap()
+            .permissions()
+            .mode();
+        assert_eq!(mode & 0o077, 0, "{mode:o}");
+        // One holder per task; the second is told who holds it.
+        let held = ws.lock_home(HomeTask::Training).unwrap();
+        let other = Workspace::open(&home).unwrap();
+        match other.lock_home(HomeTask::Training) {
+            Err(WorkspaceError::Busy(m)) => {
+                assert!(m.contains("already training"), "{m}");
+                assert!(
+                    m.contains(&std::process::id().to_string()) || m.contains("this process"),
+                    "{m}"
+                );
+                assert!(!m.contains('\n'));
+            }
+            other => panic!("{other:?}"),
+        }
+        // Pruning is its own lock.
+        let p = other.lock_home(HomeTask::Pruning).unwrap();
+        drop((held, p));
+        assert!(other.lock_home(HomeTask::Training).is_ok());
+    }
 }

@@ -376,6 +376,105 @@ mod tests {
         assert!(decode(&[0xFF, 0xD8, 0xFF, 0xE0], &l).is_err());
     }
 
+    fn encode(img: DynamicImage, fmt: ImageFormat) -> Vec<u8> {
+        let mut out = Vec::new();
+        img.write_to(&mut Cursor::new(&mut out), fmt).unwrap();
+        out
+    }
+
+    fn noise(w: u32, h: u32) -> RgbImage {
+        let mut s = 0x9e3779b9u32;
+        RgbImage::from_fn(w, h, |x, y| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            image::Rgb([(s & 0xff) as u8, (x % 256) as u8, (y % 256) as u8])
+        })
+    }
+
+    #[test]
+    fn a_reduced_decode_is_the_block_mean_of_the_full_one() {
+        let l = DecodeLimits::default();
+        let rgb = noise(301, 203);
+        let cases = [
+            DynamicImage::ImageRgb8(rgb.clone()),
+            DynamicImage::ImageRgba8(DynamicImage::ImageRgb8(rgb.clone()).to_rgba8()),
+            DynamicImage::ImageLuma8(DynamicImage::ImageRgb8(rgb.clone()).to_luma8()),
+            DynamicImage::ImageRgb16(DynamicImage::ImageRgb8(rgb.clone()).to_rgb16()),
+        ];
+        for img in cases {
+            let png = encode(img, ImageFormat::Png);
+            let full = decode(&png, &l).unwrap().to_rgb8();
+            for max_side in [301, 150, 100, 64] {
+                let (small, size) = decode_rgb_within(&png, &l, max_side).unwrap();
+                assert_eq!(size, (301, 203));
+                let k = 301u32.div_ceil(max_side);
+                let want = if k == 1 {
+                    full.clone()
+                } else {
+                    box_reduce(&full, k)
+                };
+                assert_eq!(small.dimensions(), want.dimensions(), "{max_side}");
+                assert!(
+                    small == want,
+                    "row-by-row differs from decode+reduce at {max_side}"
+                );
+                assert!(small.width().max(small.height()) <= max_side);
+            }
+        }
+        let jpeg = encode(DynamicImage::ImageRgb8(rgb), ImageFormat::Jpeg);
+        let full = decode(&jpeg, &l).unwrap().to_rgb8();
+        let (small, size) = decode_rgb_within(&jpeg, &l, 100).unwrap();
+        assert_eq!(size, (301, 203));
+        assert!(small == box_reduce(&full, 4));
+    }
+
+    #[test]
+    fn a_truncated_jpeg_is_refused_and_a_whole_one_is_not() {
+        let l = DecodeLimits::default();
+        let jpeg = encode(DynamicImage::ImageRgb8(noise(64, 48)), ImageFormat::Jpeg);
+        assert!(decode(&jpeg, &l).is_ok());
+        // Trailing bytes after the end marker are harmless.
+        let mut padded = jpeg.clone();
+        padded.extend_from_slice(&[0, 0, 0]);
+        assert!(decode(&padded, &l).is_ok());
+        for cut in [jpeg.len() - 2, jpeg.len() * 3 / 4, jpeg.len() / 2] {
+            match decode(&jpeg[..cut], &l) {
+                Err(DataError::Invalid(m)) => assert!(m.contains("truncated"), "{m}"),
+                other => panic!("a JPEG cut at {cut} of {}: {other:?}", jpeg.len()),
+            }
+        }
+    }
+
+    #[test]
+    fn a_decompression_bomb_is_too_large_and_a_broken_file_is_invalid() {
+        let l = DecodeLimits::default();
+        // A complete, valid 8192x6000 grey PNG (49 MP, 48 MB decoded: within the
+        // decoder's allocation limit, so only the 40 MP check refuses it) of a few kB.
+        let bomb = encode(
+            DynamicImage::ImageLuma8(image::GrayImage::new(8192, 6000)),
+            ImageFormat::Png,
+        );
+        assert!(bomb.len() < 200_000, "{}", bomb.len());
+        for r in [
+            decode(&bomb, &l).map(|_| ()),
+            decode_rgb_within(&bomb, &l, 512).map(|_| ()),
+        ] {
+            match r {
+                Err(DataError::TooLarge(m)) => assert!(m.contains("40 MP"), "{m}"),
+                other => panic!("the bomb: {other:?}"),
+            }
+        }
+        // The same header with its pixels cut off is broken, not large.
+        let small = encode(DynamicImage::ImageRgb8(noise(64, 48)), ImageFormat::Png);
+        for r in [
+            decode(&small[..small.len() / 2], &l).map(|_| ()),
+            decode_rgb_within(&small[..small.len() / 2], &l, 16).map(|_| ()),
+        ] {
+            assert!(matches!(r, Err(DataError::Invalid(_))), "{r:?}");
+        }
+    }
+
     #[test]
     fn oversized_dimensions_are_refused_before_decoding() {
         let l = DecodeLimits {
@@ -391,6 +490,6 @@ mod tests {
         bomb[16..20].copy_from_slice(&100_000u32.to_be_bytes());
         bomb[20..24].copy_from_slice(&100_000u32.to_be_bytes());
         let e = decode(&bomb, &DecodeLimits::default());
-        assert!(e.is_err());
+        assert!(matches!(e, Err(DataError::TooLarge(_))), "{e:?}");
     }
 }

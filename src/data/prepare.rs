@@ -134,6 +134,37 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_frame_kept_at_the_network_size_prepares_exactly_as_the_original() {
+        let rgb = RgbImage::from_fn(641, 479, |x, y| {
+            image::Rgb([
+                (x * 7 % 256) as u8,
+                (y * 3 % 256) as u8,
+                ((x ^ y) % 256) as u8,
+            ])
+        });
+        let depth: Vec<u16> = (0..641 * 479)
+            .map(|i| {
+                if i % 11 == 0 {
+                    0
+                } else {
+                    500 + (i % 300) as u16
+                }
+            })
+            .collect();
+        let frame = Frame {
+            rgb,
+            depth: Some(depth),
+        };
+        for (w, h) in [(256, 192), (128, 96), (700, 500)] {
+            let kept = resize_frame(&frame, w, h);
+            assert_eq!((kept.width() as usize, kept.height() as usize), (w, h));
+            let (a, b) = (prepare(&frame, w, h), prepare(&kept, w, h));
+            assert_eq!(a.rgb, b.rgb, "{w}x{h}");
+            assert_eq!(a.depth, b.depth, "{w}x{h}");
+        }
+    }
+
+    #[test]
     fn resizes_and_maps_points_both_ways() {
         let frame = Frame {
             rgb: RgbImage::from_pixel(640, 480, image::Rgb([1, 2, 3])),

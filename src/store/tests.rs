@@ -1254,3 +1254,182 @@ fn error_messages_are_one_sentence() {
     };
     assert_eq!(e.to_string(), "training run 4 does not exist");
 }
+
+fn import_circle(class: &str, x: f64, y: f64) -> ImportCircle {
+    ImportCircle {
+        class: class.into(),
+        x,
+        y,
+        radius: 20.0,
+    }
+}
+
+#[tokio::test]
+async fn an_import_is_one_transaction_and_reaches_an_unlabelled_image() {
+    let (_d, store) = fresh().await;
+    // A new image with its labels: image, classes and labels at once.
+    let a = store
+        .import_image(
+            new_image(1),
+            &[
+                import_circle("Axis", 10.0, 10.0),
+                import_circle("M20", 50.0, 40.0),
+            ],
+            Origin::Import,
+        )
+        .await
+        .unwrap();
+    assert!(a.created);
+    assert_eq!(a.labels, 2);
+    assert_eq!(a.row.label_state, LabelState::Confirmed);
+    assert_eq!(store.labels_for_image(a.row.id).await.unwrap().len(), 2);
+    // The same image without labels first (a plain folder), then with them (a dataset):
+    // the dataset's labels are not dropped.
+    let b = store
+        .import_image(new_image(2), &[], Origin::Import)
+        .await
+        .unwrap();
+    assert!(b.created && b.labels == 0);
+    let b2 = store
+        .import_image(
+            new_image(2),
+            &[import_circle("Axis", 5.0, 5.0)],
+            Origin::Import,
+        )
+        .await
+        .unwrap();
+    assert!(!b2.created);
+    assert_eq!(b2.labels, 1);
+    assert_eq!(b2.row.id, b.row.id);
+    assert_eq!(store.frame_labels(b.row.id).await.unwrap().labels.len(), 1);
+    // A person's labels are never replaced by a re-import.
+    let f = store.frame_labels(a.row.id).await.unwrap();
+    store
+        .save_frame_labels(
+            a.row.id,
+            f.labels_version,
+            &[circle(f.labels[0].class_id, 1.0, 1.0)],
+            LabelState::Confirmed,
+            Origin::Web,
+        )
+        .await
+        .unwrap();
+    let again = store
+        .import_image(
+            new_image(1),
+            &[import_circle("Axis", 9.0, 9.0)],
+            Origin::Import,
+        )
+        .await
+        .unwrap();
+    assert_eq!(again.labels, 0);
+    let now = store.frame_labels(a.row.id).await.unwrap();
+    assert_eq!(now.labels.len(), 1);
+    assert_eq!(now.labels[0].x, 1.0);
+    // A bad label refuses the whole item: no image row, no class is left behind.
+    let before = store.count_images().await.unwrap();
+    let classes = store.classes().await.unwrap().len();
+    let err = store
+        .import_image(
+            new_image(3),
+            &[import_circle("Gone", 5000.0, 5.0)],
+            Origin::Import,
+        )
+        .await
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Invalid(_)), "{err}");
+    assert_eq!(store.count_images().await.unwrap(), before);
+    assert_eq!(store.classes().await.unwrap().len(), classes);
+    assert!(store.class_by_name("Gone").await.unwrap().is_none());
+}
+
+#[tokio::test]
+async fn a_conditional_promote_never_undoes_another_choice() {
+    let (_d, store) = fresh().await;
+    let a = store.register_model(new_model(1, None)).await.unwrap().id;
+    let b = store.register_model(new_model(2, None)).await.unwrap().id;
+    let c = store.register_model(new_model(3, None)).await.unwrap().id;
+    // Nothing active yet: "expected none" holds.
+    let r = store
+        .promote_if_active_is(a, None, Origin::Engine, Some("first"))
+        .await
+        .unwrap();
+    assert_eq!(r.map(|r| r.id), Some(a));
+    // Someone else makes b active; a promote of c expecting a changes nothing.
+    store
+        .promote(b, Origin::Web, Some("operator"))
+        .await
+        .unwrap();
+    let r = store
+        .promote_if_active_is(c, Some(a), Origin::Engine, Some("gate"))
+        .await
+        .unwrap();
+    assert!(r.is_none());
+    assert_eq!(store.active_model().await.unwrap().unwrap().id, b);
+    assert_eq!(store.model(c).await.unwrap().state, ModelState::Candidate);
+    let r = store
+        .promote_if_active_is(c, Some(b), Origin::Engine, Some("gate"))
+        .await
+        .unwrap();
+    assert_eq!(r.map(|r| r.id), Some(c));
+}
+
+#[tokio::test]
+async fn a_watch_sees_what_other_connections_commit() {
+    let (d, store) = fresh().await;
+    let mut w = store.watch().await.unwrap();
+    assert!(
+        !w.changed().await.unwrap(),
+        "the first look is the baseline"
+    );
+    assert!(!w.changed().await.unwrap());
+    store.ensure_class("Axis", Origin::Cli).await.unwrap();
+    assert!(w.changed().await.unwrap());
+    assert!(!w.changed().await.unwrap());
+    // Another process's store on the same file.
+    let other = Store::open(&d.path().join("needle.db")).await.unwrap();
+    other.ensure_class("M20", Origin::Cli).await.unwrap();
+    assert!(w.changed().await.unwrap());
+    // A read is no change.
+    other.classes().await.unwrap();
+    assert!(!w.changed().await.unwrap());
+}
+
+#[tokio::test]
+async fn bidi_controls_are_refused_in_names() {
+    let (_d, store) = fresh().await;
+    for name in [
+        "Axis\u{202E}",
+        "\u{2066}M20\u{2069}",
+        "a\u{200F}b",
+        "x\u{061C}",
+    ] {
+        let e = store.ensure_class(name, Origin::Cli).await.unwrap_err();
+        assert!(e.to_string().contains("bidirectional"), "{e}");
+    }
+    // Other non-ASCII letters are fine.
+    store
+        .ensure_class("Schraube Ø8 – lang", Origin::Cli)
+        .await
+        .unwrap();
+}
+
+#[cfg(unix)]
+#[tokio::test]
+async fn the_database_is_readable_by_its_owner_only() {
+    use std::os::unix::fs::PermissionsExt;
+    let (d, store) = fresh().await;
+    store.ensure_class("Axis", Origin::Cli).await.unwrap();
+    for f in ["needle.db", "needle.db-wal", "needle.db-shm"] {
+        let p = d.path().join(f);
+        let mode = std::fs::metadata(&p).unwrap().permissions().mode();
+        assert_eq!(mode & 0o077, 0, "{f} is {mode:o}");
+    }
+    // An existing database that others could read is narrowed when it is opened.
+    store.close().await;
+    let p = d.path().join("needle.db");
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let _s = Store::open(&p).await.unwrap();
+    let mode = std::fs::metadata(&p).unwrap().permissions().mode();
+    assert_eq!(mode & 0o077, 0, "{mode:o}");
+}

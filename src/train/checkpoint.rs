@@ -142,3 +142,148 @@ pub fn prune(dir: &Path, keep: usize) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta(iteration: u64) -> CheckpointMeta {
+        CheckpointMeta {
+            iteration,
+            config: crate::train::TrainSettings::default()
+                .config("tiny")
+                .unwrap(),
+            classes: vec!["Axis".into()],
+            rng: Rng::new(iteration),
+            loss_stats: LossStats::new(),
+            adam_step: iteration,
+            weights_file: String::new(),
+            weights_sha256: String::new(),
+            adam_file: String::new(),
+            adam_sha256: String::new(),
+            last_losses: [Some(0.5), None, None, None],
+            seconds: iteration as f64,
+        }
+    }
+
+    fn weights(iteration: u64) -> Vec<u8> {
+        format!("weights of iteration {iteration}").into_bytes()
+    }
+
+    fn save_at(dir: &Path, iteration: u64) {
+        save(dir, meta(iteration), &weights(iteration), b"adam moments").unwrap();
+    }
+
+    fn newest(dir: &Path) -> (Option<u64>, Vec<String>) {
+        let (l, skipped) = latest(dir).unwrap();
+        if let Some(l) = &l {
+            assert_eq!(l.weights, weights(l.meta.iteration));
+            assert_eq!(l.adam, b"adam moments");
+        }
+        (l.map(|l| l.meta.iteration), skipped)
+    }
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn a_corrupt_newest_checkpoint_falls_back_to_the_one_before() {
+        let tmp = tempfile::tempdir().unwrap();
+        save_at(tmp.path(), 3);
+        save_at(tmp.path(), 6);
+        assert_eq!(newest(tmp.path()).0, Some(6));
+        // A disk flips the newest weights: its sha no longer matches.
+        std::fs::write(
+            tmp.path().join("ckpt-000006.safetensors"),
+            b"weights of iteratioN 6",
+        )
+        .unwrap();
+        let (it, skipped) = newest(tmp.path());
+        assert_eq!(it, Some(3));
+        assert_eq!(skipped.len(), 1);
+        assert!(skipped[0].contains("corrupt"), "{skipped:?}");
+        // A sidecar that is not JSON is skipped too; nothing usable is no checkpoint.
+        std::fs::write(tmp.path().join("ckpt-000003.json"), b"{").unwrap();
+        let (it, skipped) = newest(tmp.path());
+        assert_eq!(it, None);
+        assert_eq!(skipped.len(), 2);
+    }
+
+    /// A process killed at any point of `save` (each file goes temp, fsync, rename; the
+    /// sidecar last) leaves the previous checkpoint as the newest one, until the sidecar's
+    /// rename; `prune` clears the temp file the kill left.
+    #[test]
+    fn a_kill_in_the_middle_of_a_save_leaves_the_previous_checkpoint() {
+        let partial = |dir: &Path, name: &str| {
+            std::fs::write(dir.join(format!(".{name}.tmp-4242-0")), b"half of it").unwrap();
+        };
+        // The states a kill can leave behind, in the order `save` makes them.
+        type Step = fn(&Path);
+        let states: [(&str, Step); 5] = [
+            ("the weights' temp file half written", |d| {
+                std::fs::write(d.join(".ckpt-000009.safetensors.tmp-4242-0"), b"half").unwrap()
+            }),
+            ("the weights renamed", |d| {
+                std::fs::write(d.join("ckpt-000009.safetensors"), weights(9)).unwrap()
+            }),
+            ("the moments' temp file half written", |d| {
+                std::fs::write(d.join(".ckpt-000009.adam.safetensors.tmp-4242-0"), b"ha").unwrap()
+            }),
+            ("the moments renamed", |d| {
+                std::fs::write(d.join("ckpt-000009.adam.safetensors"), b"adam moments").unwrap()
+            }),
+            ("the sidecar's temp file half written", |d| {
+                std::fs::write(d.join(".ckpt-000009.json.tmp-4242-0"), b"{\"iterat").unwrap()
+            }),
+        ];
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
+        save_at(dir, 6);
+        for (what, step) in states {
+            step(dir);
+            assert_eq!(newest(dir).0, Some(6), "killed with {what}");
+        }
+        partial(dir, "ckpt-000012.safetensors");
+        prune(dir, 2);
+        assert!(
+            names(dir).iter().all(|n| !n.contains(".tmp-")),
+            "{:?}",
+            names(dir)
+        );
+        // The complete save that follows is the newest.
+        save_at(dir, 9);
+        assert_eq!(newest(dir).0, Some(9));
+    }
+
+    #[test]
+    fn prune_keeps_the_newest_and_removes_all_three_files_of_the_rest() {
+        let tmp = tempfile::tempdir().unwrap();
+        for it in [2, 4, 6, 8] {
+            save_at(tmp.path(), it);
+        }
+        prune(tmp.path(), 2);
+        assert_eq!(
+            names(tmp.path()),
+            vec![
+                "ckpt-000006.adam.safetensors",
+                "ckpt-000006.json",
+                "ckpt-000006.safetensors",
+                "ckpt-000008.adam.safetensors",
+                "ckpt-000008.json",
+                "ckpt-000008.safetensors",
+            ]
+        );
+        assert_eq!(newest(tmp.path()).0, Some(8));
+        // Keep 0 still keeps one: a run always has a checkpoint to resume from.
+        prune(tmp.path(), 0);
+        assert_eq!(newest(tmp.path()).0, Some(8));
+        assert_eq!(names(tmp.path()).len(), 3);
+    }
+}
