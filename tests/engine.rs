@@ -457,28 +457,41 @@ fn the_camera_folder_never_yields_a_half_written_file() {
     let mut src = FolderSource::new(&dir, Duration::from_millis(10)).unwrap();
     let (bytes, img) = noisy_png(1);
     assert!(bytes.len() > 20_000, "{}", bytes.len());
+    // The writer and the reader in lock step, by channels: after each chunk is on disk
+    // (the size then stable for as long as the reader looks), the reader polls several
+    // times and must find nothing until the last chunk is written.
+    let (wrote, wrote_rx) = std::sync::mpsc::channel::<bool>();
+    let (polled, polled_rx) = std::sync::mpsc::channel::<()>();
     let writer = {
         let (dir, bytes) = (dir.clone(), bytes.clone());
         std::thread::spawn(move || {
             let mut f = std::fs::File::create(dir.join("slow.png")).unwrap();
-            for chunk in bytes.chunks(bytes.len() / 8 + 1) {
+            let chunks: Vec<&[u8]> = bytes.chunks(bytes.len() / 8 + 1).collect();
+            for (i, chunk) in chunks.iter().enumerate() {
                 f.write_all(chunk).unwrap();
                 f.flush().unwrap();
-                // Longer than two polls: the size is stable mid-file, and the file must
-                // still not be read before it is complete.
-                std::thread::sleep(Duration::from_millis(35));
+                wrote.send(i + 1 == chunks.len()).unwrap();
+                polled_rx.recv().unwrap();
             }
         })
     };
     let mut got = Vec::new();
-    let t = Instant::now();
-    while t.elapsed() < Duration::from_millis(700) {
-        if let Some(f) = src.latest().unwrap() {
-            got.push(f);
+    while let Ok(last) = wrote_rx.recv() {
+        // More polls than the source needs to call a size stable.
+        for _ in 0..4 {
+            if let Some(f) = src.latest().unwrap() {
+                got.push((last, f));
+            }
         }
-        std::thread::sleep(Duration::from_millis(10));
+        polled.send(()).unwrap();
     }
     writer.join().unwrap();
+    assert!(
+        got.iter().all(|(last, _)| *last),
+        "read before it was complete: {:?}",
+        got.iter().map(|(_, f)| &f.id).collect::<Vec<_>>()
+    );
+    let got: Vec<_> = got.into_iter().map(|(_, f)| f).collect();
     assert_eq!(
         got.len(),
         1,
@@ -546,28 +559,74 @@ async fn the_live_loop_segments_the_latest_frame_and_drops_stale_ones() {
     let a = add_model(&e, 1).await;
     e.promote(a, Origin::Tui, "live").await.unwrap();
     prototype(&e).await;
-    let fast = SynthSource::new(
-        SynthConfig {
+    // A camera far faster than inference: a new frame every 50 us, numbered.
+    let burst = Burst {
+        n: 0,
+        frame: Arc::new(scene_frame(3)),
+    };
+    let live = e.start_live(Box::new(burst), Vec::new()).unwrap();
+    let mut rx = live.results();
+    let mut ids: Vec<u64> = Vec::new();
+    while ids.len() < 5 {
+        rx.changed().await.unwrap();
+        let r = rx.borrow().clone().unwrap();
+        let s = r.result.as_ref().unwrap();
+        assert_eq!(s.model_id, Some(a));
+        ids.push(r.frame_id.parse().unwrap());
+    }
+    let st = live.stop();
+    // Every answer is for a newer frame than the one before, and frames in between were
+    // dropped (replaced in the one-slot mailbox), never queued.
+    assert!(ids.windows(2).all(|w| w[1] > w[0]), "{ids:?}");
+    assert!(
+        ids.windows(2).any(|w| w[1] > w[0] + 1),
+        "no frame was skipped: {ids:?}"
+    );
+    assert!(st.frames_dropped > 0, "{st:?}");
+    assert!(st.frames_done >= 5, "{st:?}");
+    // Each frame that came in was done, dropped, or is the one or two still in flight.
+    let accounted = st.frames_done + st.frames_dropped;
+    assert!(
+        accounted <= st.frames_in && st.frames_in <= accounted + 2,
+        "{st:?}"
+    );
+}
+
+/// A camera that always has a newer frame: frame ids count 1, 2, ...
+struct Burst {
+    n: u64,
+    frame: Arc<Frame>,
+}
+
+impl FrameSource for Burst {
+    fn latest(&mut self) -> needle::engine::Result<Option<needle::engine::SourceFrame>> {
+        self.n += 1;
+        Ok(Some(needle::engine::SourceFrame {
+            id: self.n.to_string(),
+            frame: self.frame.clone(),
+        }))
+    }
+    fn interval(&self) -> Duration {
+        Duration::from_micros(50)
+    }
+    fn describe(&self) -> String {
+        "a burst".into()
+    }
+}
+
+fn scene_frame(index: u64) -> Frame {
+    let s = render_scene(
+        &SynthConfig {
             width: 160,
             height: 120,
             needle_share: 0.0,
             depth: false,
         },
         3,
-        200.0,
+        index,
     );
-    let live = e.start_live(Box::new(fast), Vec::new()).unwrap();
-    let mut rx = live.results();
-    let mut seen = 0;
-    while seen < 5 {
-        rx.changed().await.unwrap();
-        let r = rx.borrow().clone().unwrap();
-        let s = r.result.as_ref().unwrap();
-        assert_eq!(s.model_id, Some(a));
-        seen += 1;
+    Frame {
+        rgb: s.rgb,
+        depth: None,
     }
-    let st = live.stats();
-    assert!(st.frames_done >= 5);
-    assert!(st.frames_in >= st.frames_done);
-    live.stop();
 }

@@ -125,9 +125,10 @@ impl LiveHandle {
         &self.describe
     }
 
-    /// Stops both threads and waits for them.
-    pub fn stop(mut self) {
+    /// Stops both threads, waits for them, and returns the final counters.
+    pub fn stop(mut self) -> LiveStats {
         self.halt();
+        self.stats()
     }
 
     fn halt(&mut self) {

@@ -45,6 +45,8 @@ pub mod source;
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_shared_home;
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -222,6 +224,10 @@ pub enum EngineEvent {
     Followed {
         model_id: i64,
         previous: Option<i64>,
+    },
+    /// Another process changed the classes' prototypes; this one read them again.
+    PrototypesReloaded {
+        classes: usize,
     },
     Pruned {
         model_id: i64,

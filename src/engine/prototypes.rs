@@ -68,6 +68,9 @@ pub enum PrototypeImage {
 pub(super) struct Prototypes {
     table: ArcSwap<HashMap<i64, Arc<Prototype>>>,
     write: tokio::sync::Mutex<()>,
+    /// The store's (class, prototype image) pairs the table was made from, those that did
+    /// not load included: what "the store changed them" is compared with.
+    seen: std::sync::Mutex<Vec<(i64, i64)>>,
 }
 
 impl Prototypes {
@@ -75,7 +78,20 @@ impl Prototypes {
         Self {
             table: ArcSwap::from_pointee(HashMap::new()),
             write: tokio::sync::Mutex::new(()),
+            seen: std::sync::Mutex::new(Vec::new()),
         }
+    }
+
+    fn set_seen(&self, mut pairs: Vec<(i64, i64)>) {
+        pairs.sort_unstable();
+        *self.seen.lock().unwrap_or_else(|p| p.into_inner()) = pairs;
+    }
+
+    fn note_seen(&self, class_id: i64, image_id: i64) {
+        let mut s = self.seen.lock().unwrap_or_else(|p| p.into_inner());
+        s.retain(|(c, _)| *c != class_id);
+        s.push((class_id, image_id));
+        s.sort_unstable();
     }
 
     /// The table now (one atomic load).
@@ -137,16 +153,22 @@ impl Engine {
     /// Whether the store's prototypes are the ones in the table (same classes, same
     /// images): false after another process captured one.
     pub(super) async fn prototypes_current(&self) -> Result<bool> {
-        let table = self.inner.prototypes.snapshot();
-        let classes = self.inner.store.classes().await?;
-        let with: Vec<_> = classes
+        let mut with: Vec<(i64, i64)> = self
+            .inner
+            .store
+            .classes()
+            .await?
             .iter()
             .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
             .collect();
-        Ok(with.len() == table.len()
-            && with
-                .iter()
-                .all(|(c, i)| table.get(c).is_some_and(|p| p.image_id == *i)))
+        with.sort_unstable();
+        let seen = self
+            .inner
+            .prototypes
+            .seen
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        Ok(*seen == with)
     }
 
     /// Reads the classes' prototypes from the store (at open, and when another process
@@ -155,7 +177,14 @@ impl Engine {
         let _w = self.inner.prototypes.write.lock().await;
         let mut table = HashMap::new();
         let size = self.keep_size();
-        for class in self.inner.store.classes().await? {
+        let classes = self.inner.store.classes().await?;
+        self.inner.prototypes.set_seen(
+            classes
+                .iter()
+                .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
+                .collect(),
+        );
+        for class in classes {
             let Some(image_id) = class.prototype_image_id else {
                 continue;
             };
@@ -282,6 +311,8 @@ impl Engine {
             .await?;
         let ws = &self.inner.ws;
         let store = &self.inner.store;
+        // The name is checked (and the class made) before anything is stored for it.
+        let class = store.ensure_class(class_name, origin).await?;
         let (sha, file) = ws.put_file(&rgb_bytes, ext)?;
         let depth_file = match &depth_bytes {
             Some(d) => Some(ws.put_file(d, "png")?.1),
@@ -306,7 +337,6 @@ impl Engine {
                 origin,
             )
             .await?;
-        let class = store.ensure_class(class_name, origin).await?;
         let class = store.set_prototype(class.id, row.id, origin).await?;
         self.audit(
             "prototype.capture",
@@ -331,6 +361,7 @@ impl Engine {
                 }),
             );
             self.inner.prototypes.table.store(Arc::new(table));
+            self.inner.prototypes.note_seen(class.id, row.id);
         }
         self.emit(EngineEvent::PrototypeCaptured {
             class_id: class.id,

@@ -32,6 +32,9 @@ pub(super) struct Registry {
     generation: AtomicU64,
     history: Mutex<Vec<ActiveRecord>>,
     swap_lock: tokio::sync::Mutex<()>,
+    /// The store's active model that this process could not load when following it: not
+    /// tried again (nor reported again) until the store names another.
+    follow_failed: Mutex<Option<i64>>,
 }
 
 impl Registry {
@@ -41,6 +44,7 @@ impl Registry {
             generation: AtomicU64::new(0),
             history: Mutex::new(Vec::new()),
             swap_lock: tokio::sync::Mutex::new(()),
+            follow_failed: Mutex::new(None),
         }
     }
 
@@ -264,6 +268,9 @@ impl Engine {
     pub async fn follow_store(&self) -> Result<()> {
         if !self.prototypes_current().await? {
             self.load_prototypes().await?;
+            self.emit(EngineEvent::PrototypesReloaded {
+                classes: self.inner.prototypes.snapshot().len(),
+            });
         }
         let Some(row) = self.inner.store.active_model().await? else {
             // No stored model is active: what serves (the bundled model, or none) stays.
@@ -272,9 +279,29 @@ impl Engine {
         if self.active_model_id() == Some(row.id) {
             return Ok(());
         }
+        {
+            let mut failed = self
+                .inner
+                .models
+                .follow_failed
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            if *failed == Some(row.id) {
+                // Reported once; the report itself is a store change, so retrying on every
+                // change would never end.
+                return Ok(());
+            }
+            *failed = None;
+        }
         let model = match self.load_row(&row).await {
             Ok(m) => m,
             Err(e) => {
+                *self
+                    .inner
+                    .models
+                    .follow_failed
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner()) = Some(row.id);
                 self.load_failed(Some(row.id), &row.file, &e.to_string())
                     .await;
                 return Ok(());

@@ -3,7 +3,6 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
@@ -67,7 +66,7 @@ fn write_model_trained(
     modelfile::write(dir, &bytes, card).unwrap()
 }
 
-fn opts() -> EngineOptions {
+pub(super) fn opts() -> EngineOptions {
     EngineOptions {
         bundled_model: crate::infer::BundledModel::Off,
         default_preset: "tiny".into(),
@@ -121,7 +120,7 @@ fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/fixture")
 }
 
-async fn import_fixture(e: &Engine) {
+pub(super) async fn import_fixture(e: &Engine) {
     let items = read_dir(&fixture(), Format::Needle, &DecodeLimits::default()).unwrap();
     let s = e
         .workspace()
@@ -131,7 +130,7 @@ async fn import_fixture(e: &Engine) {
     assert_eq!(s.imported, 30);
 }
 
-fn scene(index: u64) -> crate::data::Frame {
+pub(super) fn scene(index: u64) -> crate::data::Frame {
     let cfg = SynthConfig {
         width: 160,
         height: 120,
@@ -145,7 +144,7 @@ fn scene(index: u64) -> crate::data::Frame {
     }
 }
 
-fn drain(rx: &mut tokio::sync::broadcast::Receiver<EngineEvent>) -> Vec<EngineEvent> {
+pub(super) fn drain(rx: &mut tokio::sync::broadcast::Receiver<EngineEvent>) -> Vec<EngineEvent> {
     let mut v = Vec::new();
     while let Ok(e) = rx.try_recv() {
         v.push(e);
@@ -475,7 +474,7 @@ async fn the_gate_rejects_worse_nan_and_wrong_shape_models_and_keeps_the_active_
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn rollback_restores_the_previous_model_quickly_and_old_files_are_pruned() {
+async fn rollback_restores_the_previous_model_and_old_files_are_pruned() {
     let tmp = tempfile::tempdir().unwrap();
     let e = Engine::open(
         tmp.path(),
@@ -493,9 +492,8 @@ async fn rollback_restores_the_previous_model_quickly_and_old_files_are_pruned()
         ids.push(id);
     }
     assert_eq!(e.active_model_id(), Some(ids[4]));
-    let t = Instant::now();
+    // (How fast a rollback is, is measured by the reliability harness's swaps, not here.)
     e.rollback(ids[3], Origin::Tui).await.unwrap();
-    assert!(t.elapsed().as_secs_f64() < 1.0, "{:?}", t.elapsed());
     assert_eq!(e.active_model_id(), Some(ids[3]));
     assert_eq!(e.store().active_model().await.unwrap().unwrap().id, ids[3]);
     // Only a retired model can be rolled back to.

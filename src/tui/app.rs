@@ -1433,7 +1433,7 @@ impl App {
                 fx.push(Effect::LoadModels);
             }
             EngineEvent::Pruned { .. } => {}
-            EngineEvent::PrototypeCaptured { .. } => {
+            EngineEvent::PrototypeCaptured { .. } | EngineEvent::PrototypesReloaded { .. } => {
                 fx.push(Effect::LoadPrototypes);
                 fx.push(Effect::LoadClasses);
             }
