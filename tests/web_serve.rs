@@ -140,10 +140,19 @@ fn a_process_killed_during_a_promotion_restarts_with_one_active_model_that_loads
     let h = home.path();
     let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/datasets/fixture");
     assert!(needle(h, &["import", fixture]).status.success());
-    for _ in 0..2 {
+    for promote in ["always", "never"] {
         let o = needle(
             h,
-            &["train", "--preset", "tiny", "--iterations", "2", "--json"],
+            &[
+                "train",
+                "--preset",
+                "tiny",
+                "--iterations",
+                "2",
+                "--json",
+                "--promote",
+                promote,
+            ],
         );
         assert!(o.status.success(), "{}", stderr(&o));
     }
@@ -206,4 +215,105 @@ fn a_process_killed_during_a_promotion_restarts_with_one_active_model_that_loads
     let m: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(m["active_model_id"], 2, "{m}");
     assert_eq!(m["bundled_active"], false, "{m}");
+}
+
+/// `--require-token` on loopback: the home's token file is made the owner's only (the home
+/// too), the token is asked for, and it never appears in what the server prints or logs,
+/// even at the most verbose log level and after a login with it.
+#[cfg(unix)]
+#[test]
+fn a_token_on_loopback_is_private_and_never_printed_or_logged() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let (out_log, err_log) = (tmp.path().join("stdout"), tmp.path().join("stderr"));
+    let child = Command::new(bin())
+        .arg("--home")
+        .arg(&home)
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--camera",
+            "none",
+            "--require-token",
+        ])
+        .env_remove("NEEDLE_HOME")
+        .env_remove("NEEDLE_TOKEN")
+        .env("RUST_LOG", "trace")
+        .stdout(Stdio::from(std::fs::File::create(&out_log).unwrap()))
+        .stderr(Stdio::from(std::fs::File::create(&err_log).unwrap()))
+        .spawn()
+        .unwrap();
+    let mut child = Reaper(child);
+    // Its first line says where it serves (read from the file it writes to).
+    let t0 = std::time::Instant::now();
+    let addr = loop {
+        let s = std::fs::read_to_string(&out_log).unwrap_or_default();
+        if let Some(l) = s.lines().find(|l| l.starts_with("needle serves http://")) {
+            if s.lines().count() >= 2 {
+                break l["needle serves http://".len()..]
+                    .trim_end_matches('/')
+                    .to_string();
+            }
+        }
+        assert!(child.0.try_wait().unwrap().is_none(), "serve exited: {s}");
+        assert!(t0.elapsed().as_secs() < 60, "serve printed nothing: {s}");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let token_file = home.join("web-token");
+    let token = std::fs::read_to_string(&token_file)
+        .unwrap()
+        .trim()
+        .to_string();
+    assert!(token.len() >= 16, "{token}");
+    for (p, want) in [(&token_file, 0o600), (&home, 0o700)] {
+        let mode = std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, want, "{}: {mode:o}", p.display());
+    }
+    let db = std::fs::metadata(home.join("needle.db"))
+        .unwrap()
+        .permissions()
+        .mode();
+    assert_eq!(db & 0o077, 0, "needle.db: {db:o}");
+    // Loopback, and still the token is needed.
+    assert_eq!(http(&addr, "GET /api/status HTTP/1.1\r\n").0, 401);
+    let (code, _) = http(
+        &addr,
+        &format!("GET /api/status HTTP/1.1\r\nAuthorization: bearer {token}\r\n"),
+    );
+    assert_eq!(code, 200);
+    // A browser's login with it, and a wrong one.
+    for t in [token.as_str(), "not-the-token-at-all-0000"] {
+        let body = format!("token={t}");
+        let mut s = TcpStream::connect(&addr).unwrap();
+        write!(
+            s,
+            "POST /login HTTP/1.1\r\nHost: {addr}\r\nOrigin: http://{addr}\r\nContent-Type: application/x-www-form-urlencoded\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        )
+        .unwrap();
+        let mut resp = String::new();
+        s.read_to_string(&mut resp).unwrap();
+        assert!(
+            !resp.contains(&token),
+            "the answer carries the token: {resp}"
+        );
+        if t == token {
+            assert!(resp.starts_with("HTTP/1.1 303"), "{resp}");
+            assert!(resp.contains("needle_session="), "{resp}");
+        } else {
+            assert!(resp.starts_with("HTTP/1.1 401"), "{resp}");
+        }
+    }
+    let _ = child.0.kill();
+    let _ = child.0.wait();
+    let (out, err) = (
+        std::fs::read_to_string(&out_log).unwrap(),
+        std::fs::read_to_string(&err_log).unwrap(),
+    );
+    assert!(out.contains("access token: in"), "{out}");
+    assert!(!err.is_empty(), "nothing was logged at trace level");
+    assert!(!out.contains(&token), "printed: {out}");
+    assert!(!err.contains(&token), "logged: {err}");
 }

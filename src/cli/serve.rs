@@ -50,6 +50,9 @@ pub struct ServeArgs {
     /// connection) before the connection is closed.
     #[arg(long, default_value_t = 10)]
     pub header_timeout_s: u64,
+    /// Seconds a request body (upload, JSON, login form) has to arrive, else 408.
+    #[arg(long, default_value_t = 30)]
+    pub body_timeout_s: u64,
 }
 
 pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
@@ -67,9 +70,10 @@ pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
             let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
             engine.start_camera(source, vec![])?;
         }
-        if a.max_connections == 0 || a.header_timeout_s == 0 {
+        if a.max_connections == 0 || a.header_timeout_s == 0 || a.body_timeout_s == 0 {
             bail!(BadInput(
-                "--max-connections and --header-timeout-s must be at least 1".into()
+                "--max-connections, --header-timeout-s and --body-timeout-s must be at least 1"
+                    .into()
             ));
         }
         let tls = match (&a.tls_cert, &a.tls_key) {
@@ -89,6 +93,7 @@ pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
             max_upload_bytes: a.max_upload_mb * 1024 * 1024,
             max_connections: a.max_connections,
             header_timeout: std::time::Duration::from_secs(a.header_timeout_s),
+            body_timeout: std::time::Duration::from_secs(a.body_timeout_s),
             allowed_hosts: a.allow_host.clone(),
             ..ServeOptions::default()
         };

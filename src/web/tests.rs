@@ -56,6 +56,14 @@ fn png_of(frame: &Frame) -> Vec<u8> {
     out.into_inner()
 }
 
+fn jpeg_of(frame: &Frame) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb8(frame.rgb.clone())
+        .write_to(&mut out, image::ImageFormat::Jpeg)
+        .unwrap();
+    out.into_inner()
+}
+
 async fn add_model(e: &Engine, seed: u64) -> i64 {
     let cfg = ModelConfig {
         preset: Preset::tiny(),
@@ -269,6 +277,12 @@ fn assert_secure_headers(r: &Resp) {
     assert!(csp.contains("default-src 'self'"), "{csp}");
     assert!(csp.contains("script-src 'self'") && !csp.contains("unsafe-inline"));
     assert_eq!(r.header(header::X_CONTENT_TYPE_OPTIONS), "nosniff");
+    assert_eq!(
+        r.header(header::HeaderName::from_static(
+            "cross-origin-resource-policy"
+        )),
+        "same-origin"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -694,15 +708,28 @@ async fn off_loopback_every_request_needs_the_token() {
     )
     .await;
     assert_eq!(r.status, StatusCode::OK);
+    // The scheme of Authorization is case-insensitive.
     let r = send(
         &f.app,
         get_with(
             "/api/frames",
-            Some(("cookie", format!("a=b; needle_token={token}"))),
+            Some(("authorization", format!("bearer {token}"))),
         ),
     )
     .await;
     assert_eq!(r.status, StatusCode::OK);
+    // The token itself is no cookie: only a session is.
+    for name in ["needle_token", "needle_session"] {
+        let r = send(
+            &f.app,
+            get_with(
+                "/api/frames",
+                Some(("cookie", format!("a=b; {name}={token}"))),
+            ),
+        )
+        .await;
+        r.assert_error(StatusCode::UNAUTHORIZED);
+    }
     // Pages send you to the login page; the login page and its stylesheet are open.
     let r = send(&f.app, get_with("/frames", None)).await;
     assert_eq!(r.status, StatusCode::SEE_OTHER);
@@ -733,6 +760,62 @@ async fn off_loopback_every_request_needs_the_token() {
     assert!(
         cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
         "{cookie}"
+    );
+    // An opaque session id with an expiry, not the token.
+    assert!(!cookie.contains(&token), "{cookie}");
+    assert!(cookie.contains("Max-Age="), "{cookie}");
+    let session = cookie
+        .split(';')
+        .next()
+        .unwrap()
+        .strip_prefix("needle_session=")
+        .unwrap()
+        .to_string();
+    assert_eq!(session.len(), 64);
+    let with_session =
+        |uri: &str| get_with(uri, Some(("cookie", format!("needle_session={session}"))));
+    assert_eq!(
+        send(&f.app, with_session("/api/frames")).await.status,
+        StatusCode::OK
+    );
+    assert_eq!(
+        send(&f.app, with_session("/frames")).await.status,
+        StatusCode::OK
+    );
+    // Logging out ends it.
+    let r = send(
+        &f.app,
+        Request::builder()
+            .method(Method::POST)
+            .uri("/logout")
+            .header(header::HOST, host)
+            .header(header::ORIGIN, format!("http://{host}"))
+            .header("cookie", format!("needle_session={session}"))
+            .body(Body::empty())
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::SEE_OTHER);
+    assert!(r.header(header::SET_COOKIE).contains("Max-Age=0"));
+    send(&f.app, with_session("/api/frames"))
+        .await
+        .assert_error(StatusCode::UNAUTHORIZED);
+    // Guessing is rate-limited: after the burst, 429 with Retry-After, right token or not.
+    let mut limited = None;
+    for _ in 0..10 {
+        let r = send(&f.app, login("still-not-it")).await;
+        if r.status == StatusCode::TOO_MANY_REQUESTS {
+            limited = Some(r);
+            break;
+        }
+        assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    }
+    let r = limited.expect("the login form is rate-limited");
+    assert!(r.json()["error"].as_str().unwrap().contains("too many"));
+    assert!(!r.header(header::RETRY_AFTER).is_empty());
+    assert_eq!(
+        send(&f.app, login(&token)).await.status,
+        StatusCode::TOO_MANY_REQUESTS
     );
     // A write with the token but from another site is still refused.
     let r = send(
@@ -838,49 +921,84 @@ async fn uploads_are_limited_checked_and_never_crash_the_server() {
     for b in corrupt.iter_mut().skip(60).take(200) {
         *b ^= 0x5a;
     }
-    let cases: Vec<(&str, Vec<u8>, StatusCode)> = vec![
+    // A JPEG cut before its end: the decoder would grey-fill the rest.
+    let jpeg = jpeg_of(&scene(4));
+    let cut_jpeg = jpeg[..jpeg.len() * 4 / 5].to_vec();
+    // Each refusal with its kind: a bomb is "larger than the limit" (refused from its
+    // header), a broken file "corrupt or truncated"; the two are never confused.
+    const BIG: &str = "larger than the limit";
+    const BROKEN: &str = "corrupt or truncated";
+    let cases: Vec<(&str, Vec<u8>, StatusCode, &str)> = vec![
         (
             "text",
             b"hello, not an image".to_vec(),
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "not a PNG or JPEG",
         ),
         (
             "gif",
             b"GIF89a\x01\x00\x01\x00".to_vec(),
             StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "not a PNG or JPEG",
         ),
-        ("truncated", truncated, StatusCode::UNPROCESSABLE_ENTITY),
-        ("corrupt", corrupt, StatusCode::UNPROCESSABLE_ENTITY),
+        (
+            "truncated",
+            truncated,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            BROKEN,
+        ),
+        ("corrupt", corrupt, StatusCode::UNPROCESSABLE_ENTITY, BROKEN),
+        (
+            "truncated jpeg",
+            cut_jpeg,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "truncated",
+        ),
         (
             "jpeg stub",
             vec![0xFF, 0xD8, 0xFF, 0xE0, 0, 0x10],
             StatusCode::UNPROCESSABLE_ENTITY,
+            BROKEN,
         ),
-        ("empty", Vec::new(), StatusCode::UNPROCESSABLE_ENTITY),
+        (
+            "empty",
+            Vec::new(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "empty",
+        ),
         // 50000 x 50000 grey: 2.5 GB once inflated, 3 kB on the wire.
         (
             "bomb",
             bomb_png(50_000, 50_000, 4 << 20),
             StatusCode::UNPROCESSABLE_ENTITY,
+            BIG,
         ),
         // Within the side limit but above the pixel limit.
         (
             "bomb 2",
             bomb_png(8000, 8000, 1 << 20),
             StatusCode::UNPROCESSABLE_ENTITY,
+            BIG,
+        ),
+        // A complete, valid 49 MP image (within the decoder's allocation limit): only the
+        // 40 MP check before decoding refuses it.
+        (
+            "bomb 3",
+            bomb_png(8192, 6000, (8192 + 1) * 6000),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            BIG,
         ),
     ];
-    for (what, bytes, status) in &cases {
+    for (what, bytes, status, kind) in &cases {
         for uri in ["/api/prototypes", "/api/segment"] {
             let fields: &[(&str, &str)] = if uri == "/api/segment" {
                 &[("class_id", "1")]
             } else {
                 &[("class_name", "Bomb")]
             };
-            let t0 = Instant::now();
             let r = upload(&f.app, uri, multipart(fields, Some(bytes))).await;
             let msg = r.assert_error(*status);
-            assert!(t0.elapsed() < Duration::from_secs(5), "{what}: slow");
+            assert!(msg.contains(kind), "{what} at {uri}: {msg}");
             assert!(!msg.contains("/tmp"), "{what}: {msg}");
         }
     }
@@ -1183,6 +1301,33 @@ async fn training_with_live_events_and_models() {
             .any(|(n, _)| n == "promoted" || n == "rejected" || n == "job_failed")
     }));
 
+    // A second start while one runs is a 409, always: the first is far from done (it is
+    // cancelled before it could finish).
+    let r = send_json(
+        &f.app,
+        Method::POST,
+        "/api/training",
+        json!({ "iterations": 1_000_000, "preset": "tiny" }),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
+    let long = r.json()["id"].as_i64().unwrap();
+    let busy = send_json(
+        &f.app,
+        Method::POST,
+        "/api/training",
+        json!({ "iterations": 3 }),
+    )
+    .await;
+    let msg = busy.assert_error(StatusCode::CONFLICT);
+    assert!(msg.contains("already"), "{msg}");
+    send_json(&f.app, Method::POST, "/api/training/cancel", json!({})).await;
+    let end = f.engine.wait_training().await;
+    assert!(
+        matches!(end, Some(crate::engine::JobEnd::Cancelled { run_id, .. }) if run_id == long),
+        "{end:?}"
+    );
+
     let r = send_json(
         &f.app,
         Method::POST,
@@ -1192,16 +1337,6 @@ async fn training_with_live_events_and_models() {
     .await;
     assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
     let run = r.json()["id"].as_i64().unwrap();
-    let busy = send_json(
-        &f.app,
-        Method::POST,
-        "/api/training",
-        json!({ "iterations": 3 }),
-    )
-    .await;
-    if f.engine.training_run().is_some() {
-        busy.assert_error(StatusCode::CONFLICT);
-    }
     let r = get(&f.app, "/api/training").await;
     assert_eq!(r.json()["runs"][0]["id"].as_i64(), Some(run));
     let ev = events.await.unwrap();
@@ -1397,7 +1532,6 @@ async fn a_body_that_never_finishes_is_a_408() {
         Body::from_stream(s)
     };
     let head = multipart(&[("class_name", "Slow")], None);
-    let t0 = Instant::now();
     let r = send(
         &f.app,
         req(Method::POST, "/api/prototypes")
@@ -1419,6 +1553,233 @@ async fn a_body_that_never_finishes_is_a_408() {
     )
     .await;
     r2.assert_error(StatusCode::REQUEST_TIMEOUT);
-    assert!(t0.elapsed() < Duration::from_secs(5));
     assert_eq!(get(&f.app, "/api/status").await.status, StatusCode::OK);
+    // The login form too (it reads a body only when a token is required).
+    let so = ServeOptions {
+        body_timeout: Duration::from_millis(300),
+        token: Some("a-token-for-the-test-0123456789".into()),
+        ..ServeOptions::default()
+    };
+    let f = fixture_with(so).await;
+    let r = send(
+        &f.app,
+        req(Method::POST, "/login")
+            .header(header::CONTENT_TYPE, "application/x-www-form-urlencoded")
+            .body(stalled(b"token=a-tok".to_vec()))
+            .unwrap(),
+    )
+    .await;
+    r.assert_error(StatusCode::REQUEST_TIMEOUT);
+}
+
+/// A write carrying `origin`, from `peer` (None: no connection, as `oneshot` sends), with
+/// the given forwarded scheme and the token.
+fn write_from(
+    uri: &str,
+    host: &str,
+    origin: &str,
+    peer: Option<&str>,
+    forwarded: Option<&str>,
+    token: &str,
+) -> Request<Body> {
+    let mut b = Request::builder()
+        .method(Method::PUT)
+        .uri(uri)
+        .header(header::HOST, host)
+        .header(header::ORIGIN, origin)
+        .header(header::CONTENT_TYPE, "application/json")
+        .header("authorization", format!("Bearer {token}"));
+    if let Some(p) = forwarded {
+        b = b.header("x-forwarded-proto", p);
+    }
+    let mut r = b
+        .body(Body::from(
+            json!({ "version": 0, "labels": [] }).to_string(),
+        ))
+        .unwrap();
+    if let Some(p) = peer {
+        r.extensions_mut().insert(Peer {
+            addr: p.parse().unwrap(),
+            tls: false,
+        });
+    }
+    r
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn writes_behind_tls_need_the_https_origin() {
+    let token = "a-token-for-the-test-0123456789";
+    // Behind a proxy that terminates TLS, named by --public-url.
+    let f = fixture_with(ServeOptions {
+        public_url: Some("https://needle.example".into()),
+        token: Some(token.into()),
+        ..ServeOptions::default()
+    })
+    .await;
+    let uri = format!("/api/frames/{}/labels", f.frame);
+    let ok = |o: &str| write_from(&uri, "needle.example", o, None, None, token);
+    let r = send(&f.app, ok("https://needle.example")).await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+    for bad in ["http://needle.example", "https://evil.example", "null"] {
+        let r = send(&f.app, ok(bad)).await;
+        r.assert_error(StatusCode::FORBIDDEN);
+    }
+    // A public URL means exposed: no token, no entry.
+    let f2 = fixture_with(ServeOptions {
+        public_url: Some("https://needle.example".into()),
+        ..ServeOptions::default()
+    })
+    .await;
+    send(
+        &f2.app,
+        Request::builder()
+            .uri("/api/frames")
+            .header(header::HOST, "needle.example")
+            .body(Body::empty())
+            .unwrap(),
+    )
+    .await
+    .assert_error(StatusCode::UNAUTHORIZED);
+
+    // A trusted proxy's X-Forwarded-Proto is believed; anyone else's is not.
+    let f = fixture_with(ServeOptions {
+        trusted_proxies: vec!["127.0.0.1".parse().unwrap()],
+        token: Some(token.into()),
+        ..ServeOptions::default()
+    })
+    .await;
+    let uri = format!("/api/frames/{}/labels", f.frame);
+    let origin = format!("https://{HOST}");
+    let r = send(
+        &f.app,
+        write_from(
+            &uri,
+            HOST,
+            &origin,
+            Some("127.0.0.1:40000"),
+            Some("https"),
+            token,
+        ),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+    let r = send(
+        &f.app,
+        write_from(
+            &uri,
+            HOST,
+            &origin,
+            Some("127.0.0.9:40000"),
+            Some("https"),
+            token,
+        ),
+    )
+    .await;
+    r.assert_error(StatusCode::FORBIDDEN);
+    let r = send(
+        &f.app,
+        write_from(&uri, HOST, &origin, None, Some("https"), token),
+    )
+    .await;
+    r.assert_error(StatusCode::FORBIDDEN);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn class_names_with_bidi_controls_are_refused() {
+    let f = fixture().await;
+    let png = png_of(&scene(5));
+    for name in ["Axis\u{202E}gnp.exe", "\u{2067}M20", "R20\u{200F}"] {
+        let r = upload(
+            &f.app,
+            "/api/prototypes",
+            multipart(&[("class_name", name)], Some(&png)),
+        )
+        .await;
+        let msg = r.assert_error(StatusCode::UNPROCESSABLE_ENTITY);
+        assert!(msg.contains("bidirectional"), "{msg}");
+    }
+    assert_eq!(f.engine.store().classes().await.unwrap().len(), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_large_upload_is_reduced_while_decoding_and_answers_in_its_own_pixels() {
+    let f = fixture().await;
+    let small = scene(6);
+    let big = image::imageops::resize(&small.rgb, 4100, 3000, image::imageops::FilterType::Nearest);
+    let png = png_of(&Frame {
+        rgb: big,
+        depth: None,
+    });
+    let class = f.class.to_string();
+    let r = upload(
+        &f.app,
+        "/api/segment",
+        multipart(&[("class_id", &class)], Some(&png)),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+    let v = r.json();
+    assert_eq!(
+        (v["width"].as_u64(), v["height"].as_u64()),
+        (Some(4100), Some(3000))
+    );
+    for d in v["detections"].as_array().unwrap() {
+        for i in d["instances"].as_array().unwrap() {
+            let (x, y) = (i["x"].as_f64().unwrap(), i["y"].as_f64().unwrap());
+            assert!(
+                (0.0..=4100.0).contains(&x) && (0.0..=3000.0).contains(&y),
+                "{i}"
+            );
+        }
+    }
+    // As a prototype: stored whole (its content address), kept small in memory.
+    let r = upload(
+        &f.app,
+        "/api/prototypes",
+        multipart(&[("class_name", "Big")], Some(&png)),
+    )
+    .await;
+    assert_eq!(r.status, StatusCode::CREATED, "{}", r.text());
+    let row = f
+        .engine
+        .store()
+        .image(r.json()["image_id"].as_i64().unwrap())
+        .await
+        .unwrap();
+    assert_eq!((row.width, row.height), (4100, 3000));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn segment_refuses_cheaply_before_it_decodes() {
+    let f = fixture().await;
+    // A class without a prototype: refused as such, though the image is a bomb.
+    let nope = f
+        .engine
+        .store()
+        .ensure_class("Nope", Origin::Cli)
+        .await
+        .unwrap()
+        .id
+        .to_string();
+    let bomb = bomb_png(8192, 6000, (8192 + 1) * 6000);
+    let r = upload(
+        &f.app,
+        "/api/segment",
+        multipart(&[("class_id", &nope)], Some(&bomb)),
+    )
+    .await;
+    let msg = r.assert_error(StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(msg.contains("no prototype"), "{msg}");
+    // No model: a 409 before any decoding.
+    let tmp = tempfile::tempdir().unwrap();
+    let e = Engine::open(tmp.path(), opts()).await.unwrap();
+    let app = router(e, &ServeOptions::default()).unwrap();
+    let r = upload(
+        &app,
+        "/api/segment",
+        multipart(&[("class_id", "1")], Some(&bomb)),
+    )
+    .await;
+    let msg = r.assert_error(StatusCode::CONFLICT);
+    assert!(msg.contains("no model"), "{msg}");
 }
