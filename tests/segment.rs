@@ -25,6 +25,9 @@ fn home() -> &'static Path {
                 "5",
                 "--data",
                 fx.to_str().unwrap(),
+                // Active whatever the gate would say: these tests need "model 1".
+                "--promote",
+                "always",
             ],
         );
         assert!(o.status.success(), "{}", common::stderr(&o));
@@ -70,6 +73,19 @@ fn segment_json(args: &[&str]) -> serde_json::Value {
     serde_json::from_str(stdout(&o).trim()).unwrap()
 }
 
+/// [`segment_json`] on the bundled model (a home that has none): a trained model that
+/// finds the fixture's parts, where the tests' 5-iteration model finds nothing.
+fn segment_json_bundled(args: &[&str]) -> serde_json::Value {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut all = vec!["segment", "--json"];
+    all.extend_from_slice(args);
+    let o = needle_in(tmp.path(), &tmp.path().join("no-home"), &all, &[]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert!(v["model"].as_str().unwrap().starts_with("bundled"), "{v}");
+    v
+}
+
 #[test]
 fn segment_json_schema_and_points_in_the_haystacks_own_pixels() {
     let tmp = tempfile::tempdir().unwrap();
@@ -96,7 +112,21 @@ fn segment_json_schema_and_points_in_the_haystacks_own_pixels() {
         (Some(300), Some(170))
     );
     assert!(v["model"].as_str().unwrap().contains("model 1"));
+    // The instances' schema and range, on a model that finds some.
+    let v = segment_json_bundled(&[
+        "--needle",
+        n.to_str().unwrap(),
+        "--haystack",
+        odd.to_str().unwrap(),
+        "--threshold",
+        "0.3",
+    ]);
+    assert_eq!(
+        (v["width"].as_u64(), v["height"].as_u64()),
+        (Some(300), Some(170))
+    );
     let inst = v["instances"].as_array().unwrap();
+    assert!(!inst.is_empty(), "the bundled model finds the part: {v}");
     for i in inst {
         let (x, y) = (i["x"].as_f64().unwrap(), i["y"].as_f64().unwrap());
         assert!(
@@ -124,7 +154,7 @@ fn points_scale_with_the_haystack() {
     resized(&h, w0 * 2, h0 * 2, &big);
     let grey = tmp.path().join("grey.png");
     image::open(&big).unwrap().to_luma8().save(&grey).unwrap();
-    let a = segment_json(&[
+    let a = segment_json_bundled(&[
         "--needle",
         n.to_str().unwrap(),
         "--haystack",
@@ -132,7 +162,7 @@ fn points_scale_with_the_haystack() {
         "--threshold",
         "0.3",
     ]);
-    let b = segment_json(&[
+    let b = segment_json_bundled(&[
         "--needle",
         n.to_str().unwrap(),
         "--haystack",
@@ -142,10 +172,8 @@ fn points_scale_with_the_haystack() {
     ]);
     assert_eq!(b["width"].as_u64(), Some(2 * w0 as u64));
     let (ia, ib) = (&a["instances"][0], &b["instances"][0]);
-    if ia.is_null() {
-        assert!(ib.is_null());
-        return;
-    }
+    assert!(!ia.is_null(), "the bundled model finds the part: {a}");
+    assert!(!ib.is_null(), "and in the doubled haystack: {b}");
     // The network sees nearly the same input; the answer is in each image's own pixels.
     let dx = ib["x"].as_f64().unwrap() - 2.0 * ia["x"].as_f64().unwrap();
     let dy = ib["y"].as_f64().unwrap() - 2.0 * ia["y"].as_f64().unwrap();
@@ -301,7 +329,20 @@ fn eval_json_report_and_bad_holdouts() {
         serde_json::json!(["Axis", "Bearing"])
     );
     assert!(v["one_shot"]["baseline_accuracy"].is_number());
-    assert!(v["switch"]["share"].is_number() || v["switch"]["share"].is_null());
+    // The switch share is hits / queries of the gated tally: null only without queries,
+    // and otherwise exactly that ratio.
+    let sw = &v["switch"];
+    assert!(sw.get("share").is_some(), "share missing: {sw}");
+    let (hits, queries) = (
+        sw["gated"]["hits"].as_u64().expect("gated hits"),
+        sw["gated"]["queries"].as_u64().expect("gated queries"),
+    );
+    if queries == 0 {
+        assert!(sw["share"].is_null(), "{sw}");
+    } else {
+        let share = sw["share"].as_f64().expect("a share with queries");
+        assert!((share - hits as f64 / queries as f64).abs() < 1e-12, "{sw}");
+    }
     for f in ["report.md", "metrics.json", "confusion.png", "examples.png"] {
         assert!(report.join(f).exists(), "{f}");
     }

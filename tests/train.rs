@@ -127,6 +127,8 @@ fn trains_on_the_workspace_labels_and_registers_the_model() {
             "equal",
             "--tasks",
             "1-4",
+            "--promote",
+            "always",
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
@@ -143,19 +145,20 @@ fn trains_on_the_workspace_labels_and_registers_the_model() {
     let (first, last) = (mean(&its[..10], 1), mean(&its[50..], 1));
     assert!(last < first, "task 2 loss did not fall: {first} -> {last}");
     for e in &its {
-        for k in 0..4 {
-            assert!(e["losses"][k].as_f64().unwrap().is_finite());
-        }
+        let l: Vec<f64> = (0..4).map(|k| e["losses"][k].as_f64().unwrap()).collect();
+        // Soft IoU (tasks 1-3) and the vector spread (task 4, a mean of acos/pi terms) all
+        // lie in [0, 1]; a finite value outside is a bug.
+        assert!(l.iter().all(|v| (0.0..=1.0).contains(v)), "{e}");
+        // Equal weighting: the total is their plain sum.
+        let total = e["total_loss"].as_f64().unwrap();
+        assert!((total - l.iter().sum::<f64>()).abs() < 1e-4, "{e}");
     }
     assert_eq!(ev.iter().filter(|e| e["event"] == "checkpoint").count(), 2);
     let model = ev
         .iter()
         .find(|e| e["event"] == "model")
         .expect("model event");
-    assert_eq!(
-        model["state"], "active",
-        "the first model of a workspace is active"
-    );
+    assert_eq!(model["state"], "active", "--promote always makes it active");
     let file = home.join(model["file"].as_str().unwrap());
     assert_eq!(sha256_file(&file), model["sha256"].as_str().unwrap());
     assert!(
@@ -535,4 +538,125 @@ fn the_similarity_output_trains_is_stored_evaluates_and_checks_its_option() {
     // The model file carries the option, so the evaluation's gated maps are masked too
     // (the net code applies it; nothing here asks for it).
     assert_evaluates(&home, &file, data);
+}
+
+/// The model event of `needle train --json`'s output.
+fn model_event(o: &std::process::Output) -> serde_json::Value {
+    events(&stdout(o))
+        .into_iter()
+        .find(|e| e["event"] == "model")
+        .unwrap_or_else(|| panic!("no model event: {}", stderr(o)))
+}
+
+#[test]
+fn needle_train_goes_through_the_apps_gate_and_says_what_it_decided() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let off = [("NEEDLE_BUNDLED", "off")];
+    let run = |extra: &[&str]| {
+        let mut args = vec!["train", "--preset", "tiny", "--iterations", "3", "--json"];
+        args.extend_from_slice(extra);
+        needle_in(tmp.path(), &home, &args, &off)
+    };
+    assert!(needle(&home, &["import", fixture().to_str().unwrap()])
+        .status
+        .success());
+    // No model at all: the gate makes the first one active and says why.
+    let o = run(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = model_event(&o);
+    assert_eq!(m["state"], "active", "{m}");
+    assert_eq!(m["promote"], "gate");
+    assert!(
+        m["decision"]
+            .as_str()
+            .unwrap()
+            .starts_with("gate: first model"),
+        "{m}"
+    );
+    // --promote never leaves a candidate.
+    let o = run(&["--promote", "never"]);
+    let m = model_event(&o);
+    assert_eq!(m["state"], "candidate", "{m}");
+    // The gate's decision agrees with the state it leaves.
+    let o = run(&[]);
+    let m = model_event(&o);
+    let d = m["decision"].as_str().unwrap();
+    match m["state"].as_str().unwrap() {
+        "active" => assert!(d.contains("at least the active model's"), "{m}"),
+        "rejected" => assert!(d.contains("below the active model's"), "{m}"),
+        other => panic!("{other}: {m}"),
+    }
+    // The readable form prints the decision on its own line.
+    let o = needle_in(
+        tmp.path(),
+        &home,
+        &["train", "--preset", "tiny", "--iterations", "2"],
+        &off,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).lines().any(|l| l.starts_with("gate: ")),
+        "{}",
+        stdout(&o)
+    );
+
+    // A home served by the bundled model, trained from a folder (no labelled frames in
+    // the store to compare on): a few tiny iterations do not replace the bundled model.
+    let fresh = tmp.path().join("fresh");
+    let data = fixture();
+    let o = needle(&fresh, &tiny_train("3", data.to_str().unwrap(), &[]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = model_event(&o);
+    assert_eq!(m["state"], "rejected", "{m}");
+    assert!(
+        m["decision"].as_str().unwrap().contains("validation"),
+        "{m}"
+    );
+    let o = needle(&fresh, &["status", "--json"]);
+    let st: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    assert!(
+        st["models"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|m| m["state"] != "active"),
+        "{st}"
+    );
+}
+
+#[test]
+fn a_second_training_on_the_same_home_says_so_in_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    let data = fixture();
+    let data = data.to_str().unwrap();
+    let mut first = Command::new(bin())
+        .arg("--home")
+        .arg(&home)
+        .args(tiny_train("1000000", data, &[]))
+        .env_remove("NEEDLE_HOME")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Once it has started training, it holds the home's training lock.
+    let mut lines = BufReader::new(first.stdout.take().unwrap()).lines();
+    let started = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .any(|l| l.contains("\"started\""));
+    assert!(started, "the first training did not start");
+    let o = needle(&home, &tiny_train("3", data, &[]));
+    assert_clean_failure(&o, 1, "already training");
+    assert!(
+        stderr(&o).contains(&first.id().to_string()),
+        "{}",
+        stderr(&o)
+    );
+    first.kill().unwrap();
+    first.wait().unwrap();
+    // Its lock died with it.
+    let o = needle(&home, &tiny_train("2", data, &["--promote", "never"]));
+    assert!(o.status.success(), "{}", stderr(&o));
 }

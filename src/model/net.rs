@@ -1231,7 +1231,6 @@ mod tests {
         .unwrap();
         let mut rng = Rng::new(1);
         let mut losses = vec![];
-        let start = std::time::Instant::now();
         for _ in 0..40 {
             let v = net.needle_vector(&needle, Some(&mut rng)).unwrap();
             let y = net.segment(&hay, Some(&v), Some(&mut rng)).unwrap();
@@ -1239,11 +1238,10 @@ mod tests {
             losses.push(loss.to_scalar::<f32>().unwrap());
             opt.backward_step(&loss).unwrap();
         }
-        let per_step = start.elapsed().as_secs_f64() / 40.0;
+        // (How long a step takes is the benchmarks' business, not a unit test's.)
         let first = losses[..3].iter().sum::<f32>() / 3.0;
         let last = losses[losses.len() - 3..].iter().sum::<f32>() / 3.0;
         assert!(last < first - 0.02, "{losses:?}");
-        assert!(per_step < 1.0, "a tiny step took {per_step} s");
     }
 
     /// Forward + backward of one full training step (needle pass, gated haystack, gated

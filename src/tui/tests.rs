@@ -606,13 +606,26 @@ fn leaving_a_frame_with_edits_asks_twice() {
         a.update(Action::PrevFrame)[..],
         [Effect::LoadFrame(10)]
     ));
-    // A late answer for another frame is ignored.
+    // A late answer for another frame (11, at a newer version, with a circle) is ignored:
+    // the frame on screen is untouched and frame 10 is still awaited.
     a.update(Action::Msg(Msg::FrameLoaded {
         row: image_row(11, LabelState::Draft, Some(0.7)),
         frame: frame(160, 120),
-        labels: labels(11, 2, &[]),
+        labels: labels(11, 5, &[(1, 30.0, 30.0)]),
     }));
-    assert!(a.labels.current.as_ref().unwrap().image_id == 11 || a.labels.loading == Some(10));
+    assert_eq!(a.labels.loading, Some(10));
+    let cur = a.labels.current.as_ref().unwrap();
+    assert_eq!((cur.image_id, cur.base_version), (11, 2));
+    assert!(cur.circles.is_empty());
+    // The awaited answer is taken.
+    a.update(Action::Msg(Msg::FrameLoaded {
+        row: image_row(10, LabelState::Draft, Some(0.7)),
+        frame: frame(160, 120),
+        labels: labels(10, 3, &[]),
+    }));
+    assert_eq!(a.labels.loading, None);
+    let cur = a.labels.current.as_ref().unwrap();
+    assert_eq!((cur.image_id, cur.base_version), (10, 3));
 }
 
 #[test]

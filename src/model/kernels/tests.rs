@@ -7,16 +7,36 @@ use candle_core::{Device, Var};
 
 const TOL: f32 = 1e-4;
 
-/// splitmix64 with a seed that differs per call (fresh inputs), printed on failure.
+/// splitmix64, seeded for replay: `NEEDLE_KERNEL_SEED=N` in the environment, else a fixed
+/// default (so a failure on CI replays anywhere); failure messages name the seed. Set a new
+/// seed to explore other inputs.
 struct Rng(u64);
 
+const DEFAULT_SEED: u64 = 0x5EED_2020;
+
+fn initial_seed() -> u64 {
+    std::env::var("NEEDLE_KERNEL_SEED")
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(DEFAULT_SEED)
+}
+
+/// Says, where a test can see it (`cargo test -- --nocapture`, and `.ci/run` says it
+/// always), which fast kernels this machine cannot check.
+fn note_untested() {
+    if !direct::avx512_available() {
+        eprintln!(
+            "NOTE: no AVX-512 here: ConvPath::Direct falls back to the GEMM path, so the direct kernels are untested on this machine"
+        );
+    }
+    if !amx::available() {
+        eprintln!("NOTE: no AMX here: the AMX kernels are untested on this machine");
+    }
+}
+
 impl Rng {
-    fn fresh() -> Self {
-        let t = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(1);
-        Rng(t ^ 0x9E37_79B9_7F4A_7C15)
+    fn seeded() -> Self {
+        Rng(initial_seed() ^ 0x9E37_79B9_7F4A_7C15)
     }
     fn next(&mut self) -> f32 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -59,12 +79,15 @@ fn check(
     fast: impl Fn(&[Tensor]) -> Result<Tensor>,
     reference: impl Fn(&[Tensor]) -> Result<Tensor>,
 ) {
-    let seed = rng.0;
+    let seed = initial_seed();
     let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let yf = fast(&ts).unwrap();
     let yr = reference(&ts).unwrap();
     let e = rel_err(&yf, &yr);
-    assert!(e <= TOL, "{what}: forward error {e} (seed {seed})");
+    assert!(
+        e <= TOL,
+        "{what}: forward error {e} (NEEDLE_KERNEL_SEED={seed})"
+    );
     let r = rng.tensor(yr.dims());
     let gf = (&yf * &r).unwrap().sum_all().unwrap().backward().unwrap();
     let gr = (&yr * &r).unwrap().sum_all().unwrap().backward().unwrap();
@@ -76,7 +99,10 @@ fn check(
             .get(v)
             .unwrap_or_else(|| panic!("{what}: no reference gradient for arg {i}"));
         let e = rel_err(a, b);
-        assert!(e <= TOL, "{what}: gradient {i} error {e} (seed {seed})");
+        assert!(
+            e <= TOL,
+            "{what}: gradient {i} error {e} (NEEDLE_KERNEL_SEED={seed})"
+        );
     }
 }
 
@@ -88,10 +114,10 @@ fn check(
 #[test]
 fn conv3x3_amx_path_matches_candle_to_bf16() {
     if !amx::available() {
-        eprintln!("no AMX here: nothing to check");
+        note_untested();
         return;
     }
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     for &(b, ci, co, h, w) in &[(2, 67, 65, 7, 17), (1, 32, 16, 5, 16), (6, 33, 40, 3, 19)] {
         for alpha in [None, Some(0.02)] {
             let vars = [
@@ -99,9 +125,9 @@ fn conv3x3_amx_path_matches_candle_to_bf16() {
                 rng.var(&[co, ci, 3, 3]),
                 rng.var(&[co]),
             ];
-            let seed = rng.0;
+            let seed = initial_seed();
             let what = format!(
-                "conv3x3 amx alpha {alpha:?} {:?} (seed {seed})",
+                "conv3x3 amx alpha {alpha:?} {:?} (NEEDLE_KERNEL_SEED={seed})",
                 (b, ci, co, h, w)
             );
             let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
@@ -136,7 +162,8 @@ fn conv3x3_amx_path_matches_candle_to_bf16() {
 
 #[test]
 fn conv3x3_matches_candle_both_paths() {
-    let mut rng = Rng::fresh();
+    note_untested();
+    let mut rng = Rng::seeded();
     // (batch, cin, cout, h, w): odd channels, odd sizes, widths below and above one vector.
     for &(b, ci, co, h, w) in &[
         (1, 3, 5, 7, 9),
@@ -177,7 +204,7 @@ fn conv3x3_matches_candle_both_paths() {
 
 #[test]
 fn conv3x3_skips_the_gradient_of_a_constant_input() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     let x = rng.tensor(&[2, 3, 7, 18]);
     let w = rng.var(&[4, 3, 3, 3]);
     let b = rng.var(&[4]);
@@ -189,7 +216,7 @@ fn conv3x3_skips_the_gradient_of_a_constant_input() {
 
 #[test]
 fn conv_general_matches_candle() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     // (batch, cin, cout, h, w, kh, kw, padding)
     for &(b, ci, co, h, w, kh, kw, p) in &[
         (1, 5, 13, 7, 9, 1, 1, 0),
@@ -218,7 +245,7 @@ fn conv_general_matches_candle() {
 
 #[test]
 fn conv_transpose_matches_candle() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     // (batch, cin, cout, h, w, k, stride, padding): the decoder's two kinds.
     for &(b, ci, co, h, w, k, s, p) in &[
         (1, 5, 3, 3, 5, 4, 2, 1),
@@ -246,7 +273,7 @@ fn conv_transpose_matches_candle() {
 
 #[test]
 fn leaky_relu_and_gate_match_candle() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     for &(b, c, h, w) in &[(1, 3, 7, 9), (6, 13, 13, 11), (6, 5, 1, 1)] {
         let x = [rng.var(&[b, c, h, w])];
         check(
@@ -300,7 +327,7 @@ fn pool_loop(x: &[f32], g: &[f32], dims: (usize, usize, usize, usize)) -> (Vec<f
 
 #[test]
 fn max_pool_matches_a_direct_loop() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     for &dims in &[(1, 3, 7, 9), (6, 13, 13, 11), (6, 5, 8, 6), (1, 2, 1, 1)] {
         let (b, c, h, w) = dims;
         let x = rng.var(&[b, c, h, w]);
@@ -325,7 +352,7 @@ fn max_pool_matches_a_direct_loop() {
 
 #[test]
 fn gate_max_pool_matches_gate_then_pool() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     for &(b, c, h, w) in &[(1, 3, 7, 9), (6, 13, 13, 11), (6, 5, 8, 6)] {
         // Gates of both signs: a negative gate turns the window's max into its min.
         let vars = [rng.var(&[b, c, h, w]), rng.var(&[b, c])];
@@ -348,7 +375,7 @@ fn gate_max_pool_matches_gate_then_pool() {
 
 #[test]
 fn bad_shapes_are_errors_not_panics() {
-    let mut rng = Rng::fresh();
+    let mut rng = Rng::seeded();
     let x = rng.tensor(&[1, 3, 5, 5]);
     assert!(conv3x3(&x, &rng.tensor(&[4, 2, 3, 3]), &rng.tensor(&[4])).is_err());
     assert!(conv3x3(&x, &rng.tensor(&[4, 3, 3, 3]), &rng.tensor(&[3])).is_err());
