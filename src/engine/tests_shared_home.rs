@@ -93,11 +93,13 @@ async fn a_second_engine_on_the_home_follows_promotes_rollbacks_and_prototypes()
     assert_eq!(seg.model_sha256, sha);
 }
 
-/// Scores by model sha256; when it judges `trigger`, runs `hook` first (an operator
-/// acting while the gate evaluates).
+/// What an operator does while the gate evaluates.
+type Hook = Box<dyn FnOnce() + Send>;
+
+/// Scores by model sha256; when it judges the model of `trigger`, runs its hook first.
 struct ByModel {
     scores: Mutex<HashMap<String, f64>>,
-    trigger: Mutex<Option<(String, Box<dyn FnOnce() + Send>)>>,
+    trigger: Mutex<Option<(String, Hook)>>,
 }
 
 impl Judge for ByModel {

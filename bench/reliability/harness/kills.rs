@@ -22,6 +22,10 @@ use super::{pause, Config, Ctx, Figure, Rng};
 const T: Duration = Duration::from_secs(10);
 
 type Canon = Vec<(i64, i64, i64, i64)>;
+/// Each frame's (labels_version, circles).
+type Frames = HashMap<i64, (i64, Canon)>;
+/// What a training run announced: (last checkpoint, start iteration, when it started).
+type Seen = (Option<u64>, Option<u64>, Option<Instant>);
 
 fn canon_rows(rows: &[needle::store::LabelRow]) -> Canon {
     rows.iter()
@@ -54,7 +58,7 @@ fn canon_json(v: &serde_json::Value) -> Canon {
 }
 
 /// Opens the store as a restarted process would; (opened, integrity ok, frames' state).
-fn inspect(db: &std::path::Path, frames: &[i64]) -> (bool, bool, HashMap<i64, (i64, Canon)>) {
+fn inspect(db: &std::path::Path, frames: &[i64]) -> (bool, bool, Frames) {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -93,7 +97,7 @@ fn label_kills(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
             .collect()
     };
     // The last acknowledged save of each frame, over all kills.
-    let acked: Arc<Mutex<HashMap<i64, (i64, Canon)>>> = Default::default();
+    let acked: Arc<Mutex<Frames>> = Default::default();
     let (mut total_acked, mut lost, mut open_fail, mut integrity_fail, mut kills) = (0, 0, 0, 0, 0);
     let t0 = Instant::now();
     for _ in 0..cfg.label_kills {
@@ -220,7 +224,7 @@ fn train_and_kill(
         .unwrap();
     let out = child.stdout.take().unwrap();
     let mut err = child.stderr.take().unwrap();
-    let seen: Arc<Mutex<(Option<u64>, Option<u64>, Option<Instant>)>> = Default::default();
+    let seen: Arc<Mutex<Seen>> = Default::default();
     let reader = {
         let seen = seen.clone();
         std::thread::spawn(move || {

@@ -18,6 +18,9 @@ const T: Duration = Duration::from_secs(30);
 /// A frame's circles as compared: (class, x, y, radius), in hundredths of a pixel.
 type Canon = Vec<(i64, i64, i64, i64)>;
 
+/// Each frame's last acknowledged (labels_version, circles).
+type Frames = HashMap<i64, (i64, Canon)>;
+
 /// The circles of a frame's JSON, rounded to [`Canon`].
 fn canon(labels: &serde_json::Value) -> Canon {
     labels
@@ -55,7 +58,7 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
     let per_client = cfg.label_rate / n as f64;
     let saves = (cfg.label_rate * cfg.label_seconds) as usize;
     // (frame -> (version, canon)) of every 200, and the latencies.
-    let acked: Arc<Mutex<HashMap<i64, (i64, Canon)>>> = Default::default();
+    let acked: Arc<Mutex<Frames>> = Default::default();
     let lat = Arc::new(Mutex::new(Vec::new()));
     let counts = Arc::new(Mutex::new((0usize, 0usize, 0usize, 0usize))); // ok, 409, other, 409 without current
     let t0 = Instant::now() + Duration::from_millis(200);

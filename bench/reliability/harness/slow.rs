@@ -30,7 +30,7 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
             continue;
         };
         let _ = s.set_nonblocking(true);
-        if i % 2 == 0 {
+        if i.is_multiple_of(2) {
             idle.push(s);
         } else {
             slow.push(s);
@@ -53,7 +53,7 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
     let mut worst_ms: f64 = 0.0;
     let mut page_fail = 0;
     let mut sent = 0usize;
-    let mut i = 0;
+    let mut i = 0usize;
     // Trickle for the header timeout and a margin, probing the page meanwhile.
     let until = Duration::from_secs(cfg.header_timeout_s + 3);
     let mut body_codes: Vec<Option<u16>> = vec![None; bodies.len()];
@@ -68,7 +68,11 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
         sent += 1;
         for _ in 0..2 {
             let t = Instant::now();
-            let path = if i % 2 == 0 { "/frames" } else { "/api/status" };
+            let path = if i.is_multiple_of(2) {
+                "/frames"
+            } else {
+                "/api/status"
+            };
             i += 1;
             match http::get(&addr, path, Duration::from_secs(5)) {
                 Ok(r) if r.status == 200 => {}

@@ -138,7 +138,7 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
                 if stop.load(Ordering::SeqCst) {
                     break;
                 }
-                let (to, how) = if i % 2 == 0 {
+                let (to, how) = if i.is_multiple_of(2) {
                     (b, "promote")
                 } else {
                     (a, "rollback")
