@@ -62,6 +62,29 @@ pub fn prepare(frame: &Frame, width: usize, height: usize) -> Prepared {
     }
 }
 
+/// The frame resized as [`prepare`] resizes it (colour by the same filter, depth by the same
+/// hole-aware rule), still a frame: [`prepare`] of the result at the same size gives exactly
+/// what it gives of the original. What the engine keeps of a needle image: its copy at the
+/// model's input size, not the full frame.
+pub fn resize_frame(frame: &Frame, width: usize, height: usize) -> Frame {
+    let (fw, fh) = (frame.width(), frame.height());
+    if (fw as usize, fh as usize) == (width, height) {
+        return frame.clone();
+    }
+    let rgb = imageops::resize(
+        &frame.rgb,
+        width as u32,
+        height as u32,
+        FilterType::Triangle,
+    );
+    let depth = frame
+        .depth
+        .as_ref()
+        .filter(|d| d.len() == (fw * fh) as usize)
+        .map(|d| resize_depth(d, fw as usize, fh as usize, width, height));
+    Frame { rgb, depth }
+}
+
 /// Nearest-neighbour resize that prefers a valid reading: averaging across a hole (0)
 /// would invent depths that no surface has.
 fn resize_depth(d: &[u16], fw: usize, fh: usize, w: usize, h: usize) -> Vec<u16> {
@@ -109,6 +132,37 @@ fn stretch(d: &[u16]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_frame_kept_at_the_network_size_prepares_exactly_as_the_original() {
+        let rgb = RgbImage::from_fn(641, 479, |x, y| {
+            image::Rgb([
+                (x * 7 % 256) as u8,
+                (y * 3 % 256) as u8,
+                ((x ^ y) % 256) as u8,
+            ])
+        });
+        let depth: Vec<u16> = (0..641 * 479)
+            .map(|i| {
+                if i % 11 == 0 {
+                    0
+                } else {
+                    500 + (i % 300) as u16
+                }
+            })
+            .collect();
+        let frame = Frame {
+            rgb,
+            depth: Some(depth),
+        };
+        for (w, h) in [(256, 192), (128, 96), (700, 500)] {
+            let kept = resize_frame(&frame, w, h);
+            assert_eq!((kept.width() as usize, kept.height() as usize), (w, h));
+            let (a, b) = (prepare(&frame, w, h), prepare(&kept, w, h));
+            assert_eq!(a.rgb, b.rgb, "{w}x{h}");
+            assert_eq!(a.depth, b.depth, "{w}x{h}");
+        }
+    }
 
     #[test]
     fn resizes_and_maps_points_both_ways() {

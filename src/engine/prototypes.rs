@@ -1,9 +1,14 @@
 //! Prototypes: each class's needle image and where its part is, as the engine holds it
-//! (decoded, by class id, in
-//! an immutable table behind a lock-free swap that a capture replaces), reading them at
-//! open, listing them, and capturing a new one (stored content-addressed, audit-logged).
-//! Their prototypes for a model (needle vectors) are computed on first use and cached per
-//! model ([`super::ModelHandle`]).
+//! (by class id, in an immutable table behind a lock-free swap that a capture replaces),
+//! reading them at open (and again when another process changed them), listing them, and
+//! capturing a new one (stored content-addressed, audit-logged). Their prototypes for a
+//! model (needle vectors) are computed on first use and cached per model
+//! ([`super::ModelHandle`]).
+//!
+//! Memory is bounded: the table keeps each needle at the active model's input size (what
+//! `infer` would reduce it to anyway, so its vector is the same), never the full frame, and
+//! holds at most [`MAX_PROTOTYPES`] classes. A model of another input size reads the stored
+//! file once when it first needs the vector.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -16,14 +21,24 @@ use super::{encode_frame, Engine, EngineError, EngineEvent, Result};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::Frame;
 use crate::infer::CropBox;
-use crate::store::{ImageSource, NewImage, Origin};
+use crate::store::{ImageRow, ImageSource, NewImage, Origin};
 
-/// A class's needle image, decoded, as the engine holds it.
+/// At most this many classes have a prototype in the engine.
+pub const MAX_PROTOTYPES: usize = 512;
+
+/// Without a model, a needle is kept at most this large on its longer side.
+const KEEP_SIDE: u32 = 640;
+
+/// A class's needle image as the engine holds it: reduced to the model's input size.
 pub(super) struct Prototype {
     pub class_id: i64,
     pub class_name: String,
     pub image_id: i64,
     pub image_sha: String,
+    /// The stored image, to read the needle again at another model's size.
+    pub row: ImageRow,
+    /// The needle at the active model's input size when it was taken (or at most
+    /// [`KEEP_SIDE`] when no model was active).
     pub frame: Frame,
     /// Where the part is in `frame` (the operator's box), when the needle was captured
     /// from a frame: each model makes its prototype from the frame and the box (the
@@ -43,6 +58,31 @@ impl Prototype {
             ),
             None => self.image_sha.clone(),
         }
+    }
+}
+
+impl Prototype {
+    /// The part's box in `frame`, this needle at some size (`part` is in the stored
+    /// image's pixels).
+    pub(super) fn part_in(&self, frame: &Frame) -> Option<CropBox> {
+        let c = self.part?;
+        let sx = frame.width() as f64 / self.row.width.max(1) as f64;
+        let sy = frame.height() as f64 / self.row.height.max(1) as f64;
+        let x0 = ((c.x as f64 * sx).floor() as u32).min(frame.width().saturating_sub(1));
+        let y0 = ((c.y as f64 * sy).floor() as u32).min(frame.height().saturating_sub(1));
+        let x1 = (((c.x + c.width) as f64 * sx).ceil() as u32).clamp(x0 + 1, frame.width());
+        let y1 = (((c.y + c.height) as f64 * sy).ceil() as u32).clamp(y0 + 1, frame.height());
+        Some(CropBox {
+            x: x0,
+            y: y0,
+            width: x1 - x0,
+            height: y1 - y0,
+        })
+    }
+
+    /// Whether `frame` is this needle as a model of input `size` prepares it.
+    pub(super) fn is_at(&self, size: (usize, usize)) -> bool {
+        (self.frame.width() as usize, self.frame.height() as usize) == size
     }
 }
 
@@ -67,6 +107,9 @@ pub enum PrototypeImage {
 pub(super) struct Prototypes {
     table: ArcSwap<HashMap<i64, Arc<Prototype>>>,
     write: tokio::sync::Mutex<()>,
+    /// The store's (class, prototype image) pairs the table was made from, those that did
+    /// not load included: what "the store changed them" is compared with.
+    seen: std::sync::Mutex<Vec<(i64, i64)>>,
 }
 
 impl Prototypes {
@@ -74,7 +117,20 @@ impl Prototypes {
         Self {
             table: ArcSwap::from_pointee(HashMap::new()),
             write: tokio::sync::Mutex::new(()),
+            seen: std::sync::Mutex::new(Vec::new()),
         }
+    }
+
+    fn set_seen(&self, mut pairs: Vec<(i64, i64)>) {
+        pairs.sort_unstable();
+        *self.seen.lock().unwrap_or_else(|p| p.into_inner()) = pairs;
+    }
+
+    fn note_seen(&self, class_id: i64, image_id: i64) {
+        let mut s = self.seen.lock().unwrap_or_else(|p| p.into_inner());
+        s.retain(|(c, _)| *c != class_id);
+        s.push((class_id, image_id));
+        s.sort_unstable();
     }
 
     /// The table now (one atomic load).
@@ -111,13 +167,73 @@ impl Prototypes {
 }
 
 impl Engine {
-    /// Reads the classes' prototypes from the store (at open).
+    /// The size needles are kept at: the active model's input (None: no model).
+    fn keep_size(&self) -> Option<(usize, usize)> {
+        self.active().map(|a| {
+            let s = a.model.input_spec();
+            (s.width, s.height)
+        })
+    }
+
+    /// A needle reduced to what the engine keeps of it.
+    pub(super) fn keep_needle(frame: Frame, size: Option<(usize, usize)>) -> Frame {
+        match size {
+            Some((w, h)) => crate::data::prepare::resize_frame(&frame, w, h),
+            None if frame.width().max(frame.height()) > KEEP_SIDE => {
+                let k = frame.width().max(frame.height()) as f32 / KEEP_SIDE as f32;
+                let w = ((frame.width() as f32 / k).round() as usize).max(1);
+                let h = ((frame.height() as f32 / k).round() as usize).max(1);
+                crate::data::prepare::resize_frame(&frame, w, h)
+            }
+            None => frame,
+        }
+    }
+
+    /// Whether the store's prototypes are the ones in the table (same classes, same
+    /// images): false after another process captured one.
+    pub(super) async fn prototypes_current(&self) -> Result<bool> {
+        let mut with: Vec<(i64, i64)> = self
+            .inner
+            .store
+            .classes()
+            .await?
+            .iter()
+            .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
+            .collect();
+        with.sort_unstable();
+        let seen = self
+            .inner
+            .prototypes
+            .seen
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        Ok(*seen == with)
+    }
+
+    /// Reads the classes' prototypes from the store (at open, and when another process
+    /// changed them).
     pub(super) async fn load_prototypes(&self) -> Result<()> {
+        let _w = self.inner.prototypes.write.lock().await;
         let mut table = HashMap::new();
-        for class in self.inner.store.classes().await? {
+        let size = self.keep_size();
+        let classes = self.inner.store.classes().await?;
+        self.inner.prototypes.set_seen(
+            classes
+                .iter()
+                .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
+                .collect(),
+        );
+        for class in classes {
             let Some(image_id) = class.prototype_image_id else {
                 continue;
             };
+            if table.len() >= MAX_PROTOTYPES {
+                tracing::warn!(
+                    "more than {MAX_PROTOTYPES} classes have a prototype; class {} is left out",
+                    class.name
+                );
+                continue;
+            }
             let row = self.inner.store.image(image_id).await?;
             let sha = row.sha256.clone();
             let part = self
@@ -128,8 +244,12 @@ impl Engine {
                 .iter()
                 .find(|l| l.class_id == class.id)
                 .map(|l| circle_box(l.x, l.y, l.radius, row.width as u32, row.height as u32));
+            let read = row.clone();
             match self
-                .blocking(move |e| Ok(e.inner.ws.read_frame(&row, true)?))
+                .blocking(move |e| {
+                    let full = e.inner.ws.read_frame(&read, true)?;
+                    Ok(Self::keep_needle(full, size))
+                })
                 .await
             {
                 Ok(frame) => {
@@ -140,6 +260,7 @@ impl Engine {
                             class_name: class.name.clone(),
                             image_id,
                             image_sha: sha,
+                            row,
                             frame,
                             part,
                         }),
@@ -182,20 +303,38 @@ impl Engine {
         image: PrototypeImage,
         origin: Origin,
     ) -> Result<PrototypeInfo> {
-        let (frame, rgb_bytes, ext, depth_bytes, crop) = self
+        {
+            let table = self.inner.prototypes.snapshot();
+            let known = self
+                .inner
+                .store
+                .class_by_name(class_name)
+                .await?
+                .is_some_and(|c| table.contains_key(&c.id));
+            if !known && table.len() >= MAX_PROTOTYPES {
+                return Err(EngineError::Invalid(format!(
+                    "at most {MAX_PROTOTYPES} classes can have a prototype"
+                )));
+            }
+        }
+        let size = self.keep_size();
+        let (frame, full, rgb_bytes, ext, depth_bytes, crop) = self
             .blocking(move |engine| match image {
                 PrototypeImage::Bytes(bytes) => {
                     let fmt = image_io::sniff(&bytes)?;
-                    let frame = Frame {
-                        rgb: image_io::decode(&bytes, &DecodeLimits::default())?.to_rgb8(),
-                        depth: None,
-                    };
+                    // Reduced while decoding: a large upload never sits in memory whole.
+                    let (rgb, full) = image_io::decode_rgb_within(
+                        &bytes,
+                        &DecodeLimits::default(),
+                        image_io::REDUCE_SIDE,
+                    )?;
+                    let frame = Frame { rgb, depth: None };
                     let ext = if fmt == image::ImageFormat::Jpeg {
                         "jpg"
                     } else {
                         "png"
                     };
-                    Ok((frame, bytes, ext, None, None))
+                    Ok((Self::keep_needle(frame, size), full, bytes, ext, None, None))
                 }
                 PrototypeImage::Frame { frame, crop } => {
                     if let Some(c) = &crop {
@@ -203,12 +342,22 @@ impl Engine {
                     }
                     let _ = engine;
                     let (rgb, depth) = encode_frame(&frame)?;
-                    Ok((frame, rgb, "png", depth, crop))
+                    let full = (frame.width(), frame.height());
+                    Ok((
+                        Self::keep_needle(frame, size),
+                        full,
+                        rgb,
+                        "png",
+                        depth,
+                        crop,
+                    ))
                 }
             })
             .await?;
         let ws = &self.inner.ws;
         let store = &self.inner.store;
+        // The name is checked (and the class made) before anything is stored for it.
+        let class = store.ensure_class(class_name, origin).await?;
         let (sha, file) = ws.put_file(&rgb_bytes, ext)?;
         let depth_file = match &depth_bytes {
             Some(d) => Some(ws.put_file(d, "png")?.1),
@@ -224,8 +373,8 @@ impl Engine {
                 NewImage {
                     sha256: sha.clone(),
                     file,
-                    width: frame.width(),
-                    height: frame.height(),
+                    width: full.0,
+                    height: full.1,
                     has_depth: depth_file.is_some(),
                     depth_file,
                     source,
@@ -233,7 +382,6 @@ impl Engine {
                 origin,
             )
             .await?;
-        let class = store.ensure_class(class_name, origin).await?;
         let class = store.set_prototype(class.id, row.id, origin).await?;
         // The box as a circle of the class on the needle frame: it survives a restart and is
         // what an operator would label there.
@@ -276,11 +424,13 @@ impl Engine {
                     class_name: class.name.clone(),
                     image_id: row.id,
                     image_sha: sha,
+                    row: row.clone(),
                     frame,
                     part: crop,
                 }),
             );
             self.inner.prototypes.table.store(Arc::new(table));
+            self.inner.prototypes.note_seen(class.id, row.id);
         }
         self.emit(EngineEvent::PrototypeCaptured {
             class_id: class.id,
