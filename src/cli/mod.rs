@@ -60,7 +60,7 @@ pub enum Command {
     /// Write the workspace's labels to a file (COCO: circles as polygons and keypoints).
     Export(export::ExportArgs),
     /// Train or re-train the one-shot network.
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
     /// What the workspace holds: images, labels, models, training runs.
     Status(status::StatusArgs),
     /// Measure this machine: training iteration, inference per frame, GFLOP/s.
@@ -132,7 +132,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Some(Command::Synth(a)) => synth::run(a),
         Some(Command::Import(a)) => import::run(&cli.home, a),
         Some(Command::Export(a)) => export::run(&cli.home, a),
-        Some(Command::Train(a)) => train::run(&cli.home, a),
+        Some(Command::Train(a)) => train::run(&cli.home, *a),
         Some(Command::Status(a)) => status::run(&cli.home, a),
         Some(Command::PlotLosses(a)) => plot_losses::run(a),
         Some(Command::Bench(a)) => bench::run(a),

@@ -32,11 +32,12 @@ pub struct TrainArgs {
     /// their embeddings) or paper (the paper's gated network). Default: the preset's.
     #[arg(long)]
     pub method: Option<String>,
-    /// The network's size: paper (GPU only), cpu (the CPU default), tiny (tests); with
-    /// --method, that method's table of that size; or a full name (compare, compare-tiny,
-    /// compare-paper, cpu, tiny, paper).
-    #[arg(long, default_value = "cpu")]
-    pub preset: String,
+    /// The network: a full name (compare, compare-tiny, compare-paper, cpu, tiny, paper;
+    /// cpu, tiny and paper are the paper's method), or with --method a size (cpu, tiny,
+    /// paper) of that method's table. Default: compare (the method that won the one-shot
+    /// figures, BENCHMARKS.md), or cpu with --method paper.
+    #[arg(long)]
+    pub preset: Option<String>,
     /// Start from this model file's weights (a compare-method model of the same preset):
     /// re-training fine-tunes instead of starting from random weights.
     #[arg(long, value_name = "MODEL")]
@@ -218,7 +219,7 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
         stream,
         method,
         init_weights,
-        preset: Some(a.preset.clone()),
+        preset: Some(preset_name(a)),
         channels: parse_channels(&a.channels)?,
         iterations: a.iterations.unwrap_or(4000),
         holdout: a.holdout.clone(),
@@ -265,7 +266,7 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
             .map_err(bad)?;
         (run, cfg, true, lock)
     } else {
-        let cfg = settings(&a)?.config(&a.preset).map_err(bad)?;
+        let cfg = settings(&a)?.config(&preset_name(&a)).map_err(bad)?;
         let (run, lock) = rt
             .block_on(prepare_new_run(&ws, &store, &cfg, Origin::Cli))
             .map_err(bad)?;
@@ -282,6 +283,11 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
     };
     let plain = !json && pb.is_hidden();
     let step_print = (cfg.iterations / 20).max(1);
+    // The four loss slots: the paper's tasks, or the compare method's terms.
+    let loss_names: [&str; 4] = match cfg.preset.method() {
+        needle::model::preset::Method::Compare => ["match", "centre", "needle centre", "offset"],
+        needle::model::preset::Method::Paper => ["T1", "T2", "T3", "T4"],
+    };
     let mut on_event = |e: TrainEvent| {
         if json {
             if let Ok(s) = serde_json::to_string(&e) {
@@ -298,13 +304,13 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
             } => {
                 pb.set_position(*start_iteration);
                 if !json {
+                    let data = match (pairs, classes.as_slice()) {
+                        (0, [about]) => format!("a stream of fresh episodes ({about})"),
+                        _ => format!("{} pairs of {} classes", pairs, classes.len()),
+                    };
                     eprintln!(
-                        "training {} ({} parameters) on {} pairs of {} classes, from iteration {}",
-                        cfg.preset.name,
-                        parameters,
-                        pairs,
-                        classes.len(),
-                        start_iteration
+                        "training {} ({} parameters) on {}, from iteration {}",
+                        cfg.preset.name, parameters, data, start_iteration
                     );
                 }
             }
@@ -321,7 +327,7 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
                 let l: Vec<String> = losses
                     .iter()
                     .enumerate()
-                    .filter_map(|(k, v)| v.map(|v| format!("T{} {v:.3}", k + 1)))
+                    .filter_map(|(k, v)| v.map(|v| format!("{} {v:.3}", loss_names[k])))
                     .chain(similarity_loss.map(|v| format!("sim {v:.3}")))
                     .collect();
                 pb.set_message(format!("loss {total_loss:.3} ({})", l.join(" ")));
@@ -510,4 +516,15 @@ fn dataset_dir(a: &TrainArgs) -> Option<PathBuf> {
         .as_deref()
         .filter(|d| StreamSpec::parse_data(d).is_none())
         .map(PathBuf::from)
+}
+
+/// `--preset`, or the default: the compare method's CPU table, or the paper's with
+/// `--method paper`.
+fn preset_name(a: &TrainArgs) -> String {
+    match (&a.preset, a.method.as_deref()) {
+        (Some(p), _) => p.clone(),
+        (None, Some("paper")) => "cpu".into(),
+        (None, Some(_)) => "cpu".into(),
+        (None, None) => "compare".into(),
+    }
 }

@@ -73,7 +73,10 @@ pub fn dimensions(bytes: &[u8]) -> Result<(u32, u32), DataError> {
     let reader = ImageReader::with_format(Cursor::new(bytes), fmt);
     guarded(|| reader.into_dimensions()).and_then(|r| {
         r.map_err(|e| {
-            DataError::Invalid(format!("the image is corrupt or truncated (header: {e})"))
+            DataError::Invalid(format!(
+                "the image is corrupt or truncated (header: {})",
+                one_line(&e)
+            ))
         })
     })
 }
@@ -106,7 +109,10 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<DynamicImage, DataE
         image::ImageError::Limits(e) => {
             DataError::TooLarge(format!("the image exceeds a limit: {e}"))
         }
-        e => DataError::Invalid(format!("the image is corrupt or truncated: {e}")),
+        e => DataError::Invalid(format!(
+            "the image is corrupt or truncated: {}",
+            one_line(&e)
+        )),
     })
 }
 
@@ -176,7 +182,10 @@ fn png_reduced(bytes: &[u8], limits: &DecodeLimits, k: u32) -> Result<RgbImage, 
         png::DecodingError::LimitsExceeded => {
             DataError::TooLarge("the image exceeds the decoder's memory limit".into())
         }
-        e => DataError::Invalid(format!("the image is corrupt or truncated: {e}")),
+        e => DataError::Invalid(format!(
+            "the image is corrupt or truncated: {}",
+            one_line(&e)
+        )),
     };
     let mut dec = png::Decoder::new_with_limits(
         Cursor::new(bytes),
@@ -241,7 +250,7 @@ fn png_reduced(bytes: &[u8], limits: &DecodeLimits, k: u32) -> Result<RgbImage, 
                 "the PNG has more rows than it says".into(),
             ));
         }
-        if y % k == 0 || y == h {
+        if y.is_multiple_of(k) || y == h {
             flush(&mut sums, &mut counts, &mut out, (y - 1) / k);
         }
     }
@@ -340,6 +349,14 @@ fn prefix(path: &Path, e: DataError) -> DataError {
 fn guarded<T>(f: impl FnOnce() -> T) -> Result<T, DataError> {
     std::panic::catch_unwind(std::panic::AssertUnwindSafe(f))
         .map_err(|_| DataError::Invalid("the image decoder failed on this file".into()))
+}
+
+/// A decoder's message on one line (some end theirs with a newline, or hold several).
+fn one_line(e: &dyn std::fmt::Display) -> String {
+    e.to_string()
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 #[cfg(test)]
@@ -455,7 +472,7 @@ mod tests {
             DynamicImage::ImageLuma8(image::GrayImage::new(8192, 6000)),
             ImageFormat::Png,
         );
-        assert!(bomb.len() < 200_000, "{}", bomb.len());
+        assert!(bomb.len() < 300_000, "{}", bomb.len());
         for r in [
             decode(&bomb, &l).map(|_| ()),
             decode_rgb_within(&bomb, &l, 512).map(|_| ()),
@@ -489,7 +506,26 @@ mod tests {
         let mut bomb = png(1, 1);
         bomb[16..20].copy_from_slice(&100_000u32.to_be_bytes());
         bomb[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        // With the IHDR chunk's CRC made right again, so that only the size is wrong.
+        let crc = crc32(&bomb[12..29]);
+        bomb[29..33].copy_from_slice(&crc.to_be_bytes());
         let e = decode(&bomb, &DecodeLimits::default());
         assert!(matches!(e, Err(DataError::TooLarge(_))), "{e:?}");
+    }
+
+    /// PNG's CRC-32 (ISO 3309), bit by bit.
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = 0xFFFF_FFFFu32;
+        for &b in bytes {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
     }
 }

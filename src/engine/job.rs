@@ -14,7 +14,7 @@ use tokio::sync::watch;
 
 use super::gate::GateDecision;
 use super::{Engine, EngineError, EngineEvent, Result};
-use crate::model::preset::ModelConfig;
+use crate::model::preset::{Method, ModelConfig};
 use crate::store::{Origin, RunRow};
 use crate::train::{
     execute_run, prepare_new_run, prepare_resume, RunEnd, RunParams, TrainConfig, TrainData,
@@ -80,11 +80,46 @@ impl Engine {
             .unwrap_or_else(|| self.inner.opts.default_preset.clone());
         let mut cfg = settings.config(&default_preset)?;
         cfg.split_seed = Some(self.inner.opts.validation_seed);
+        // Re-training the compare method fine-tunes the active model (its embeddings and
+        // objectness on the station's kinds) when it is the same network.
+        if cfg.init_weights.is_none() && cfg.preset.method() == Method::Compare {
+            if let Some(active) = self.active() {
+                let same = active.model.config().preset == cfg.preset
+                    && active.model.config().channels == cfg.channels;
+                if same {
+                    cfg.init_weights = self.weights_file(&active.model)?;
+                }
+            }
+        }
         // One training per home, across processes (a scripted `needle train` included).
         let home = self.inner.ws.lock_home(HomeTask::Training)?;
         let (run, lock) = prepare_new_run(&self.inner.ws, &self.inner.store, &cfg, origin).await?;
         self.spawn_job(run.clone(), cfg, false, (home, lock), origin)?;
         Ok(run)
+    }
+
+    /// A file holding `model`'s weights for a run to start from: its own file, or for the
+    /// model built into the binary a copy written into the home's models folder.
+    fn weights_file(&self, model: &crate::infer::Model) -> Result<Option<String>> {
+        use crate::infer::Source;
+        let ws = &self.inner.ws;
+        Ok(match model.source() {
+            Source::Stored { file, .. } => Some(ws.path(file)?.to_string_lossy().into_owned()),
+            Source::File(p) | Source::Bundled(Some(p)) => Some(p.to_string_lossy().into_owned()),
+            Source::Bundled(None) => {
+                let card = crate::infer::bundled::check(
+                    crate::infer::bundled::WEIGHTS,
+                    crate::infer::bundled::CARD,
+                )?;
+                let path = crate::modelfile::write(
+                    &ws.models_dir(),
+                    crate::infer::bundled::WEIGHTS,
+                    card,
+                )?;
+                Some(path.to_string_lossy().into_owned())
+            }
+            Source::Unsaved => None,
+        })
     }
 
     /// Resumes an interrupted or cancelled run (`run_id`, or the newest such) from its last

@@ -386,20 +386,28 @@ impl Engine {
         // The box as a circle of the class on the needle frame: it survives a restart and is
         // what an operator would label there.
         if let Some(c) = crop.as_ref().filter(|_| origin.is_label_origin()) {
-            let has = store
-                .labels_for_image(row.id)
-                .await?
-                .iter()
-                .any(|l| l.class_id == class.id);
+            let (x, y, r) = box_circle(c);
+            let mut has = false;
+            for l in store.labels_for_image(row.id).await? {
+                if l.class_id != class.id {
+                    continue;
+                }
+                if (l.x, l.y, l.radius) == (x, y, r) {
+                    has = true;
+                } else {
+                    // The class's earlier box on this frame: the new capture replaces it.
+                    store.delete_label(l.id, l.version, origin).await?;
+                }
+            }
             if !has {
                 store
                     .add_label(
                         crate::store::NewLabel {
                             image_id: row.id,
                             class_id: class.id,
-                            x: c.x as f64 + c.width as f64 / 2.0,
-                            y: c.y as f64 + c.height as f64 / 2.0,
-                            radius: c.width.min(c.height).max(2) as f64 / 2.0,
+                            x,
+                            y,
+                            radius: r,
                         },
                         origin,
                     )
@@ -426,7 +434,11 @@ impl Engine {
                     image_sha: sha,
                     row: row.clone(),
                     frame,
-                    part: crop,
+                    // The box as its label circle keeps it (and after a restart reads it back).
+                    part: crop.map(|c| {
+                        let (x, y, r) = box_circle(&c);
+                        circle_box(x, y, r, row.width as u32, row.height as u32)
+                    }),
                 }),
             );
             self.inner.prototypes.table.store(Arc::new(table));
@@ -458,4 +470,13 @@ fn circle_box(x: f64, y: f64, r: f64, width: u32, height: u32) -> CropBox {
         width: x1 - x0,
         height: y1 - y0,
     }
+}
+
+/// The label circle of an operator's box: its centre, and half its shorter side.
+fn box_circle(c: &CropBox) -> (f64, f64, f64) {
+    (
+        c.x as f64 + c.width as f64 / 2.0,
+        c.y as f64 + c.height as f64 / 2.0,
+        c.width.min(c.height).max(2) as f64 / 2.0,
+    )
 }

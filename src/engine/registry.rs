@@ -20,6 +20,7 @@ use serde_json::json;
 use super::prototypes::Prototype;
 use super::{unix_ms, CrashPoint, Engine, EngineError, EngineEvent, Result};
 use crate::infer::{self, Model};
+use crate::model::preset::Method;
 use crate::modelfile;
 use crate::store::{ModelRow, ModelState, Origin};
 use crate::workspace::HomeTask;
@@ -121,7 +122,11 @@ impl ModelHandle {
             return Ok(p.clone());
         }
         let spec = self.model.input_spec();
-        let p = if proto.is_at((spec.width, spec.height)) {
+        // The paper's network crops the needle around the box: from the stored frame, at
+        // its full resolution (the kept needle is reduced to the input size). The compare
+        // network takes the frame at its input size, which the kept needle is.
+        let crops = proto.part.is_some() && self.model.config().preset.method() == Method::Paper;
+        let p = if proto.is_at((spec.width, spec.height)) && !crops {
             self.model
                 .prototype(&proto.frame, proto.part_in(&proto.frame).as_ref())?
         } else {

@@ -146,12 +146,12 @@ async fn the_gate_promotes_a_better_candidate_over_a_worse_active_model() {
     let worse = add_model(&e, Weights::He(1)).await;
     let better = add_model(&e, Weights::He(2)).await;
     let worst = add_model(&e, Weights::He(3)).await;
-    {
-        let mut s = judge.scores.lock().unwrap();
-        s.insert(sha(&e, worse).await, 0.25);
-        s.insert(sha(&e, better).await, 0.75);
-        s.insert(sha(&e, worst).await, 0.10);
-    }
+    let shas = [
+        (sha(&e, worse).await, 0.25),
+        (sha(&e, better).await, 0.75),
+        (sha(&e, worst).await, 0.10),
+    ];
+    judge.scores.lock().unwrap().extend(shas);
     e.promote(worse, Origin::Cli, "the starting point")
         .await
         .unwrap();
@@ -199,12 +199,12 @@ async fn an_operators_promote_during_the_gate_is_never_undone() {
     let first = add_model(&e, Weights::He(1)).await;
     let operators = add_model(&e, Weights::He(2)).await;
     let candidate = add_model(&e, Weights::He(3)).await;
-    {
-        let mut s = judge.scores.lock().unwrap();
-        s.insert(sha(&e, first).await, 0.2);
-        s.insert(sha(&e, operators).await, 0.3);
-        s.insert(sha(&e, candidate).await, 0.9);
-    }
+    let shas = [
+        (sha(&e, first).await, 0.2),
+        (sha(&e, operators).await, 0.3),
+        (sha(&e, candidate).await, 0.9),
+    ];
+    judge.scores.lock().unwrap().extend(shas);
     e.promote(first, Origin::Cli, "start").await.unwrap();
     // While the gate judges the candidate, the operator promotes their own choice (the
     // judge runs on the blocking pool, where waiting on the runtime is allowed).

@@ -48,6 +48,9 @@ fn descriptors(
 
 /// The two figures (oracle candidates, the ungated map's regions) over the protocol's
 /// queries.
+/// A haystack's descriptors: its true parts', the regions of its ungated map, and theirs.
+type HayDescriptors = (Tensor, Vec<(f32, f32)>, Option<Tensor>);
+
 pub fn step0(
     net: &OneShotNet,
     scenes: &BTreeMap<usize, EvalScene>,
@@ -67,13 +70,13 @@ pub fn step0(
         needle.insert(n, d);
     }
     let (mut oracle, mut proposals) = ((0usize, 0usize), (0usize, 0usize));
-    let mut hay_cache: HashMap<usize, (Tensor, Vec<(f32, f32)>, Option<Tensor>)> = HashMap::new();
+    let mut hay_cache: HashMap<usize, HayDescriptors> = HashMap::new();
     for q in &protocol.queries {
         let Some(qd) = needle.get(&q.needle) else {
             continue;
         };
         let hay = get(q.haystack)?;
-        if !hay_cache.contains_key(&q.haystack) {
+        if let std::collections::hash_map::Entry::Vacant(slot) = hay_cache.entry(q.haystack) {
             let x = hay.input.tensor();
             let points: Vec<(f32, f32)> = hay.circles.iter().map(|c| (c.x, c.y)).collect();
             let truth = descriptors(net, x, &points, radius)?;
@@ -94,7 +97,7 @@ pub fn step0(
             } else {
                 Some(descriptors(net, x, &regions, radius)?)
             };
-            hay_cache.insert(q.haystack, (truth, regions, prop));
+            slot.insert((truth, regions, prop));
         }
         let (truth, regions, prop) = &hay_cache[&q.haystack];
         let best = |d: &Tensor| -> Result<Option<usize>, EvalError> {

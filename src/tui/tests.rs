@@ -1323,11 +1323,15 @@ async fn effects_keep_capture_and_save_through_the_engine_with_versions() {
         let engine = engine.clone();
         async move { Runner::execute(&engine, e).await }
     };
-    // Capture a prototype from a frame.
+    // Capture a prototype from a frame (another frame than the one kept below: a prototype
+    // keeps its whole frame).
     let f = frame(160, 120);
+    let mut pf = (*f).clone();
+    pf.rgb.put_pixel(0, 0, Rgb([1, 2, 3]));
+    let pf = Arc::new(pf);
     let msg = run(Effect::Capture {
         name: "Gear".into(),
-        frame: f.clone(),
+        frame: pf.clone(),
         crop: CropBox {
             x: 10,
             y: 10,

@@ -306,7 +306,7 @@ fn header_str(h: &HeaderMap, name: header::HeaderName) -> Option<&str> {
 /// The bearer token of `Authorization` (the scheme is case-insensitive, RFC 9110 §11.1).
 fn bearer(h: &HeaderMap) -> Option<&str> {
     let v = header_str(h, header::AUTHORIZATION)?.trim();
-    let (scheme, rest) = v.split_once(|c: char| c == ' ' || c == '\t')?;
+    let (scheme, rest) = v.split_once([' ', '\t'])?;
     scheme
         .eq_ignore_ascii_case("bearer")
         .then(|| rest.trim())

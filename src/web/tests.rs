@@ -1185,7 +1185,15 @@ async fn live_camera_keep_and_capture() {
     assert_eq!(r.status, StatusCode::CREATED, "{}", r.text());
     let motor = r.json()["class_id"].as_i64().unwrap();
     let img = r.json()["image_id"].as_i64().unwrap();
-    assert_eq!(f.engine.store().image(img).await.unwrap().width, 50);
+    // The whole frame is kept, the box stored as a label of the class on it.
+    assert_eq!(f.engine.store().image(img).await.unwrap().width, 160);
+    let labels = f.engine.store().labels_for_image(img).await.unwrap();
+    assert!(
+        labels
+            .iter()
+            .any(|l| l.class_id == motor && (l.x, l.y) == (45.0, 40.0)),
+        "{labels:?}"
+    );
     send_json(
         &f.app,
         Method::POST,

@@ -166,7 +166,8 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
             format!("{p50:.1} / {p99:.1} ms"),
             "p99 <= 50 ms",
             p99 <= 50.0,
-        ),
+        )
+        .timed(),
         Figure::new(
             "labels",
             "saves: acknowledged / stale (409 with the current frame) / other",

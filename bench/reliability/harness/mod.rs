@@ -264,6 +264,9 @@ pub struct Figure {
     pub value: String,
     pub target: String,
     pub pass: bool,
+    /// A speed figure: reported beside the others, but judged only in the full run on a
+    /// quiet machine (`run.sh`), never by the test suite on a shared one.
+    pub timing: bool,
 }
 
 impl Figure {
@@ -280,7 +283,14 @@ impl Figure {
             value: value.into(),
             target: target.into(),
             pass,
+            timing: false,
         }
+    }
+
+    /// This figure as a speed figure (see [`Figure::timing`]).
+    pub fn timed(mut self) -> Self {
+        self.timing = true;
+        self
     }
 }
 

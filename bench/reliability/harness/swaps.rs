@@ -189,7 +189,8 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
             format!("{s50:.0} / {smax:.0} ms"),
             "max <= 1000 ms",
             !took.is_empty() && smax <= 1000.0,
-        ),
+        )
+        .timed(),
         Figure::new(
             "swaps",
             format!(
@@ -214,6 +215,7 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
             format!("{bp50:.1} / {bp99:.1} ms -> {p50:.1} / {p99:.1} ms"),
             "p99 up <= 20 %",
             p99 <= bp99 * 1.2 + 1.0,
-        ),
+        )
+        .timed(),
     ]
 }

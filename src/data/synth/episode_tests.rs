@@ -484,8 +484,8 @@ fn mean_colour(s: &SynthScene, id: u8) -> [f32; 3] {
     let (mut sum, mut n) = ([0.0f32; 3], 0.0f32);
     for (p, &m) in s.mask.as_raw().iter().enumerate() {
         if m == id {
-            for c in 0..3 {
-                sum[c] += s.rgb.as_raw()[p * 3 + c] as f32 / 255.0;
+            for (c, v) in sum.iter_mut().enumerate() {
+                *v += s.rgb.as_raw()[p * 3 + c] as f32 / 255.0;
             }
             n += 1.0;
         }

@@ -326,8 +326,8 @@ impl Prim {
     }
 
     /// Rotates a normal from the shape's own frame into the part's.
-    fn to_part(&self, n: V3) -> V3 {
-        match *self {
+    fn to_part(self, n: V3) -> V3 {
+        match self {
             Prim::Box { c, s, .. } => [n[0] * c - n[1] * s, n[0] * s + n[1] * c, n[2]],
             _ => n,
         }
@@ -434,7 +434,7 @@ pub(crate) fn text_ink(x: f32, y: f32, row_h: f32, seed: u32) -> bool {
     let cx = x / (row_h * 0.55);
     let col = noise::floor_i(cx);
     let fx = cx - col as f32;
-    if fx > 0.78 || noise::hash(col, row, seed) % 6 == 0 {
+    if fx > 0.78 || noise::hash(col, row, seed).is_multiple_of(6) {
         return false;
     }
     let gx = (fx / 0.78 * 3.0) as i32;
