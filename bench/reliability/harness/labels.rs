@@ -140,6 +140,32 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
         let _ = t.join();
     }
     let wall = t0.elapsed().as_secs_f64();
+    // Then one save per frame on a version known to be stale: whatever the timing gave the
+    // concurrent clients, the 409 path is exercised, and must carry the frame as it is now.
+    for &f in &frames {
+        let version = http::get(&addr, &format!("/api/frames/{f}/labels"), T)
+            .ok()
+            .and_then(|r| r.json())
+            .and_then(|v| v["labels_version"].as_i64())
+            .unwrap_or(0);
+        if version < 1 {
+            continue;
+        }
+        let body = json!({ "version": version - 1, "labels": [] });
+        let r = http::json(&addr, "PUT", &format!("/api/frames/{f}/labels"), &body, T);
+        let mut c = counts.lock().unwrap();
+        match r {
+            Ok(r) if r.status == 409 => {
+                c.1 += 1;
+                if r.json()
+                    .is_none_or(|v| v["current"]["labels_version"].as_i64().is_none())
+                {
+                    c.3 += 1;
+                }
+            }
+            _ => c.2 += 1,
+        }
+    }
     // Nothing lost: every frame holds its last acknowledged save.
     let mut lost = 0;
     for (f, (ver, want)) in acked.lock().unwrap().iter() {
