@@ -121,58 +121,13 @@ pub fn write_dataset(
         std::fs::create_dir_all(&p)
             .map_err(|e| DataError::Io(format!("cannot create {}: {e}", p.display())))?;
     }
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .clamp(1, scenes.max(1));
-    let next = AtomicUsize::new(0);
-    let stop = AtomicBool::new(false);
-    let mut metas: Vec<Option<SceneMeta>> = vec![None; scenes];
-    let mut first_err: Option<DataError> = None;
-    progress(0, scenes);
-    std::thread::scope(|s| {
-        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<SceneMeta, DataError>)>();
-        for _ in 0..threads {
-            let tx = tx.clone();
-            let (next, stop, cfg) = (&next, &stop, &cfg);
-            s.spawn(move || loop {
-                if stop.load(Ordering::Relaxed) {
-                    break;
-                }
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= scenes {
-                    break;
-                }
-                if tx.send((i, write_scene(out, cfg, seed, i))).is_err() {
-                    break;
-                }
-            });
-        }
-        drop(tx);
-        let mut done = 0;
-        for (i, r) in rx {
-            match r {
-                Ok(m) => {
-                    metas[i] = Some(m);
-                    done += 1;
-                    progress(done, scenes);
-                }
-                Err(e) => {
-                    stop.store(true, Ordering::Relaxed);
-                    first_err.get_or_insert(e);
-                }
-            }
-        }
-    });
-    if let Some(e) = first_err {
-        return Err(e);
-    }
+    let metas = in_parallel(scenes, progress, |i| write_scene(out, &cfg, seed, i))?;
     let meta = DatasetMeta {
         format: FORMAT_NAME.to_string(),
         version: FORMAT_VERSION,
         classes: ROBOCUP_CLASSES.iter().map(|s| s.to_string()).collect(),
         source: format!("needle synth --seed {seed} --scenes {scenes}"),
-        scenes: metas.into_iter().flatten().collect(),
+        scenes: metas,
         episodes: Vec::new(),
     };
     Dataset::write_meta(out, &meta)?;
@@ -246,56 +201,10 @@ pub fn write_episodes(
         std::fs::create_dir_all(&p)
             .map_err(|e| DataError::Io(format!("cannot create {}: {e}", p.display())))?;
     }
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .clamp(1, episodes.max(1));
-    let next = AtomicUsize::new(0);
-    let stop = AtomicBool::new(false);
-    type Written = (Vec<SceneMeta>, EpisodeMeta);
-    let mut done_eps: Vec<Option<Written>> = vec![None; episodes];
-    let mut first_err: Option<DataError> = None;
-    progress(0, episodes);
-    std::thread::scope(|s| {
-        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Written, DataError>)>();
-        for _ in 0..threads {
-            let tx = tx.clone();
-            let (next, stop) = (&next, &stop);
-            s.spawn(move || loop {
-                if stop.load(Ordering::Relaxed) {
-                    break;
-                }
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= episodes {
-                    break;
-                }
-                if tx.send((i, write_episode(out, cfg, seed, i))).is_err() {
-                    break;
-                }
-            });
-        }
-        drop(tx);
-        let mut done = 0;
-        for (i, r) in rx {
-            match r {
-                Ok(m) => {
-                    done_eps[i] = Some(m);
-                    done += 1;
-                    progress(done, episodes);
-                }
-                Err(e) => {
-                    stop.store(true, Ordering::Relaxed);
-                    first_err.get_or_insert(e);
-                }
-            }
-        }
-    });
-    if let Some(e) = first_err {
-        return Err(e);
-    }
+    let done_eps = in_parallel(episodes, progress, |i| write_episode(out, cfg, seed, i))?;
     let mut scenes = Vec::new();
     let mut eps = Vec::new();
-    for (s, e) in done_eps.into_iter().flatten() {
+    for (s, e) in done_eps {
         scenes.extend(s);
         eps.push(e);
     }
@@ -456,3 +365,56 @@ fn write_png(
 mod episode_tests;
 #[cfg(test)]
 mod tests;
+
+/// `f(0..n)` on every core, in index order, with `progress(done, n)` as they finish; the
+/// first error stops the others and is returned.
+fn in_parallel<T: Send>(
+    n: usize,
+    progress: &mut dyn FnMut(usize, usize),
+    f: impl Fn(usize) -> Result<T, DataError> + Sync,
+) -> Result<Vec<T>, DataError> {
+    let threads = std::thread::available_parallelism()
+        .map(|t| t.get())
+        .unwrap_or(1)
+        .clamp(1, n.max(1));
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    let mut out: Vec<Option<T>> = (0..n).map(|_| None).collect();
+    let mut first_err: Option<DataError> = None;
+    progress(0, n);
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<T, DataError>)>();
+        for _ in 0..threads {
+            let tx = tx.clone();
+            let (next, stop, f) = (&next, &stop, &f);
+            s.spawn(move || loop {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= n || tx.send((i, f(i))).is_err() {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        let mut done = 0;
+        for (i, r) in rx {
+            match r {
+                Ok(v) => {
+                    out[i] = Some(v);
+                    done += 1;
+                    progress(done, n);
+                }
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    first_err.get_or_insert(e);
+                }
+            }
+        }
+    });
+    match first_err {
+        Some(e) => Err(e),
+        None => Ok(out.into_iter().flatten().collect()),
+    }
+}
