@@ -523,22 +523,7 @@ pub(super) fn render(cfg: &SynthConfig, seed: u64, index: u64) -> Rendered {
     // Ground truth from the instance mask: the pickup point is the centre of gravity of
     // what is visible.
     let k = placed.len();
-    let mut sums = vec![(0.0f64, 0.0f64, 0u64); k];
-    for (p, &o) in owner.iter().enumerate() {
-        if o > 0 {
-            let s = &mut sums[o as usize - 1];
-            s.0 += (p % w) as f64;
-            s.1 += (p / w) as f64;
-            s.2 += 1;
-        }
-    }
-    let cents: Vec<(f32, f32)> = sums
-        .iter()
-        .map(|s| {
-            let c = s.2.max(1) as f64;
-            ((s.0 / c) as f32, (s.1 / c) as f32)
-        })
-        .collect();
+    let cents = mask_centroids(&owner, w, k);
     let radius = Circle::default_radius(cfg.width);
     let mut dsum = vec![(0.0f64, 0u64); k];
     for (p, &o) in owner.iter().enumerate() {
@@ -875,6 +860,26 @@ fn depth_image(
         }
     }
     (truth, out)
+}
+
+/// The centre of gravity of each object's visible pixels in an instance mask (`owner`:
+/// 0 = table, k = object k - 1), the pickup points of the ground truth.
+pub(super) fn mask_centroids(owner: &[u8], w: usize, k: usize) -> Vec<(f32, f32)> {
+    let mut sums = vec![(0.0f64, 0.0f64, 0u64); k];
+    for (p, &o) in owner.iter().enumerate() {
+        if o > 0 {
+            let s = &mut sums[o as usize - 1];
+            s.0 += (p % w) as f64;
+            s.1 += (p / w) as f64;
+            s.2 += 1;
+        }
+    }
+    sums.iter()
+        .map(|s| {
+            let c = s.2.max(1) as f64;
+            ((s.0 / c) as f32, (s.1 / c) as f32)
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -618,22 +618,7 @@ pub(super) fn render(
     // Ground truth from the instance mask: the pickup point is the centre of gravity of
     // what is visible.
     let k = placed.len();
-    let mut sums = vec![(0.0f64, 0.0f64, 0u64); k];
-    for (p, &o) in owner.iter().enumerate() {
-        if o > 0 {
-            let s = &mut sums[o as usize - 1];
-            s.0 += (p % w) as f64;
-            s.1 += (p / w) as f64;
-            s.2 += 1;
-        }
-    }
-    let cents: Vec<(f32, f32)> = sums
-        .iter()
-        .map(|s| {
-            let c = s.2.max(1) as f64;
-            ((s.0 / c) as f32, (s.1 / c) as f32)
-        })
-        .collect();
+    let cents = super::render::mask_centroids(&owner, w, k);
     let truth = |p: usize| cam.plane((p % w) as f32, (p / w) as f32) - hgt[p];
     let radius = Circle::default_radius(width);
     let mut dsum = vec![(0.0f64, 0u64); k];
