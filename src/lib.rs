@@ -15,10 +15,12 @@
 //!   drawing for people (class colours, the belief tint).
 //! - [`model`]: the network, losses, presets and weight (de)serialisation: tensors in,
 //!   tensors out; it never sees a path, SQL or a terminal.
-//! - [`store`]: the workspace database (sqlx + SQLite). Every SQL statement lives here.
+//! - [`store`]: the workspace database (sqlx): a home's own SQLite file, or a plant's
+//!   shared PostgreSQL store (the same statements, plus a worker's queue, leases, shared
+//!   files and change announcements). Every SQL statement lives here.
 //! - [`modelfile`]: model files on disk (weights + card), checked on load.
 //! - [`workspace`]: the home folder: content-addressed images, models, runs, and moving
-//!   datasets into and out of the store.
+//!   datasets into and out of the store (with a shared store, the home caches its files).
 //! - [`infer`]: the one path from an image to pickup points: a frame becomes input, a needle
 //!   a prototype, a haystack a belief map, a map instances in frame pixels; which model a
 //!   command uses (`--model`, the active one, the bundled one built into the binary).
@@ -28,7 +30,8 @@
 //! - [`eval`]: the paper's evaluation protocol, metrics over a model's answers, reports.
 //! - [`engine`]: the live engine every front end shares: the active model behind a
 //!   lock-free swap, prototypes and their cached needle vectors, frame sources, the one
-//!   background training job, the gate that decides a swap.
+//!   background training job, the gate that decides a swap; on a shared store, following
+//!   what other processes change, queueing runs for a plant's worker, and the worker.
 //! - [`tui`]: the floor terminal app (ratatui): keys to actions, state changed only in
 //!   `App::update`, engine calls off the UI thread.
 //! - [`bench`], [`plot`]: the network's arithmetic and timing for benchmarks; charts as PNG.

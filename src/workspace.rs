@@ -1,6 +1,13 @@
 //! The workspace folder (`--home`): the database, content-addressed image files, models and
 //! training runs. Moves datasets into the store and labels out of it; it is the one place
 //! that knows both the files under the home and the store's rows.
+//!
+//! A home's store is its own `needle.db` by default, or a plant's shared PostgreSQL store
+//! ([`Workspace::open_shared`]). With a shared store the home is a cache: every file a row
+//! names is also kept in the store (written there with the row: [`Workspace::put_shared_file`],
+//! [`Workspace::share`]) and fetched from it, checked by sha256, when this home lacks it
+//! ([`Workspace::fetch`], [`Workspace::fetch_image`]); runs found dead are judged by their
+//! lease, not by a lock file on another machine ([`Workspace::recover_runs`]).
 
 use std::path::{Path, PathBuf};
 
@@ -10,7 +17,8 @@ use crate::data::import::{ImportItem, ItemResult};
 use crate::data::{sha256_hex, write_atomic, DataError, Frame};
 use crate::domain::{Circle, ClassId, ClassTable};
 use crate::store::{
-    ImageRow, ImageSource, LabelState, NewCircle, NewImage, Origin, Store, StoreError,
+    ImageRow, ImageSource, LabelState, Location, NewCircle, NewImage, Origin, SharedOptions, Store,
+    StoreError,
 };
 
 #[derive(Debug, thiserror::Error)]
@@ -23,10 +31,12 @@ pub enum WorkspaceError {
     Store(#[from] StoreError),
 }
 
-/// Layout of a home folder. Creating it is idempotent.
+/// Layout of a home folder and where its store lives. Creating it is idempotent.
 #[derive(Debug, Clone)]
 pub struct Workspace {
     pub root: PathBuf,
+    store: Location,
+    shared: SharedOptions,
 }
 
 /// The store's file in the home.
@@ -51,9 +61,34 @@ pub struct ImportSummary {
 }
 
 impl Workspace {
+    /// A home with its own store (`needle.db` inside it).
     pub fn open(root: &Path) -> Result<Self, WorkspaceError> {
+        Self::open_at(root, None, SharedOptions::default())
+    }
+
+    /// A home of a plant: its files are a cache of the shared store at `url`.
+    pub fn open_shared(
+        root: &Path,
+        url: &str,
+        shared: SharedOptions,
+    ) -> Result<Self, WorkspaceError> {
+        Self::open_at(root, Some(url), shared)
+    }
+
+    /// [`Workspace::open`] without a URL, [`Workspace::open_shared`] with one.
+    pub fn open_at(
+        root: &Path,
+        shared_url: Option<&str>,
+        shared: SharedOptions,
+    ) -> Result<Self, WorkspaceError> {
+        let store = match shared_url {
+            Some(url) => Location::parse(url)?,
+            None => Location::File(root.join(DB_FILE)),
+        };
         let ws = Self {
             root: root.to_path_buf(),
+            store,
+            shared,
         };
         for d in [ws.images_dir(), ws.models_dir(), ws.runs_dir()] {
             std::fs::create_dir_all(&d).map_err(|e| {
@@ -67,7 +102,12 @@ impl Workspace {
     }
 
     pub async fn store(&self) -> Result<Store, WorkspaceError> {
-        Ok(Store::open(&self.db_path()).await?)
+        Ok(Store::open_at(&self.store, &self.shared).await?)
+    }
+
+    /// Where this home's store lives.
+    pub fn location(&self) -> &Location {
+        &self.store
     }
 
     /// Whether `root` already holds a workspace store (opening one creates it).
@@ -116,11 +156,16 @@ impl Workspace {
     }
 
     /// Marks every `running` run whose process is gone as `interrupted`; live runs (their
-    /// lock held by another process) are left alone. Returns the runs marked.
+    /// lock held by another process) are left alone. Returns the runs marked. In a shared
+    /// store a run's process may be on another machine: its lease tells (and a worker's run
+    /// is left for the next worker to claim).
     pub async fn recover_runs(
         &self,
         store: &Store,
     ) -> Result<Vec<crate::store::RunRow>, WorkspaceError> {
+        if store.is_shared() {
+            return Ok(store.interrupt_expired_runs(Origin::Engine).await?);
+        }
         let mut out = Vec::new();
         for run in store.runs().await? {
             if run.status != crate::store::RunStatus::Running {
@@ -165,6 +210,81 @@ impl Workspace {
         Ok((sha, rel))
     }
 
+    /// [`Workspace::put_file`], and with a shared store the file goes into it too (before
+    /// the caller's row names it), so that every home can read it.
+    pub async fn put_shared_file(
+        &self,
+        store: &Store,
+        bytes: &[u8],
+        ext: &str,
+    ) -> Result<(String, String), WorkspaceError> {
+        let (sha, rel) = self.put_file(bytes, ext)?;
+        if store.is_shared() {
+            store.put_files(&[(&rel, bytes)]).await?;
+        }
+        Ok((sha, rel))
+    }
+
+    /// Copies files under the home (relative paths) into a shared store, in one
+    /// transaction; nothing for a home's own store.
+    pub async fn share(&self, store: &Store, rels: &[&str]) -> Result<(), WorkspaceError> {
+        if !store.is_shared() || rels.is_empty() {
+            return Ok(());
+        }
+        let mut files = Vec::with_capacity(rels.len());
+        for rel in rels {
+            let p = self.path(rel)?;
+            let bytes = std::fs::read(&p)
+                .map_err(|e| WorkspaceError::Io(format!("cannot read {}: {e}", p.display())))?;
+            files.push((*rel, bytes));
+        }
+        let refs: Vec<(&str, &[u8])> = files.iter().map(|(r, b)| (*r, b.as_slice())).collect();
+        store.put_files(&refs).await?;
+        Ok(())
+    }
+
+    /// The path of a file a row names, fetched from a shared store (checked against its
+    /// sha256) when this home does not have it yet. With a home's own store, just the path.
+    pub async fn fetch(&self, store: &Store, rel: &str) -> Result<PathBuf, WorkspaceError> {
+        let p = self.path(rel)?;
+        if !store.is_shared() || p.exists() {
+            return Ok(p);
+        }
+        let bytes = store.read_file(rel).await?.ok_or_else(|| {
+            WorkspaceError::Io(format!(
+                "{rel} is neither in this home nor in the shared store {}",
+                store.describe()
+            ))
+        })?;
+        // Writing (and syncing) a model file is blocking work: off the executor.
+        let target = p.clone();
+        tokio::task::spawn_blocking(move || {
+            if let Some(dir) = target.parent() {
+                std::fs::create_dir_all(dir).map_err(|e| {
+                    WorkspaceError::Io(format!("cannot create {}: {e}", dir.display()))
+                })?;
+            }
+            match write_atomic(&target, &bytes) {
+                Ok(()) => Ok(()),
+                // Fetched by another request of this process at the same moment.
+                Err(_) if target.exists() => Ok(()),
+                Err(e) => Err(WorkspaceError::from(e)),
+            }
+        })
+        .await
+        .map_err(|e| WorkspaceError::Io(format!("writing {rel} failed: {e}")))??;
+        Ok(p)
+    }
+
+    /// [`Workspace::fetch`] of an image row's files (colour and depth).
+    pub async fn fetch_image(&self, store: &Store, row: &ImageRow) -> Result<(), WorkspaceError> {
+        self.fetch(store, &row.file).await?;
+        if let Some(d) = &row.depth_file {
+            self.fetch(store, d).await?;
+        }
+        Ok(())
+    }
+
     /// Stores one item: its files, its image row and, when the image is new, its labels as
     /// confirmed. Returns (created, labels written).
     pub async fn import_item(
@@ -174,9 +294,9 @@ impl Workspace {
         source: ImageSource,
         origin: Origin,
     ) -> Result<(bool, usize), WorkspaceError> {
-        let (sha, file) = self.put_file(&item.rgb, item.ext)?;
+        let (sha, file) = self.put_shared_file(store, &item.rgb, item.ext).await?;
         let depth_file = match &item.depth_png {
-            Some(d) => Some(self.put_file(d, "png")?.1),
+            Some(d) => Some(self.put_shared_file(store, d, "png").await?.1),
             None => None,
         };
         let (row, created) = store
@@ -295,6 +415,7 @@ impl Workspace {
             .await?;
         let mut out = Vec::with_capacity(images.len());
         for row in images {
+            self.fetch_image(store, &row).await?;
             let labels = store.labels_for_image(row.id).await?;
             let circles: Vec<Circle> = labels
                 .iter()

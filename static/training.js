@@ -100,6 +100,9 @@ document.addEventListener("DOMContentLoaded", () => {
   es.addEventListener("promoted", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " promoted: " + d.reason, "ok"); });
   es.addEventListener("rejected", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " rejected: " + d.reason, "error"); });
   es.addEventListener("lagged", () => outcome("(some progress events were skipped)"));
+  // A plant's worker trains queued runs: its progress arrives as run changes.
+  es.addEventListener("job_queued", (e) => { const d = JSON.parse(e.data); outcome("run #" + d.run_id + " queued for the plant's worker (" + d.iterations + " iterations, from " + d.origin + ")"); runs(); });
+  es.addEventListener("run_changed", () => runs());
 
   async function post(url, body, ok) {
     const r = await api("POST", url, body);
@@ -108,7 +111,7 @@ document.addEventListener("DOMContentLoaded", () => {
   }
   document.getElementById("start").addEventListener("click", () => {
     const n = Number(document.getElementById("iterations").value);
-    post("/api/training", { iterations: n }, (d) => "Started run #" + d.id + ".");
+    post("/api/training", { iterations: n }, (d) => d.status === "queued" ? "Queued run #" + d.id + " for the plant's worker." : "Started run #" + d.id + ".");
   });
   document.getElementById("resume").addEventListener("click", () => post("/api/training", { resume: true }, (d) => "Resumed run #" + d.id + "."));
   document.getElementById("cancel").addEventListener("click", () => post("/api/training/cancel", {}, (d) => "Cancelling run #" + d.cancelling + " (it stops at a checkpoint)."));

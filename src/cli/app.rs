@@ -8,7 +8,7 @@ use clap::Args;
 
 use needle::store::Origin;
 
-use super::{open_engine, runtime, stop_signal, BadInput};
+use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct AppArgs {
@@ -48,7 +48,7 @@ impl AppArgs {
 /// on the home's SQLite file, the shared camera and the active (else the bundled) model.
 /// Without a terminal (a service, a pipe) it serves the web page only, until Ctrl-C or
 /// SIGTERM.
-pub(super) fn run(home: &Path, a: AppArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: AppArgs) -> Result<()> {
     use needle::engine::camera_from_spec;
     use needle::tui::{GraphicsMode, TuiOptions};
     use needle::web::{self, ServeOptions};

@@ -10,7 +10,7 @@ use needle::infer::{self, BundledModel, Model, Source};
 use needle::modelfile::{self, ModelCard};
 use needle::workspace::Workspace;
 
-use super::{check_threshold, device, infer_err, runtime, BadInput};
+use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -61,7 +61,7 @@ fn eval_err(e: needle::eval::EvalError) -> anyhow::Error {
 }
 
 /// The evaluation data: `--data DIR` or the workspace's labelled images.
-fn eval_data(home: &Path, data: Option<&Path>) -> Result<(needle::eval::EvalData, String)> {
+fn eval_data(home: &Home, data: Option<&Path>) -> Result<(needle::eval::EvalData, String)> {
     use needle::eval::EvalData;
     if let Some(dir) = data {
         return Ok((
@@ -69,7 +69,7 @@ fn eval_data(home: &Path, data: Option<&Path>) -> Result<(needle::eval::EvalData
             dir.display().to_string(),
         ));
     }
-    let ws = Workspace::open(home)?;
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let (classes, frames) = rt.block_on(async {
         let store = ws.store().await?;
@@ -149,7 +149,7 @@ fn eval_one(
     Ok(out)
 }
 
-pub(super) fn run(home: &Path, a: EvalArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: EvalArgs) -> Result<()> {
     use needle::eval::{self as ev, HoldoutSpec};
     check_threshold(a.threshold)?;
     let dev = device()?;
@@ -159,8 +159,9 @@ pub(super) fn run(home: &Path, a: EvalArgs) -> Result<()> {
         return eval_all(home, &a, &data, &data_label, &dev);
     }
     let model = runtime()?
-        .block_on(infer::resolve(
-            home,
+        .block_on(infer::resolve_in(
+            &home.dir,
+            home.store.as_deref(),
             a.model.as_deref(),
             &BundledModel::Embedded,
             &dev,
@@ -181,7 +182,8 @@ pub(super) fn run(home: &Path, a: EvalArgs) -> Result<()> {
         };
         let log = a.run_log.clone().or_else(|| {
             run_id.map(|id| {
-                home.join(format!("runs/run-{id}"))
+                home.dir
+                    .join(format!("runs/run-{id}"))
                     .join(needle::train::EVENTS_FILE)
             })
         });
@@ -210,7 +212,7 @@ pub(super) fn run(home: &Path, a: EvalArgs) -> Result<()> {
 
 /// `--holdout all`: every pair's newest registered model trained with that hold-out.
 fn eval_all(
-    home: &Path,
+    home: &Home,
     a: &EvalArgs,
     data: &needle::eval::EvalData,
     data_label: &str,
@@ -219,11 +221,16 @@ fn eval_all(
     use needle::eval::{self as ev, HoldoutSpec};
     let classes = data.classes();
     let pairs = ev::all_pairs(classes);
-    let ws = Workspace::open(home)?;
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let rows = rt.block_on(async {
         let store = ws.store().await?;
-        anyhow::Ok(store.models().await?)
+        let rows = store.models().await?;
+        // A shared store's model files, for the cards below.
+        for r in &rows {
+            infer::fetch_stored(&ws, &store, r).await?;
+        }
+        anyhow::Ok(rows)
     })?;
     let key = |names: &[String]| {
         let mut v: Vec<String> = names.iter().map(|n| n.to_ascii_lowercase()).collect();

@@ -7,7 +7,7 @@ use clap::Args;
 
 use needle::workspace::Workspace;
 
-use super::{runtime, BadInput};
+use super::{runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ExportArgs {
@@ -17,14 +17,14 @@ pub struct ExportArgs {
     pub format: String,
 }
 
-pub(super) fn run(home: &Path, a: ExportArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: ExportArgs) -> Result<()> {
     if a.format != "coco" {
         bail!(BadInput(format!(
             "unknown export format {:?} (expected coco)",
             a.format
         )));
     }
-    let ws = Workspace::open(home)?;
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let (classes, images) = rt.block_on(async {
         let store = ws.store().await?;

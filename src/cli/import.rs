@@ -10,7 +10,7 @@ use needle::data::import::{self, Format};
 use needle::store::{ImageSource, Origin};
 use needle::workspace::Workspace;
 
-use super::{runtime, BadInput};
+use super::{runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ImportArgs {
@@ -23,11 +23,11 @@ pub struct ImportArgs {
     pub json: bool,
 }
 
-pub(super) fn run(home: &Path, a: ImportArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: ImportArgs) -> Result<()> {
     let format: Format = a.format.parse().map_err(BadInput)?;
     let items = import::read_dir(&a.dir, format, &DecodeLimits::default())
         .map_err(|e| BadInput(e.to_string()))?;
-    let ws = Workspace::open(home)?;
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let summary = rt.block_on(async {
         let store = ws.store().await?;

@@ -16,6 +16,7 @@ mod status;
 mod synth;
 mod train;
 mod tui;
+mod worker;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -44,6 +45,24 @@ pub struct Cli {
         default_value = "./needle-home"
     )]
     pub home: PathBuf,
+    /// A plant's shared store instead of the home's own needle.db: a postgres:// URL (the
+    /// home then caches its files). Every station and the worker of a plant name the same.
+    #[arg(long, global = true, env = "NEEDLE_STORE", hide_env_values = true)]
+    pub store: Option<String>,
+    /// Who trains the runs `t` (terminal app) and POST /api/training start: local (this
+    /// process) or worker (queued in the shared store for `needle worker`).
+    #[arg(long, global = true, env = "NEEDLE_TRAINER", default_value = "local")]
+    pub trainer: String,
+    /// How long a run this process trains stays its own without a renewal, in seconds (a
+    /// shared store; a killed process's run is taken over after it).
+    #[arg(
+        long,
+        global = true,
+        env = "NEEDLE_LEASE_SECONDS",
+        default_value_t = 30,
+        hide = true
+    )]
+    pub lease_seconds: u64,
     /// More log output on stderr (also RUST_LOG).
     #[arg(long, short, global = true)]
     pub verbose: bool,
@@ -78,6 +97,65 @@ pub enum Command {
     /// The whole app in one process (what `needle` alone runs): the terminal app and the
     /// web page sharing one engine, the shared camera and the model.
     App(app::AppArgs),
+    /// A plant's training worker: trains the runs stations queue in the shared store
+    /// (--store), on this machine's device, and promotes what the gate passes.
+    Worker(worker::WorkerArgs),
+}
+
+/// The home folder and where its store lives, as the global flags say: what every
+/// subcommand opens.
+#[derive(Debug, Clone)]
+pub struct Home {
+    pub dir: PathBuf,
+    /// A plant's shared store (`--store`), else the home's own needle.db.
+    pub store: Option<String>,
+    pub shared: needle::store::SharedOptions,
+    pub trainer: needle::engine::Trainer,
+}
+
+impl Home {
+    fn from_cli(cli: &Cli) -> Result<Home> {
+        let store = match cli.store.as_deref().map(str::trim) {
+            None | Some("") => None,
+            Some(url) => {
+                needle::store::Location::parse(url).map_err(|e| BadInput(e.to_string()))?;
+                Some(url.to_string())
+            }
+        };
+        let trainer: needle::engine::Trainer = cli
+            .trainer
+            .parse()
+            .map_err(|e: String| BadInput(format!("--trainer: {e}")))?;
+        if trainer == needle::engine::Trainer::Worker && store.is_none() {
+            bail!(BadInput(
+                "--trainer worker needs a shared store: --store postgres://... (or NEEDLE_STORE)"
+                    .into()
+            ));
+        }
+        if cli.lease_seconds == 0 || cli.lease_seconds > 3600 {
+            bail!(BadInput(
+                "--lease-seconds must be between 1 and 3600".into()
+            ));
+        }
+        Ok(Home {
+            dir: cli.home.clone(),
+            store,
+            shared: needle::store::SharedOptions {
+                lease: std::time::Duration::from_secs(cli.lease_seconds),
+                ..Default::default()
+            },
+            trainer,
+        })
+    }
+
+    /// The home's workspace, on the store the flags name.
+    pub fn workspace(&self) -> Result<needle::workspace::Workspace> {
+        Ok(needle::workspace::Workspace::open_at(
+            &self.dir,
+            self.store.as_deref(),
+            self.shared.clone(),
+        )?)
+    }
 }
 
 /// A failure caused by the user's input (a bad file, an unknown name): exit code 2.
@@ -124,20 +202,22 @@ pub(crate) fn bar(total: u64, what: &str) -> ProgressBar {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    let home = Home::from_cli(&cli)?;
     match cli.command {
-        None => app::run(&cli.home, app::AppArgs::embedded_default()),
-        Some(Command::App(a)) => app::run(&cli.home, a),
+        None => app::run(&home, app::AppArgs::embedded_default()),
+        Some(Command::App(a)) => app::run(&home, a),
         Some(Command::Synth(a)) => synth::run(a),
-        Some(Command::Import(a)) => import::run(&cli.home, a),
-        Some(Command::Export(a)) => export::run(&cli.home, a),
-        Some(Command::Train(a)) => train::run(&cli.home, a),
-        Some(Command::Status(a)) => status::run(&cli.home, a),
+        Some(Command::Import(a)) => import::run(&home, a),
+        Some(Command::Export(a)) => export::run(&home, a),
+        Some(Command::Train(a)) => train::run(&home, a),
+        Some(Command::Status(a)) => status::run(&home, a),
         Some(Command::PlotLosses(a)) => plot_losses::run(a),
         Some(Command::Bench(a)) => bench::run(a),
-        Some(Command::Eval(a)) => eval::run(&cli.home, a),
-        Some(Command::Segment(a)) => segment::run(&cli.home, a),
-        Some(Command::Tui(a)) => tui::run(&cli.home, a),
-        Some(Command::Serve(a)) => serve::run(&cli.home, a),
+        Some(Command::Eval(a)) => eval::run(&home, a),
+        Some(Command::Segment(a)) => segment::run(&home, a),
+        Some(Command::Tui(a)) => tui::run(&home, a),
+        Some(Command::Serve(a)) => serve::run(&home, a),
+        Some(Command::Worker(a)) => worker::run(&home, a),
     }
 }
 
@@ -154,13 +234,17 @@ pub fn log_file(cli: &Cli) -> Option<PathBuf> {
     }
 }
 
-/// The engine the front-end commands (tui, serve, the default app) share: the device,
-/// the test crash hook, and what happened while opening, logged.
-pub(crate) async fn open_engine(home: &Path) -> Result<needle::engine::Engine> {
+/// The engine the front-end commands (tui, serve, the default app, the worker) share:
+/// the store, who trains, the device, the test crash hook, and what happened while
+/// opening, logged.
+pub(crate) async fn open_engine(home: &Home) -> Result<needle::engine::Engine> {
     use needle::engine::{CrashPoint, Engine, EngineOptions};
     let engine = Engine::open(
-        home,
+        &home.dir,
         EngineOptions {
+            shared_store: home.store.clone(),
+            shared: home.shared.clone(),
+            trainer: home.trainer,
             device: device()?,
             crash_point: CrashPoint::from_env(),
             ..EngineOptions::default()

@@ -10,7 +10,7 @@ use needle::data::draw::tint;
 use needle::data::image_io::DecodeLimits;
 use needle::infer::{self, BundledModel};
 
-use super::{check_threshold, device, infer_err, runtime, BadInput};
+use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct SegmentArgs {
@@ -82,15 +82,16 @@ fn round_to(v: f32, per_unit: f64) -> f64 {
     (v as f64 * per_unit).round() / per_unit
 }
 
-pub(super) fn run(home: &Path, a: SegmentArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
     check_threshold(a.threshold)?;
     // Inputs first: a bad file is reported before a model is looked for.
     let needle_frame = read_frame_files(&a.needle, a.needle_depth.as_deref())?;
     let hay_frame = read_frame_files(&a.haystack, a.haystack_depth.as_deref())?;
     let dev = device()?;
     let model = runtime()?
-        .block_on(infer::resolve(
-            home,
+        .block_on(infer::resolve_in(
+            &home.dir,
+            home.store.as_deref(),
             a.model.as_deref(),
             &BundledModel::Embedded,
             &dev,

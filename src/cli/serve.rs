@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use clap::Args;
 
-use super::{open_engine, runtime, stop_signal, BadInput};
+use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
@@ -27,7 +27,7 @@ pub struct ServeArgs {
     pub allow_host: Vec<String>,
 }
 
-pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: ServeArgs) -> Result<()> {
     use needle::engine::camera_from_spec;
     use needle::web::{self, ServeOptions};
     if a.max_upload_mb == 0 || a.max_upload_mb > 1024 {
@@ -62,7 +62,7 @@ pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
             } else {
                 println!(
                     "access token: {t} (stored in {})",
-                    home.join(web::TOKEN_FILE).display()
+                    home.dir.join(web::TOKEN_FILE).display()
                 );
             }
         }

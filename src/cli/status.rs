@@ -7,7 +7,7 @@ use clap::Args;
 
 use needle::workspace::Workspace;
 
-use super::runtime;
+use super::{runtime, Home};
 
 #[derive(Args, Debug)]
 pub struct StatusArgs {
@@ -15,8 +15,8 @@ pub struct StatusArgs {
     pub json: bool,
 }
 
-pub(super) fn run(home: &Path, a: StatusArgs) -> Result<()> {
-    let ws = Workspace::open(home)?;
+pub(super) fn run(home: &Home, a: StatusArgs) -> Result<()> {
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let (images, classes, models, runs) = rt.block_on(async {
         let store = ws.store().await?;

@@ -21,7 +21,7 @@ use needle::train::{
 };
 use needle::workspace::Workspace;
 
-use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Interrupted};
+use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Home, Interrupted};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -161,8 +161,8 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
     })
 }
 
-pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
-    let ws = Workspace::open(home)?;
+pub(super) fn run(home: &Home, a: TrainArgs) -> Result<()> {
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let store = rt.block_on(ws.store())?;
     rt.block_on(ws.recover_runs(&store))?;

@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use clap::Args;
 
-use super::{open_engine, runtime, BadInput};
+use super::{open_engine, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct TuiArgs {
@@ -20,7 +20,7 @@ pub struct TuiArgs {
     pub graphics: String,
 }
 
-pub(super) fn run(home: &Path, a: TuiArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: TuiArgs) -> Result<()> {
     use needle::engine::camera_from_spec;
     use needle::tui::{GraphicsMode, TuiOptions};
     let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;

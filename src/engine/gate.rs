@@ -286,6 +286,13 @@ impl Engine {
                 Ok((cand, Some(c), a, n, report))
             })
             .await?;
+        // The report's pictures, for the model pages of every station of a plant.
+        if let Some(files) = report.as_ref().and_then(|r| r["report_files"].as_array()) {
+            let rels: Vec<&str> = files.iter().filter_map(|f| f.as_str()).collect();
+            if let Err(e) = self.inner.ws.share(&self.inner.store, &rels).await {
+                tracing::warn!("could not share the report of model {candidate_id}: {e}");
+            }
+        }
         let cand_score = cand_j.as_ref().map(|j| j.score);
         let active_score = active_j.as_ref().map(|j| j.score);
         if let Some(j) = &cand_j {

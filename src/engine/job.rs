@@ -4,6 +4,13 @@
 //! flag ends it at a checkpoint (cancelled, resumable); an interrupted or cancelled run
 //! resumes from its last checkpoint. A finished run's model goes through the gate
 //! (`engine/gate.rs`).
+//!
+//! With a plant's worker (`Trainer::Worker`, a shared store) a station trains nothing
+//! itself: starting, resuming and cancelling become the queue's (the store's `queue_run`,
+//! `requeue_run`, `request_cancel`), and the worker runs the queued run through this same
+//! job (`engine/worker.rs`). In a shared store every job also watches its run's row: a
+//! cancel asked elsewhere stops it at its next checkpoint, and a lost lease (another worker
+//! took the run over) stops it without a word to the store.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -13,9 +20,9 @@ use serde_json::json;
 use tokio::sync::watch;
 
 use super::gate::GateDecision;
-use super::{Engine, EngineError, EngineEvent, Result};
+use super::{Engine, EngineError, EngineEvent, Result, Trainer};
 use crate::model::preset::ModelConfig;
-use crate::store::{Origin, RunRow};
+use crate::store::{Origin, RunRow, RunStatus};
 use crate::train::{
     execute_run, prepare_new_run, prepare_resume, RunEnd, RunParams, TrainConfig, TrainData,
     TrainEvent, TrainSettings,
@@ -41,13 +48,29 @@ pub enum JobEnd {
     },
 }
 
+/// Why a job was asked to stop, which decides what its run becomes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum StopKind {
+    /// Cancelled (resumable), by whoever asked.
+    Cancel(Origin),
+    /// Back to the queue: a worker stopping cleanly; the next claim resumes it.
+    Release,
+    /// Someone else trains it now (its lease ran out and another worker claimed it):
+    /// leave the store alone.
+    Lost,
+}
+
 /// The running job, as the engine holds it.
 struct Job {
     pub run_id: i64,
     stop: Arc<AtomicBool>,
-    cancel_origin: Arc<Mutex<Origin>>,
+    stop_kind: Arc<Mutex<StopKind>>,
     done: watch::Receiver<Option<JobEnd>>,
 }
+
+/// How often a job in a shared store reads its run's row (a cancel asked elsewhere, a
+/// lost lease).
+const WATCH_EVERY: std::time::Duration = std::time::Duration::from_secs(1);
 
 /// The jobs' state: the one running job, if any.
 #[derive(Default)]
@@ -70,6 +93,9 @@ impl Engine {
     /// Starts a background training job on the store's labels (one at a time). Settings
     /// without a preset take the active model's, else the engine's default preset; the
     /// run always leaves the gate's validation fifth out (`validation_seed`).
+    ///
+    /// With a plant's worker the run is queued instead (`JobQueued`): the worker trains it,
+    /// and every station follows the model it promotes.
     pub async fn start_training(&self, settings: TrainSettings, origin: Origin) -> Result<RunRow> {
         if let Some(id) = self.training_run() {
             return Err(EngineError::Busy(id));
@@ -80,6 +106,21 @@ impl Engine {
             .unwrap_or_else(|| self.inner.opts.default_preset.clone());
         let mut cfg = settings.config(&default_preset)?;
         cfg.split_seed = Some(self.inner.opts.validation_seed);
+        if self.inner.opts.trainer == Trainer::Worker {
+            let cfg_json = serde_json::to_string(&cfg)
+                .map_err(|e| EngineError::Invalid(format!("cannot encode the settings: {e}")))?;
+            let run = self
+                .inner
+                .store
+                .queue_run(cfg.iterations as i64, &cfg_json, origin)
+                .await?;
+            self.emit(EngineEvent::JobQueued {
+                run_id: run.id,
+                iterations: cfg.iterations,
+                origin,
+            });
+            return Ok(run);
+        }
         let (run, lock) = prepare_new_run(&self.inner.ws, &self.inner.store, &cfg, origin).await?;
         self.spawn_job(run.clone(), cfg, false, lock, origin)?;
         Ok(run)
@@ -96,6 +137,9 @@ impl Engine {
         if let Some(id) = self.training_run() {
             return Err(EngineError::Busy(id));
         }
+        if self.inner.opts.trainer == Trainer::Worker {
+            return self.requeue(run_id, origin).await;
+        }
         let (run, cfg, lock) = prepare_resume(
             &self.inner.ws,
             &self.inner.store,
@@ -108,20 +152,27 @@ impl Engine {
         Ok(run)
     }
 
-    /// Asks the job to stop: it saves a checkpoint and ends as cancelled (resumable).
+    /// Asks the job to stop: it saves a checkpoint and ends as cancelled (resumable). With
+    /// a plant's worker and no job here: the newest queued or running worker run (the
+    /// worker stops it at its next checkpoint).
     pub async fn cancel_training(&self, origin: Origin) -> Result<i64> {
-        let run_id = {
-            let job = self
+        if self.inner.opts.trainer == Trainer::Worker && self.training_run().is_none() {
+            let run = self
                 .inner
-                .jobs
-                .slot
-                .lock()
-                .unwrap_or_else(|p| p.into_inner());
-            let job = job.as_ref().ok_or(EngineError::NoJob)?;
-            *job.cancel_origin.lock().unwrap_or_else(|p| p.into_inner()) = origin;
-            job.stop.store(true, Ordering::SeqCst);
-            job.run_id
-        };
+                .store
+                .runs()
+                .await?
+                .into_iter()
+                .find(|r| {
+                    r.for_worker && matches!(r.status, RunStatus::Queued | RunStatus::Running)
+                })
+                .ok_or(EngineError::NoJob)?;
+            self.inner.store.request_cancel(run.id, origin).await?;
+            return Ok(run.id);
+        }
+        let run_id = self
+            .stop_job(StopKind::Cancel(origin))
+            .ok_or(EngineError::NoJob)?;
         self.audit(
             "train.cancel_request",
             origin,
@@ -130,6 +181,63 @@ impl Engine {
         )
         .await;
         Ok(run_id)
+    }
+
+    /// Sets the running job's stop flag with why; its run id, or `None` without a job.
+    pub(super) fn stop_job(&self, kind: StopKind) -> Option<i64> {
+        self.stop_job_if(None, kind)
+    }
+
+    /// [`Engine::stop_job`] only if the running job trains `run_id`.
+    fn stop_job_of(&self, run_id: i64, kind: StopKind) -> Option<i64> {
+        self.stop_job_if(Some(run_id), kind)
+    }
+
+    fn stop_job_if(&self, run_id: Option<i64>, kind: StopKind) -> Option<i64> {
+        let job = self
+            .inner
+            .jobs
+            .slot
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        let job = job
+            .as_ref()
+            .filter(|j| run_id.is_none_or(|id| id == j.run_id))?;
+        let mut k = job.stop_kind.lock().unwrap_or_else(|p| p.into_inner());
+        // A lost lease outranks any request: the run is someone else's now.
+        if *k != StopKind::Lost {
+            *k = kind;
+        }
+        job.stop.store(true, Ordering::SeqCst);
+        Some(job.run_id)
+    }
+
+    /// The worker's queue takes an interrupted or cancelled run again (`run_id`, or the
+    /// newest such).
+    async fn requeue(&self, run_id: Option<i64>, origin: Origin) -> Result<RunRow> {
+        let id = match run_id {
+            Some(id) => id,
+            None => self
+                .inner
+                .store
+                .runs()
+                .await?
+                .into_iter()
+                .find(|r| matches!(r.status, RunStatus::Interrupted | RunStatus::Cancelled))
+                .map(|r| r.id)
+                .ok_or_else(|| {
+                    EngineError::Invalid(
+                        "there is no interrupted or stopped training run to resume".into(),
+                    )
+                })?,
+        };
+        let run = self.inner.store.requeue_run(id, origin).await?;
+        self.emit(EngineEvent::JobQueued {
+            run_id: run.id,
+            iterations: run.iterations_total.max(0) as u64,
+            origin,
+        });
+        Ok(run)
     }
 
     /// Waits for the running job (if any) to end, gate included.
@@ -153,7 +261,7 @@ impl Engine {
         }
     }
 
-    fn spawn_job(
+    pub(super) fn spawn_job(
         &self,
         run: RunRow,
         cfg: TrainConfig,
@@ -161,8 +269,9 @@ impl Engine {
         lock: RunLock,
         origin: Origin,
     ) -> Result<()> {
+        let run_id = run.id;
         let stop = Arc::new(AtomicBool::new(false));
-        let cancel_origin = Arc::new(Mutex::new(origin));
+        let stop_kind = Arc::new(Mutex::new(StopKind::Cancel(origin)));
         let (tx, rx) = watch::channel(None);
         {
             let mut slot = self
@@ -177,8 +286,8 @@ impl Engine {
             *slot = Some(Job {
                 run_id: run.id,
                 stop: stop.clone(),
-                cancel_origin: cancel_origin.clone(),
-                done: rx,
+                stop_kind: stop_kind.clone(),
+                done: rx.clone(),
             });
         }
         self.emit(EngineEvent::JobStarted {
@@ -192,7 +301,7 @@ impl Engine {
             .name(format!("needle-train-{}", run.id))
             .spawn(move || {
                 let end = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    this.job_body(&run, &cfg, resume, &stop, &cancel_origin, origin)
+                    this.job_body(&run, &cfg, resume, &stop, &stop_kind, origin)
                 }))
                 .unwrap_or_else(|_| {
                     let error = "the training thread failed unexpectedly (a panic inside training); start a new run".to_string();
@@ -220,7 +329,48 @@ impl Engine {
                 "cannot start the training thread: {e}"
             )));
         }
+        if self.inner.store.is_shared() {
+            self.watch_run(run_id, rx);
+        }
         Ok(())
+    }
+
+    /// Reads the job's run row every `WATCH_EVERY` until the job ends: a cancel asked in
+    /// another process stops it (cancelled, resumable); a lease that is no longer this
+    /// session's stops it as lost.
+    fn watch_run(&self, run_id: i64, mut done: watch::Receiver<Option<JobEnd>>) {
+        let this = self.clone();
+        self.inner.rt.spawn(async move {
+            let me = this.inner.store.session().map(str::to_string);
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(WATCH_EVERY) => {}
+                    r = done.changed() => if r.is_err() || done.borrow().is_some() { return },
+                }
+                let row = match this.inner.store.run(run_id).await {
+                    Ok(r) => r,
+                    Err(e) => {
+                        tracing::warn!("cannot read training run {run_id}: {e}");
+                        continue;
+                    }
+                };
+                if row.status != RunStatus::Running {
+                    // It ended (the job is judging its model now, or was ended elsewhere).
+                    return;
+                }
+                if row.lease_owner != me {
+                    tracing::warn!(
+                        "training run {run_id} is trained by {:?} now: stopping it here",
+                        row.lease_owner
+                    );
+                    this.stop_job_of(run_id, StopKind::Lost);
+                    return;
+                }
+                if row.cancel_requested {
+                    this.stop_job_of(run_id, StopKind::Cancel(Origin::Engine));
+                }
+            }
+        });
     }
 
     fn job_body(
@@ -229,7 +379,7 @@ impl Engine {
         cfg: &TrainConfig,
         resume: bool,
         stop: &AtomicBool,
-        cancel_origin: &Mutex<Origin>,
+        stop_kind: &Mutex<StopKind>,
         origin: Origin,
     ) -> JobEnd {
         let rt = self.inner.rt.clone();
@@ -290,9 +440,15 @@ impl Engine {
                 }
             }
             Ok(RunEnd::Stopped { iteration }) => {
-                let by = *cancel_origin.lock().unwrap_or_else(|p| p.into_inner());
-                if let Err(e) = rt.block_on(self.inner.store.cancel_run(run_id, by)) {
-                    tracing::warn!("cannot mark run {run_id} cancelled: {e}");
+                let kind = *stop_kind.lock().unwrap_or_else(|p| p.into_inner());
+                let store = &self.inner.store;
+                let ended = match kind {
+                    StopKind::Cancel(by) => rt.block_on(store.cancel_run(run_id, by)).map(|_| ()),
+                    StopKind::Release => rt.block_on(store.release_run(run_id)).map(|_| ()),
+                    StopKind::Lost => Ok(()),
+                };
+                if let Err(e) = ended {
+                    tracing::warn!("cannot end run {run_id} ({kind:?}): {e}");
                 }
                 self.emit(EngineEvent::JobCancelled { run_id, iteration });
                 JobEnd::Cancelled { run_id, iteration }

@@ -9,7 +9,9 @@
 //! swaps and history, promote, rollback, the model at start, pruning), `prototypes` (the
 //! classes' needle images, capture), `segment` (a frame's answer through `infer`, keeping a
 //! frame), [`job`] (the background training job), `gate` (judging a candidate) and
-//! [`live`] (the live loops and the shared camera). This file holds what they share: the
+//! [`live`] (the live loops and the shared camera), `follow` (on a plant's shared store:
+//! what other processes change, followed as it commits) and [`worker`] (a plant's training
+//! worker: the queue worked through the same job). This file holds what they share: the
 //! workspace, the store, the options, the events.
 //!
 //! What it must not do:
@@ -34,6 +36,7 @@
 //! - live inference: a frame-source thread feeding a single-slot mailbox (the latest frame
 //!   wins) and an inference thread publishing the newest result on a `watch` ([`live`]).
 
+mod follow;
 mod gate;
 pub mod job;
 pub mod live;
@@ -42,6 +45,7 @@ mod prototypes;
 mod registry;
 mod segment;
 pub mod source;
+pub mod worker;
 
 #[cfg(test)]
 mod tests;
@@ -73,6 +77,7 @@ pub use source::{
     from_spec as camera_from_spec, FolderSource, FrameSource, SequenceSource, SourceFrame,
     SynthSource,
 };
+pub use worker::WorkerOptions;
 
 /// The engine's errors: one clear sentence each.
 #[derive(Debug, thiserror::Error)]
@@ -179,6 +184,17 @@ pub enum EngineEvent {
         resumed: bool,
         origin: Origin,
     },
+    /// A run was queued for a plant's worker (this engine does not train it).
+    JobQueued {
+        run_id: i64,
+        iterations: u64,
+        origin: Origin,
+    },
+    /// A run elsewhere in the plant changed (a worker claimed, trained, finished it).
+    RunChanged {
+        run_id: i64,
+        status: crate::store::RunStatus,
+    },
     JobFinished {
         run_id: i64,
         model_id: i64,
@@ -265,9 +281,38 @@ impl CrashPoint {
     }
 }
 
+/// Where a station's training runs go.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Trainer {
+    /// The engine trains them itself, in its background job (the embedded default).
+    #[default]
+    Local,
+    /// They are queued in the shared store for a plant's worker (`needle worker`).
+    Worker,
+}
+
+impl std::str::FromStr for Trainer {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "local" => Ok(Trainer::Local),
+            "worker" => Ok(Trainer::Worker),
+            o => Err(format!("unknown trainer {o:?} (expected local or worker)")),
+        }
+    }
+}
+
 /// How the engine behaves. `EngineOptions::default()` is the embedded default.
 #[derive(Debug, Clone)]
 pub struct EngineOptions {
+    /// A plant's shared store (a `postgres://` URL) instead of the home's own needle.db.
+    pub shared_store: Option<String>,
+    /// The shared store's session (its leases).
+    pub shared: crate::store::SharedOptions,
+    /// Who trains this engine's runs; `Worker` needs a shared store.
+    pub trainer: Trainer,
     pub device: Device,
     /// The model that serves when the workspace has none that loads.
     pub bundled_model: BundledModel,
@@ -292,6 +337,9 @@ pub struct EngineOptions {
 impl Default for EngineOptions {
     fn default() -> Self {
         Self {
+            shared_store: None,
+            shared: crate::store::SharedOptions::default(),
+            trainer: Trainer::Local,
             device: Device::Cpu,
             bundled_model: BundledModel::Embedded,
             keep_models: 3,
@@ -351,8 +399,13 @@ impl Engine {
         opts: EngineOptions,
         judge: Arc<dyn Judge>,
     ) -> Result<Engine> {
-        let ws = Workspace::open(home)?;
+        let ws = Workspace::open_at(home, opts.shared_store.as_deref(), opts.shared.clone())?;
         let store = ws.store().await?;
+        if opts.trainer == Trainer::Worker && !store.is_shared() {
+            return Err(EngineError::Invalid(
+                "training on a plant's worker needs a shared PostgreSQL store (--store postgres://... or NEEDLE_STORE)".into(),
+            ));
+        }
         let interrupted = ws.recover_runs(&store).await?;
         let (events, _) = broadcast::channel(EVENT_CAPACITY);
         let engine = Engine {
@@ -373,6 +426,8 @@ impl Engine {
             }),
         };
         engine.load_prototypes().await?;
+        // Listening before choosing: a promotion elsewhere meanwhile is heard, not missed.
+        let feed = engine.inner.store.changes();
         engine.choose_startup_model().await?;
         let active = engine.active();
         engine.emit(EngineEvent::Ready {
@@ -384,6 +439,9 @@ impl Engine {
             .inner
             .opening
             .store(false, std::sync::atomic::Ordering::SeqCst);
+        if let Some(feed) = feed {
+            engine.follow(feed);
+        }
         Ok(engine)
     }
 

@@ -99,8 +99,12 @@ impl Engine {
             };
             let row = self.inner.store.image(image_id).await?;
             let sha = row.sha256.clone();
+            let fetched = self.inner.ws.fetch_image(&self.inner.store, &row).await;
             match self
-                .blocking(move |e| Ok(e.inner.ws.read_frame(&row, true)?))
+                .blocking(move |e| {
+                    fetched?;
+                    Ok(e.inner.ws.read_frame(&row, true)?)
+                })
                 .await
             {
                 Ok(frame) => {
@@ -182,9 +186,9 @@ impl Engine {
             .await?;
         let ws = &self.inner.ws;
         let store = &self.inner.store;
-        let (sha, file) = ws.put_file(&rgb_bytes, ext)?;
+        let (sha, file) = ws.put_shared_file(store, &rgb_bytes, ext).await?;
         let depth_file = match &depth_bytes {
-            Some(d) => Some(ws.put_file(d, "png")?.1),
+            Some(d) => Some(ws.put_shared_file(store, d, "png").await?.1),
             None => None,
         };
         let source = match origin {

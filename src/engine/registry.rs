@@ -160,8 +160,9 @@ impl Engine {
     }
 
     /// Loads a store row's model off the executor (its file, checked, and its hash the
-    /// one the store recorded).
+    /// one the store recorded; from a shared store when this home lacks it).
     pub(super) async fn load_row(&self, row: &ModelRow) -> Result<Model> {
+        infer::fetch_stored(&self.inner.ws, &self.inner.store, row).await?;
         let row = row.clone();
         self.blocking(move |e| Ok(Model::load_stored(&e.inner.ws, &row, e.device())?))
             .await
@@ -234,6 +235,35 @@ impl Engine {
             origin,
         });
         Ok(row)
+    }
+
+    /// Serves the store's active model when another process made a different one active
+    /// (a shared store): load it (off the executor, from the store's files), then swap it
+    /// in under the swap lock if it is still the active one. Readers never wait: frames in
+    /// flight finish on the model they started with. `Some(model id)` when it swapped.
+    pub(super) async fn follow_store_active(&self) -> Result<Option<i64>> {
+        let Some(row) = self.inner.store.active_model().await? else {
+            return Ok(None);
+        };
+        if self.active_model_id() == Some(row.id) {
+            return Ok(None);
+        }
+        let model = self.load_row(&row).await?;
+        let _g = self.inner.models.swap_lock.lock().await;
+        let still = self.inner.store.active_model().await?.map(|r| r.id);
+        let previous = self.active_model_id();
+        if still != Some(row.id) || previous == Some(row.id) {
+            return Ok(None);
+        }
+        self.swap_in(model, Some(row.id));
+        drop(_g);
+        self.emit(EngineEvent::Promoted {
+            model_id: row.id,
+            previous,
+            reason: "made active elsewhere in the plant".into(),
+            origin: Origin::Engine,
+        });
+        Ok(Some(row.id))
     }
 
     /// At start: the store's active model; if its file is missing or corrupt, the newest
@@ -433,6 +463,14 @@ impl Engine {
         };
         let existed = path.exists();
         remove_model_files(&path);
+        if self.inner.store.is_shared() {
+            // Nobody in the plant loads it any more: its stored copy goes too.
+            let card = modelfile::card_path(std::path::Path::new(file));
+            let card = card.to_string_lossy();
+            if let Err(e) = self.inner.store.delete_files(&[file, &card]).await {
+                tracing::warn!("cannot remove {file} from the shared store: {e}");
+            }
+        }
         Ok(existed)
     }
 }

@@ -121,10 +121,10 @@ impl Engine {
             let f = frame.clone();
             self.blocking(move |_| encode_frame(&f)).await?
         };
-        let ws = &self.inner.ws;
-        let (sha, file) = ws.put_file(&rgb, "png")?;
+        let (ws, store) = (&self.inner.ws, &self.inner.store);
+        let (sha, file) = ws.put_shared_file(store, &rgb, "png").await?;
         let depth_file = match &depth {
-            Some(d) => Some(ws.put_file(d, "png")?.1),
+            Some(d) => Some(ws.put_shared_file(store, d, "png").await?.1),
             None => None,
         };
         let (row, _) = self

@@ -40,7 +40,7 @@ use crate::workspace::{Workspace, WorkspaceError};
 
 pub use bundled::BundledModel;
 pub use instances::Instance;
-pub use resolve::resolve;
+pub use resolve::{fetch_stored, resolve, resolve_in};
 
 /// Inference's errors: one clear sentence each, with their cause kept.
 #[derive(Debug, thiserror::Error)]

@@ -22,7 +22,20 @@ pub async fn resolve(
     bundled: &BundledModel,
     device: &Device,
 ) -> Result<Model> {
-    let has_store = Workspace::has_store(home);
+    resolve_in(home, None, wanted, bundled, device).await
+}
+
+/// [`resolve`] for a home whose store may be a plant's shared one (`shared`: its URL),
+/// which always exists; its model files come from the store when the home lacks them.
+pub async fn resolve_in(
+    home: &Path,
+    shared: Option<&str>,
+    wanted: Option<&str>,
+    bundled: &BundledModel,
+    device: &Device,
+) -> Result<Model> {
+    let has_store = shared.is_some() || Workspace::has_store(home);
+    let open = || Workspace::open_at(home, shared, Default::default());
     if let Some(m) = wanted {
         let path = PathBuf::from(m);
         if path.exists() {
@@ -37,22 +50,46 @@ pub async fn resolve(
                 home: home.to_path_buf(),
             });
         }
-        let ws = Workspace::open(home)?;
+        let ws = open()?;
         let store = ws.store().await?;
         let row = store.model(id).await.map_err(InferError::UnknownModel);
+        let fetched = match &row {
+            Ok(r) => fetch_stored(&ws, &store, r).await,
+            Err(_) => Ok(()),
+        };
         store.close().await;
+        fetched?;
         return Model::load_stored(&ws, &row?, device);
     }
     if has_store {
-        let ws = Workspace::open(home)?;
+        let ws = open()?;
         let store = ws.store().await?;
         let row = store.active_model().await;
+        let fetched = match &row {
+            Ok(Some(r)) => fetch_stored(&ws, &store, r).await,
+            _ => Ok(()),
+        };
         store.close().await;
+        fetched?;
         if let Some(row) = row? {
             return Model::load_stored(&ws, &row, device);
         }
     }
     bundled.load(device)?.ok_or(InferError::NoModel)
+}
+
+/// Makes a stored model's files (weights and card) present under the home: fetched from a
+/// shared store when this home lacks them (checked there by sha256, and again by
+/// [`Model::load_stored`] against the row). A home's own store has them already.
+pub async fn fetch_stored(
+    ws: &Workspace,
+    store: &crate::store::Store,
+    row: &crate::store::ModelRow,
+) -> Result<()> {
+    let card = crate::modelfile::card_path(Path::new(&row.file));
+    ws.fetch(store, &row.file).await?;
+    ws.fetch(store, &card.to_string_lossy()).await?;
+    Ok(())
 }
 
 #[cfg(test)]

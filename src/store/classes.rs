@@ -1,23 +1,19 @@
 //! Class rows: the parts needle knows by name (case-insensitive), each with an optional
 //! prototype image (the needle shown to the camera).
+//!
+//! Backend-shared: compiled once inside each backend module (see `store/mod.rs`), so
+//! `Db` and `Conn` are SQLite's or PostgreSQL's; the one statement that differs (a
+//! case-insensitive name) comes from the backend as `CLASS_BY_NAME`.
 
-use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::events::append_event;
-use super::{check_text, invalid, now_ms, Origin, Result, Store, StoreError};
-
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
-pub struct ClassRow {
-    pub id: i64,
-    pub name: String,
-    pub prototype_image_id: Option<i64>,
-    pub created_at: i64,
-}
+use super::{Db, CLASS_BY_NAME};
+use crate::store::{check_text, now_ms, Change, ClassRow, Origin, Result, StoreError};
 
 const MAX_CLASS_NAME: usize = 64;
 
-impl Store {
+impl Db {
     /// The class of this name (any case), created if missing. The name is trimmed; the
     /// first spelling stored is kept.
     pub async fn ensure_class(&self, name: &str, origin: Origin) -> Result<ClassRow> {
@@ -27,8 +23,7 @@ impl Store {
             return Ok(row);
         }
         let mut tx = self.write().await?;
-        // The column's NOCASE collation makes `=` case-insensitive.
-        let existing: Option<ClassRow> = sqlx::query_as("SELECT * FROM classes WHERE name = ?")
+        let existing: Option<ClassRow> = sqlx::query_as(CLASS_BY_NAME)
             .bind(name)
             .fetch_optional(&mut *tx)
             .await?;
@@ -36,7 +31,7 @@ impl Store {
             return Ok(row);
         }
         let row: ClassRow =
-            sqlx::query_as("INSERT INTO classes (name, created_at) VALUES (?, ?) RETURNING *")
+            sqlx::query_as("INSERT INTO classes (name, created_at) VALUES ($1, $2) RETURNING *")
                 .bind(name)
                 .bind(now_ms())
                 .fetch_one(&mut *tx)
@@ -54,7 +49,7 @@ impl Store {
     }
 
     pub async fn class(&self, id: i64) -> Result<ClassRow> {
-        sqlx::query_as("SELECT * FROM classes WHERE id = ?")
+        sqlx::query_as("SELECT * FROM classes WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
@@ -63,18 +58,10 @@ impl Store {
 
     /// Case-insensitive; `None` if no class has this name.
     pub async fn class_by_name(&self, name: &str) -> Result<Option<ClassRow>> {
-        Ok(sqlx::query_as("SELECT * FROM classes WHERE name = ?")
+        Ok(sqlx::query_as(CLASS_BY_NAME)
             .bind(name.trim())
             .fetch_optional(&self.pool)
             .await?)
-    }
-
-    /// Like [`Store::class_by_name`], but an unknown name is an `Invalid` error (for names
-    /// typed by a user or found in a file).
-    pub async fn require_class(&self, name: &str) -> Result<ClassRow> {
-        self.class_by_name(name)
-            .await?
-            .ok_or_else(|| invalid(format!("there is no class named '{}'", name.trim())))
     }
 
     /// All classes, in the order they were created.
@@ -93,7 +80,7 @@ impl Store {
     ) -> Result<ClassRow> {
         let mut tx = self.write().await?;
         let previous: Option<Option<i64>> =
-            sqlx::query_scalar("SELECT prototype_image_id FROM classes WHERE id = ?")
+            sqlx::query_scalar("SELECT prototype_image_id FROM classes WHERE id = $1")
                 .bind(class_id)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -103,7 +90,7 @@ impl Store {
                 id: class_id,
             });
         };
-        let image_exists: Option<i64> = sqlx::query_scalar("SELECT id FROM images WHERE id = ?")
+        let image_exists: Option<i64> = sqlx::query_scalar("SELECT id FROM images WHERE id = $1")
             .bind(image_id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -114,7 +101,7 @@ impl Store {
             });
         }
         let row: ClassRow =
-            sqlx::query_as("UPDATE classes SET prototype_image_id = ? WHERE id = ? RETURNING *")
+            sqlx::query_as("UPDATE classes SET prototype_image_id = $1 WHERE id = $2 RETURNING *")
                 .bind(image_id)
                 .bind(class_id)
                 .fetch_one(&mut *tx)
@@ -127,6 +114,8 @@ impl Store {
             &json!({ "image_id": image_id, "previous": previous }),
         )
         .await?;
+        self.notify(&mut tx, &Change::Prototype { class_id })
+            .await?;
         tx.commit().await?;
         Ok(row)
     }

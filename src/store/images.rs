@@ -1,74 +1,18 @@
 //! Image rows: content-addressed (sha256) frames and their labeling state. The store keeps
 //! the file's relative name and size only; reading or writing pixels is `data`'s job.
+//!
+//! Backend-shared: compiled once inside each backend module (see `store/mod.rs`).
 
-use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::events::append_event;
-use super::{
-    check_relative_path, check_sha256, invalid, now_ms, ImageSource, LabelState, Origin, Result,
-    Store, StoreError,
+use super::Db;
+use crate::store::{
+    check_relative_path, check_sha256, invalid, now_ms, ImageFilter, ImageOrder, ImageRow,
+    NewImage, Origin, Result, StoreError,
 };
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
-pub struct ImageRow {
-    pub id: i64,
-    /// Lowercase hex sha256 of the file's bytes: the content address.
-    pub sha256: String,
-    /// Relative to the home folder, e.g. `images/ab/abcdef....png`.
-    pub file: String,
-    pub width: i64,
-    pub height: i64,
-    pub has_depth: bool,
-    /// A separate 16-bit depth PNG, relative to the home; `None` when the depth is inside
-    /// `file` (RGBD) or absent.
-    pub depth_file: Option<String>,
-    pub source: ImageSource,
-    pub created_at: i64,
-    pub label_state: LabelState,
-    /// Bumped on every change to this frame's labels: what a whole-frame save names.
-    pub labels_version: i64,
-    /// The model's score for its draft labels (lower = review first).
-    pub confidence: Option<f64>,
-    pub draft_model_id: Option<i64>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct NewImage {
-    pub sha256: String,
-    pub file: String,
-    pub width: u32,
-    pub height: u32,
-    pub has_depth: bool,
-    pub depth_file: Option<String>,
-    pub source: ImageSource,
-}
-
-/// The order of [`Store::list_images`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ImageOrder {
-    /// Oldest first.
-    #[default]
-    Id,
-    /// Newest first.
-    IdDesc,
-    /// Least confident draft first, frames without a score last: the review queue.
-    ConfidenceAsc,
-}
-
-/// Which images [`Store::list_images`] returns. The default is all of them, oldest first.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct ImageFilter {
-    pub label_state: Option<LabelState>,
-    /// Only frames with at least one label of this class.
-    pub class_id: Option<i64>,
-    pub order: ImageOrder,
-    pub limit: Option<u32>,
-    pub offset: u32,
-}
-
-impl Store {
+impl Db {
     /// Adds an image, or returns the one with the same sha256 (`false`: not created). The
     /// caller has already written the file under the home.
     pub async fn put_image(&self, mut new: NewImage, origin: Origin) -> Result<(ImageRow, bool)> {
@@ -89,7 +33,7 @@ impl Store {
             return Ok((row, false));
         }
         let mut tx = self.write().await?;
-        let existing: Option<ImageRow> = sqlx::query_as("SELECT * FROM images WHERE sha256 = ?")
+        let existing: Option<ImageRow> = sqlx::query_as("SELECT * FROM images WHERE sha256 = $1")
             .bind(&new.sha256)
             .fetch_optional(&mut *tx)
             .await?;
@@ -99,7 +43,7 @@ impl Store {
         let row: ImageRow = sqlx::query_as(
             "INSERT INTO images (sha256, file, width, height, has_depth, depth_file, source,
                                  created_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8)
              RETURNING *",
         )
         .bind(&new.sha256)
@@ -125,7 +69,7 @@ impl Store {
     }
 
     pub async fn image(&self, id: i64) -> Result<ImageRow> {
-        sqlx::query_as("SELECT * FROM images WHERE id = ?")
+        sqlx::query_as("SELECT * FROM images WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?
@@ -133,7 +77,7 @@ impl Store {
     }
 
     pub async fn image_by_sha(&self, sha256: &str) -> Result<Option<ImageRow>> {
-        Ok(sqlx::query_as("SELECT * FROM images WHERE sha256 = ?")
+        Ok(sqlx::query_as("SELECT * FROM images WHERE sha256 = $1")
             .bind(sha256.to_ascii_lowercase())
             .fetch_optional(&self.pool)
             .await?)
@@ -144,31 +88,31 @@ impl Store {
         let sql = match filter.order {
             ImageOrder::Id => {
                 "SELECT * FROM images
-                 WHERE (?1 IS NULL OR label_state = ?1)
-                   AND (?2 IS NULL OR EXISTS (SELECT 1 FROM labels l
-                                              WHERE l.image_id = images.id AND l.class_id = ?2))
+                 WHERE ($1 IS NULL OR label_state = $1)
+                   AND ($2 IS NULL OR EXISTS (SELECT 1 FROM labels l
+                                              WHERE l.image_id = images.id AND l.class_id = $2))
                  ORDER BY id
-                 LIMIT ?3 OFFSET ?4"
+                 LIMIT $3 OFFSET $4"
             }
             ImageOrder::IdDesc => {
                 "SELECT * FROM images
-                 WHERE (?1 IS NULL OR label_state = ?1)
-                   AND (?2 IS NULL OR EXISTS (SELECT 1 FROM labels l
-                                              WHERE l.image_id = images.id AND l.class_id = ?2))
+                 WHERE ($1 IS NULL OR label_state = $1)
+                   AND ($2 IS NULL OR EXISTS (SELECT 1 FROM labels l
+                                              WHERE l.image_id = images.id AND l.class_id = $2))
                  ORDER BY id DESC
-                 LIMIT ?3 OFFSET ?4"
+                 LIMIT $3 OFFSET $4"
             }
             ImageOrder::ConfidenceAsc => {
                 "SELECT * FROM images
-                 WHERE (?1 IS NULL OR label_state = ?1)
-                   AND (?2 IS NULL OR EXISTS (SELECT 1 FROM labels l
-                                              WHERE l.image_id = images.id AND l.class_id = ?2))
+                 WHERE ($1 IS NULL OR label_state = $1)
+                   AND ($2 IS NULL OR EXISTS (SELECT 1 FROM labels l
+                                              WHERE l.image_id = images.id AND l.class_id = $2))
                  ORDER BY confidence IS NULL, confidence, id
-                 LIMIT ?3 OFFSET ?4"
+                 LIMIT $3 OFFSET $4"
             }
         };
-        // SQLite reads a negative LIMIT as "no limit".
-        let limit = filter.limit.map_or(-1, i64::from);
+        // No LIMIT is the largest one: PostgreSQL refuses SQLite's -1.
+        let limit = filter.limit.map_or(i64::MAX, i64::from);
         Ok(sqlx::query_as(sql)
             .bind(filter.label_state)
             .bind(filter.class_id)

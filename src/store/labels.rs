@@ -5,71 +5,23 @@
 //! - a whole frame (`save_frame_labels`, what the web editor and the terminal app save)
 //!   names the image's `labels_version`, which every change to that frame's labels bumps.
 //!
-//! A stale version is a `Conflict` carrying the current state, never an overwrite.
+//! A stale version is a `Conflict` carrying the current state, never an overwrite. Every
+//! write runs under the backend's write lock (`Db::write`), so a check and the change it
+//! guards see the same rows on both backends.
+//!
+//! Backend-shared: compiled once inside each backend module (see `store/mod.rs`).
 
-use serde::{Deserialize, Serialize};
 use serde_json::json;
-use sqlx::SqliteConnection;
 
 use super::events::append_event;
-use super::{
-    check_origin_for_label, invalid, now_ms, Current, ImageRow, LabelState, Origin, Result, Store,
-    StoreError,
+use super::{Conn, Db};
+use crate::store::{
+    check_origin_for_label, invalid, now_ms, Change, Current, FrameLabels, ImageRow, LabelEdit,
+    LabelRow, LabelState, NewCircle, NewLabel, Origin, Result, StoreError,
 };
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
-pub struct LabelRow {
-    pub id: i64,
-    pub image_id: i64,
-    pub class_id: i64,
-    /// Pickup point in the pixel coordinates of the stored image.
-    pub x: f64,
-    pub y: f64,
-    pub radius: f64,
-    /// 1 when created, bumped on every update.
-    pub version: i64,
-    pub updated_at: i64,
-    pub origin: Origin,
-}
-
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-pub struct NewLabel {
-    pub image_id: i64,
-    pub class_id: i64,
-    pub x: f64,
-    pub y: f64,
-    pub radius: f64,
-}
-
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-pub struct LabelEdit {
-    pub class_id: i64,
-    pub x: f64,
-    pub y: f64,
-    pub radius: f64,
-}
-
-/// One circle of a whole-frame save.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-pub struct NewCircle {
-    pub class_id: i64,
-    pub x: f64,
-    pub y: f64,
-    pub radius: f64,
-}
-
-/// A frame's labels at one `labels_version`.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct FrameLabels {
-    pub image_id: i64,
-    pub labels_version: i64,
-    pub label_state: LabelState,
-    /// In the order they were drawn (later circles overwrite earlier ones in the target).
-    pub labels: Vec<LabelRow>,
-}
-
-async fn image_on(conn: &mut SqliteConnection, image_id: i64) -> Result<ImageRow> {
-    sqlx::query_as("SELECT * FROM images WHERE id = ?")
+async fn image_on(conn: &mut Conn, image_id: i64) -> Result<ImageRow> {
+    sqlx::query_as("SELECT * FROM images WHERE id = $1")
         .bind(image_id)
         .fetch_optional(conn)
         .await?
@@ -79,16 +31,16 @@ async fn image_on(conn: &mut SqliteConnection, image_id: i64) -> Result<ImageRow
         })
 }
 
-async fn labels_on(conn: &mut SqliteConnection, image_id: i64) -> Result<Vec<LabelRow>> {
+async fn labels_on(conn: &mut Conn, image_id: i64) -> Result<Vec<LabelRow>> {
     Ok(
-        sqlx::query_as("SELECT * FROM labels WHERE image_id = ? ORDER BY id")
+        sqlx::query_as("SELECT * FROM labels WHERE image_id = $1 ORDER BY id")
             .bind(image_id)
             .fetch_all(conn)
             .await?,
     )
 }
 
-async fn frame_on(conn: &mut SqliteConnection, image_id: i64) -> Result<FrameLabels> {
+async fn frame_on(conn: &mut Conn, image_id: i64) -> Result<FrameLabels> {
     let image = image_on(conn, image_id).await?;
     let labels = labels_on(conn, image_id).await?;
     Ok(FrameLabels {
@@ -99,16 +51,16 @@ async fn frame_on(conn: &mut SqliteConnection, image_id: i64) -> Result<FrameLab
     })
 }
 
-async fn label_on(conn: &mut SqliteConnection, id: i64) -> Result<LabelRow> {
-    sqlx::query_as("SELECT * FROM labels WHERE id = ?")
+async fn label_on(conn: &mut Conn, id: i64) -> Result<LabelRow> {
+    sqlx::query_as("SELECT * FROM labels WHERE id = $1")
         .bind(id)
         .fetch_optional(conn)
         .await?
         .ok_or(StoreError::NotFound { what: "label", id })
 }
 
-async fn check_class_on(conn: &mut SqliteConnection, class_id: i64) -> Result<()> {
-    let found: Option<i64> = sqlx::query_scalar("SELECT id FROM classes WHERE id = ?")
+async fn check_class_on(conn: &mut Conn, class_id: i64) -> Result<()> {
+    let found: Option<i64> = sqlx::query_scalar("SELECT id FROM classes WHERE id = $1")
         .bind(class_id)
         .fetch_optional(conn)
         .await?;
@@ -139,12 +91,12 @@ fn check_circle(image: &ImageRow, x: f64, y: f64, radius: f64) -> Result<()> {
 }
 
 /// Bumps the frame's labels_version; a frame that had no labels becomes a draft.
-async fn bump_frame(conn: &mut SqliteConnection, image_id: i64) -> Result<i64> {
+async fn bump_frame(conn: &mut Conn, image_id: i64) -> Result<i64> {
     Ok(sqlx::query_scalar(
         "UPDATE images
          SET labels_version = labels_version + 1,
              label_state = CASE WHEN label_state = 'none' THEN 'draft' ELSE label_state END
-         WHERE id = ?
+         WHERE id = $1
          RETURNING labels_version",
     )
     .bind(image_id)
@@ -153,7 +105,7 @@ async fn bump_frame(conn: &mut SqliteConnection, image_id: i64) -> Result<i64> {
 }
 
 async fn insert_label(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     image_id: i64,
     c: &NewCircle,
     origin: Origin,
@@ -161,7 +113,7 @@ async fn insert_label(
 ) -> Result<LabelRow> {
     Ok(sqlx::query_as(
         "INSERT INTO labels (image_id, class_id, x, y, radius, version, updated_at, origin)
-         VALUES (?, ?, ?, ?, ?, 1, ?, ?)
+         VALUES ($1, $2, $3, $4, $5, 1, $6, $7)
          RETURNING *",
     )
     .bind(image_id)
@@ -178,7 +130,7 @@ async fn insert_label(
 /// Replaces all labels of a frame and sets its state, in the caller's transaction; the
 /// version checks are the caller's.
 async fn replace_frame_on(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     image: &ImageRow,
     circles: &[NewCircle],
     state: LabelState,
@@ -197,7 +149,7 @@ async fn replace_frame_on(
             seen_classes.push(c.class_id);
         }
     }
-    sqlx::query("DELETE FROM labels WHERE image_id = ?")
+    sqlx::query("DELETE FROM labels WHERE image_id = $1")
         .bind(image.id)
         .execute(&mut *conn)
         .await?;
@@ -207,8 +159,8 @@ async fn replace_frame_on(
         labels.push(insert_label(conn, image.id, c, origin, at).await?);
     }
     let labels_version: i64 = sqlx::query_scalar(
-        "UPDATE images SET labels_version = labels_version + 1, label_state = ?
-         WHERE id = ?
+        "UPDATE images SET labels_version = labels_version + 1, label_state = $1
+         WHERE id = $2
          RETURNING labels_version",
     )
     .bind(state)
@@ -223,7 +175,7 @@ async fn replace_frame_on(
     })
 }
 
-impl Store {
+impl Db {
     /// The labels of one image, in the order they were drawn.
     pub async fn labels_for_image(&self, image_id: i64) -> Result<Vec<LabelRow>> {
         let mut conn = self.pool.acquire().await?;
@@ -232,10 +184,9 @@ impl Store {
     }
 
     /// One frame's labels with the `labels_version` a whole-frame save must name. Read in
-    /// one transaction, so the version matches the labels (read-only, so the deferred
-    /// `BEGIN` cannot hit the busy trap that writes avoid with `BEGIN IMMEDIATE`).
+    /// one snapshot (`Db::read`), so the version matches the labels.
     pub async fn frame_labels(&self, image_id: i64) -> Result<FrameLabels> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.read().await?;
         let frame = frame_on(&mut tx, image_id).await?;
         tx.commit().await?;
         Ok(frame)
@@ -273,6 +224,15 @@ impl Store {
             }),
         )
         .await?;
+        self.notify(
+            &mut tx,
+            &Change::Frame {
+                image_id: row.image_id,
+                labels_version,
+                origin,
+            },
+        )
+        .await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -303,9 +263,9 @@ impl Store {
         // The version in the WHERE is what makes the edit safe even without the lock above.
         let row: Option<LabelRow> = sqlx::query_as(
             "UPDATE labels
-             SET class_id = ?, x = ?, y = ?, radius = ?, version = version + 1,
-                 updated_at = ?, origin = ?
-             WHERE id = ? AND version = ?
+             SET class_id = $1, x = $2, y = $3, radius = $4, version = version + 1,
+                 updated_at = $5, origin = $6
+             WHERE id = $7 AND version = $8
              RETURNING *",
         )
         .bind(edit.class_id)
@@ -343,6 +303,15 @@ impl Store {
             }),
         )
         .await?;
+        self.notify(
+            &mut tx,
+            &Change::Frame {
+                image_id: row.image_id,
+                labels_version,
+                origin,
+            },
+        )
+        .await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -351,7 +320,7 @@ impl Store {
     pub async fn delete_label(&self, id: i64, expected_version: i64, origin: Origin) -> Result<()> {
         let mut tx = self.write().await?;
         let before = label_on(&mut tx, id).await?;
-        let deleted = sqlx::query("DELETE FROM labels WHERE id = ? AND version = ?")
+        let deleted = sqlx::query("DELETE FROM labels WHERE id = $1 AND version = $2")
             .bind(id)
             .bind(expected_version)
             .execute(&mut *tx)
@@ -376,6 +345,15 @@ impl Store {
                 "labels_version": labels_version, "class_id": before.class_id,
                 "x": before.x, "y": before.y, "radius": before.radius,
             }),
+        )
+        .await?;
+        self.notify(
+            &mut tx,
+            &Change::Frame {
+                image_id: before.image_id,
+                labels_version,
+                origin,
+            },
         )
         .await?;
         tx.commit().await?;
@@ -417,6 +395,15 @@ impl Store {
             }),
         )
         .await?;
+        self.notify(
+            &mut tx,
+            &Change::Frame {
+                image_id,
+                labels_version: frame.labels_version,
+                origin,
+            },
+        )
+        .await?;
         tx.commit().await?;
         Ok(frame)
     }
@@ -442,7 +429,7 @@ impl Store {
             return Ok(None);
         }
         let human: i64 = sqlx::query_scalar(
-            "SELECT COUNT(*) FROM labels WHERE image_id = ? AND origin <> 'model'",
+            "SELECT COUNT(*) FROM labels WHERE image_id = $1 AND origin <> 'model'",
         )
         .bind(image_id)
         .fetch_one(&mut *tx)
@@ -451,7 +438,7 @@ impl Store {
             return Ok(None);
         }
         if let Some(model_id) = model_id {
-            let found: Option<i64> = sqlx::query_scalar("SELECT id FROM models WHERE id = ?")
+            let found: Option<i64> = sqlx::query_scalar("SELECT id FROM models WHERE id = $1")
                 .bind(model_id)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -463,7 +450,7 @@ impl Store {
             }
         }
         let frame = replace_frame_on(&mut tx, &image, circles, LabelState::Draft, origin).await?;
-        sqlx::query("UPDATE images SET confidence = ?, draft_model_id = ? WHERE id = ?")
+        sqlx::query("UPDATE images SET confidence = $1, draft_model_id = $2 WHERE id = $3")
             .bind(confidence)
             .bind(model_id)
             .bind(image_id)
@@ -478,6 +465,15 @@ impl Store {
                 "labels_version": frame.labels_version, "count": frame.labels.len(),
                 "confidence": confidence, "model_id": model_id,
             }),
+        )
+        .await?;
+        self.notify(
+            &mut tx,
+            &Change::Frame {
+                image_id,
+                labels_version: frame.labels_version,
+                origin,
+            },
         )
         .await?;
         tx.commit().await?;
@@ -496,7 +492,7 @@ impl Store {
     pub async fn labels_in_state(&self, state: LabelState) -> Result<Vec<LabelRow>> {
         Ok(sqlx::query_as(
             "SELECT l.* FROM labels l JOIN images i ON i.id = l.image_id
-             WHERE i.label_state = ?
+             WHERE i.label_state = $1
              ORDER BY l.image_id, l.id",
         )
         .bind(state)

@@ -1,50 +1,24 @@
 //! Model rows: trained weights files and their life (candidate, active, retired, rejected).
 //! At most one model is active; the schema enforces it with a partial unique index, and
-//! `promote`/`rollback` swap the active one inside one transaction. The weights themselves
-//! are files the engine writes and loads; the store keeps their names and hashes.
+//! `promote`/`rollback` swap the active one inside one transaction, which also tells every
+//! listening process (`Change::Model`) when it commits. The weights themselves are files
+//! the engine writes and loads; the store keeps their names and hashes (and, in a shared
+//! store, the files' bytes: `files.rs` of the PostgreSQL backend).
+//!
+//! Backend-shared: compiled once inside each backend module (see `store/mod.rs`).
 
-use serde::{Deserialize, Serialize};
 use serde_json::json;
-use sqlx::SqliteConnection;
+use sqlx::types::Json;
 
 use super::events::append_event;
-use super::{
-    check_json, check_relative_path, check_sha256, invalid, now_ms, ModelState, Origin, Result,
-    Store, StoreError,
+use super::{Conn, Db};
+use crate::store::{
+    check_relative_path, check_sha256, invalid, now_ms, parse_json, Change, ModelRow, ModelState,
+    NewModel, Origin, Result, StoreError,
 };
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
-pub struct ModelRow {
-    pub id: i64,
-    /// The weights file, relative to the home folder.
-    pub file: String,
-    pub sha256: String,
-    #[sqlx(json)]
-    pub preset: serde_json::Value,
-    #[sqlx(json)]
-    pub classes: serde_json::Value,
-    #[sqlx(json)]
-    pub metrics: serde_json::Value,
-    pub created_at: i64,
-    pub state: ModelState,
-    /// Why it was promoted or rejected, as the caller put it.
-    pub reason: Option<String>,
-    pub training_run_id: Option<i64>,
-}
-
-/// A model to register. The JSON fields are JSON texts (checked to parse).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct NewModel {
-    pub file: String,
-    pub sha256: String,
-    pub preset_json: String,
-    pub classes_json: String,
-    pub metrics_json: String,
-    pub training_run_id: Option<i64>,
-}
-
-async fn model_on(conn: &mut SqliteConnection, id: i64) -> Result<ModelRow> {
-    sqlx::query_as("SELECT * FROM models WHERE id = ?")
+async fn model_on(conn: &mut Conn, id: i64) -> Result<ModelRow> {
+    sqlx::query_as("SELECT * FROM models WHERE id = $1")
         .bind(id)
         .fetch_optional(conn)
         .await?
@@ -58,20 +32,20 @@ fn check_reason(reason: &str) -> Result<()> {
     Ok(())
 }
 
-impl Store {
+impl Db {
     /// Registers a trained model as a `candidate`. The event's origin is `engine`: models
     /// come from training runs.
     pub async fn register_model(&self, new: NewModel) -> Result<ModelRow> {
         check_relative_path("model file", &new.file)?;
         let sha256 = new.sha256.to_ascii_lowercase();
         check_sha256(&sha256)?;
-        check_json("model preset", &new.preset_json)?;
-        check_json("model classes", &new.classes_json)?;
-        check_json("model metrics", &new.metrics_json)?;
+        let preset = parse_json("model preset", &new.preset_json)?;
+        let classes = parse_json("model classes", &new.classes_json)?;
+        let metrics = parse_json("model metrics", &new.metrics_json)?;
         let mut tx = self.write().await?;
         if let Some(run_id) = new.training_run_id {
             let found: Option<i64> =
-                sqlx::query_scalar("SELECT id FROM training_runs WHERE id = ?")
+                sqlx::query_scalar("SELECT id FROM training_runs WHERE id = $1")
                     .bind(run_id)
                     .fetch_optional(&mut *tx)
                     .await?;
@@ -85,14 +59,14 @@ impl Store {
         let row: ModelRow = sqlx::query_as(
             "INSERT INTO models (file, sha256, preset, classes, metrics, created_at, state,
                                  training_run_id)
-             VALUES (?, ?, ?, ?, ?, ?, 'candidate', ?)
+             VALUES ($1, $2, $3, $4, $5, $6, 'candidate', $7)
              RETURNING *",
         )
         .bind(&new.file)
         .bind(&sha256)
-        .bind(&new.preset_json)
-        .bind(&new.classes_json)
-        .bind(&new.metrics_json)
+        .bind(Json(&preset))
+        .bind(Json(&classes))
+        .bind(Json(&metrics))
         .bind(now_ms())
         .bind(new.training_run_id)
         .fetch_one(&mut *tx)
@@ -183,7 +157,7 @@ impl Store {
         .fetch_optional(&mut *tx)
         .await?;
         let row: ModelRow = sqlx::query_as(
-            "UPDATE models SET state = 'active', reason = COALESCE(?, reason) WHERE id = ?
+            "UPDATE models SET state = 'active', reason = COALESCE($1, reason) WHERE id = $2
              RETURNING *",
         )
         .bind(reason)
@@ -198,6 +172,7 @@ impl Store {
             &json!({ "previous": previous, "from_state": target.state, "reason": reason }),
         )
         .await?;
+        self.notify(&mut tx, &Change::Model { active: id }).await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -214,7 +189,7 @@ impl Store {
             )));
         }
         let row: ModelRow = sqlx::query_as(
-            "UPDATE models SET state = 'rejected', reason = ? WHERE id = ? RETURNING *",
+            "UPDATE models SET state = 'rejected', reason = $1 WHERE id = $2 RETURNING *",
         )
         .bind(reason)
         .bind(id)
@@ -234,11 +209,11 @@ impl Store {
 
     /// Replaces a model's metrics (after an evaluation).
     pub async fn set_model_metrics(&self, id: i64, metrics_json: &str) -> Result<ModelRow> {
-        check_json("model metrics", metrics_json)?;
+        let metrics = parse_json("model metrics", metrics_json)?;
         let mut tx = self.write().await?;
         let row: Option<ModelRow> =
-            sqlx::query_as("UPDATE models SET metrics = ? WHERE id = ? RETURNING *")
-                .bind(metrics_json)
+            sqlx::query_as("UPDATE models SET metrics = $1 WHERE id = $2 RETURNING *")
+                .bind(Json(&metrics))
                 .bind(id)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -266,7 +241,7 @@ impl Store {
                 "model {id} is the active model and cannot be deleted"
             )));
         }
-        sqlx::query("DELETE FROM models WHERE id = ?")
+        sqlx::query("DELETE FROM models WHERE id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;

@@ -1,37 +1,26 @@
-//! Training run rows: one background training job at a time (the schema's partial unique
-//! index on `status = 'running'` enforces it), its progress, its end, and its recovery after
-//! a killed process. The checkpoints themselves are files under `checkpoint_dir`.
+//! Training run rows: one background training job at a time where runs start (the
+//! `running` check of `start_run`/`resume_run`; a home's SQLite file also has a partial
+//! unique index on it), its progress, its end, and its recovery after a killed process.
+//! The checkpoints themselves are files under `checkpoint_dir` (and, in a shared store, in
+//! it too). In a shared store a running run also holds a lease (`Db::hold_lease`) that its
+//! process keeps renewing; the queue of a plant's worker is the PostgreSQL backend's
+//! `queue.rs`. Every change tells listening processes (`Change::Run`).
+//!
+//! Backend-shared: compiled once inside each backend module (see `store/mod.rs`).
 
-use serde::{Deserialize, Serialize};
 use serde_json::json;
-use sqlx::SqliteConnection;
+use sqlx::types::Json;
 
 use super::events::append_event;
-use super::{
-    check_json, check_text, invalid, now_ms, Origin, Result, RunStatus, Store, StoreError,
+use super::LIVE_RUN;
+use super::{Conn, Db};
+use crate::store::{
+    check_seconds, check_text, invalid, now_ms, parse_json, Change, Origin, Result, RunRow,
+    RunStatus, StoreError,
 };
 
-#[derive(Debug, Clone, Serialize, Deserialize, sqlx::FromRow)]
-pub struct RunRow {
-    pub id: i64,
-    pub status: RunStatus,
-    pub iterations_done: i64,
-    pub iterations_total: i64,
-    #[sqlx(json)]
-    pub config: serde_json::Value,
-    /// As the trainer gave it (relative to the home folder, by convention).
-    pub checkpoint_dir: String,
-    pub started_at: i64,
-    pub updated_at: i64,
-    pub finished_at: Option<i64>,
-    /// Training time spent so far (across resumes).
-    pub seconds: f64,
-    pub error: Option<String>,
-    pub model_id: Option<i64>,
-}
-
-async fn run_on(conn: &mut SqliteConnection, id: i64) -> Result<RunRow> {
-    sqlx::query_as("SELECT * FROM training_runs WHERE id = ?")
+pub(super) async fn run_on(conn: &mut Conn, id: i64) -> Result<RunRow> {
+    sqlx::query_as("SELECT * FROM training_runs WHERE id = $1")
         .bind(id)
         .fetch_optional(conn)
         .await?
@@ -41,25 +30,11 @@ async fn run_on(conn: &mut SqliteConnection, id: i64) -> Result<RunRow> {
         })
 }
 
-async fn running_on(conn: &mut SqliteConnection) -> Result<Option<i64>> {
-    Ok(
-        sqlx::query_scalar("SELECT id FROM training_runs WHERE status = 'running'")
-            .fetch_optional(conn)
-            .await?,
-    )
+async fn running_on(conn: &mut Conn) -> Result<Option<i64>> {
+    Ok(sqlx::query_scalar(LIVE_RUN).fetch_optional(conn).await?)
 }
 
-fn check_seconds(seconds: f64) -> Result<()> {
-    if seconds.is_finite() && seconds >= 0.0 {
-        Ok(())
-    } else {
-        Err(invalid(format!(
-            "a run's time must be a non-negative number of seconds, not {seconds}"
-        )))
-    }
-}
-
-impl Store {
+impl Db {
     /// Starts a run. Refused (`Invalid`) while another run is `running`.
     pub async fn start_run(
         &self,
@@ -73,7 +48,7 @@ impl Store {
                 "a training run needs at least 1 iteration, not {iterations_total}"
             )));
         }
-        check_json("run config", config_json)?;
+        let config = parse_json("run config", config_json)?;
         check_text("checkpoint folder", checkpoint_dir, 1024)?;
         let mut tx = self.write().await?;
         if let Some(other) = running_on(&mut tx).await? {
@@ -85,11 +60,11 @@ impl Store {
         let row: RunRow = sqlx::query_as(
             "INSERT INTO training_runs (status, iterations_done, iterations_total, config,
                                         checkpoint_dir, started_at, updated_at, seconds)
-             VALUES ('running', 0, ?, ?, ?, ?, ?, 0)
+             VALUES ('running', 0, $1, $2, $3, $4, $5, 0)
              RETURNING *",
         )
         .bind(iterations_total)
-        .bind(config_json)
+        .bind(Json(&config))
         .bind(checkpoint_dir)
         .bind(now)
         .bind(now)
@@ -101,6 +76,15 @@ impl Store {
             origin,
             &format!("run:{}", row.id),
             &json!({ "iterations_total": iterations_total, "checkpoint_dir": checkpoint_dir }),
+        )
+        .await?;
+        let row = self.hold_lease(&mut tx, row).await?;
+        self.notify(
+            &mut tx,
+            &Change::Run {
+                id: row.id,
+                status: row.status,
+            },
         )
         .await?;
         tx.commit().await?;
@@ -115,8 +99,8 @@ impl Store {
         }
         let mut tx = self.write().await?;
         let updated = sqlx::query(
-            "UPDATE training_runs SET iterations_done = ?, seconds = ?, updated_at = ?
-             WHERE id = ? AND status = 'running' AND ? <= iterations_total",
+            "UPDATE training_runs SET iterations_done = $1, seconds = $2, updated_at = $3
+             WHERE id = $4 AND status = 'running' AND $5 <= iterations_total",
         )
         .bind(done)
         .bind(seconds)
@@ -137,6 +121,14 @@ impl Store {
                 ))
             });
         }
+        self.notify(
+            &mut tx,
+            &Change::Run {
+                id,
+                status: RunStatus::Running,
+            },
+        )
+        .await?;
         tx.commit().await?;
         Ok(())
     }
@@ -159,7 +151,7 @@ impl Store {
             )));
         }
         if let Some(model_id) = model_id {
-            let found: Option<i64> = sqlx::query_scalar("SELECT id FROM models WHERE id = ?")
+            let found: Option<i64> = sqlx::query_scalar("SELECT id FROM models WHERE id = $1")
                 .bind(model_id)
                 .fetch_optional(&mut *tx)
                 .await?;
@@ -173,9 +165,9 @@ impl Store {
         let now = now_ms();
         let row: RunRow = sqlx::query_as(
             "UPDATE training_runs
-             SET status = 'finished', iterations_done = iterations_total, seconds = ?,
-                 model_id = ?, updated_at = ?, finished_at = ?
-             WHERE id = ?
+             SET status = 'finished', iterations_done = iterations_total, seconds = $1,
+                 model_id = $2, updated_at = $3, finished_at = $4
+             WHERE id = $5
              RETURNING *",
         )
         .bind(seconds)
@@ -191,6 +183,16 @@ impl Store {
             origin,
             &format!("run:{id}"),
             &json!({ "model_id": model_id, "seconds": seconds }),
+        )
+        .await?;
+        // A finished run is never resumed: a shared store drops its checkpoints.
+        self.drop_checkpoints(&mut tx, &row.checkpoint_dir).await?;
+        self.notify(
+            &mut tx,
+            &Change::Run {
+                id,
+                status: row.status,
+            },
         )
         .await?;
         tx.commit().await?;
@@ -228,8 +230,8 @@ impl Store {
         }
         let now = now_ms();
         let row: RunRow = sqlx::query_as(
-            "UPDATE training_runs SET status = ?, error = ?, updated_at = ?, finished_at = ?
-             WHERE id = ?
+            "UPDATE training_runs SET status = $1, error = $2, updated_at = $3, finished_at = $4
+             WHERE id = $5
              RETURNING *",
         )
         .bind(status)
@@ -247,6 +249,10 @@ impl Store {
             &json!({ "error": error, "iterations_done": row.iterations_done }),
         )
         .await?;
+        if status == RunStatus::Failed {
+            self.drop_checkpoints(&mut tx, &row.checkpoint_dir).await?;
+        }
+        self.notify(&mut tx, &Change::Run { id, status }).await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -256,8 +262,8 @@ impl Store {
     pub async fn mark_run_interrupted(&self, id: i64, origin: Origin) -> Result<Option<RunRow>> {
         let mut tx = self.write().await?;
         let row: Option<RunRow> = sqlx::query_as(
-            "UPDATE training_runs SET status = 'interrupted', updated_at = ?
-             WHERE id = ? AND status = 'running'
+            "UPDATE training_runs SET status = 'interrupted', updated_at = $1
+             WHERE id = $2 AND status = 'running'
              RETURNING *",
         )
         .bind(now_ms())
@@ -271,6 +277,14 @@ impl Store {
                 origin,
                 &format!("run:{}", row.id),
                 &json!({ "iterations_done": row.iterations_done }),
+            )
+            .await?;
+            self.notify(
+                &mut tx,
+                &Change::Run {
+                    id,
+                    status: row.status,
+                },
             )
             .await?;
         }
@@ -296,8 +310,8 @@ impl Store {
         }
         let row: RunRow = sqlx::query_as(
             "UPDATE training_runs
-             SET status = 'running', error = NULL, finished_at = NULL, updated_at = ?
-             WHERE id = ?
+             SET status = 'running', error = NULL, finished_at = NULL, updated_at = $1
+             WHERE id = $2
              RETURNING *",
         )
         .bind(now_ms())
@@ -310,6 +324,15 @@ impl Store {
             origin,
             &format!("run:{id}"),
             &json!({ "from_status": run.status, "iterations_done": run.iterations_done }),
+        )
+        .await?;
+        let row = self.hold_lease(&mut tx, row).await?;
+        self.notify(
+            &mut tx,
+            &Change::Run {
+                id,
+                status: row.status,
+            },
         )
         .await?;
         tx.commit().await?;

@@ -1,6 +1,7 @@
 //! The closed sets of strings the store keeps in TEXT columns (label states, model states,
 //! run statuses, origins, image sources), as Rust enums. A string in the database that no
 //! variant matches decodes to an error (`StoreError::Db` at the caller), never a panic.
+//! Both backends keep them as text (SQLite `TEXT`, PostgreSQL `text`), with the same CHECKs.
 
 use std::fmt;
 use std::str::FromStr;
@@ -8,6 +9,7 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 use sqlx::encode::IsNull;
 use sqlx::error::BoxDynError;
+use sqlx::postgres::{PgArgumentBuffer, PgTypeInfo, PgValueRef, Postgres};
 use sqlx::sqlite::{Sqlite, SqliteArgumentsBuffer, SqliteTypeInfo, SqliteValueRef};
 use sqlx::{Decode, Encode, Type};
 
@@ -84,6 +86,29 @@ macro_rules! text_enum {
                 Ok(text.parse::<$name>()?)
             }
         }
+
+        impl Type<Postgres> for $name {
+            fn type_info() -> PgTypeInfo {
+                <&str as Type<Postgres>>::type_info()
+            }
+
+            fn compatible(ty: &PgTypeInfo) -> bool {
+                <&str as Type<Postgres>>::compatible(ty)
+            }
+        }
+
+        impl Encode<'_, Postgres> for $name {
+            fn encode_by_ref(&self, buf: &mut PgArgumentBuffer) -> Result<IsNull, BoxDynError> {
+                <&str as Encode<'_, Postgres>>::encode(self.as_str(), buf)
+            }
+        }
+
+        impl<'r> Decode<'r, Postgres> for $name {
+            fn decode(value: PgValueRef<'r>) -> Result<Self, BoxDynError> {
+                let text = <&str as Decode<'r, Postgres>>::decode(value)?;
+                Ok(text.parse::<$name>()?)
+            }
+        }
     };
 }
 
@@ -112,6 +137,8 @@ text_enum!(
 text_enum!(
     /// The status of a training run.
     RunStatus, "run status" {
+        /// Waiting for a plant's worker to claim it (shared PostgreSQL stores only).
+        Queued => "queued",
         Running => "running",
         Finished => "finished",
         Failed => "failed",

@@ -1,8 +1,12 @@
-//! The store against a real SQLite file in a temporary folder: every query, the conflicts,
-//! the pragmas on pooled connections, concurrent writers, and reopening.
+//! The store against real databases: a SQLite file in a temporary folder and a fresh
+//! PostgreSQL database (`store::test_server`; skipped, with a note, where no server can be
+//! started). Every query, the conflicts and concurrent writers run on both backends; the
+//! pragmas and reopening a file are SQLite's; the queue, leases, files and announcements
+//! are the shared store's.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 use serde_json::json;
 
@@ -12,6 +16,43 @@ async fn fresh() -> (tempfile::TempDir, Store) {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open(&dir.path().join("needle.db")).await.unwrap();
     (dir, store)
+}
+
+/// A store on a fresh PostgreSQL database; `None` when no server can be had.
+async fn fresh_pg(tag: &'static str) -> Option<Store> {
+    fresh_pg_with(tag, SharedOptions::default()).await
+}
+
+async fn fresh_pg_with(tag: &'static str, opts: SharedOptions) -> Option<Store> {
+    let url = fresh_pg_url(tag).await?;
+    Some(Store::connect(&url, &opts).await.unwrap())
+}
+
+/// A fresh PostgreSQL database's URL (for tests that connect several sessions).
+async fn fresh_pg_url(tag: &'static str) -> Option<String> {
+    tokio::task::spawn_blocking(move || test_server::database(tag))
+        .await
+        .unwrap()
+}
+
+/// The same test on both backends: `NAME::sqlite` and `NAME::postgres`.
+macro_rules! on_both {
+    ($name:ident, $body:ident) => {
+        mod $name {
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn sqlite() {
+                let (_dir, store) = super::fresh().await;
+                super::$body(store).await;
+            }
+
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn postgres() {
+                if let Some(store) = super::fresh_pg(stringify!($name)).await {
+                    super::$body(store).await;
+                }
+            }
+        }
+    };
 }
 
 fn sha(n: u32) -> String {
@@ -79,8 +120,8 @@ async fn pragmas_are_set_on_every_pooled_connection() {
     let (_dir, store) = fresh().await;
     // Hold the whole pool so that each check runs on a different connection.
     let mut conns = Vec::new();
-    for _ in 0..POOL_SIZE {
-        conns.push(store.pool.acquire().await.unwrap());
+    for _ in 0..sqlite::POOL_SIZE {
+        conns.push(store.sqlite_pool().acquire().await.unwrap());
     }
     for conn in &mut conns {
         let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
@@ -102,16 +143,16 @@ async fn pragmas_are_set_on_every_pooled_connection() {
             .fetch_one(&mut **conn)
             .await
             .unwrap();
-        assert_eq!(busy, BUSY_TIMEOUT.as_millis() as i64);
+        assert_eq!(busy, sqlite::BUSY_TIMEOUT.as_millis() as i64);
     }
     drop(conns);
     assert!(store.integrity_check().await.unwrap());
     store.close().await;
 }
 
-#[tokio::test]
-async fn the_story_of_a_workspace() {
-    let (_dir, store) = fresh().await;
+on_both!(the_story_of_a_workspace, story);
+
+async fn story(store: Store) {
     assert_eq!(store.count_images().await.unwrap(), 0);
     assert!(store.active_model().await.unwrap().is_none());
     assert!(store.last_run().await.unwrap().is_none());
@@ -743,9 +784,9 @@ async fn the_story_of_a_workspace() {
     store.close().await;
 }
 
-#[tokio::test]
-async fn bad_input_is_invalid_not_a_database_error() {
-    let (_dir, store) = fresh().await;
+on_both!(bad_input_is_invalid_not_a_database_error, bad_input);
+
+async fn bad_input(store: Store) {
     let (img, _) = store.put_image(new_image(1), Origin::Import).await.unwrap();
     let class = store.ensure_class("M20", Origin::Import).await.unwrap();
     let before = last_event_id(&store).await;
@@ -899,13 +940,13 @@ async fn bad_input_is_invalid_not_a_database_error() {
 async fn an_unknown_state_in_the_database_is_an_error_not_a_panic() {
     let (_dir, store) = fresh().await;
     let m = store.register_model(new_model(1, None)).await.unwrap();
-    let mut conn = store.pool.acquire().await.unwrap();
+    let mut conn = store.sqlite_pool().acquire().await.unwrap();
     // Only a foreign writer could do this: the schema's CHECKs refuse it otherwise.
     sqlx::query("PRAGMA ignore_check_constraints = ON")
         .execute(&mut *conn)
         .await
         .unwrap();
-    sqlx::query("UPDATE models SET state = 'exploded' WHERE id = ?")
+    sqlx::query("UPDATE models SET state = 'exploded' WHERE id = $1")
         .bind(m.id)
         .execute(&mut *conn)
         .await
@@ -915,7 +956,31 @@ async fn an_unknown_state_in_the_database_is_an_error_not_a_panic() {
         .await
         .unwrap();
     drop(conn);
-    match store.model(m.id).await {
+    unknown_state_is_an_error(&store, m.id).await;
+}
+
+#[tokio::test]
+async fn an_unknown_state_in_a_shared_store_is_an_error_not_a_panic() {
+    let Some(store) = fresh_pg("unknown_state").await else {
+        return;
+    };
+    let m = store.register_model(new_model(1, None)).await.unwrap();
+    let pool = store.pg_pool();
+    // A foreign writer that dropped the CHECK first.
+    sqlx::query("ALTER TABLE models DROP CONSTRAINT models_state_check")
+        .execute(pool)
+        .await
+        .unwrap();
+    sqlx::query("UPDATE models SET state = 'exploded' WHERE id = $1")
+        .bind(m.id)
+        .execute(pool)
+        .await
+        .unwrap();
+    unknown_state_is_an_error(&store, m.id).await;
+}
+
+async fn unknown_state_is_an_error(store: &Store, id: i64) {
+    match store.model(id).await {
         Err(StoreError::Db(msg)) => assert!(msg.contains("exploded"), "{msg}"),
         other => panic!("expected a Db error, got {other:?}"),
     }
@@ -923,64 +988,110 @@ async fn an_unknown_state_in_the_database_is_an_error_not_a_panic() {
     store.close().await;
 }
 
-#[tokio::test]
-async fn the_schema_refuses_what_the_code_must_never_do() {
-    let (_dir, store) = fresh().await;
+/// Runs one statement behind the store's back.
+async fn raw(store: &Store, sql: &'static str, id: Option<i64>) -> Result<(), sqlx::Error> {
+    match &store.backend {
+        Backend::Sqlite(db) => {
+            let q = sqlx::query(sql);
+            let q = match id {
+                Some(id) => q.bind(id),
+                None => q,
+            };
+            q.execute(&db.pool).await.map(|_| ())
+        }
+        Backend::Postgres(db) => {
+            let q = sqlx::query(sql);
+            let q = match id {
+                Some(id) => q.bind(id),
+                None => q,
+            };
+            q.execute(&db.pool).await.map(|_| ())
+        }
+    }
+}
+
+on_both!(
+    the_schema_refuses_what_the_code_must_never_do,
+    schema_refuses
+);
+
+async fn schema_refuses(store: Store) {
     let a = store.register_model(new_model(1, None)).await.unwrap();
     let b = store.register_model(new_model(2, None)).await.unwrap();
     store.promote(a.id, Origin::Cli, None).await.unwrap();
     // A second active model, written behind the store's back.
-    let two_active = sqlx::query("UPDATE models SET state = 'active' WHERE id = ?")
-        .bind(b.id)
-        .execute(&store.pool)
-        .await;
+    let two_active = raw(
+        &store,
+        "UPDATE models SET state = 'active' WHERE id = $1",
+        Some(b.id),
+    )
+    .await;
     assert!(two_active.is_err());
     let e = store
         .append_event("import", Origin::Cli, "x", json!({}))
         .await
         .unwrap();
     // The audit log is append-only.
-    assert!(sqlx::query("UPDATE events SET kind = 'x' WHERE id = ?")
-        .bind(e.id)
-        .execute(&store.pool)
-        .await
-        .is_err());
-    assert!(sqlx::query("DELETE FROM events")
-        .execute(&store.pool)
-        .await
-        .is_err());
-    // Two running runs.
+    assert!(raw(
+        &store,
+        "UPDATE events SET kind = 'x' WHERE id = $1",
+        Some(e.id)
+    )
+    .await
+    .is_err());
+    assert!(raw(&store, "DELETE FROM events", None).await.is_err());
+    if store.is_shared() {
+        assert!(raw(&store, "TRUNCATE events", None).await.is_err());
+    }
+    assert_eq!(store.events(10, None).await.unwrap().len(), 4);
+    // Two running runs in one home (a shared store has a worker's run besides).
     store
         .start_run(10, "{}", "runs/1", Origin::Cli)
         .await
         .unwrap();
-    let now = now_ms();
-    assert!(sqlx::query(
-        "INSERT INTO training_runs (status, iterations_total, config, checkpoint_dir,
-                                    started_at, updated_at)
-         VALUES ('running', 1, '{}', 'r', ?, ?)"
-    )
-    .bind(now)
-    .bind(now)
-    .execute(&store.pool)
-    .await
-    .is_err());
+    if !store.is_shared() {
+        let Backend::Sqlite(db) = &store.backend else {
+            unreachable!()
+        };
+        let now = now_ms();
+        assert!(sqlx::query(
+            "INSERT INTO training_runs (status, iterations_total, config, checkpoint_dir,
+                                        started_at, updated_at)
+             VALUES ('running', 1, '{}', 'r', $1, $2)"
+        )
+        .bind(now)
+        .bind(now)
+        .execute(&db.pool)
+        .await
+        .is_err());
+    }
     store.close().await;
 }
 
-#[tokio::test]
-async fn an_abandoned_write_rolls_back_and_frees_the_lock() {
-    let (_dir, store) = fresh().await;
-    {
-        let mut tx = store.write().await.unwrap();
-        append_event(&mut tx, "import", Origin::Cli, "gone", &json!({}))
-            .await
-            .unwrap();
-        // Dropped without commit, as an early `?` return does.
+on_both!(
+    an_abandoned_write_rolls_back_and_frees_the_lock,
+    abandoned_write
+);
+
+async fn abandoned_write(store: Store) {
+    match &store.backend {
+        Backend::Sqlite(db) => {
+            let mut tx = db.write().await.unwrap();
+            sqlite::events::append_event(&mut tx, "import", Origin::Cli, "gone", &json!({}))
+                .await
+                .unwrap();
+            // Dropped without commit, as an early `?` return does.
+        }
+        Backend::Postgres(db) => {
+            let mut tx = db.write().await.unwrap();
+            postgres::events::append_event(&mut tx, "import", Origin::Cli, "gone", &json!({}))
+                .await
+                .unwrap();
+        }
     }
     // The next writer gets the lock at once and the abandoned event is gone.
     let kept = tokio::time::timeout(
-        std::time::Duration::from_secs(5),
+        Duration::from_secs(5),
         store.append_event("import", Origin::Cli, "kept", json!({})),
     )
     .await
@@ -993,11 +1104,11 @@ async fn an_abandoned_write_rolls_back_and_frees_the_lock() {
     store.close().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn concurrent_versioned_updates_lose_nothing() {
+on_both!(concurrent_versioned_updates_lose_nothing, versioned_updates);
+
+async fn versioned_updates(store: Store) {
     const TASKS: usize = 24;
     const UPDATES_EACH: usize = 4;
-    let (_dir, store) = fresh().await;
     let (img, _) = store.put_image(new_image(1), Origin::Import).await.unwrap();
     let class = store.ensure_class("Bearing", Origin::Import).await.unwrap();
     let label = store
@@ -1104,7 +1215,7 @@ async fn reopening_keeps_the_data_and_migrates_once() {
     };
     for _ in 0..2 {
         let store = Store::open(&path).await.unwrap();
-        assert_eq!(store.path(), path.as_path());
+        assert_eq!(store.path(), Some(path.as_path()));
         let frame = store.frame_labels(image_id).await.unwrap();
         assert_eq!(frame.label_state, LabelState::Confirmed);
         assert_eq!(frame.labels_version, 1);
@@ -1113,10 +1224,10 @@ async fn reopening_keeps_the_data_and_migrates_once() {
         assert!(store.active_model().await.unwrap().is_some());
         assert_eq!(store.classes().await.unwrap().len(), 1);
         let migrations: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations")
-            .fetch_one(&store.pool)
+            .fetch_one(store.sqlite_pool())
             .await
             .unwrap();
-        assert_eq!(migrations, MIGRATOR.iter().count() as i64);
+        assert_eq!(migrations, sqlite::MIGRATOR.iter().count() as i64);
         // The run the "dead" process left is found and marked.
         let last = store.last_run().await.unwrap().unwrap();
         let _ = store
@@ -1145,9 +1256,9 @@ async fn open_reports_a_missing_folder_as_one_sentence() {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn concurrent_creates_make_one_row() {
-    let (_dir, store) = fresh().await;
+on_both!(concurrent_creates_make_one_row, creates);
+
+async fn creates(store: Store) {
     let mut handles = Vec::new();
     for t in 0..16 {
         let store = store.clone();
@@ -1183,10 +1294,10 @@ async fn concurrent_creates_make_one_row() {
     store.close().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn concurrent_frame_saves_apply_one_at_a_time() {
+on_both!(concurrent_frame_saves_apply_one_at_a_time, frame_saves);
+
+async fn frame_saves(store: Store) {
     const EDITORS: usize = 16;
-    let (_dir, store) = fresh().await;
     let (img, _) = store.put_image(new_image(1), Origin::Import).await.unwrap();
     let class = store
         .ensure_class("S40_40_G", Origin::Import)
@@ -1253,4 +1364,394 @@ fn error_messages_are_one_sentence() {
         id: 4,
     };
     assert_eq!(e.to_string(), "training run 4 does not exist");
+}
+
+impl Store {
+    fn sqlite_pool(&self) -> &sqlx::SqlitePool {
+        match &self.backend {
+            Backend::Sqlite(db) => &db.pool,
+            Backend::Postgres(_) => panic!("not a SQLite store"),
+        }
+    }
+
+    fn pg_pool(&self) -> &sqlx::PgPool {
+        match &self.backend {
+            Backend::Postgres(db) => &db.pool,
+            Backend::Sqlite(_) => panic!("not a PostgreSQL store"),
+        }
+    }
+}
+
+// ---- what only a shared store does -----------------------------------------------
+
+fn run_config() -> String {
+    r#"{"preset":{"name":"tiny"},"iterations":10}"#.to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_home_file_refuses_what_needs_a_shared_store_in_one_sentence() {
+    let (_dir, store) = fresh().await;
+    assert!(!store.is_shared());
+    assert!(store.changes().is_none());
+    assert!(store.session().is_none());
+    for e in [
+        store.queue_run(10, "{}", Origin::Web).await.unwrap_err(),
+        store.claim_run().await.map(|_| ()).unwrap_err(),
+        store
+            .put_files(&[("images/a.png", b"x")])
+            .await
+            .unwrap_err(),
+        store
+            .read_file("images/a.png")
+            .await
+            .map(|_| ())
+            .unwrap_err(),
+    ] {
+        let msg = e.to_string();
+        assert!(matches!(e, StoreError::Invalid(_)), "{msg}");
+        assert!(msg.contains("shared PostgreSQL store"), "{msg}");
+    }
+    store.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn workers_claim_each_queued_run_once_and_a_dead_workers_run_is_claimed_again() {
+    let opts = SharedOptions {
+        lease: Duration::from_millis(1500),
+        ..Default::default()
+    };
+    let Some(url) = fresh_pg_url("claims").await else {
+        return;
+    };
+    let station = Store::connect(&url, &opts).await.unwrap();
+    let mut queued = Vec::new();
+    for _ in 0..6 {
+        let r = station
+            .queue_run(10, &run_config(), Origin::Web)
+            .await
+            .unwrap();
+        assert_eq!(r.status, RunStatus::Queued);
+        assert!(r.for_worker);
+        assert_eq!(r.checkpoint_dir, format!("runs/run-{}", r.id));
+        queued.push(r.id);
+    }
+    // Four workers (four sessions) race for six runs: each is claimed exactly once.
+    let mut workers = Vec::new();
+    for _ in 0..4 {
+        workers.push(Store::connect(&url, &opts).await.unwrap());
+    }
+    let mut handles = Vec::new();
+    for w in workers.clone() {
+        handles.push(tokio::spawn(async move {
+            let mut mine = Vec::new();
+            while let Some(r) = w.claim_run().await.unwrap() {
+                assert_eq!(r.status, RunStatus::Running);
+                assert_eq!(r.lease_owner.as_deref(), w.session());
+                mine.push(r.id);
+            }
+            mine
+        }));
+    }
+    let mut claimed = Vec::new();
+    for h in handles {
+        claimed.extend(h.await.unwrap());
+    }
+    claimed.sort_unstable();
+    assert_eq!(claimed, queued);
+    let claims = all_events(&station)
+        .await
+        .into_iter()
+        .filter(|e| e.kind == "train.claim")
+        .count();
+    assert_eq!(claims, 6);
+
+    // Live sessions keep their leases: nothing is claimable while they renew.
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    assert!(station.claim_run().await.unwrap().is_none());
+    // A worker dies (its session stops renewing): once its lease runs out, its runs are
+    // claimed again, by another session, with their progress.
+    let dead = workers.remove(0);
+    let dead_runs: Vec<i64> = station
+        .runs()
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|r| r.lease_owner.as_deref() == dead.session())
+        .map(|r| r.id)
+        .collect();
+    assert!(!dead_runs.is_empty());
+    for id in &dead_runs {
+        station.update_run_progress(*id, 5, 1.0).await.unwrap();
+    }
+    dead.close().await;
+    // A station's own recovery leaves a worker's run alone: it is the queue's.
+    tokio::time::sleep(Duration::from_millis(2000)).await;
+    assert!(station
+        .interrupt_expired_runs(Origin::Engine)
+        .await
+        .unwrap()
+        .is_empty());
+    let heir = &workers[0];
+    let mut taken = Vec::new();
+    while let Some(r) = heir.claim_run().await.unwrap() {
+        assert_eq!(r.iterations_done, 5, "{r:?}");
+        assert_eq!(r.lease_owner.as_deref(), heir.session());
+        taken.push(r.id);
+    }
+    taken.sort_unstable();
+    assert_eq!(taken, dead_runs);
+
+    // A worker stopping cleanly gives its run back; a cancel asked elsewhere is marked.
+    let back = heir.release_run(taken[0]).await.unwrap().unwrap();
+    assert_eq!(back.status, RunStatus::Queued);
+    assert!(station.release_run(taken[0]).await.unwrap().is_none());
+    let asked = station.request_cancel(taken[0], Origin::Web).await.unwrap();
+    assert_eq!(asked.status, RunStatus::Cancelled);
+    let r = heir.claim_run().await.unwrap();
+    assert!(r.is_none(), "{r:?}");
+    let running = claimed
+        .iter()
+        .copied()
+        .find(|id| !dead_runs.contains(id))
+        .unwrap();
+    let marked = station.request_cancel(running, Origin::Tui).await.unwrap();
+    assert_eq!(marked.status, RunStatus::Running);
+    assert!(marked.cancel_requested);
+    let again = station.requeue_run(taken[0], Origin::Web).await.unwrap();
+    assert_eq!(again.status, RunStatus::Queued);
+    for w in &workers {
+        w.close().await;
+    }
+    station.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stations_run_is_leased_and_found_interrupted_when_its_process_dies() {
+    let opts = SharedOptions {
+        lease: Duration::from_millis(1200),
+        ..Default::default()
+    };
+    let Some(url) = fresh_pg_url("leases").await else {
+        return;
+    };
+    let a = Store::connect(&url, &opts).await.unwrap();
+    let b = Store::connect(&url, &opts).await.unwrap();
+    let run = a.start_run(10, "{}", "runs/a", Origin::Tui).await.unwrap();
+    assert_eq!(run.lease_owner.as_deref(), a.session());
+    assert!(!run.for_worker);
+    // While A lives, B cannot start a run of its own, nor finds A's dead.
+    tokio::time::sleep(Duration::from_millis(2000)).await;
+    assert!(b
+        .interrupt_expired_runs(Origin::Engine)
+        .await
+        .unwrap()
+        .is_empty());
+    assert!(matches!(
+        b.start_run(10, "{}", "runs/b", Origin::Web).await,
+        Err(StoreError::Invalid(_))
+    ));
+    // A dies: B finds its run interrupted (a worker never claims it: not queued).
+    a.close().await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let found = b.interrupt_expired_runs(Origin::Engine).await.unwrap();
+    assert_eq!(found.len(), 1);
+    assert_eq!(found[0].id, run.id);
+    assert!(b.claim_run().await.unwrap().is_none());
+    let resumed = b.resume_run(run.id, Origin::Web).await.unwrap();
+    assert_eq!(resumed.lease_owner.as_deref(), b.session());
+    b.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn files_round_trip_checked_by_sha256_and_in_chunks() {
+    let Some(store) = fresh_pg("files").await else {
+        return;
+    };
+    let small = b"a small file".to_vec();
+    // Larger than one stored chunk.
+    let big: Vec<u8> = (0..(9u32 << 20)).map(|i| (i * 7 % 251) as u8).collect();
+    store
+        .put_files(&[
+            ("images/ab/small.png", &small),
+            ("models/m.safetensors", &big),
+        ])
+        .await
+        .unwrap();
+    assert_eq!(
+        store
+            .read_file("images/ab/small.png")
+            .await
+            .unwrap()
+            .unwrap(),
+        small
+    );
+    assert_eq!(
+        store
+            .read_file("models/m.safetensors")
+            .await
+            .unwrap()
+            .unwrap(),
+        big
+    );
+    assert!(store.read_file("models/none").await.unwrap().is_none());
+    let row = store.file("models/m.safetensors").await.unwrap().unwrap();
+    assert_eq!(row.size, big.len() as i64);
+    // The same bytes again change nothing; other bytes replace them.
+    store
+        .put_files(&[("images/ab/small.png", &small)])
+        .await
+        .unwrap();
+    store
+        .put_files(&[("images/ab/small.png", b"other")])
+        .await
+        .unwrap();
+    assert_eq!(
+        store
+            .read_file("images/ab/small.png")
+            .await
+            .unwrap()
+            .unwrap(),
+        b"other"
+    );
+    assert_eq!(store.files_under("images/").await.unwrap().len(), 1);
+    // A path outside a home is refused before the database sees it.
+    assert!(matches!(
+        store.put_files(&[("../etc/passwd", b"x")]).await,
+        Err(StoreError::Invalid(_))
+    ));
+    // Bytes changed behind the store's back are caught on read.
+    sqlx::query("UPDATE file_chunks SET data = $1 WHERE path = $2")
+        .bind(b"tampered".as_slice())
+        .bind("images/ab/small.png")
+        .execute(store.pg_pool())
+        .await
+        .unwrap();
+    match store.read_file("images/ab/small.png").await {
+        Err(StoreError::Db(m)) => assert!(m.contains("corrupt"), "{m}"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        store
+            .delete_files(&["images/ab/small.png", "models/m.safetensors", "nope"])
+            .await
+            .unwrap(),
+        2
+    );
+    store.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn other_sessions_hear_a_change_when_it_commits_and_never_their_own() {
+    let Some(url) = fresh_pg_url("changes").await else {
+        return;
+    };
+    let a = Store::connect(&url, &SharedOptions::default())
+        .await
+        .unwrap();
+    let b = Store::connect(&url, &SharedOptions::default())
+        .await
+        .unwrap();
+    let mut heard_by_b = b.changes().unwrap();
+    let mut heard_by_a = a.changes().unwrap();
+    // The first thing a feed says is that it may have missed something.
+    let first = tokio::time::timeout(Duration::from_secs(10), heard_by_b.next())
+        .await
+        .unwrap();
+    assert_eq!(first, Some(Change::Lost));
+    let m = a.register_model(new_model(1, None)).await.unwrap();
+    let t0 = std::time::Instant::now();
+    a.promote(m.id, Origin::Web, None).await.unwrap();
+    let heard = tokio::time::timeout(Duration::from_secs(2), async {
+        loop {
+            match heard_by_b.next().await {
+                Some(Change::Model { active }) => return active,
+                Some(_) => continue,
+                None => panic!("the feed ended"),
+            }
+        }
+    })
+    .await
+    .expect("B did not hear the promotion within 2 s");
+    assert_eq!(heard, m.id);
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    // A does not hear itself; a rolled-back change is never announced.
+    let (img, _) = b.put_image(new_image(1), Origin::Import).await.unwrap();
+    let class = b.ensure_class("Axis", Origin::Import).await.unwrap();
+    assert!(b
+        .save_frame_labels(img.id, 7, &[], LabelState::Draft, Origin::Web)
+        .await
+        .is_err());
+    b.save_frame_labels(
+        img.id,
+        0,
+        &[circle(class.id, 1.0, 1.0)],
+        LabelState::Confirmed,
+        Origin::Web,
+    )
+    .await
+    .unwrap();
+    let got = tokio::time::timeout(Duration::from_secs(5), async {
+        loop {
+            match heard_by_a.next().await {
+                Some(Change::Lost) => continue,
+                other => return other,
+            }
+        }
+    })
+    .await
+    .unwrap();
+    assert_eq!(
+        got,
+        Some(Change::Frame {
+            image_id: img.id,
+            labels_version: 1,
+            origin: Origin::Web
+        })
+    );
+    a.close().await;
+    b.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn reconnecting_keeps_the_data_and_migrates_once() {
+    let Some(url) = fresh_pg_url("reconnect").await else {
+        return;
+    };
+    let store = Store::connect(&url, &SharedOptions::default())
+        .await
+        .unwrap();
+    let (img, _) = store.put_image(new_image(7), Origin::Import).await.unwrap();
+    store.close().await;
+    // Several stations starting at once: the migrations run once.
+    let mut handles = Vec::new();
+    for _ in 0..4 {
+        let url = url.clone();
+        handles.push(tokio::spawn(async move {
+            Store::connect(&url, &SharedOptions::default())
+                .await
+                .unwrap()
+        }));
+    }
+    for h in handles {
+        let s = h.await.unwrap();
+        assert_eq!(s.image(img.id).await.unwrap().sha256, sha(7));
+        assert!(s.path().is_none());
+        assert!(s.integrity_check().await.unwrap());
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations")
+            .fetch_one(s.pg_pool())
+            .await
+            .unwrap();
+        assert_eq!(n, postgres::MIGRATOR.iter().count() as i64);
+        s.close().await;
+    }
+    // An unreachable server is one sentence, with no password in it.
+    let e = Store::connect(
+        "postgres://needle:secret@127.0.0.1:1/none",
+        &SharedOptions::default(),
+    )
+    .await
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("could not connect"), "{e}");
+    assert!(!e.contains("secret") && !e.contains('\n'), "{e}");
 }

@@ -13,6 +13,7 @@ pub mod runs;
 pub mod sampler;
 pub mod samples;
 pub mod settings;
+pub mod shared;
 
 use serde::{Deserialize, Serialize};
 

@@ -98,6 +98,8 @@ pub async fn prepare_resume(
         cfg.iterations = n;
     }
     let lock = ws.lock_run(&run.checkpoint_dir)?;
+    // Trained elsewhere (a shared store): its checkpoints come from the store.
+    super::shared::pull_checkpoints(ws, store, &run).await?;
     let run = store.resume_run(run.id, origin).await?;
     Ok((run, cfg, lock))
 }
@@ -205,7 +207,13 @@ fn execute_inner(
             use std::io::Write;
             let _ = writeln!(log, "{s}");
         }
-        if let TrainEvent::Checkpoint { iteration, .. } = &e {
+        if let TrainEvent::Checkpoint { iteration, file } = &e {
+            // Into a shared store first, so that the progress it records can be resumed.
+            let pushed =
+                super::shared::push_checkpoint(store, run, Path::new(file), cfg.keep_checkpoints);
+            if let Err(err) = rt.block_on(pushed) {
+                tracing::warn!("could not copy checkpoint {iteration} into the store: {err}");
+            }
             let _ = rt.block_on(store.update_run_progress(run.id, *iteration as i64, 0.0));
         }
         on_event(e);
@@ -272,6 +280,11 @@ pub async fn register_file(
         .to_string_lossy()
         .into_owned();
     let card = modelfile::read_card(path)?;
+    // Every home of a shared store must be able to load it: the files go in first.
+    let card_rel = modelfile::card_path(Path::new(&rel))
+        .to_string_lossy()
+        .into_owned();
+    ws.share(store, &[&rel, &card_rel]).await?;
     let enc = |v: serde_json::Result<String>| {
         v.map_err(|e| TrainError::Config(format!("cannot encode the model card: {e}")))
     };

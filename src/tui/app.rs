@@ -1425,6 +1425,18 @@ impl App {
                 fx.push(Effect::LoadModels);
             }
             EngineEvent::Pruned { .. } => {}
+            EngineEvent::JobQueued { run_id, .. } => {
+                self.info(format!(
+                    "training run {run_id} is queued for the plant's worker"
+                ));
+            }
+            EngineEvent::RunChanged { run_id, status } => {
+                if self.training.run_id != Some(run_id) {
+                    self.info(format!(
+                        "training run {run_id} (the plant's worker): {status}"
+                    ));
+                }
+            }
             EngineEvent::PrototypeCaptured { .. } => {
                 fx.push(Effect::LoadPrototypes);
                 fx.push(Effect::LoadClasses);

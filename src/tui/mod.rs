@@ -270,6 +270,7 @@ impl Runner {
                 let load = async {
                     let row = engine.store().image(id).await?;
                     let labels = engine.store().frame_labels(id).await?;
+                    engine.workspace().fetch_image(engine.store(), &row).await?;
                     let (e2, r2) = (engine.clone(), row.clone());
                     let frame =
                         tokio::task::spawn_blocking(move || e2.workspace().read_frame(&r2, false))
@@ -313,6 +314,10 @@ impl Runner {
                     ..Default::default()
                 };
                 match engine.start_training(opts, Origin::Tui).await {
+                    Ok(run) if run.status == crate::store::RunStatus::Queued => Msg::Info(format!(
+                        "training run {} queued for the plant's worker ({} iterations)",
+                        run.id, run.iterations_total
+                    )),
                     Ok(run) => Msg::Info(format!(
                         "training run {} started ({} iterations)",
                         run.id, run.iterations_total

@@ -185,7 +185,11 @@ async fn frame(State(s): State<AppState>, Path(id): Path<String>) -> ApiResult<J
 async fn frame_image(State(s): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
     let id = parse_id("frame", &id)?;
     let row = s.engine.store().image(id).await?;
-    let path = s.engine.workspace().path(&row.file)?;
+    let path = s
+        .engine
+        .workspace()
+        .fetch(s.engine.store(), &row.file)
+        .await?;
     let bytes = tokio::fs::read(&path)
         .await
         .map_err(|e| ApiError::internal(format!("{}: {e}", path.display())))?;
@@ -499,6 +503,7 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
             .await
             .map_err(ApiError::internal)?;
         let ws = s.engine.workspace().clone();
+        ws.fetch_image(s.engine.store(), &row).await?;
         let frame = tokio::task::spawn_blocking(move || ws.read_frame(&row, true))
             .await
             .map_err(ApiError::internal)??;
@@ -794,8 +799,12 @@ async fn report_file(
     let rel = files
         .get(n)
         .ok_or_else(|| ApiError::not_found(format!("model {id} has no picture {n}")))?;
-    // The stored path must stay inside the home (no root, no `..`).
+    // The stored path must stay inside the home (no root, no `..`); a plant's other
+    // stations fetch it from the shared store.
     let path = s.engine.workspace().path(rel)?;
+    if !path.exists() {
+        let _ = s.engine.workspace().fetch(s.engine.store(), rel).await;
+    }
     let bytes = tokio::fs::read(&path)
         .await
         .map_err(|_| ApiError::not_found(format!("model {id}'s picture {n} is missing")))?;
