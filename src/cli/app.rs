@@ -1,14 +1,13 @@
 //! `needle` alone and `needle app`: the terminal app and the web page in one process.
 
 use std::io::IsTerminal;
-use std::path::Path;
 
 use anyhow::Result;
 use clap::Args;
 
 use needle::store::Origin;
 
-use super::{open_engine, runtime, stop_signal, BadInput};
+use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct AppArgs {
@@ -48,7 +47,7 @@ impl AppArgs {
 /// on the home's SQLite file, the shared camera and the active (else the bundled) model.
 /// Without a terminal (a service, a pipe) it serves the web page only, until Ctrl-C or
 /// SIGTERM.
-pub(super) fn run(home: &Path, a: AppArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: AppArgs) -> Result<()> {
     use needle::engine::camera_from_spec;
     use needle::tui::{GraphicsMode, TuiOptions};
     use needle::web::{self, ServeOptions};
@@ -86,7 +85,7 @@ pub(super) fn run(home: &Path, a: AppArgs) -> Result<()> {
         // Never the token itself: logs are read by more people than the home is.
         tracing::info!(
             "the web page needs the access token in {}",
-            home.join(web::TOKEN_FILE).display()
+            home.dir.join(web::TOKEN_FILE).display()
         );
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

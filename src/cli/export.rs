@@ -1,13 +1,11 @@
 //! `needle export`: the workspace's labels as COCO JSON.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use clap::Args;
 
-use needle::workspace::Workspace;
-
-use super::{runtime, BadInput};
+use super::{runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ExportArgs {
@@ -17,14 +15,14 @@ pub struct ExportArgs {
     pub format: String,
 }
 
-pub(super) fn run(home: &Path, a: ExportArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: ExportArgs) -> Result<()> {
     if a.format != "coco" {
         bail!(BadInput(format!(
             "unknown export format {:?} (expected coco)",
             a.format
         )));
     }
-    let ws = Workspace::open(home)?;
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let (classes, images) = rt.block_on(async {
         let store = ws.store().await?;

@@ -1,6 +1,6 @@
 //! `needle import`: a dataset folder into the workspace.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use clap::Args;
@@ -8,9 +8,8 @@ use clap::Args;
 use needle::data::image_io::DecodeLimits;
 use needle::data::import::{self, Format};
 use needle::store::{ImageSource, Origin};
-use needle::workspace::Workspace;
 
-use super::{runtime, BadInput};
+use super::{runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ImportArgs {
@@ -23,11 +22,11 @@ pub struct ImportArgs {
     pub json: bool,
 }
 
-pub(super) fn run(home: &Path, a: ImportArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: ImportArgs) -> Result<()> {
     let format: Format = a.format.parse().map_err(BadInput)?;
     let items = import::read_dir(&a.dir, format, &DecodeLimits::default())
         .map_err(|e| BadInput(e.to_string()))?;
-    let ws = Workspace::open(home)?;
+    let ws = home.workspace()?;
     let rt = runtime()?;
     let summary = rt.block_on(async {
         let store = ws.store().await?;

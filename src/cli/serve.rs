@@ -1,11 +1,9 @@
 //! `needle serve`: the browser labeling page and the robot's JSON API.
 
-use std::path::Path;
-
 use anyhow::{bail, Result};
 use clap::Args;
 
-use super::{open_engine, runtime, stop_signal, BadInput};
+use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
@@ -55,7 +53,7 @@ pub struct ServeArgs {
     pub body_timeout_s: u64,
 }
 
-pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
+pub(super) fn run(home: &Home, a: ServeArgs) -> Result<()> {
     use needle::engine::camera_from_spec;
     use needle::web::{self, ServeOptions};
     if a.max_upload_mb == 0 || a.max_upload_mb > 1024 {
@@ -111,7 +109,7 @@ pub(super) fn run(home: &Path, a: ServeArgs) -> Result<()> {
             } else {
                 println!(
                     "access token: in {} (readable by you only)",
-                    home.join(web::TOKEN_FILE).display()
+                    home.dir.join(web::TOKEN_FILE).display()
                 );
             }
         }

@@ -1,7 +1,7 @@
 //! `needle train`: flags to [`TrainSettings`], then the library's training run
 //! (`train::execute_run`) with a progress bar or JSON lines; Ctrl-C stops at a checkpoint.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
@@ -20,9 +20,9 @@ use needle::train::{
     execute_run, prepare_new_run, prepare_resume, EvalHook, RunEnd, RunParams, TrainData,
     TrainError, TrainEvent, TrainSettings,
 };
-use needle::workspace::{HomeTask, Workspace};
+use needle::workspace::HomeTask;
 
-use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Interrupted};
+use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Home, Interrupted};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -241,8 +241,8 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
     })
 }
 
-pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
-    let ws = Workspace::open(home)?;
+pub(super) fn run(home: &Home, a: TrainArgs) -> Result<()> {
+    let ws = home.workspace()?;
     // One training per home (a running app's background job included): a second one says
     // so in one line instead of racing it.
     let _home_lock = ws.lock_home(HomeTask::Training)?;
@@ -459,8 +459,10 @@ pub(super) fn run(home: &Path, a: TrainArgs) -> Result<()> {
             };
             let d = rt.block_on(async {
                 let engine = needle::engine::Engine::open(
-                    home,
+                    &home.dir,
                     needle::engine::EngineOptions {
+                        shared_store: home.store.clone(),
+                        shared: home.shared.clone(),
                         device: dev.clone(),
                         follow_every: None,
                         ..Default::default()

@@ -244,9 +244,12 @@ impl Engine {
                 .iter()
                 .find(|l| l.class_id == class.id)
                 .map(|l| circle_box(l.x, l.y, l.radius, row.width as u32, row.height as u32));
+            // A shared store's image is fetched into this home first.
+            let fetched = self.inner.ws.fetch_image(&self.inner.store, &row).await;
             let read = row.clone();
             match self
                 .blocking(move |e| {
+                    fetched?;
                     let full = e.inner.ws.read_frame(&read, true)?;
                     Ok(Self::keep_needle(full, size))
                 })
@@ -358,9 +361,9 @@ impl Engine {
         let store = &self.inner.store;
         // The name is checked (and the class made) before anything is stored for it.
         let class = store.ensure_class(class_name, origin).await?;
-        let (sha, file) = ws.put_file(&rgb_bytes, ext)?;
+        let (sha, file) = ws.put_shared_file(store, &rgb_bytes, ext).await?;
         let depth_file = match &depth_bytes {
-            Some(d) => Some(ws.put_file(d, "png")?.1),
+            Some(d) => Some(ws.put_shared_file(store, d, "png").await?.1),
             None => None,
         };
         let source = match origin {

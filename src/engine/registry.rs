@@ -183,8 +183,9 @@ impl Engine {
     }
 
     /// Loads a store row's model off the executor (its file, checked, and its hash the
-    /// one the store recorded).
+    /// one the store recorded; from a shared store when this home lacks it).
     pub(super) async fn load_row(&self, row: &ModelRow) -> Result<Model> {
+        infer::fetch_stored(&self.inner.ws, &self.inner.store, row).await?;
         let row = row.clone();
         self.blocking(move |e| Ok(Model::load_stored(&e.inner.ws, &row, e.device())?))
             .await
@@ -560,6 +561,14 @@ impl Engine {
         };
         let existed = path.exists();
         remove_model_files(&path);
+        if self.inner.store.is_shared() {
+            // Nobody in the plant loads it any more: its stored copy goes too.
+            let card = modelfile::card_path(std::path::Path::new(file));
+            let card = card.to_string_lossy();
+            if let Err(e) = self.inner.store.delete_files(&[file, &card]).await {
+                tracing::warn!("cannot remove {file} from the shared store: {e}");
+            }
+        }
         Ok(existed)
     }
 }

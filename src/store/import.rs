@@ -3,35 +3,21 @@
 //! refusal leaves either all of it or none. An image already in the store gets the
 //! dataset's labels when it has none of its own; a person's labels are never replaced.
 
-use serde::Serialize;
+//!
+//! Backend-shared: compiled once inside each backend module (see `store/mod.rs`).
+
 use serde_json::json;
 
 use super::classes::ensure_class_on;
 use super::events::append_event;
 use super::images::{check_new_image, insert_image_on};
 use super::labels::replace_frame_on;
-use super::{ImageRow, LabelState, NewCircle, NewImage, Origin, Result, Store};
+use super::Db;
+use crate::store::{
+    Change, ImageRow, ImportCircle, ImportedImage, LabelState, NewCircle, NewImage, Origin, Result,
+};
 
-/// One label of an imported image, its class by name (created if missing).
-#[derive(Debug, Clone)]
-pub struct ImportCircle {
-    pub class: String,
-    pub x: f64,
-    pub y: f64,
-    pub radius: f64,
-}
-
-/// What [`Store::import_image`] did.
-#[derive(Debug, Clone, Serialize)]
-pub struct ImportedImage {
-    pub row: ImageRow,
-    /// A new image row (false: the same content was already stored).
-    pub created: bool,
-    /// Labels written (0 when the image had labels of its own, or the item none).
-    pub labels: usize,
-}
-
-impl Store {
+impl Db {
     /// Adds an image with its labels as confirmed, all in one write transaction.
     pub async fn import_image(
         &self,
@@ -41,7 +27,7 @@ impl Store {
     ) -> Result<ImportedImage> {
         check_new_image(&mut new)?;
         let mut tx = self.write().await?;
-        let existing: Option<ImageRow> = sqlx::query_as("SELECT * FROM images WHERE sha256 = ?")
+        let existing: Option<ImageRow> = sqlx::query_as("SELECT * FROM images WHERE sha256 = $1")
             .bind(&new.sha256)
             .fetch_optional(&mut *tx)
             .await?;
@@ -49,7 +35,7 @@ impl Store {
             Some(row) => (row, false),
             None => (insert_image_on(&mut tx, &new, origin).await?, true),
         };
-        let own: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE image_id = ?")
+        let own: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM labels WHERE image_id = $1")
             .bind(row.id)
             .fetch_one(&mut *tx)
             .await?;
@@ -83,6 +69,15 @@ impl Store {
                 "previous_state": row.label_state, "count": frame.labels.len(),
                 "import": true,
             }),
+        )
+        .await?;
+        self.notify(
+            &mut tx,
+            &Change::Frame {
+                image_id: row.id,
+                labels_version: frame.labels_version,
+                origin,
+            },
         )
         .await?;
         tx.commit().await?;

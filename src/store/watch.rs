@@ -5,7 +5,7 @@
 
 use sqlx::{ConnectOptions, SqliteConnection};
 
-use super::{Result, Store, StoreError};
+use super::{Backend, Result, Store, StoreError};
 
 /// A dedicated connection that tells whether the database changed since the last look.
 pub struct StoreWatch {
@@ -14,15 +14,23 @@ pub struct StoreWatch {
 }
 
 impl Store {
-    /// A watch on this store; its first [`StoreWatch::changed`] sets the baseline.
+    /// A watch on a home's own store; its first [`StoreWatch::changed`] sets the baseline.
+    /// A shared store announces its changes instead ([`Store::changes`]).
     pub async fn watch(&self) -> Result<StoreWatch> {
-        let conn = self.options.connect().await.map_err(|e| {
-            StoreError::Db(format!(
-                "could not open a watch on {}: {e}",
-                self.path.display()
-            ))
-        })?;
-        Ok(StoreWatch { conn, last: None })
+        match &self.backend {
+            Backend::Sqlite(db) => {
+                let conn = db.options.connect().await.map_err(|e| {
+                    StoreError::Db(format!(
+                        "could not open a watch on {}: {e}",
+                        db.path().display()
+                    ))
+                })?;
+                Ok(StoreWatch { conn, last: None })
+            }
+            Backend::Postgres(_) => Err(super::invalid(
+                "a shared store is followed through its change feed, not a file watch",
+            )),
+        }
     }
 }
 

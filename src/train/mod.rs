@@ -14,6 +14,7 @@ pub mod runs;
 pub mod sampler;
 pub mod samples;
 pub mod settings;
+pub mod shared;
 pub mod stream;
 
 use serde::{Deserialize, Serialize};

@@ -1428,11 +1428,23 @@ impl App {
                 self.models.active = Some(model_id);
                 self.models.bundled = false;
                 self.info(format!(
-                    "model {model_id} is active (made so by another process on this home)"
+                    "model {model_id} is active (made so by another process or station)"
                 ));
                 fx.push(Effect::LoadModels);
             }
             EngineEvent::Pruned { .. } => {}
+            EngineEvent::JobQueued { run_id, .. } => {
+                self.info(format!(
+                    "training run {run_id} is queued for the plant's worker"
+                ));
+            }
+            EngineEvent::RunChanged { run_id, status } => {
+                if self.training.run_id != Some(run_id) {
+                    self.info(format!(
+                        "training run {run_id} (the plant's worker): {status}"
+                    ));
+                }
+            }
             EngineEvent::PrototypeCaptured { .. } | EngineEvent::PrototypesReloaded { .. } => {
                 fx.push(Effect::LoadPrototypes);
                 fx.push(Effect::LoadClasses);
