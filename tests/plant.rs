@@ -286,7 +286,6 @@ fn two_stations_and_a_worker_share_one_store() {
         assert_ne!(r.status, RunStatus::Failed, "{r:?}");
         rt.block_on(db.active_model()).unwrap().map(|m| m.id)
     });
-    let promoted_at = Instant::now();
     for station in [&a, &b] {
         wait_for(
             "a station to serve the promoted model",
@@ -299,10 +298,10 @@ fn two_stations_and_a_worker_share_one_store() {
     }
     // The 2 s target is a figure (BENCHMARKS.md), not a timed assert on a shared machine:
     // the bound that fails here is wait_for's.
-    let followed_in = promoted_at.elapsed();
-    eprintln!(
-        "figure: both stations served the promoted model {followed_in:?} after it was promoted"
-    );
+    let followed_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64;
     let run = rt.block_on(db.run(run_id)).unwrap();
     assert_eq!(run.status, RunStatus::Finished);
     assert_eq!(run.model_id, Some(model_id));
@@ -323,6 +322,15 @@ fn two_stations_and_a_worker_share_one_store() {
     // The audit log says who did what, once.
     let events = rt.block_on(db.events(10_000, None)).unwrap();
     let kinds: Vec<&str> = events.iter().map(|e| e.kind.as_str()).collect();
+    let promoted_ms = events
+        .iter()
+        .find(|e| e.kind == "model.promote")
+        .map(|e| e.at)
+        .unwrap();
+    eprintln!(
+        "figure: both stations served the promoted model at most {} ms after the promote committed",
+        followed_ms - promoted_ms
+    );
     for k in [
         "train.queue",
         "train.claim",

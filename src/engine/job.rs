@@ -106,7 +106,32 @@ impl Engine {
             .unwrap_or_else(|| self.inner.opts.default_preset.clone());
         let mut cfg = settings.config(&default_preset)?;
         cfg.split_seed = Some(self.inner.opts.validation_seed);
+        // Re-training the compare method fine-tunes the active model (its embeddings and
+        // objectness on the station's kinds) when it is the same network.
+        if cfg.init_weights.is_none() && cfg.preset.method() == Method::Compare {
+            if let Some(active) = self.active() {
+                let same = active.model.config().preset == cfg.preset
+                    && active.model.config().channels == cfg.channels;
+                if same {
+                    cfg.init_weights = self.weights_file(&active.model)?;
+                }
+            }
+        }
         if self.inner.opts.trainer == Trainer::Worker {
+            // The worker is another machine: it starts from the same model through the
+            // shared store, named relative to a home (a model from outside the home is
+            // not the plant's: the worker starts fresh).
+            let ws = &self.inner.ws;
+            let rel = cfg.init_weights.take().and_then(|abs| {
+                std::path::Path::new(&abs)
+                    .strip_prefix(&ws.root)
+                    .ok()
+                    .map(|r| r.to_string_lossy().into_owned())
+            });
+            if let Some(rel) = rel {
+                ws.share(&self.inner.store, &[rel.as_str()]).await?;
+                cfg.init_weights = Some(rel);
+            }
             let cfg_json = serde_json::to_string(&cfg)
                 .map_err(|e| EngineError::Invalid(format!("cannot encode the settings: {e}")))?;
             let run = self
@@ -120,17 +145,6 @@ impl Engine {
                 origin,
             });
             return Ok(run);
-        }
-        // Re-training the compare method fine-tunes the active model (its embeddings and
-        // objectness on the station's kinds) when it is the same network.
-        if cfg.init_weights.is_none() && cfg.preset.method() == Method::Compare {
-            if let Some(active) = self.active() {
-                let same = active.model.config().preset == cfg.preset
-                    && active.model.config().channels == cfg.channels;
-                if same {
-                    cfg.init_weights = self.weights_file(&active.model)?;
-                }
-            }
         }
         // One training per home, across processes (a scripted `needle train` included).
         let home = self.inner.ws.lock_home(HomeTask::Training)?;

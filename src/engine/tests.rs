@@ -39,19 +39,28 @@ fn write_model_trained(
         preset,
         channels: Channels::Rgb,
     };
-    let built = modelfile::build(&cfg, &Device::Cpu).unwrap();
+    let varmap = if cfg.preset.method() == crate::model::preset::Method::Compare {
+        let vm = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu);
+        crate::model::compare::CompareNet::new(&cfg, vb).unwrap();
+        vm
+    } else {
+        modelfile::build(&cfg, &Device::Cpu).unwrap().varmap
+    };
+    let compare = cfg.preset.method() == crate::model::preset::Method::Compare;
     match w {
-        Weights::He(seed) => init_weights(&built.varmap, seed).unwrap(),
+        Weights::He(seed) if compare => crate::model::compare::init_weights(&varmap, seed).unwrap(),
+        Weights::He(seed) => init_weights(&varmap, seed).unwrap(),
         Weights::Zeros => {}
         Weights::Nan => {
-            init_weights(&built.varmap, 9).unwrap();
-            let data = built.varmap.data().lock().unwrap();
+            init_weights(&varmap, 9).unwrap();
+            let data = varmap.data().lock().unwrap();
             let var = data.values().next().unwrap();
             var.set(&Tensor::full(f32::NAN, var.shape(), &Device::Cpu).unwrap())
                 .unwrap();
         }
     }
-    let bytes = crate::model::weights::to_safetensors(&built.varmap).unwrap();
+    let bytes = crate::model::weights::to_safetensors(&varmap).unwrap();
     let card = ModelCard {
         format: modelfile::CARD_FORMAT.into(),
         version: 1,
@@ -776,3 +785,60 @@ async fn the_engine_follows_a_switched_prototype_across_two_frames() {
 /// (2026-12-17), and at least one must.
 const EPISODES: usize = 12;
 const FOLLOWED: usize = 1;
+
+/// A station of a plant queues a compare re-train: the worker (another machine) must start
+/// from the station's active model, so the run names it relative to a home and its file
+/// is in the shared store.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_queued_compare_retrain_starts_from_the_active_model_through_the_store() {
+    let url = tokio::task::spawn_blocking(|| crate::store::test_server::database("queued_init"))
+        .await
+        .unwrap();
+    let Some(url) = url else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let e = Engine::open(
+        dir.path(),
+        EngineOptions {
+            shared_store: Some(url),
+            trainer: Trainer::Worker,
+            ..opts()
+        },
+    )
+    .await
+    .unwrap();
+    let id = add_model_preset(&e, Preset::compare_tiny(), Weights::He(3)).await;
+    e.promote(id, Origin::Tui, "test").await.unwrap();
+    let run = e
+        .start_training(
+            crate::train::TrainSettings {
+                iterations: 10,
+                preset: Some("compare-tiny".into()),
+                ..crate::train::TrainSettings::default()
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap();
+    assert_eq!(run.status, crate::store::RunStatus::Queued);
+    let init = run.config["init_weights"].as_str().unwrap().to_string();
+    let active = e.store().model(id).await.unwrap();
+    assert_eq!(init, active.file, "{}", run.config);
+    assert!(e.store().file(&init).await.unwrap().is_some());
+    // The paper's method trains from scratch: nothing to start from.
+    e.cancel_training(Origin::Tui).await.ok();
+    let paper = e
+        .start_training(
+            crate::train::TrainSettings {
+                iterations: 10,
+                preset: Some("tiny".into()),
+                ..crate::train::TrainSettings::default()
+            },
+            Origin::Tui,
+        )
+        .await
+        .unwrap();
+    assert!(paper.config["init_weights"].is_null(), "{}", paper.config);
+    e.store().close().await;
+}

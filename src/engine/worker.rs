@@ -138,6 +138,12 @@ impl Engine {
             // Locked before its checkpoints are replaced: no other process of this home
             // trains in that folder.
             let lock = ws.lock_run(&run.checkpoint_dir)?;
+            // The station's model to start from, from the shared store.
+            if let Some(init) = cfg.init_weights.as_deref() {
+                if std::path::Path::new(init).is_relative() {
+                    ws.fetch(store, init).await?;
+                }
+            }
             let resume = crate::train::shared::pull_checkpoints(ws, store, &run).await?;
             Ok::<_, EngineError>((cfg, lock, resume))
         };
