@@ -1434,16 +1434,18 @@ impl App {
             }
             EngineEvent::Pruned { .. } => {}
             EngineEvent::JobQueued { run_id, .. } => {
-                self.info(format!(
-                    "training run {run_id} is queued for the plant's worker"
-                ));
+                // Nothing trains here: the station is free to queue another run.
+                self.training.starting = false;
+                self.training.last = format!("run {run_id} is queued for the plant's worker");
+                self.info(self.training.last.clone());
             }
             EngineEvent::RunChanged { run_id, status } => {
-                if self.training.run_id != Some(run_id) {
-                    self.info(format!(
-                        "training run {run_id} (the plant's worker): {status}"
-                    ));
+                if !self.training.running {
+                    self.training.last = format!("run {run_id} on the plant's worker: {status}");
                 }
+                self.info(format!(
+                    "training run {run_id} (the plant's worker): {status}"
+                ));
             }
             EngineEvent::PrototypeCaptured { .. } | EngineEvent::PrototypesReloaded { .. } => {
                 fx.push(Effect::LoadPrototypes);

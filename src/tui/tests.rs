@@ -1000,6 +1000,42 @@ fn keys_depend_on_the_screen_and_the_mode() {
     ));
 }
 
+/// A station whose runs go to the plant's worker: `t` queues, and the station may queue
+/// again (nothing trains here, so nothing is "already training").
+#[test]
+fn a_queued_run_frees_the_training_key() {
+    let mut a = app();
+    a.update(Action::Show(Screen::Training));
+    assert!(matches!(
+        a.update(Action::StartTraining)[..],
+        [Effect::StartTraining { .. }]
+    ));
+    a.update(Action::Msg(Msg::Engine(EngineEvent::JobQueued {
+        run_id: 12,
+        iterations: 4000,
+        origin: Origin::Tui,
+    })));
+    assert!(!a.training.starting && !a.training.running);
+    assert!(
+        a.training.last.contains("run 12 is queued"),
+        "{}",
+        a.training.last
+    );
+    a.update(Action::Msg(Msg::Engine(EngineEvent::RunChanged {
+        run_id: 12,
+        status: crate::store::RunStatus::Running,
+    })));
+    assert!(
+        a.training.last.contains("worker: running"),
+        "{}",
+        a.training.last
+    );
+    assert!(matches!(
+        a.update(Action::StartTraining)[..],
+        [Effect::StartTraining { .. }]
+    ));
+}
+
 // ---------------------------------------------------------------- screens
 
 const SIZES: [(u16, u16); 2] = [(80, 24), (160, 48)];
