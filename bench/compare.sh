@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs the benchmark stack side by side in one run: needle's kernels, candle's stock ops
 # (unless STOCK=0) and PyTorch (bench/peer_pytorch.py), same net, sizes, batch and threads,
-# then prints the ratios (needle / PyTorch; <= 1.0 means needle is at least as fast).
+# then prints the ratios (needle / PyTorch; <= 1.0 means needle is at least as fast), against
+# PyTorch in fp32 and under bf16 autocast (the peer runs with --precision both).
 #
 # Usage: bench/compare.sh [WIDTH [H W [BATCH [ITERS]]]]    (defaults 0.125 192 256 6 5)
 # Env: THREADS (2), STOCK (1: also time candle's stock ops; slow), ROUNDS (1: alternate the
@@ -16,7 +17,7 @@ export NEEDLE_BENCH_WIDTH=$WIDTH NEEDLE_BENCH_H=$H NEEDLE_BENCH_W=$W
 export NEEDLE_BENCH_BATCH=$BATCH NEEDLE_BENCH_ITERS=$ITERS
 cargo test --release --lib --no-run -q 2>/dev/null
 out=$(mktemp); trap 'rm -f "$out"' EXIT
-echo "# $(date -u +%FT%TZ) $(uname -n), $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
+echo "# $(date -u +%FT%TZ) $(uname -n), $(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
 echo "# width $WIDTH, ${W}x${H}, batch $BATCH, $ITERS iterations (median), $THREADS threads"
 cargo test --release --lib kernels::bench::runs::ceiling -- --ignored --nocapture 2>/dev/null \
   | grep -o 'CEILING.*' | tee -a "$out"
@@ -28,7 +29,7 @@ for _ in $(seq "$ROUNDS"); do
       -- --ignored --nocapture 2>/dev/null | grep -o 'BENCH.*' | tee -a "$out"
   fi
   python3 bench/peer_pytorch.py --width "$WIDTH" --h "$H" --w "$W" --batch "$BATCH" \
-    --iters "$ITERS" --threads "$THREADS" 2>/dev/null | grep '^PEER' | tee -a "$out"
+    --iters "$ITERS" --threads "$THREADS" --precision both 2>/dev/null | grep '^PEER' | tee -a "$out"
   if [ "$STOCK" = 1 ]; then
     NEEDLE_BENCH_IMPL=stock NEEDLE_BENCH_ITERS=$(( ITERS < 3 ? ITERS : 3 )) cargo test --release \
       --lib kernels::bench::runs::stack -- --ignored --nocapture 2>/dev/null \
@@ -45,7 +46,10 @@ for line in open(sys.argv[1]):
     if tag == "CEILING":
         ceiling = d["matmul_f32_gflops"]
         continue
-    rows.setdefault(d["implementation"].split("+")[0], []).append(d)
+    name = d["implementation"].split("+")[0]
+    if d.get("precision", "fp32") != "fp32":
+        name += "-" + d["precision"]
+    rows.setdefault(name, []).append(d)
 # Per implementation: the median over rounds of each run's median, and the minimum over
 # rounds of each run's fastest iteration (the least disturbed by other load).
 med = {k: dict(train=statistics.median(r["train_s"] for r in v),
@@ -57,13 +61,15 @@ med = {k: dict(train=statistics.median(r["train_s"] for r in v),
 print(f"{'implementation':<22} {'train s':>8} {'(min)':>7} {'forward s':>10} {'(min)':>7}")
 for k, m in med.items():
     print(f"{k:<22} {m['train']:>8.3f} {m['train_min']:>7.3f} {m['fwd']:>10.3f} {m['fwd_min']:>7.3f}")
-p = next((v for k, v in med.items() if k.startswith("pytorch")), None)
+peers = {"fp32": next((v for k, v in med.items() if k.startswith("pytorch") and not k.endswith("-bf16")), None),
+         "bf16": next((v for k, v in med.items() if k.startswith("pytorch") and k.endswith("-bf16")), None)}
 for name in ("needle-amx", "needle-kernels"):
     n = med.get(name)
-    if n and p:
-        print(f"ratio {name}/pytorch (<= 1.0: needle at least as fast): train {n['train'] / p['train']:.2f} "
-              f"(min {n['train_min'] / p['train_min']:.2f}), forward {n['fwd'] / p['fwd']:.2f} "
-              f"(min {n['fwd_min'] / p['fwd_min']:.2f})")
+    for prec, p in peers.items():
+        if n and p:
+            print(f"ratio {name}/pytorch-{prec} (<= 1.0: needle at least as fast): train {n['train'] / p['train']:.2f} "
+                  f"(min {n['train_min'] / p['train_min']:.2f}), forward {n['fwd'] / p['fwd']:.2f} "
+                  f"(min {n['fwd_min'] / p['fwd_min']:.2f})")
 n = med.get("needle-amx") or med.get("needle-kernels")
 s = med.get("candle-stock")
 if n and s:

@@ -8,12 +8,17 @@ extent and four 1x1 convs (leaky ReLU between); decoder = ConvTranspose 4x4/2 p1
 4x4/2 p1 (+pool3), 16x16/8 p4 to 2 channels. RGB input, no dropout. Loss = sum(out*R) +
 sum(head*R'). A train iteration = forward + backward (grads of all weights, biases, gates; no
 optimiser step; grads reset to None between iterations). Forward = torch.no_grad().
-Median (and min) of --iters runs after one warm-up. Prints one JSON line prefixed with "PEER ".
+--precision bf16 runs the forward pass and the loss under torch.autocast("cpu",
+dtype=torch.bfloat16) (backward outside it; weights, gates and grads fp32; the gates are cast
+to the activations' dtype before the multiply); fp32 (the default) runs without; both runs
+fp32 then bf16, each from the same seed. Median (and min) of --iters runs after one warm-up.
+Prints one JSON line prefixed with "PEER " per precision, with a "precision" field.
 
 Usage: python3 bench/peer_pytorch.py [--width 0.125] [--h 192] [--w 256] [--batch 6]
-                                      [--iters 5] [--threads 2]
+                                      [--iters 5] [--threads 2] [--precision fp32|bf16|both]
 """
 import argparse
+import contextlib
 import json
 import statistics
 import time
@@ -72,7 +77,7 @@ def forward(net, x):
     for s, layers in enumerate(convs):
         for w, b in layers:
             h = F.leaky_relu(F.conv2d(h, w, b, padding=1), ALPHA)
-        h = h * gates[s][:, :, None, None]
+        h = h * gates[s].to(h.dtype)[:, :, None, None]
         if s < 5:
             h = F.max_pool2d(h, 2, 2, ceil_mode=True)
             pools.append(h)
@@ -102,8 +107,20 @@ def main():
     ap.add_argument("--batch", type=int, default=6)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--precision", choices=["fp32", "bf16", "both"], default="fp32")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    for precision in (["fp32", "bf16"] if a.precision == "both" else [a.precision]):
+        rep = run(a, precision)
+        print("PEER " + json.dumps(rep), flush=True)
+
+
+def run(a, precision):
+    def ctx():
+        if precision == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
     torch.manual_seed(0)
     net = build(a.width, a.h, a.w, a.batch)
     x = torch.randn(a.batch, 3, a.h, a.w)
@@ -114,7 +131,7 @@ def main():
 
     def fwd():
         t0 = time.perf_counter()
-        with torch.no_grad():
+        with torch.no_grad(), ctx():
             o, hv = forward(net, x)
             float(o.sum()) + float(hv.sum())
         return time.perf_counter() - t0
@@ -123,8 +140,9 @@ def main():
         for t in everything:
             t.grad = None
         t0 = time.perf_counter()
-        o, hv = forward(net, x)
-        loss = (o * r_out).sum() + (hv * r_head).sum()
+        with ctx():
+            o, hv = forward(net, x)
+            loss = (o.float() * r_out).sum() + (hv.float() * r_head).sum()
         loss.backward()
         assert all(t.grad is not None for t in everything)
         return time.perf_counter() - t0
@@ -145,6 +163,7 @@ def main():
     gf = 2.0 * mac * a.batch / 1e9
     rep = {
         "implementation": "pytorch-" + torch.__version__,
+        "precision": precision,
         "width_mult": a.width, "h": a.h, "w": a.w, "batch": a.batch, "iters": a.iters,
         "threads": torch.get_num_threads(),
         "params": sum(t.numel() for t in params_of(net)),
@@ -153,7 +172,7 @@ def main():
         "conv3x3_gflop": 2.0 * mac3 * a.batch / 1e9,
         "train_gflops": 3 * gf / tr, "forward_gflops": gf / fw,
     }
-    print("PEER " + json.dumps(rep), flush=True)
+    return rep
 
 
 if __name__ == "__main__":
