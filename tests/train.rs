@@ -142,8 +142,14 @@ fn trains_on_the_workspace_labels_and_registers_the_model() {
             / xs.len() as f64
     };
     // Task 2 (find every part) is the easiest signal: it must fall within a few dozen steps.
+    // Measured on this run (fixed seed, 2 threads, 2026-12-17): 0.9452 -> 0.9284, a fall
+    // of 0.0168; half of it is asked, so a run that does not learn (a flat or rising loss,
+    // or noise around one value) fails.
     let (first, last) = (mean(&its[..10], 1), mean(&its[50..], 1));
-    assert!(last < first, "task 2 loss did not fall: {first} -> {last}");
+    assert!(
+        first - last > 0.008,
+        "task 2 loss did not fall by 0.008: {first} -> {last}"
+    );
     for e in &its {
         let l: Vec<f64> = (0..4).map(|k| e["losses"][k].as_f64().unwrap()).collect();
         // Soft IoU (tasks 1-3) and the vector spread (task 4, a mean of acos/pi terms) all
