@@ -35,6 +35,29 @@ async fn running_on(conn: &mut Conn) -> Result<Option<i64>> {
 }
 
 impl Db {
+    /// A run's audit event and its announcement to listening processes, in the caller's
+    /// write transaction: every change of a run does both.
+    pub(super) async fn run_event(
+        &self,
+        conn: &mut Conn,
+        kind: &str,
+        origin: Origin,
+        row: &RunRow,
+        detail: &serde_json::Value,
+    ) -> Result<()> {
+        append_event(conn, kind, origin, &format!("run:{}", row.id), detail).await?;
+        self.notify(
+            conn,
+            &Change::Run {
+                id: row.id,
+                status: row.status,
+            },
+        )
+        .await
+    }
+}
+
+impl Db {
     /// Starts a run. Refused (`Invalid`) while another run is `running`.
     pub async fn start_run(
         &self,
@@ -70,23 +93,11 @@ impl Db {
         .bind(now)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
-            &mut tx,
-            "train.start",
-            origin,
-            &format!("run:{}", row.id),
-            &json!({ "iterations_total": iterations_total, "checkpoint_dir": checkpoint_dir }),
-        )
-        .await?;
         let row = self.hold_lease(&mut tx, row).await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id: row.id,
-                status: row.status,
-            },
-        )
-        .await?;
+        let detail =
+            json!({ "iterations_total": iterations_total, "checkpoint_dir": checkpoint_dir });
+        self.run_event(&mut tx, "train.start", origin, &row, &detail)
+            .await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -177,24 +188,11 @@ impl Db {
         .bind(id)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
-            &mut tx,
-            "train.finish",
-            origin,
-            &format!("run:{id}"),
-            &json!({ "model_id": model_id, "seconds": seconds }),
-        )
-        .await?;
         // A finished run is never resumed: a shared store drops its checkpoints.
         self.drop_checkpoints(&mut tx, &row.checkpoint_dir).await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id,
-                status: row.status,
-            },
-        )
-        .await?;
+        let detail = json!({ "model_id": model_id, "seconds": seconds });
+        self.run_event(&mut tx, "train.finish", origin, &row, &detail)
+            .await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -241,18 +239,11 @@ impl Db {
         .bind(id)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
-            &mut tx,
-            kind,
-            origin,
-            &format!("run:{id}"),
-            &json!({ "error": error, "iterations_done": row.iterations_done }),
-        )
-        .await?;
         if status == RunStatus::Failed {
             self.drop_checkpoints(&mut tx, &row.checkpoint_dir).await?;
         }
-        self.notify(&mut tx, &Change::Run { id, status }).await?;
+        let detail = json!({ "error": error, "iterations_done": row.iterations_done });
+        self.run_event(&mut tx, kind, origin, &row, &detail).await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -271,22 +262,9 @@ impl Db {
         .fetch_optional(&mut *tx)
         .await?;
         if let Some(row) = &row {
-            append_event(
-                &mut tx,
-                "train.interrupted",
-                origin,
-                &format!("run:{}", row.id),
-                &json!({ "iterations_done": row.iterations_done }),
-            )
-            .await?;
-            self.notify(
-                &mut tx,
-                &Change::Run {
-                    id,
-                    status: row.status,
-                },
-            )
-            .await?;
+            let detail = json!({ "iterations_done": row.iterations_done });
+            self.run_event(&mut tx, "train.interrupted", origin, row, &detail)
+                .await?;
         }
         tx.commit().await?;
         Ok(row)
@@ -318,23 +296,10 @@ impl Db {
         .bind(id)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
-            &mut tx,
-            "train.resume",
-            origin,
-            &format!("run:{id}"),
-            &json!({ "from_status": run.status, "iterations_done": run.iterations_done }),
-        )
-        .await?;
         let row = self.hold_lease(&mut tx, row).await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id,
-                status: row.status,
-            },
-        )
-        .await?;
+        let detail = json!({ "from_status": run.status, "iterations_done": run.iterations_done });
+        self.run_event(&mut tx, "train.resume", origin, &row, &detail)
+            .await?;
         tx.commit().await?;
         Ok(row)
     }

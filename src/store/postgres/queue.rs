@@ -8,10 +8,9 @@
 use serde_json::json;
 use sqlx::types::Json;
 
-use super::events::append_event;
 use super::runs::run_on;
 use super::{db_now_ms, Db};
-use crate::store::{invalid, now_ms, parse_json, Change, Origin, Result, RunRow, RunStatus};
+use crate::store::{invalid, now_ms, parse_json, Origin, Result, RunRow, RunStatus};
 
 impl Db {
     pub(crate) async fn queue_run(
@@ -49,22 +48,10 @@ impl Db {
         .bind(row.id)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
-            &mut tx,
-            "train.queue",
-            origin,
-            &format!("run:{}", row.id),
-            &json!({ "iterations_total": iterations_total, "checkpoint_dir": row.checkpoint_dir }),
-        )
-        .await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id: row.id,
-                status: row.status,
-            },
-        )
-        .await?;
+        let detail =
+            json!({ "iterations_total": iterations_total, "checkpoint_dir": row.checkpoint_dir });
+        self.run_event(&mut tx, "train.queue", origin, &row, &detail)
+            .await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -100,23 +87,15 @@ impl Db {
         .bind(id)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
+        self.run_event(
             &mut tx,
             "train.claim",
             Origin::Engine,
-            &format!("run:{id}"),
+            &row,
             &json!({
                 "worker": self.session(), "from_status": from,
                 "previous_worker": previous_owner, "iterations_done": row.iterations_done,
             }),
-        )
-        .await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id,
-                status: row.status,
-            },
         )
         .await?;
         tx.commit().await?;
@@ -137,20 +116,12 @@ impl Db {
         .fetch_optional(&mut *tx)
         .await?;
         if let Some(row) = &row {
-            append_event(
+            self.run_event(
                 &mut tx,
                 "train.release",
                 Origin::Engine,
-                &format!("run:{id}"),
+                row,
                 &json!({ "worker": self.session(), "iterations_done": row.iterations_done }),
-            )
-            .await?;
-            self.notify(
-                &mut tx,
-                &Change::Run {
-                    id,
-                    status: row.status,
-                },
             )
             .await?;
         }
@@ -179,20 +150,12 @@ impl Db {
         .bind(id)
         .fetch_one(&mut *tx)
         .await?;
-        append_event(
+        self.run_event(
             &mut tx,
             "train.queue",
             origin,
-            &format!("run:{id}"),
+            &row,
             &json!({ "from_status": run.status, "iterations_done": run.iterations_done }),
-        )
-        .await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id,
-                status: row.status,
-            },
         )
         .await?;
         tx.commit().await?;
@@ -236,22 +199,8 @@ impl Db {
                 )))
             }
         };
-        append_event(
-            &mut tx,
-            kind,
-            origin,
-            &format!("run:{id}"),
-            &json!({ "from_status": run.status, "iterations_done": run.iterations_done }),
-        )
-        .await?;
-        self.notify(
-            &mut tx,
-            &Change::Run {
-                id,
-                status: row.status,
-            },
-        )
-        .await?;
+        let detail = json!({ "from_status": run.status, "iterations_done": run.iterations_done });
+        self.run_event(&mut tx, kind, origin, &row, &detail).await?;
         tx.commit().await?;
         Ok(row)
     }
@@ -270,23 +219,10 @@ impl Db {
         .fetch_all(&mut *tx)
         .await?;
         for row in &rows {
-            append_event(
-                &mut tx,
-                "train.interrupted",
-                origin,
-                &format!("run:{}", row.id),
-                &json!({ "iterations_done": row.iterations_done,
-                         "lease_owner": row.lease_owner }),
-            )
-            .await?;
-            self.notify(
-                &mut tx,
-                &Change::Run {
-                    id: row.id,
-                    status: row.status,
-                },
-            )
-            .await?;
+            let detail =
+                json!({ "iterations_done": row.iterations_done, "lease_owner": row.lease_owner });
+            self.run_event(&mut tx, "train.interrupted", origin, row, &detail)
+                .await?;
         }
         tx.commit().await?;
         Ok(rows)
