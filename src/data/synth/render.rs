@@ -12,6 +12,26 @@ use crate::domain::{Circle, Rng, ROBOCUP_CLASSES};
 /// Placement keeps every earlier part at least this share visible, comfortably above the
 /// 25 % below which a label stops meaning much.
 pub(super) const MIN_VISIBLE: f32 = 0.4;
+
+/// Whether a part covering `inside` pixels may go down, `overlap[k + 1]` of them on placed
+/// part k (`(visible, full)` pixels): at most half of it on others, and no placed part left
+/// with `MIN_VISIBLE` of itself or less. The share lying on others when it may.
+pub(super) fn overlap_share(
+    inside: u32,
+    overlap: &[u32],
+    placed: impl Iterator<Item = (u32, u32)>,
+) -> Option<f32> {
+    let covered: u32 = overlap[1..].iter().sum();
+    let share = covered as f32 / inside as f32;
+    if share > 0.5 {
+        return None;
+    }
+    let mut placed = placed.enumerate();
+    let hides = placed.any(|(k, (vis, full))| {
+        (vis - overlap[k + 1].min(vis)) as f32 <= MIN_VISIBLE * full as f32
+    });
+    (!hides).then_some(share)
+}
 /// Focal length in pixels at 640 wide (about a 55° horizontal field of view).
 const FOCAL_640: f32 = 620.0;
 
@@ -460,17 +480,11 @@ pub(super) fn render(cfg: &SynthConfig, seed: u64, index: u64) -> Rendered {
             {
                 continue;
             }
-            let covered: u32 = overlap[1..].iter().sum();
-            let share = covered as f32 / inside as f32;
-            if share > 0.5 {
+            let Some(share) =
+                overlap_share(inside, &overlap, placed.iter().map(|p| (p.vis, p.full)))
+            else {
                 continue;
-            }
-            let hides = placed.iter().enumerate().any(|(k, pl)| {
-                (pl.vis - overlap[k + 1].min(pl.vis)) as f32 <= MIN_VISIBLE * pl.full as f32
-            });
-            if hides {
-                continue;
-            }
+            };
             // Paint: a part resting on others is lifted by part of their height.
             let base = under_max * (share * 2.0).min(1.0) * 0.85;
             let id = (placed.len() + 1) as u8;

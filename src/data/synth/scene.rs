@@ -13,7 +13,7 @@ use super::jpeg;
 use super::noise;
 use super::parts::{Part, V3};
 use super::procedural::{luma, KindParams, Material, Palette, Slot};
-use super::render::MIN_VISIBLE;
+use super::render::overlap_share;
 use super::surface::Table;
 use super::SynthScene;
 use crate::data::ObjectMeta;
@@ -548,17 +548,11 @@ pub(super) fn render(
             } else if (inside as f32) < 0.7 * full as f32 || inside < (12.0 * size * size) as u32 {
                 continue;
             }
-            let covered: u32 = overlap[1..].iter().sum();
-            let share = covered as f32 / inside as f32;
-            if share > 0.5 {
+            let Some(share) =
+                overlap_share(inside, &overlap, placed.iter().map(|p| (p.vis, p.full)))
+            else {
                 continue;
-            }
-            let hides = placed.iter().enumerate().any(|(k, pl)| {
-                (pl.vis - overlap[k + 1].min(pl.vis)) as f32 <= MIN_VISIBLE * pl.full as f32
-            });
-            if hides {
-                continue;
-            }
+            };
             // A part resting on others is lifted by part of their height.
             let base = under_max * (share * 2.0).min(1.0) * 0.85;
             let id = (placed.len() + 1) as u8;
