@@ -28,9 +28,9 @@ pub enum WorkspaceError {
     /// Another process holds a lock on the home for what was asked (training, pruning).
     #[error("{0}")]
     Busy(String),
-    #[error("{0}")]
+    #[error(transparent)]
     Data(#[from] DataError),
-    #[error("{0}")]
+    #[error(transparent)]
     Store(#[from] StoreError),
 }
 

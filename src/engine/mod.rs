@@ -96,17 +96,17 @@ pub enum EngineError {
     Invalid(String),
     #[error("{0}")]
     Model(String),
-    #[error("{0}")]
+    #[error(transparent)]
     Store(#[from] StoreError),
-    #[error("{0}")]
+    #[error(transparent)]
     Workspace(#[from] WorkspaceError),
-    #[error("{0}")]
+    #[error(transparent)]
     Data(#[from] DataError),
     #[error("{0}")]
     Train(TrainError),
     /// Inference refused the input (no depth for an RGB-D model, a crop outside the frame)
     /// or failed.
-    #[error("{0}")]
+    #[error(transparent)]
     Infer(#[from] InferError),
     #[error("{0}")]
     Io(String),

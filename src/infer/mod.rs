@@ -48,9 +48,9 @@ pub use resolve::{fetch_stored, resolve, resolve_in};
 #[derive(Debug, thiserror::Error)]
 pub enum InferError {
     /// A model file (or the bundled model) that cannot be read, or is corrupt.
-    #[error("{0}")]
+    #[error(transparent)]
     ModelFile(#[from] ModelFileError),
-    #[error("{0}")]
+    #[error(transparent)]
     Model(#[from] ModelError),
     #[error("tensor error: {0}")]
     Tensor(#[from] candle_core::Error),
@@ -81,9 +81,9 @@ pub enum InferError {
         found: String,
         recorded: String,
     },
-    #[error("{0}")]
+    #[error(transparent)]
     Store(#[from] StoreError),
-    #[error("{0}")]
+    #[error(transparent)]
     Workspace(#[from] WorkspaceError),
 }
 

@@ -46,18 +46,18 @@ pub enum TrainError {
     NotFinite(u64),
     #[error("tensor error: {0}")]
     Candle(#[from] candle_core::Error),
-    #[error("{0}")]
+    #[error(transparent)]
     Model(#[from] crate::model::ModelError),
     #[error("{0}")]
     Io(String),
     /// A frame the model cannot take (see `infer`).
-    #[error("{0}")]
+    #[error(transparent)]
     Infer(#[from] crate::infer::InferError),
-    #[error("{0}")]
+    #[error(transparent)]
     Store(#[from] crate::store::StoreError),
-    #[error("{0}")]
+    #[error(transparent)]
     Workspace(#[from] crate::workspace::WorkspaceError),
-    #[error("{0}")]
+    #[error(transparent)]
     ModelFile(#[from] crate::modelfile::ModelFileError),
 }
 
