@@ -14,6 +14,7 @@
 //! - `aux.fc0`, `aux.fc1`, `aux.out`: the auxiliary weighting network ([`weighting::AuxNet`]),
 //!   meant for its own `VarMap` so that a network checkpoint holds the network alone.
 
+pub mod backbone;
 pub mod compare;
 pub mod kernels;
 pub mod losses;
