@@ -1,7 +1,7 @@
 //! The arithmetic of the network (multiply-accumulates per pass, from the preset's table),
 //! so that benchmarks can state achieved GFLOP/s against the machine's ceiling.
 
-use crate::model::preset::{Channels, CompareTable, Method, Preset};
+use crate::model::preset::{Channels, CompareTable, Preset};
 
 /// Multiply-accumulates of one image through each pass.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -230,25 +230,19 @@ pub fn run(
         }
         _ => {}
     };
-    let result = match preset.method() {
-        Method::Paper => {
-            crate::train::train(&cfg, &set, &dir, false, &stop, device, None, &mut on_event)
-        }
-        Method::Compare => {
-            let mut source = crate::train::compare::LabelledSource::new(&set, &[], &[])?;
-            crate::train::compare::train(
-                &cfg,
-                &mut source,
-                None,
-                &dir,
-                false,
-                &stop,
-                device,
-                None,
-                &mut on_event,
-            )
-        }
-    };
+    let result = crate::train::methods::trainer(&cfg, Some(&set), device).and_then(|mut t| {
+        crate::train::train(
+            &cfg,
+            &mut *t,
+            None,
+            &dir,
+            false,
+            &stop,
+            device,
+            None,
+            &mut on_event,
+        )
+    });
     let _ = std::fs::remove_dir_all(&dir);
     let outcome = result?;
 
@@ -256,21 +250,9 @@ pub fn run(
         preset: preset.clone(),
         channels,
     };
-    let trained = crate::model::weights::to_safetensors(&outcome.varmap)?;
     // Inference as every caller runs it (`infer`): a needle's prototype once, then the
     // haystack's map for it, frame after frame.
-    let model = match preset.method() {
-        Method::Paper => {
-            let built = crate::modelfile::build(&mcfg, device)?;
-            crate::model::weights::load_safetensors(&built.varmap, &trained)?;
-            crate::infer::Model::unsaved(&built.net, device)
-        }
-        Method::Compare => {
-            let (varmap, net) = crate::train::compare::build(&mcfg, device)?;
-            crate::model::weights::load_safetensors(&varmap, &trained)?;
-            crate::infer::Model::unsaved_network(crate::modelfile::Network::Compare(net), device)
-        }
-    };
+    let model = crate::infer::Model::from_weights(&mcfg, &outcome.weights, device)?;
     let rand_frame = |rng: &mut Rng, w: usize, h: usize| crate::data::Frame {
         rgb: image::RgbImage::from_fn(w as u32, h as u32, |_, _| {
             image::Rgb([

@@ -5,17 +5,10 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::data::{sha256_hex, write_atomic};
-use crate::model::compare::CompareNet;
-use crate::model::net::OneShotNet;
-use crate::model::preset::Method;
 use crate::model::preset::ModelConfig;
-use crate::model::weighting::AuxNet;
-use crate::model::weights;
 
 pub const CARD_FORMAT: &str = "needle-model";
 
@@ -60,88 +53,13 @@ impl From<crate::data::DataError> for ModelFileError {
     }
 }
 
-/// The network and the paper's auxiliary weighting net. They live in two VarMaps: a model
-/// file holds the network alone (inference needs nothing else), a training checkpoint
-/// holds both (an exact resume needs the auxnet too).
-pub struct Built {
-    pub varmap: VarMap,
-    pub net: OneShotNet,
-    pub aux_varmap: VarMap,
-    pub aux: AuxNet,
-}
-
-pub fn build(cfg: &ModelConfig, device: &Device) -> Result<Built, crate::model::ModelError> {
-    let varmap = VarMap::new();
-    let net = OneShotNet::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
-    let aux_varmap = VarMap::new();
-    let aux = AuxNet::new(VarBuilder::from_varmap(&aux_varmap, DType::F32, device))?;
-    Ok(Built {
-        varmap,
-        net,
-        aux_varmap,
-        aux,
-    })
-}
-
-impl Built {
-    /// Every variable of both nets by checkpoint name (the auxnet's start with `aux.`).
-    pub fn named_vars(&self) -> std::collections::BTreeMap<String, candle_core::Var> {
-        let mut out = std::collections::BTreeMap::new();
-        for vm in [&self.varmap, &self.aux_varmap] {
-            let data = vm.data().lock().unwrap_or_else(|p| p.into_inner());
-            out.extend(data.iter().map(|(k, v)| (k.clone(), v.clone())));
-        }
-        out
-    }
-
-    /// Both nets' weights in one safetensors buffer.
-    pub fn checkpoint_bytes(&self) -> Result<Vec<u8>, crate::model::ModelError> {
-        let vars = self.named_vars();
-        safetensors::serialize(
-            vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())),
-            None,
-        )
-        .map_err(|e| crate::model::ModelError::Invalid(format!("cannot encode weights: {e}")))
-    }
-
-    /// Restores both nets from [`Built::checkpoint_bytes`], through the strict loader of
-    /// each (every variable present, same shapes, finite).
-    pub fn load_checkpoint_bytes(&self, bytes: &[u8]) -> Result<(), crate::model::ModelError> {
-        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
-            crate::model::ModelError::Invalid(format!("not a safetensors file: {e}"))
-        })?;
-        let (mut aux, mut net) = (Vec::new(), Vec::new());
-        for (name, view) in st.tensors() {
-            if name.starts_with("aux.") {
-                aux.push((name, view));
-            } else {
-                net.push((name, view));
-            }
-        }
-        let enc = |v: Vec<(String, safetensors::tensor::TensorView<'_>)>| {
-            safetensors::serialize(v, None).map_err(|e| {
-                crate::model::ModelError::Invalid(format!("cannot re-encode weights: {e}"))
-            })
-        };
-        let (net, aux) = (enc(net)?, enc(aux)?);
-        weights::load_safetensors(&self.varmap, &net)?;
-        weights::load_safetensors(&self.aux_varmap, &aux)
-    }
-}
-
-/// A model file's network, loaded and checked. `infer::Model` is what inference uses; this
-/// is the file layer's part of it.
-/// A loaded network of either method (the card's preset says which).
-#[derive(Debug, Clone)]
-pub enum Network {
-    Paper(OneShotNet),
-    Compare(CompareNet),
-}
-
+/// A model file's card and weights, the hash checked. The network is built and the weights
+/// checked against it (every tensor present, its shape, finite) by `infer`, which knows
+/// the methods; this is the file layer's part.
 pub struct LoadedModel {
-    pub net: Network,
-    pub varmap: VarMap,
     pub card: ModelCard,
+    /// The weights as safetensors, exactly the file's bytes.
+    pub weights: Vec<u8>,
 }
 
 pub fn now_ms() -> i64 {
@@ -193,14 +111,17 @@ pub fn parse_card(text: &[u8], name: &str) -> Result<ModelCard, ModelFileError> 
     Ok(card)
 }
 
-/// Loads and checks a model: the card, the hash, every tensor's presence, shape and
-/// finiteness.
-pub fn load(path: &Path, device: &Device) -> Result<LoadedModel, ModelFileError> {
+/// Reads a model file and its card, and checks the weights' hash against the card's.
+pub fn load(path: &Path) -> Result<LoadedModel, ModelFileError> {
     let card = read_card(path)?;
     let bytes = std::fs::read(path).map_err(|e| {
         ModelFileError::Io(format!("cannot read the model {}: {e}", path.display()))
     })?;
-    from_bytes(card, &bytes, device, &path.display().to_string())
+    verify(&card, &bytes, &path.display().to_string())?;
+    Ok(LoadedModel {
+        card,
+        weights: bytes,
+    })
 }
 
 /// The weights' sha256 is the card's; `name` says which model in the message.
@@ -213,21 +134,15 @@ pub fn verify(card: &ModelCard, weights: &[u8], name: &str) -> Result<(), ModelF
     Ok(())
 }
 
-/// [`load`] from bytes already in memory (the bundled model): the same checks.
+/// [`load`] from bytes already in memory (the bundled model): the same check.
 pub fn from_bytes(
     card: ModelCard,
     weights: &[u8],
-    device: &Device,
     name: &str,
 ) -> Result<LoadedModel, ModelFileError> {
     verify(&card, weights, name)?;
-    let bad = |e: crate::model::ModelError| ModelFileError::Invalid(format!("{name}: {e}"));
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-    let net = match card.config.preset.method() {
-        Method::Paper => Network::Paper(OneShotNet::new(&card.config, vb).map_err(bad)?),
-        Method::Compare => Network::Compare(CompareNet::new(&card.config, vb).map_err(bad)?),
-    };
-    weights::load_safetensors(&varmap, weights).map_err(bad)?;
-    Ok(LoadedModel { net, varmap, card })
+    Ok(LoadedModel {
+        card,
+        weights: weights.to_vec(),
+    })
 }

@@ -9,6 +9,7 @@
 //! ([`Workspace::fetch`], [`Workspace::fetch_image`]); runs found dead are judged by their
 //! lease, not by a lock file on another machine ([`Workspace::recover_runs`]).
 
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
 use crate::data::export::{ExportCircle, ExportImage};
@@ -136,6 +137,12 @@ impl Workspace {
         shared_url: Option<&str>,
         shared: SharedOptions,
     ) -> Result<Self, WorkspaceError> {
+        // Absolute once, here: a relative home (the default `./needle-home`) must mean the
+        // same folder after the process changes its own, and paths made from it must never
+        // carry the relative prefix into the store.
+        let root = &std::path::absolute(root).map_err(|e| {
+            WorkspaceError::Io(format!("cannot resolve the home {}: {e}", root.display()))
+        })?;
         let store = match shared_url {
             Some(url) => Location::parse(url)?,
             None => Location::File(root.join(DB_FILE)),
@@ -220,6 +227,7 @@ impl Workspace {
             .map_err(|e| WorkspaceError::Io(format!("cannot create {}: {e}", dir.display())))?;
         let f = std::fs::OpenOptions::new()
             .create(true)
+            .mode(0o600)
             .truncate(false)
             .write(true)
             .open(dir.join(RUN_LOCK))
@@ -239,6 +247,7 @@ impl Workspace {
         let path = self.root.join(task.file());
         let mut f = std::fs::OpenOptions::new()
             .create(true)
+            .mode(0o600)
             .truncate(false)
             .read(true)
             .write(true)
@@ -305,6 +314,59 @@ impl Workspace {
     pub fn path(&self, rel: &str) -> Result<PathBuf, WorkspaceError> {
         crate::data::dataset::check_relative(rel)?;
         Ok(self.root.join(rel))
+    }
+
+    /// A file a home's record names (a run's `init_weights`, a model to start from) as a
+    /// path: relative names are the home's; an absolute one is taken as it is. Names written
+    /// before homes were absolute are mended here, the one place they are read: one that
+    /// repeats the home's own relative prefix (`./needle-home/models/…`) or one under a home
+    /// that has since moved (`/old/home/models/…`) is read from this home's own folder of
+    /// that name when the name as written does not exist.
+    pub fn resolve(&self, name: &str) -> Result<PathBuf, WorkspaceError> {
+        let p = Path::new(name);
+        if p.is_absolute() {
+            if p.exists() {
+                return Ok(p.to_path_buf());
+            }
+            return Ok(self.own_tail(p).unwrap_or_else(|| p.to_path_buf()));
+        }
+        if let Ok(abs) = self.path(name) {
+            if abs.exists() {
+                return Ok(abs);
+            }
+        }
+        match self.own_tail(p) {
+            Some(mended) => Ok(mended),
+            None => self.path(name),
+        }
+    }
+
+    /// `p` from its first component that is one of the home's own folders on, under this
+    /// home, when that file exists.
+    fn own_tail(&self, p: &Path) -> Option<PathBuf> {
+        let parts: Vec<&std::ffi::OsStr> = p
+            .components()
+            .filter_map(|c| match c {
+                std::path::Component::Normal(s) => Some(s),
+                _ => None,
+            })
+            .collect();
+        let own = ["models", "runs", "images"];
+        let at = parts
+            .iter()
+            .position(|c| own.iter().any(|o| std::ffi::OsStr::new(o) == *c))?;
+        let tail: PathBuf = parts[at..].iter().collect();
+        let mended = self.root.join(tail);
+        mended.exists().then_some(mended)
+    }
+
+    /// A file under the home as the home names it in its records (relative to the home), or
+    /// as it is when it lies elsewhere.
+    pub fn name_of(&self, path: &Path) -> String {
+        match path.strip_prefix(&self.root) {
+            Ok(rel) => rel.to_string_lossy().into_owned(),
+            Err(_) => path.to_string_lossy().into_owned(),
+        }
     }
 
     /// Writes bytes under their sha256 (once: the same content is never written twice) and

@@ -20,7 +20,6 @@ use needle::engine::{
     PrototypeImage, SequenceSource, SynthSource,
 };
 use needle::infer::BundledModel;
-use needle::model::net::init_weights;
 use needle::model::preset::{Channels, ModelConfig, Preset};
 use needle::model::Weighting;
 use needle::modelfile::{self, ModelCard};
@@ -33,6 +32,9 @@ fn opts() -> EngineOptions {
     EngineOptions {
         bundled_model: BundledModel::Off,
         default_preset: "tiny".into(),
+        // The gate's minimum evidence (20 validation queries) is off here: these tests gate
+        // on a handful of frames to test the swap, not the evidence (its own test sets it).
+        min_validation_queries: 0,
         ..Default::default()
     }
 }
@@ -42,9 +44,7 @@ fn write_model(dir: &Path, seed: u64) -> PathBuf {
         preset: Preset::tiny(),
         channels: Channels::Rgb,
     };
-    let built = modelfile::build(&cfg, &Device::Cpu).unwrap();
-    init_weights(&built.varmap, seed).unwrap();
-    let bytes = needle::model::weights::to_safetensors(&built.varmap).unwrap();
+    let bytes = needle::infer::method::random_weights(&cfg, seed, &Device::Cpu).unwrap();
     let card = ModelCard {
         format: modelfile::CARD_FORMAT.into(),
         version: 1,

@@ -140,9 +140,7 @@ fn the_compare_models_answers_on_the_fixture_pairs_hold() {
                 })
             })
             .collect();
-        jobs.into_iter()
-            .flat_map(|j| j.join().unwrap())
-            .collect()
+        jobs.into_iter().flat_map(|j| j.join().unwrap()).collect()
     });
     let got = serde_json::Value::Array(results);
     if std::env::var_os("NEEDLE_BLESS").is_some() {

@@ -6,9 +6,10 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use needle::data::draw::tint;
+use needle::data::draw::{draw_points, tint};
 use needle::data::image_io::DecodeLimits;
 use needle::infer::{self, BundledModel};
+use serde::Serialize;
 
 use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
 
@@ -110,68 +111,32 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
         .map_err(infer_err)?
         .pop()
         .context("the model gave no answer")?;
-    let map = &answer.belief;
-    let (w, h) = (map.width, map.height);
     let (fw, fh) = (hay_frame.width(), hay_frame.height());
-    let instances: Vec<serde_json::Value> = answer
-        .instances
-        .iter()
-        .map(|i| {
-            serde_json::json!({
-                "x": round_to(i.x.clamp(0.0, fw as f32 - 1.0), 100.0),
-                "y": round_to(i.y.clamp(0.0, fh as f32 - 1.0), 100.0),
-                "area": (i.area as f64).round(),
-                "score": round_to(i.score, 1000.0),
-                "peak": round_to(i.peak, 1000.0),
-            })
-        })
-        .collect();
-    // The belief map at the haystack's size.
-    let small = image::GrayImage::from_raw(
-        w as u32,
-        h as u32,
-        map.data
-            .iter()
-            .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect(),
-    )
-    .context("belief map buffer")?;
-    let big = image::imageops::resize(&small, fw, fh, image::imageops::FilterType::Triangle);
+    let out = Output {
+        height: fh,
+        instances: answer.instances.iter().map(Shown::of).collect(),
+        model: model.label(),
+        threshold: round_to(a.threshold, 1000.0),
+        width: fw,
+    };
+    let belief = infer::instances::belief_image(&answer.belief, (fw, fh));
     if let Some(p) = &a.mask_out {
         needle::data::write_atomic(
             p,
-            &png_bytes(&image::DynamicImage::ImageLuma8(big.clone()))?,
+            &png_bytes(&image::DynamicImage::ImageLuma8(belief.clone()))?,
         )?;
     }
     if let Some(p) = &a.overlay_out {
-        let belief: Vec<f32> = big.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
-        let mut img = tint(
-            &hay_frame.rgb,
-            &belief,
-            (fw as usize, fh as usize),
-            [255, 0, 0],
-        );
-        let pts: Vec<(f32, f32)> = instances
-            .iter()
-            .filter_map(|i| Some((i["x"].as_f64()? as f32, i["y"].as_f64()? as f32)))
-            .collect();
+        let b: Vec<f32> = belief.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
+        let mut img = tint(&hay_frame.rgb, &b, (fw as usize, fh as usize), [255, 0, 0]);
+        let pts: Vec<(f32, f32)> = answer.instances.iter().map(|i| (i.x, i.y)).collect();
         let size = ((fw.max(fh) as f32 / 60.0).round() as i32).clamp(4, 40);
-        needle::eval::report::draw_points(&mut img, &pts, size)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        draw_points(&mut img, &pts, size).map_err(|e| anyhow::anyhow!("{e}"))?;
         needle::data::write_atomic(p, &png_bytes(&image::DynamicImage::ImageRgb8(img))?)?;
     }
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "model": model.label(),
-                "width": fw,
-                "height": fh,
-                "threshold": round_to(a.threshold, 1000.0),
-                "instances": instances,
-            })
-        );
-    } else if instances.is_empty() {
+        println!("{}", serde_json::to_string(&out)?);
+    } else if out.instances.is_empty() {
         println!(
             "no instance of the part found in {} ({fw}x{fh})",
             a.haystack.display()
@@ -179,19 +144,52 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
     } else {
         println!(
             "{} instance(s) in {} ({fw}x{fh}), best first:",
-            instances.len(),
+            out.instances.len(),
             a.haystack.display()
         );
-        for (k, i) in instances.iter().enumerate() {
+        for (k, i) in out.instances.iter().enumerate() {
             println!(
                 "  {:>2}. pickup at ({}, {}), area {} px, score {}",
                 k + 1,
-                i["x"],
-                i["y"],
-                i["area"],
-                i["score"]
+                i.x,
+                i.y,
+                i.area,
+                i.score
             );
         }
     }
     Ok(())
+}
+
+/// What `needle segment --json` prints (fields in the order scripts have always seen).
+#[derive(Serialize)]
+struct Output {
+    height: u32,
+    instances: Vec<Shown>,
+    model: String,
+    threshold: f64,
+    width: u32,
+}
+
+/// One instance as printed: the pickup point to 0.01 px, the area to whole pixels, the
+/// score and peak to 0.001.
+#[derive(Serialize)]
+struct Shown {
+    area: f64,
+    peak: f64,
+    score: f64,
+    x: f64,
+    y: f64,
+}
+
+impl Shown {
+    fn of(i: &infer::Instance) -> Self {
+        Self {
+            area: (i.area as f64).round(),
+            peak: round_to(i.peak, 1000.0),
+            score: round_to(i.score, 1000.0),
+            x: round_to(i.x, 100.0),
+            y: round_to(i.y, 100.0),
+        }
+    }
 }

@@ -284,10 +284,7 @@ pub(super) fn run(home: &Home, a: TrainArgs) -> Result<()> {
     let plain = !json && pb.is_hidden();
     let step_print = (cfg.iterations / 20).max(1);
     // The four loss slots: the paper's tasks, or the compare method's terms.
-    let loss_names: [&str; 4] = match cfg.preset.method() {
-        needle::model::preset::Method::Compare => ["match", "centre", "needle centre", "offset"],
-        needle::model::preset::Method::Paper => ["T1", "T2", "T3", "T4"],
-    };
+    let loss_names = needle::infer::method::info(&cfg.preset).loss_names;
     let mut on_event = |e: TrainEvent| {
         if json {
             if let Ok(s) = serde_json::to_string(&e) {
@@ -465,6 +462,7 @@ pub(super) fn run(home: &Home, a: TrainArgs) -> Result<()> {
                         shared: home.shared.clone(),
                         device: dev.clone(),
                         follow_every: None,
+                        min_validation_queries: home.gate_min_queries,
                         ..Default::default()
                     },
                 )

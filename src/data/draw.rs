@@ -128,6 +128,42 @@ pub fn draw_circles(img: &mut RgbImage, circles: &[Circle]) {
     }
 }
 
+/// Crosses at the points (and a ring around the first one, the best), yellow for the best
+/// and cyan for the rest, over a black core: pickup points for people. `size` is the
+/// cross's half-width in pixels. Points off the image are clipped.
+pub fn draw_points(img: &mut RgbImage, points: &[(f32, f32)], size: i32) -> Result<(), String> {
+    use plotters::prelude::*;
+    let (w, h) = img.dimensions();
+    let buf: &mut [u8] = img.as_mut();
+    let root = BitMapBackend::with_buffer(buf, (w, h)).into_drawing_area();
+    let err = |e: DrawingAreaErrorKind<_>| e.to_string();
+    for (k, &(x, y)) in points.iter().enumerate() {
+        if !(x.is_finite() && y.is_finite()) {
+            continue;
+        }
+        let p = (x.round() as i32, y.round() as i32);
+        let color = if k == 0 {
+            RGBColor(255, 255, 0)
+        } else {
+            RGBColor(0, 255, 255)
+        };
+        root.draw(&Cross::new(p, size, color.stroke_width(3)))
+            .map_err(err)?;
+        root.draw(&Cross::new(p, size, BLACK.stroke_width(1)))
+            .map_err(err)?;
+        if k == 0 {
+            root.draw(&plotters::element::Circle::new(
+                p,
+                size + 4,
+                color.stroke_width(2),
+            ))
+            .map_err(err)?;
+        }
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

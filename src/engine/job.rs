@@ -21,7 +21,7 @@ use tokio::sync::watch;
 
 use super::gate::GateDecision;
 use super::{Engine, EngineError, EngineEvent, Result, Trainer};
-use crate::model::preset::{Method, ModelConfig};
+use crate::model::preset::ModelConfig;
 use crate::store::{Origin, RunRow, RunStatus};
 use crate::train::{
     execute_run, prepare_new_run, prepare_resume, RunEnd, RunParams, TrainConfig, TrainData,
@@ -106,9 +106,9 @@ impl Engine {
             .unwrap_or_else(|| self.inner.opts.default_preset.clone());
         let mut cfg = settings.config(&default_preset)?;
         cfg.split_seed = Some(self.inner.opts.validation_seed);
-        // Re-training the compare method fine-tunes the active model (its embeddings and
-        // objectness on the station's kinds) when it is the same network.
-        if cfg.init_weights.is_none() && cfg.preset.method() == Method::Compare {
+        // Re-training a method that fine-tunes starts from the active model (its
+        // embeddings and objectness on the station's kinds) when it is the same network.
+        if cfg.init_weights.is_none() && crate::infer::method::info(&cfg.preset).fine_tunes {
             if let Some(active) = self.active() {
                 let same = active.model.config().preset == cfg.preset
                     && active.model.config().channels == cfg.channels;
@@ -122,12 +122,10 @@ impl Engine {
             // shared store, named relative to a home (a model from outside the home is
             // not the plant's: the worker starts fresh).
             let ws = &self.inner.ws;
-            let rel = cfg.init_weights.take().and_then(|abs| {
-                std::path::Path::new(&abs)
-                    .strip_prefix(&ws.root)
-                    .ok()
-                    .map(|r| r.to_string_lossy().into_owned())
-            });
+            let rel = cfg
+                .init_weights
+                .take()
+                .filter(|name| std::path::Path::new(name).is_relative());
             if let Some(rel) = rel {
                 ws.share(&self.inner.store, &[rel.as_str()]).await?;
                 cfg.init_weights = Some(rel);
@@ -153,14 +151,17 @@ impl Engine {
         Ok(run)
     }
 
-    /// A file holding `model`'s weights for a run to start from: its own file, or for the
+    /// A file holding `model`'s weights for a run to start from, named as the home names
+    /// its files (relative to it; absolute when it lies elsewhere): its own file, or for the
     /// model built into the binary a copy written into the home's models folder.
     fn weights_file(&self, model: &crate::infer::Model) -> Result<Option<String>> {
         use crate::infer::Source;
         let ws = &self.inner.ws;
         Ok(match model.source() {
-            Source::Stored { file, .. } => Some(ws.path(file)?.to_string_lossy().into_owned()),
-            Source::File(p) | Source::Bundled(Some(p)) => Some(p.to_string_lossy().into_owned()),
+            Source::Stored { file, .. } => Some(ws.name_of(&ws.path(file)?)),
+            Source::File(p) | Source::Bundled(Some(p)) => {
+                Some(ws.name_of(&std::path::absolute(p).unwrap_or_else(|_| p.clone())))
+            }
             Source::Bundled(None) => {
                 let card = crate::infer::bundled::check(
                     crate::infer::bundled::WEIGHTS,
@@ -171,7 +172,7 @@ impl Engine {
                     crate::infer::bundled::WEIGHTS,
                     card,
                 )?;
-                Some(path.to_string_lossy().into_owned())
+                Some(ws.name_of(&path))
             }
             Source::Unsaved => None,
         })

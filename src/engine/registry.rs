@@ -20,7 +20,6 @@ use serde_json::json;
 use super::prototypes::Prototype;
 use super::{unix_ms, CrashPoint, Engine, EngineError, EngineEvent, Result};
 use crate::infer::{self, Model};
-use crate::model::preset::Method;
 use crate::modelfile;
 use crate::store::{ModelRow, ModelState, Origin};
 use crate::workspace::HomeTask;
@@ -122,10 +121,10 @@ impl ModelHandle {
             return Ok(p.clone());
         }
         let spec = self.model.input_spec();
-        // The paper's network crops the needle around the box: from the stored frame, at
-        // its full resolution (the kept needle is reduced to the input size). The compare
-        // network takes the frame at its input size, which the kept needle is.
-        let crops = proto.part.is_some() && self.model.config().preset.method() == Method::Paper;
+        // A method that cuts the needle around the box does so from the stored frame, at its
+        // full resolution (the kept needle is reduced to the input size); the others take
+        // the frame at the input size, which the kept needle is.
+        let crops = self.model.needle_from_full_frame(proto.part.is_some());
         let p = if proto.is_at((spec.width, spec.height)) && !crops {
             self.model
                 .prototype(&proto.frame, proto.part_in(&proto.frame).as_ref())?
@@ -199,7 +198,23 @@ impl Engine {
     pub async fn promote(&self, model_id: i64, origin: Origin, reason: &str) -> Result<ModelRow> {
         let row = self.inner.store.model(model_id).await?;
         let model = self.load_row(&row).await?;
-        self.promote_loaded(model_id, model, origin, reason).await
+        // A candidate the gate held for too little evidence, promoted by a person: said so
+        // in the reason and the audit log, so nobody later reads it as the gate's choice.
+        let held = row.metrics.get("gate_hold").and_then(|h| h.as_str());
+        let reason = match held {
+            Some(h) if row.state == crate::store::ModelState::Candidate => {
+                self.audit(
+                    "gate.manual_promote",
+                    origin,
+                    &format!("model:{model_id}"),
+                    serde_json::json!({ "held_because": h, "reason": reason }),
+                )
+                .await;
+                format!("{reason} (a manual promote; the gate had held it: {h})")
+            }
+            _ => reason.to_string(),
+        };
+        self.promote_loaded(model_id, model, origin, &reason).await
     }
 
     /// Promote with the model already loaded.

@@ -128,12 +128,9 @@ impl Engine {
         let (w, h) = (frame.width(), frame.height());
         let mut seg = self.segment_async(frame, class_ids).await?;
         if (w, h) != full && w > 0 && h > 0 {
-            let (sx, sy) = (full.0 as f32 / w as f32, full.1 as f32 / h as f32);
             for d in &mut seg.detections {
                 for i in &mut d.instances {
-                    i.x = (i.x * sx).min(full.0 as f32);
-                    i.y = (i.y * sy).min(full.1 as f32);
-                    i.area *= sx * sy;
+                    *i = i.rescaled((w, h), full);
                 }
             }
             seg.width = full.0;

@@ -10,7 +10,6 @@ use super::*;
 use crate::data::import::{read_dir, Format};
 use crate::data::synth::{render_scene, SynthConfig};
 use crate::data::DecodeLimits;
-use crate::model::net::init_weights;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ImageSource, LabelState, ModelState};
@@ -39,21 +38,12 @@ fn write_model_trained(
         preset,
         channels: Channels::Rgb,
     };
-    let varmap = if cfg.preset.method() == crate::model::preset::Method::Compare {
-        let vm = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu);
-        crate::model::compare::CompareNet::new(&cfg, vb).unwrap();
-        vm
-    } else {
-        modelfile::build(&cfg, &Device::Cpu).unwrap().varmap
-    };
-    let compare = cfg.preset.method() == crate::model::preset::Method::Compare;
+    let (varmap, _) = crate::infer::method::build(&cfg, &Device::Cpu).unwrap();
     match w {
-        Weights::He(seed) if compare => crate::model::compare::init_weights(&varmap, seed).unwrap(),
-        Weights::He(seed) => init_weights(&varmap, seed).unwrap(),
+        Weights::He(seed) => crate::infer::method::init(&cfg, &varmap, seed).unwrap(),
         Weights::Zeros => {}
         Weights::Nan => {
-            init_weights(&varmap, 9).unwrap();
+            crate::infer::method::init(&cfg, &varmap, 9).unwrap();
             let data = varmap.data().lock().unwrap();
             let var = data.values().next().unwrap();
             var.set(&Tensor::full(f32::NAN, var.shape(), &Device::Cpu).unwrap())
@@ -79,6 +69,9 @@ pub(super) fn opts() -> EngineOptions {
     EngineOptions {
         bundled_model: crate::infer::BundledModel::Off,
         default_preset: "tiny".into(),
+        // The gate's minimum evidence (20 validation queries) is off here: these tests gate
+        // on a handful of frames to test the swap, not the evidence (its own test sets it).
+        min_validation_queries: 0,
         ..Default::default()
     }
 }
@@ -532,6 +525,62 @@ async fn the_gate_rejects_worse_nan_and_wrong_shape_models_and_keeps_the_active_
     // decision must be consistent with the scores.
     let (c, a) = (d.candidate_score.unwrap(), d.active_score.unwrap());
     assert_eq!(d.promoted, c >= a - e.options().gate_margin, "{d:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_gate_holds_a_candidate_on_too_few_queries_and_a_manual_promote_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    // The default minimum (20 queries), against the fixture's small validation fifth.
+    let e = Engine::open(
+        tmp.path(),
+        EngineOptions {
+            min_validation_queries: EngineOptions::default().min_validation_queries,
+            ..opts()
+        },
+    )
+    .await
+    .unwrap();
+    import_fixture(&e).await;
+    let first = add_model(&e, Weights::He(1)).await;
+    e.promote(first, Origin::Cli, "test").await.unwrap();
+    let mut rx = e.subscribe();
+
+    let cand = add_model(&e, Weights::He(2)).await;
+    let d = e.gate(cand, Origin::Engine).await.unwrap();
+    assert!(!d.promoted && d.held, "{d:?}");
+    assert!(d.queries < 20, "{d:?}");
+    assert!(
+        d.reason
+            .starts_with(&format!("{} validation queries, 20 needed", d.queries)),
+        "{}",
+        d.reason
+    );
+    // The figures it compared are in the decision, with their intervals.
+    assert!(
+        d.candidate_ci95.is_some() && d.active_ci95.is_some(),
+        "{d:?}"
+    );
+    assert!(d.reason.contains('['), "{}", d.reason);
+    let row = e.store().model(cand).await.unwrap();
+    assert_eq!(row.state, ModelState::Candidate);
+    assert_eq!(row.metrics["gate_hold"].as_str(), Some(d.reason.as_str()));
+    assert_eq!(e.active_model_id(), Some(first));
+    assert!(drain(&mut rx)
+        .iter()
+        .any(|x| matches!(x, EngineEvent::Held { model_id, .. } if *model_id == cand)));
+
+    // The operator can still promote it, and the log says it was a person, not the gate.
+    e.promote(cand, Origin::Tui, "promoted from the terminal app")
+        .await
+        .unwrap();
+    assert_eq!(e.active_model_id(), Some(cand));
+    let audit = e.store().events(200, None).await.unwrap();
+    assert!(audit.iter().any(|r| r.kind == "gate.hold"));
+    assert!(audit.iter().any(|r| r.kind == "gate.manual_promote"));
+    let row = e.store().model(cand).await.unwrap();
+    assert!(row
+        .reason
+        .is_some_and(|r| r.contains("a manual promote; the gate had held it")));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -673,31 +673,6 @@ pub fn tinted(rgb: &RgbImage, map: &Map, color: [u8; 3]) -> RgbImage {
     crate::data::draw::tint(rgb, &map.data, (map.width, map.height), color)
 }
 
-/// Draws crosses (and a ring around the first one, the best) onto an image with plotters.
-pub fn draw_points(img: &mut RgbImage, points: &[(f32, f32)], size: i32) -> Result<(), EvalError> {
-    let (w, h) = img.dimensions();
-    let buf: &mut [u8] = img.as_mut();
-    let root = BitMapBackend::with_buffer(buf, (w, h)).into_drawing_area();
-    for (k, &(x, y)) in points.iter().enumerate() {
-        let p = (x.round() as i32, y.round() as i32);
-        let color = if k == 0 {
-            RGBColor(255, 255, 0)
-        } else {
-            RGBColor(0, 255, 255)
-        };
-        root.draw(&Cross::new(p, size, color.stroke_width(3)))
-            .map_err(plot_err)?;
-        root.draw(&Cross::new(p, size, BLACK.stroke_width(1)))
-            .map_err(plot_err)?;
-        if k == 0 {
-            root.draw(&Circle::new(p, size + 4, color.stroke_width(2)))
-                .map_err(plot_err)?;
-        }
-    }
-    root.present().map_err(plot_err)?;
-    Ok(())
-}
-
 fn upscale(rgb: &[u8], w: usize, h: usize, s: u32) -> RgbImage {
     let img = RgbImage::from_raw(w as u32, h as u32, rgb.to_vec())
         .unwrap_or_else(|| RgbImage::new(w.max(1) as u32, h.max(1) as u32));
@@ -759,7 +734,7 @@ pub fn examples_png(path: &Path, r: &EvalReport, examples: &[Example]) -> Result
         if let Some([x, y]) = q.gated.best_point {
             pts.push((x * scale as f32, y * scale as f32));
         }
-        draw_points(&mut pred, &pts, 6)?;
+        crate::data::draw::draw_points(&mut pred, &pts, 6).map_err(plot_err)?;
         for (k, tile) in [needle, hay, truth, pred].iter().enumerate() {
             let x0 = pad + k as u32 * (cw + pad);
             image::imageops::overlay(&mut canvas, tile, x0 as i64, y0 as i64);
@@ -915,7 +890,7 @@ mod tests {
         assert_eq!(t.get_pixel(1, 0).0[0], 0);
         // an empty map leaves the image alone
         assert_eq!(tinted(&img, &Map::zeros(3, 3), [255, 0, 0]), img);
-        draw_points(&mut img, &[(10.0, 5.0), (50.0, 50.0)], 3).unwrap();
+        crate::data::draw::draw_points(&mut img, &[(10.0, 5.0), (50.0, 50.0)], 3).unwrap();
         let lit = (6..15).flat_map(|x| (1..10).map(move |y| (x, y)));
         assert!(lit
             .into_iter()

@@ -56,21 +56,21 @@ impl BundledModel {
             BundledModel::Embedded if switched_off() => Ok(None),
             BundledModel::Embedded => {
                 let card = modelfile::parse_card(CARD, NAME)?;
-                let loaded = modelfile::from_bytes(card, WEIGHTS, device, NAME)?;
+                let loaded = modelfile::from_bytes(card, WEIGHTS, NAME)?;
                 Ok(Some(Model::from_loaded(
                     loaded,
                     Source::Bundled(None),
                     device,
-                )))
+                )?))
             }
             BundledModel::File(p) if !p.exists() => Ok(None),
             BundledModel::File(p) => {
-                let loaded = modelfile::load(p, device)?;
+                let loaded = modelfile::load(p)?;
                 Ok(Some(Model::from_loaded(
                     loaded,
                     Source::Bundled(Some(p.clone())),
                     device,
-                )))
+                )?))
             }
         }
     }

@@ -17,11 +17,142 @@
 
 use candle_core::Tensor;
 
-use super::{Instance, Result};
+use super::method::{MethodInfo, OneShot};
+use super::{Answer, CropBox, InferError, Input, Instance, MapAndPoint, Prototype, Result};
+use crate::data::Frame;
 use crate::domain::geometry::Map;
 use crate::model::compare::{
     cosine, window, window_origin, Candidate, CompareNet, Disc, Features, CANDIDATE_THRESHOLD,
 };
+use crate::model::preset::ModelConfig;
+use crate::modelfile::ModelCard;
+
+pub(super) const INFO: MethodInfo = MethodInfo {
+    name: "compare",
+    loss_names: ["match", "centre", "needle centre", "offset"],
+    fine_tunes: true,
+    gated: false,
+    streams: true,
+};
+
+/// The compare method's belief maps for the evaluation show the candidates whose match
+/// score is above this (the engine passes its own threshold to `Model::answer`).
+const MAP_THRESHOLD: f32 = super::MATCH_THRESHOLD;
+
+impl OneShot for CompareNet {
+    fn config(&self) -> &ModelConfig {
+        CompareNet::config(self)
+    }
+
+    /// The needle stays at the camera's scale: the whole frame is the input, the box only
+    /// says where the part is.
+    fn prototype(
+        &self,
+        needle: &Frame,
+        part: Option<&CropBox>,
+        _card: &ModelCard,
+        input: &dyn Fn(&Frame) -> Result<Input>,
+    ) -> Result<Prototype> {
+        let x = input(needle)?;
+        let (sx, sy) = x.scale();
+        let hint = part.map(|c| {
+            (
+                (c.x as f32 + c.width as f32 / 2.0) * sx,
+                (c.y as f32 + c.height as f32 / 2.0) * sy,
+            )
+        });
+        embeddings(self, x.tensor(), &[hint])?
+            .into_iter()
+            .next()
+            .ok_or_else(|| InferError::Mismatch("the needle pass returned nothing".into()))
+    }
+
+    fn prototypes(&self, x: &Tensor) -> Result<Vec<Prototype>> {
+        embeddings(self, x, &vec![None; x.dim(0)?])
+    }
+
+    fn maps_and_points(&self, x: &Tensor, prototypes: &[&Prototype]) -> Result<Vec<MapAndPoint>> {
+        let (_, _, h, w) = x.dims4()?;
+        let scored = score(self, x, &rows(prototypes)?)?;
+        Ok(scored
+            .iter()
+            .map(|s| {
+                (
+                    belief(s, MAP_THRESHOLD, self.radius(), w, h),
+                    best(s).map(|c| (c.candidate.x, c.candidate.y)),
+                )
+            })
+            .collect())
+    }
+
+    /// One pass of the haystack for every prototype: the candidates do not depend on the
+    /// needle, only their scores do.
+    fn answer(
+        &self,
+        input: &Input,
+        prototypes: &[&Prototype],
+        threshold: f32,
+    ) -> Result<Vec<Answer>> {
+        let embs = rows(prototypes)?;
+        let f = self.forward(input.tensor())?;
+        let (_, _, h, w) = input.tensor().dims4()?;
+        embs.iter()
+            .map(|e| {
+                let s = score_features(self, &f, 0, e)?;
+                Ok(Answer {
+                    belief: belief(&s, threshold, self.radius(), w, h),
+                    instances: instances(&s, threshold, self.radius(), input.scale())
+                        .into_iter()
+                        .map(|i| i.clamped(input.frame_size()))
+                        .collect(),
+                })
+            })
+            .collect()
+    }
+
+    fn candidates(&self, x: &Tensor) -> Result<Vec<Vec<(f32, f32)>>> {
+        Ok(candidates(self, x)?
+            .into_iter()
+            .map(|c| c.into_iter().map(|c| (c.x, c.y)).collect())
+            .collect())
+    }
+
+    /// The cosine of the prototype to the discs at `points`.
+    fn score_points(
+        &self,
+        input: &Input,
+        points: &[(f32, f32)],
+        prototype: &Prototype,
+    ) -> Result<Option<Vec<f32>>> {
+        if points.is_empty() {
+            return Ok(Some(Vec::new()));
+        }
+        let e = prototype.rows_for(INFO.name)?;
+        let f = self.forward(input.tensor())?;
+        let discs: Vec<Disc> = points
+            .iter()
+            .map(|&(x, y)| Disc { image: 0, x, y })
+            .collect();
+        let c = self.embed(&f, &discs, self.radius())?;
+        let cos = cosine(&e.to_device(c.device())?, &c)?
+            .max(0)?
+            .to_vec1::<f32>()?;
+        Ok(Some(cos))
+    }
+
+    fn baselines(&self, x: &Tensor) -> Result<Vec<Map>> {
+        let (_, _, h, w) = x.dims4()?;
+        Ok(candidates(self, x)?
+            .iter()
+            .map(|c| baseline(c, self.radius(), w, h))
+            .collect())
+    }
+}
+
+/// The embeddings `[P, D]` of each prototype, checked to be this method's.
+fn rows<'a>(prototypes: &[&'a Prototype]) -> Result<Vec<&'a Tensor>> {
+    prototypes.iter().map(|p| p.rows_for(INFO.name)).collect()
+}
 
 /// A needle frame's part is looked for in the whole frame above this belief (lower than
 /// a haystack's: a needle shows one part, and a faint one is still the part).
@@ -41,11 +172,11 @@ pub struct Scored {
 /// network's scale): its part is `hints[i]` (network pixels) when known, else the centre
 /// head's most confident part of the frame, else the frame's centre; the embedding is
 /// pooled in a window around it, as in training.
-pub(super) fn embeddings(
+fn embeddings(
     net: &CompareNet,
     x: &Tensor,
     hints: &[Option<(f32, f32)>],
-) -> Result<Vec<Tensor>> {
+) -> Result<Vec<Prototype>> {
     let (b, _, h, w) = x.dims4()?;
     let full = if hints.iter().any(Option::is_none) {
         Some(net.forward(x)?)
@@ -76,12 +207,14 @@ pub(super) fn embeddings(
         discs.push(Disc { image: i, x, y });
     }
     let e = net.embed(&fw, &discs, net.radius())?;
-    (0..b).map(|i| Ok(e.narrow(0, i, 1)?)).collect()
+    (0..b)
+        .map(|i| Ok(Prototype::new(INFO.name, e.narrow(0, i, 1)?, true)))
+        .collect()
 }
 
 /// The candidates of every haystack of `x`, each scored against the prototype at the same
 /// position (`[P, D]` embeddings: the best of its rows counts).
-pub(super) fn score(net: &CompareNet, x: &Tensor, protos: &[&Tensor]) -> Result<Vec<Vec<Scored>>> {
+fn score(net: &CompareNet, x: &Tensor, protos: &[&Tensor]) -> Result<Vec<Vec<Scored>>> {
     let f = net.forward(x)?;
     (0..x.dim(0)?)
         .map(|i| match protos.get(i) {
@@ -92,12 +225,7 @@ pub(super) fn score(net: &CompareNet, x: &Tensor, protos: &[&Tensor]) -> Result<
 }
 
 /// [`score`] for image `i` of an already computed pass `f`.
-pub(super) fn score_features(
-    net: &CompareNet,
-    f: &Features,
-    i: usize,
-    proto: &Tensor,
-) -> Result<Vec<Scored>> {
+fn score_features(net: &CompareNet, f: &Features, i: usize, proto: &Tensor) -> Result<Vec<Scored>> {
     let cands = net.candidates(f, i, CANDIDATE_THRESHOLD)?;
     if cands.is_empty() {
         return Ok(Vec::new());
@@ -133,7 +261,7 @@ pub fn best(scored: &[Scored]) -> Option<Scored> {
 }
 
 /// The candidates of every haystack of `x`, with no needle (the baseline).
-pub(super) fn candidates(net: &CompareNet, x: &Tensor) -> Result<Vec<Vec<Candidate>>> {
+fn candidates(net: &CompareNet, x: &Tensor) -> Result<Vec<Vec<Candidate>>> {
     let f = net.forward(x)?;
     (0..x.dim(0)?)
         .map(|i| Ok(net.candidates(&f, i, CANDIDATE_THRESHOLD)?))

@@ -9,10 +9,10 @@
 //!
 //! and where a command finds its model ([`resolve`], [`BundledModel`]).
 //!
-//! A [`Model`] is a loaded one-shot method: today the paper's gated network
-//! ([`crate::model::OneShotNet`], `paper.rs`). The method is a private enum, so a second
-//! one plugs in here, as one more variant and its match arms in this module, and nowhere
-//! else: callers hold a `Model`, an [`Input`], opaque [`Prototype`]s and [`Answer`]s.
+//! A [`Model`] is a loaded one-shot method behind one trait, [`OneShot`] (`method.rs`): the
+//! paper's gated network (`paper.rs`) and the compare method (`compare.rs`). A method plugs
+//! in there and nowhere else: callers hold a `Model`, an [`Input`], opaque [`Prototype`]s
+//! and [`Answer`]s, and learn what a method is called and reports from [`MethodInfo`].
 //!
 //! What it must not do: know the store's SQL, the engine's caches and swaps, or any front
 //! end; train (the training loop owns the network's training passes); print.
@@ -20,6 +20,7 @@
 pub mod bundled;
 pub mod compare;
 pub mod instances;
+pub mod method;
 mod paper;
 mod resolve;
 
@@ -32,16 +33,16 @@ use serde::{Deserialize, Serialize};
 use crate::data::prepare::Prepared;
 use crate::data::Frame;
 use crate::domain::geometry::Map;
-use crate::model::compare::CompareNet;
 use crate::model::net::OneShotNet;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::model::ModelError;
-use crate::modelfile::{self, LoadedModel, ModelCard, ModelFileError, Network};
+use crate::modelfile::{self, LoadedModel, ModelCard, ModelFileError};
 use crate::store::{ModelRow, StoreError};
 use crate::workspace::{Workspace, WorkspaceError};
 
 pub use bundled::BundledModel;
 pub use instances::Instance;
+pub use method::{MethodInfo, OneShot};
 pub use resolve::{fetch_stored, resolve, resolve_in};
 
 /// Inference's errors: one clear sentence each, with their cause kept.
@@ -163,6 +164,8 @@ pub struct Input {
     tensor: Tensor,
     /// Network pixels per frame pixel.
     scale: (f32, f32),
+    /// The frame's own size, pixels.
+    frame: (u32, u32),
 }
 
 impl Input {
@@ -181,16 +184,30 @@ impl Input {
             spec.channels,
             device,
         )?;
+        let size = |n: usize, s: f32| {
+            if s > 0.0 {
+                (n as f32 / s).round() as u32
+            } else {
+                0
+            }
+        };
         Ok(Self {
             tensor,
             scale: (p.sx, p.sy),
+            frame: (size(p.width, p.sx), size(p.height, p.sy)),
         })
     }
 
     /// An input from a tensor made elsewhere (tests of the evaluation).
     #[cfg(test)]
     pub(crate) fn from_tensor(tensor: Tensor, scale: (f32, f32)) -> Self {
-        Self { tensor, scale }
+        let (_, _, h, w) = tensor.dims4().unwrap_or((1, 1, 1, 1));
+        let frame = ((w as f32 / scale.0) as u32, (h as f32 / scale.1) as u32);
+        Self {
+            tensor,
+            scale,
+            frame,
+        }
     }
 
     /// `[1, C, H, W]`.
@@ -206,6 +223,11 @@ impl Input {
     pub fn scale(&self) -> (f32, f32) {
         self.scale
     }
+
+    /// The size of the frame it was made from (width, height): where its instances lie.
+    pub fn frame_size(&self) -> (u32, u32) {
+        self.frame
+    }
 }
 
 /// A frame at the spec's size: the network's input, and the prepared pixels (for pictures
@@ -217,67 +239,76 @@ pub fn prepare(frame: &Frame, spec: &InputSpec, device: &Device) -> Result<(Inpu
 }
 
 /// A needle as a model compares it with haystacks: opaque, cheap to clone, valid only with
-/// the model that made it.
+/// the method that made it. One row per example of the class (`[P, D]`): the method reads
+/// them (`method.rs`), callers only combine them.
 #[derive(Debug, Clone)]
-pub struct Prototype(Proto);
-
-#[derive(Debug, Clone)]
-enum Proto {
-    /// The paper's needle vector, `[1, V]`.
-    Vector(Tensor),
-    /// The compare method's embeddings of the needle's part, `[P, D]`: one row per
-    /// example of the class (few-shot), a candidate scored by its best row.
-    Embedding(Tensor),
+pub struct Prototype {
+    /// The method that made it ([`method::MethodInfo::name`]).
+    method: &'static str,
+    rows: Tensor,
+    /// Whether a class's examples stack (few-shot: a candidate is scored by its best row)
+    /// or the newest replaces the others (a method with one needle per query).
+    stacks: bool,
 }
 
 impl Prototype {
+    /// A prototype of `method` from its rows `[P, D]`.
+    pub(crate) fn new(method: &'static str, rows: Tensor, stacks: bool) -> Self {
+        Self {
+            method,
+            rows,
+            stacks,
+        }
+    }
+
     /// A prototype that is just this vector (the evaluation's test doubles).
     pub fn from_vector(v: Vec<f32>) -> Result<Self> {
         let n = v.len();
-        Ok(Self(Proto::Vector(Tensor::from_vec(
-            v,
-            (1, n),
-            &Device::Cpu,
-        )?)))
+        Ok(Self::new(
+            "vector",
+            Tensor::from_vec(v, (1, n), &Device::Cpu)?,
+            false,
+        ))
     }
 
-    /// The prototype as one vector (what the evaluation's retrieval compares): the
-    /// paper's needle vector, or the compare method's embedding (the first example's).
-    pub fn vector(&self) -> Result<Vec<f32>> {
-        match &self.0 {
-            Proto::Vector(t) => Ok(t.flatten_all()?.to_vec1::<f32>()?),
-            Proto::Embedding(t) => Ok(t.get(0)?.to_vec1::<f32>()?),
+    /// Its rows, when `method` made it; a clear mismatch otherwise.
+    pub(crate) fn rows_for(&self, method: &'static str) -> Result<&Tensor> {
+        if self.method == method {
+            Ok(&self.rows)
+        } else {
+            Err(InferError::Mismatch(format!(
+                "a prototype of the {} method given to a {method} model",
+                self.method
+            )))
         }
+    }
+
+    /// The prototype as one vector (what the evaluation's retrieval compares): its first
+    /// example's row.
+    pub fn vector(&self) -> Result<Vec<f32>> {
+        Ok(self.rows.get(0)?.to_vec1::<f32>()?)
     }
 
     /// How many examples it holds (1 unless [`Prototype::combine`]d).
     pub fn examples(&self) -> usize {
-        match &self.0 {
-            Proto::Vector(_) => 1,
-            Proto::Embedding(t) => t.dim(0).unwrap_or(1),
-        }
+        self.rows.dim(0).unwrap_or(1)
     }
 
     /// One prototype from several examples of a class (few-shot, the paper's future work):
-    /// the compare method scores a candidate by its best match among them; the paper's
-    /// network, which has one needle vector per query, keeps the newest (the last).
+    /// a method that stacks them scores a candidate by its best match among them; the
+    /// paper's network, which has one needle vector per query, keeps the newest (the last).
     /// `None` for no examples or a mix of methods.
     pub fn combine(examples: &[&Prototype]) -> Option<Prototype> {
         let last = examples.last()?;
-        match &last.0 {
-            Proto::Vector(_) => Some((*last).clone()),
-            Proto::Embedding(_) => {
-                let rows: Option<Vec<&Tensor>> = examples
-                    .iter()
-                    .map(|p| match &p.0 {
-                        Proto::Embedding(t) => Some(t),
-                        Proto::Vector(_) => None,
-                    })
-                    .collect();
-                let t = Tensor::cat(&rows?, 0).ok()?;
-                Some(Prototype(Proto::Embedding(t)))
-            }
+        if examples.iter().any(|p| p.method != last.method) {
+            return None;
         }
+        if !last.stacks {
+            return Some((*last).clone());
+        }
+        let rows: Vec<&Tensor> = examples.iter().map(|p| &p.rows).collect();
+        let t = Tensor::cat(&rows, 0).ok()?;
+        Some(Prototype::new(last.method, t, true))
     }
 }
 
@@ -321,51 +352,44 @@ impl fmt::Display for Source {
     }
 }
 
-/// The one-shot methods. Adding one: a variant here, and an arm in each `match` of this
-/// module.
-enum Net {
-    /// The paper's gated Siamese network.
-    Paper(OneShotNet),
-    /// Candidates from a class-agnostic centre head, compared with the needle by the
-    /// cosine of pooled embeddings (`compare.rs`).
-    Compare(CompareNet),
-}
-
 /// A loaded model: the method's network, its card, where it came from, its device.
 pub struct Model {
-    net: Net,
+    net: Box<dyn OneShot>,
     card: ModelCard,
     source: Source,
     device: Device,
 }
 
 impl Model {
-    pub(crate) fn from_loaded(m: LoadedModel, source: Source, device: &Device) -> Self {
-        Self {
-            net: match m.net {
-                Network::Paper(n) => Net::Paper(n),
-                Network::Compare(n) => Net::Compare(n),
-            },
+    /// A model from its card and weights (checked: the method's network must take every
+    /// tensor, with its shape; the weights finite).
+    pub(crate) fn from_loaded(m: LoadedModel, source: Source, device: &Device) -> Result<Self> {
+        let name = source.to_string();
+        let bad = |e: ModelError| ModelFileError::Invalid(format!("{name}: {e}"));
+        let (varmap, net) = method::build(&m.card.config, device).map_err(bad)?;
+        crate::model::weights::load_safetensors(&varmap, &m.weights).map_err(bad)?;
+        Ok(Self {
+            net,
             card: m.card,
             source,
             device: device.clone(),
-        }
+        })
     }
 
     /// A model file (its card beside it), checked: sha256, shapes, finite weights.
     pub fn load_file(path: &Path, device: &Device) -> Result<Self> {
-        Ok(Self::from_loaded(
-            modelfile::load(path, device)?,
+        Self::from_loaded(
+            modelfile::load(path)?,
             Source::File(path.to_path_buf()),
             device,
-        ))
+        )
     }
 
     /// A model of the store: its file under the home, checked, and its hash the one the
     /// store recorded.
     pub fn load_stored(ws: &Workspace, row: &ModelRow, device: &Device) -> Result<Self> {
         let path = ws.path(&row.file)?;
-        let m = modelfile::load(&path, device)?;
+        let m = modelfile::load(&path)?;
         if m.card.sha256 != row.sha256 {
             return Err(InferError::NotAsRecorded {
                 id: row.id,
@@ -373,7 +397,7 @@ impl Model {
                 recorded: row.sha256.clone(),
             });
         }
-        Ok(Self::from_loaded(
+        Self::from_loaded(
             m,
             Source::Stored {
                 id: row.id,
@@ -381,25 +405,16 @@ impl Model {
                 run_id: row.training_run_id,
             },
             device,
-        ))
+        )
     }
 
-    /// The paper's network as it stands, in no file (training's learning curves, the
-    /// benchmark): a card with its configuration only, no hash.
-    pub fn unsaved(net: &OneShotNet, device: &Device) -> Self {
-        Self::unsaved_network(Network::Paper(net.clone()), device)
-    }
-
-    /// A network of either method as it stands, in no file (see [`Model::unsaved`]).
-    pub fn unsaved_network(net: Network, device: &Device) -> Self {
-        let config = match &net {
-            Network::Paper(n) => n.config().clone(),
-            Network::Compare(n) => n.config().clone(),
-        };
+    /// A network as it stands, in no file (training's learning curves, the benchmark): a
+    /// card with its configuration only, no hash.
+    pub fn unsaved(net: Box<dyn OneShot>, device: &Device) -> Self {
         let card = ModelCard {
             format: modelfile::CARD_FORMAT.into(),
             version: 1,
-            config,
+            config: net.config().clone(),
             classes: Vec::new(),
             iterations: 0,
             training: serde_json::Value::Null,
@@ -408,28 +423,29 @@ impl Model {
             created_ms: 0,
         };
         Self {
-            net: match net {
-                Network::Paper(n) => Net::Paper(n),
-                Network::Compare(n) => Net::Compare(n),
-            },
+            net,
             card,
             source: Source::Unsaved,
             device: device.clone(),
         }
     }
 
+    /// A network of `cfg` with these weights (safetensors), in no file.
+    pub fn from_weights(cfg: &ModelConfig, weights: &[u8], device: &Device) -> Result<Self> {
+        let (varmap, net) = method::build(cfg, device)?;
+        crate::model::weights::load_safetensors(&varmap, weights)?;
+        Ok(Self::unsaved(net, device))
+    }
+
     /// The paper's network, for the diagnostics that look inside it (`needle eval
     /// --step0`); `None` for another method.
     pub fn paper_net(&self) -> Option<&OneShotNet> {
-        match &self.net {
-            Net::Paper(n) => Some(n),
-            Net::Compare(_) => None,
-        }
+        self.net.paper_net()
     }
 
-    /// Which method it implements.
-    pub fn method(&self) -> crate::model::Method {
-        self.card.config.preset.method()
+    /// Its method, described.
+    pub fn method(&self) -> MethodInfo {
+        method::info(&self.card.config.preset)
     }
 
     pub fn card(&self) -> &ModelCard {
@@ -472,42 +488,22 @@ impl Model {
         Ok(prepare(frame, &self.input_spec(), &self.device)?.0)
     }
 
-    /// A needle image's prototype: with `part`, the needle is first cropped to it as
-    /// [`crop_needle`] does.
+    /// Whether the prototype of a needle with a drawn box needs the needle frame at its full
+    /// resolution (a method that cuts the needle around the box) rather than the frame at
+    /// the model's input size.
+    pub fn needle_from_full_frame(&self, has_part: bool) -> bool {
+        self.net.needle_from_full_frame(has_part)
+    }
+
+    /// A needle image's prototype: with `part`, the box around the needle's part (checked
+    /// to lie inside the needle), which the method uses as it was trained to (the paper's
+    /// network crops the needle to it, see [`crop_needle`]).
     pub fn prototype(&self, needle: &Frame, part: Option<&CropBox>) -> Result<Prototype> {
-        if let Net::Compare(net) = &self.net {
-            // The needle stays at the camera's scale: the whole frame is the input, the box
-            // only says where the part is.
-            if let Some(c) = part {
-                c.check(needle)?;
-            }
-            let x = self.input(needle)?;
-            let (sx, sy) = x.scale();
-            let hint = part.map(|c| {
-                (
-                    (c.x as f32 + c.width as f32 / 2.0) * sx,
-                    (c.y as f32 + c.height as f32 / 2.0) * sy,
-                )
-            });
-            let e = compare::embeddings(net, x.tensor(), &[hint])?;
-            return e
-                .into_iter()
-                .next()
-                .map(|t| Prototype(Proto::Embedding(t)))
-                .ok_or_else(|| InferError::Mismatch("the needle pass returned nothing".into()));
+        if let Some(c) = part {
+            c.check(needle)?;
         }
-        let cropped;
-        let needle = match part {
-            Some(c) => {
-                cropped = crop_needle(needle, c, Some(self))?;
-                &cropped
-            }
-            None => needle,
-        };
-        let x = self.input(needle)?;
-        self.prototypes(&[&x])?
-            .pop()
-            .ok_or_else(|| InferError::Mismatch("the needle pass returned nothing".into()))
+        self.net
+            .prototype(needle, part, &self.card, &|f| self.input(f))
     }
 
     /// The prototypes of many needles' inputs at once (one forward pass), in order.
@@ -515,68 +511,17 @@ impl Model {
         if needles.is_empty() {
             return Ok(Vec::new());
         }
-        let x = batch(needles)?;
-        match &self.net {
-            Net::Paper(net) => Ok(paper::vectors(net, &x)?
-                .into_iter()
-                .map(|v| Prototype(Proto::Vector(v)))
-                .collect()),
-            Net::Compare(net) => Ok(compare::embeddings(net, &x, &vec![None; needles.len()])?
-                .into_iter()
-                .map(|e| Prototype(Proto::Embedding(e)))
-                .collect()),
-        }
-    }
-
-    fn embeddings_of<'a>(prototypes: &[&'a Prototype]) -> Result<Vec<&'a Tensor>> {
-        prototypes
-            .iter()
-            .map(|p| match &p.0 {
-                Proto::Embedding(t) => Ok(t),
-                Proto::Vector(_) => Err(InferError::Mismatch(
-                    "a prototype of the paper's network given to a compare model".into(),
-                )),
-            })
-            .collect()
+        self.net.prototypes(&batch(needles)?)
     }
 
     /// The belief map of each input for the prototype at the same position, in batches of
     /// however many are given (the evaluation's batched form of [`Model::answer`]).
     pub fn maps(&self, inputs: &[&Input], prototypes: &[&Prototype]) -> Result<Vec<Map>> {
-        if inputs.len() != prototypes.len() {
-            return Err(InferError::Mismatch(format!(
-                "{} prototypes for {} inputs",
-                prototypes.len(),
-                inputs.len()
-            )));
-        }
-        if inputs.is_empty() {
-            return Ok(Vec::new());
-        }
-        let x = batch(inputs)?;
-        match &self.net {
-            Net::Paper(net) => {
-                let vs: Vec<&Tensor> = prototypes
-                    .iter()
-                    .map(|p| match &p.0 {
-                        Proto::Vector(v) => Ok(v),
-                        Proto::Embedding(_) => Err(InferError::Mismatch(
-                            "a prototype of a compare model given to the paper's network".into(),
-                        )),
-                    })
-                    .collect::<Result<_>>()?;
-                let gates = Tensor::cat(&vs, 0)?.to_device(&self.device)?;
-                paper::maps(net, &x, Some(&gates))
-            }
-            Net::Compare(net) => {
-                let (_, _, h, w) = x.dims4()?;
-                let scored = compare::score(net, &x, &Self::embeddings_of(prototypes)?)?;
-                Ok(scored
-                    .iter()
-                    .map(|s| compare::belief(s, MATCH_THRESHOLD, net.radius(), w, h))
-                    .collect())
-            }
-        }
+        Ok(self
+            .maps_and_points(inputs, prototypes)?
+            .into_iter()
+            .map(|(m, _)| m)
+            .collect())
     }
 
     /// The answer for each prototype in one frame: the belief map and the instances, in
@@ -588,40 +533,7 @@ impl Model {
         prototypes: &[&Prototype],
         threshold: f32,
     ) -> Result<Vec<Answer>> {
-        match &self.net {
-            Net::Compare(net) => {
-                // One pass of the haystack for every prototype: the candidates do not
-                // depend on the needle, only their scores do.
-                let embs = Self::embeddings_of(prototypes)?;
-                let f = net.forward(input.tensor())?;
-                let (_, _, h, w) = input.tensor().dims4()?;
-                embs.iter()
-                    .map(|e| {
-                        let s = compare::score_features(net, &f, 0, e)?;
-                        Ok(Answer {
-                            belief: compare::belief(&s, threshold, net.radius(), w, h),
-                            instances: compare::instances(
-                                &s,
-                                threshold,
-                                net.radius(),
-                                input.scale(),
-                            ),
-                        })
-                    })
-                    .collect()
-            }
-            Net::Paper(_) => prototypes
-                .iter()
-                .map(|p| {
-                    let belief = self
-                        .maps(&[input], &[p])?
-                        .pop()
-                        .ok_or_else(|| InferError::Mismatch("the pass returned no map".into()))?;
-                    let instances = instances::in_frame(&belief, threshold, input.scale());
-                    Ok(Answer { belief, instances })
-                })
-                .collect(),
-        }
+        self.net.answer(input, prototypes, threshold)
     }
 
     /// The best point of each input's answer for the prototype at the same position, in
@@ -632,20 +544,11 @@ impl Model {
         inputs: &[&Input],
         prototypes: &[&Prototype],
     ) -> Result<Vec<Option<(f32, f32)>>> {
-        match &self.net {
-            Net::Paper(_) => Ok(vec![None; inputs.len()]),
-            Net::Compare(net) => {
-                if inputs.is_empty() {
-                    return Ok(Vec::new());
-                }
-                let x = batch(inputs)?;
-                let scored = compare::score(net, &x, &Self::embeddings_of(prototypes)?)?;
-                Ok(scored
-                    .iter()
-                    .map(|s| compare::best(s).map(|c| (c.candidate.x, c.candidate.y)))
-                    .collect())
-            }
-        }
+        Ok(self
+            .maps_and_points(inputs, prototypes)?
+            .into_iter()
+            .map(|(_, p)| p)
+            .collect())
     }
 
     /// Each input's map for the prototype at the same position and, where the method
@@ -656,37 +559,17 @@ impl Model {
         inputs: &[&Input],
         prototypes: &[&Prototype],
     ) -> Result<Vec<MapAndPoint>> {
-        match &self.net {
-            Net::Paper(_) => Ok(self
-                .maps(inputs, prototypes)?
-                .into_iter()
-                .map(|m| (m, None))
-                .collect()),
-            Net::Compare(net) => {
-                if inputs.len() != prototypes.len() {
-                    return Err(InferError::Mismatch(format!(
-                        "{} prototypes for {} inputs",
-                        prototypes.len(),
-                        inputs.len()
-                    )));
-                }
-                if inputs.is_empty() {
-                    return Ok(Vec::new());
-                }
-                let x = batch(inputs)?;
-                let (_, _, h, w) = x.dims4()?;
-                let scored = compare::score(net, &x, &Self::embeddings_of(prototypes)?)?;
-                Ok(scored
-                    .iter()
-                    .map(|s| {
-                        (
-                            compare::belief(s, MATCH_THRESHOLD, net.radius(), w, h),
-                            compare::best(s).map(|c| (c.candidate.x, c.candidate.y)),
-                        )
-                    })
-                    .collect())
-            }
+        if inputs.len() != prototypes.len() {
+            return Err(InferError::Mismatch(format!(
+                "{} prototypes for {} inputs",
+                prototypes.len(),
+                inputs.len()
+            )));
         }
+        if inputs.is_empty() {
+            return Ok(Vec::new());
+        }
+        self.net.maps_and_points(&batch(inputs)?, prototypes)
     }
 
     /// The class-agnostic candidate parts of each input, network pixels, best first: the
@@ -696,52 +579,25 @@ impl Model {
         if inputs.is_empty() {
             return Ok(Vec::new());
         }
-        match &self.net {
-            Net::Paper(net) => {
-                let x = batch(inputs)?;
-                Ok(paper::maps(net, &x, None)?
-                    .iter()
-                    .map(|m| {
-                        instances::regions(m, MATCH_THRESHOLD)
-                            .into_iter()
-                            .map(|r| (r.x, r.y))
-                            .collect()
-                    })
-                    .collect())
-            }
-            Net::Compare(net) => Ok(compare::candidates(net, &batch(inputs)?)?
-                .into_iter()
-                .map(|c| c.into_iter().map(|c| (c.x, c.y)).collect())
-                .collect()),
-        }
+        self.net.candidates(&batch(inputs)?)
     }
 
-    /// The compare method's cosine of the prototype to the discs at `points` (network
-    /// pixels) of one input: the evaluation's oracle candidates (the true parts). `None`
-    /// for the paper's network, which has no candidates to score.
+    /// The prototype's score of the parts at `points` (network pixels) of one input: the
+    /// evaluation's oracle candidates (the true parts). `None` for a method with no
+    /// candidates to score (the paper's network).
     pub fn score_points(
         &self,
         input: &Input,
         points: &[(f32, f32)],
         prototype: &Prototype,
     ) -> Result<Option<Vec<f32>>> {
-        let Net::Compare(net) = &self.net else {
-            return Ok(None);
-        };
         if points.is_empty() {
-            return Ok(Some(Vec::new()));
+            return Ok(self
+                .net
+                .score_points(input, points, prototype)?
+                .map(|_| Vec::new()));
         }
-        let e = Self::embeddings_of(&[prototype])?[0];
-        let f = net.forward(input.tensor())?;
-        let discs: Vec<crate::model::compare::Disc> = points
-            .iter()
-            .map(|&(x, y)| crate::model::compare::Disc { image: 0, x, y })
-            .collect();
-        let c = net.embed(&f, &discs, net.radius())?;
-        let cos = crate::model::compare::cosine(&e.to_device(c.device())?, &c)?
-            .max(0)?
-            .to_vec1::<f32>()?;
-        Ok(Some(cos))
+        self.net.score_points(input, points, prototype)
     }
 
     /// The needle-agnostic map of a frame (the evaluation's baseline control: it cannot
@@ -757,17 +613,7 @@ impl Model {
         if inputs.is_empty() {
             return Ok(Vec::new());
         }
-        let x = batch(inputs)?;
-        match &self.net {
-            Net::Paper(net) => paper::maps(net, &x, None),
-            Net::Compare(net) => {
-                let (_, _, h, w) = x.dims4()?;
-                Ok(compare::candidates(net, &x)?
-                    .iter()
-                    .map(|c| compare::baseline(c, net.radius(), w, h))
-                    .collect())
-            }
-        }
+        self.net.baselines(&batch(inputs)?)
     }
 }
 
@@ -790,15 +636,10 @@ fn batch(inputs: &[&Input]) -> Result<Tensor> {
 /// otherwise (or with no model) the drawn box itself.
 pub fn crop_needle(frame: &Frame, part: &CropBox, model: Option<&Model>) -> Result<Frame> {
     part.check(frame)?;
-    let plain = || crate::data::prepare::crop(frame, part.x, part.y, part.width, part.height);
-    let Some(m) = model else {
-        return Ok(plain());
-    };
-    match &m.net {
-        Net::Paper(_) => Ok(paper::crop_needle(frame, part, &m.card).unwrap_or_else(plain)),
-        // The compare method needs no crop: [`Model::prototype`] takes the frame and the box.
-        Net::Compare(_) => Ok(plain()),
-    }
+    Ok(match model {
+        Some(m) => m.net.crop_needle(frame, part, &m.card),
+        None => crate::data::prepare::crop(frame, part.x, part.y, part.width, part.height),
+    })
 }
 
 #[cfg(test)]

@@ -105,9 +105,7 @@ mod tests {
             preset: Preset::tiny(),
             channels: Channels::Rgb,
         };
-        let built = modelfile::build(&cfg, &Device::Cpu).unwrap();
-        crate::model::net::init_weights(&built.varmap, seed).unwrap();
-        let bytes = crate::model::weights::to_safetensors(&built.varmap).unwrap();
+        let bytes = crate::infer::method::random_weights(&cfg, seed, &Device::Cpu).unwrap();
         let card = ModelCard {
             format: modelfile::CARD_FORMAT.into(),
             version: 1,

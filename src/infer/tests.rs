@@ -14,8 +14,9 @@ fn model(channels: Channels, training: serde_json::Value) -> Model {
         preset: Preset::tiny(),
         channels,
     };
-    let built = modelfile::build(&cfg, &Device::Cpu).unwrap();
-    crate::model::net::init_weights(&built.varmap, 11).unwrap();
+    let (varmap, _) = method::build(&cfg, &Device::Cpu).unwrap();
+    method::init(&cfg, &varmap, 11).unwrap();
+    let weights = crate::model::weights::to_safetensors(&varmap).unwrap();
     let card = ModelCard {
         format: modelfile::CARD_FORMAT.into(),
         version: 1,
@@ -27,15 +28,7 @@ fn model(channels: Channels, training: serde_json::Value) -> Model {
         sha256: String::new(),
         created_ms: 0,
     };
-    Model::from_loaded(
-        LoadedModel {
-            net: modelfile::Network::Paper(built.net),
-            varmap: built.varmap,
-            card,
-        },
-        Source::Unsaved,
-        &Device::Cpu,
-    )
+    Model::from_loaded(LoadedModel { card, weights }, Source::Unsaved, &Device::Cpu).unwrap()
 }
 
 fn frame(seed: u64, w: u32, h: u32, depth: bool) -> Frame {
@@ -49,10 +42,7 @@ fn frame(seed: u64, w: u32, h: u32, depth: bool) -> Frame {
 }
 
 fn paper(m: &Model) -> &OneShotNet {
-    match &m.net {
-        Net::Paper(n) => n,
-        Net::Compare(_) => panic!("not the paper's network"),
-    }
+    m.paper_net().expect("the paper's network")
 }
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
@@ -92,7 +82,7 @@ fn an_answer_is_the_networks_gated_pass_and_its_regions() {
     );
     assert_eq!(
         a[0].instances,
-        instances::in_frame(&a[0].belief, 0.3, x.scale())
+        instances::in_frame(&a[0].belief, 0.3, x.scale(), x.frame_size())
     );
     // The scale takes network pixels back to the frame's.
     assert_eq!(

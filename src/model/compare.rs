@@ -31,13 +31,13 @@
 //!
 //! Pure: tensors in, tensors out (plus the losses' targets built from plain numbers).
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
 
+use super::layers::{fan_in_of, init_vars, Conv, Linear};
 use super::ops;
-use super::preset::{Channels, CompareTable, ModelConfig};
+use super::preset::{CompareTable, ModelConfig};
 use super::{invalid, ModelError};
-use crate::domain::Rng;
 
 /// The centre head's bias at init: sigmoid(−2.19) = 0.1, the focal loss's usual prior,
 /// so the first iterations are not swamped by the background's loss.
@@ -47,41 +47,6 @@ const TAU_INIT: f32 = 10.0;
 const MARGIN_INIT: f32 = 0.5;
 /// The temperature is kept in [1, 100].
 const LOG_TAU_MAX: f64 = 4.605_170_2;
-
-#[derive(Debug, Clone)]
-struct Conv {
-    w: Tensor,
-    b: Tensor,
-}
-
-impl Conv {
-    fn new(vb: &VarBuilder, shape: (usize, usize, usize, usize)) -> candle_core::Result<Self> {
-        Ok(Conv {
-            w: vb.get_with_hints(shape, "weight", Init::Const(0.0))?,
-            b: vb.get_with_hints(shape.0, "bias", Init::Const(0.0))?,
-        })
-    }
-}
-
-#[derive(Debug, Clone)]
-struct Linear {
-    w: Tensor,
-    b: Tensor,
-}
-
-impl Linear {
-    fn new(vb: &VarBuilder, out: usize, inp: usize) -> candle_core::Result<Self> {
-        Ok(Linear {
-            w: vb.get_with_hints((out, inp), "weight", Init::Const(0.0))?,
-            b: vb.get_with_hints(out, "bias", Init::Const(0.0))?,
-        })
-    }
-
-    /// x `[N, in]` → `[N, out]`.
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        x.matmul(&self.w.t()?)?.broadcast_add(&self.b)
-    }
-}
 
 /// What one pass gives: the centre head and the feature levels the embedding pools.
 #[derive(Debug, Clone)]
@@ -120,17 +85,6 @@ pub struct CompareNet {
     margin: Tensor,
 }
 
-/// Widths of the pooled levels, in [`CompareTable::level_strides`] order.
-fn level_widths(t: &CompareTable) -> [usize; 4] {
-    let last = |s: &Vec<usize>| s.last().copied().unwrap_or(0);
-    [
-        t.decoder[2],
-        t.decoder[1],
-        t.decoder[0],
-        last(&t.encoder[4]),
-    ]
-}
-
 /// Space to depth: x `[B, C, H, W]` → `[B, C·f², H/f, W/f]`, each f×f block of pixels
 /// becoming f² channels (channel-major, then rows, then columns of the block).
 pub fn space_to_depth(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
@@ -142,31 +96,6 @@ pub fn space_to_depth(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
         .permute((0, 1, 3, 5, 2, 4))?
         .contiguous()?
         .reshape((b, c * f * f, h / f, w / f))
-}
-
-/// The parameter count of a compare table (what [`CompareNet::new`] creates).
-pub fn parameter_count(t: &CompareTable, channels: Channels) -> usize {
-    let layer = |k: usize, cin: usize, cout: usize| k * cin * cout + cout;
-    let mut n = 0;
-    let mut cin = channels.in_channels() * t.space_to_depth * t.space_to_depth;
-    let mut outs = Vec::new();
-    for stage in &t.encoder {
-        for &c in stage {
-            n += layer(9, cin, c);
-            cin = c;
-        }
-        outs.push(cin);
-    }
-    let mut d = cin;
-    for (i, skip) in [3usize, 2, 1].into_iter().enumerate() {
-        n += layer(1, d + outs[skip], t.decoder[i]);
-        n += layer(9, t.decoder[i], t.decoder[i]);
-        d = t.decoder[i];
-    }
-    n += layer(1, d, 3);
-    let pooled: usize = level_widths(t).iter().sum();
-    n += layer(1, pooled, t.embed_hidden) + layer(1, t.embed_hidden, t.embed_dim);
-    n + 2
 }
 
 impl CompareNet {
@@ -187,7 +116,7 @@ impl CompareNet {
             let svb = vb.pp(format!("enc{}", k + 1));
             let mut convs = Vec::new();
             for (i, &c) in stage.iter().enumerate() {
-                convs.push(Conv::new(&svb.pp(format!("conv{i}")), (c, cin, 3, 3))?);
+                convs.push(Conv::new(&svb.pp(format!("conv{i}")), (c, cin, 3, 3), c)?);
                 cin = c;
             }
             enc.push(convs);
@@ -198,12 +127,12 @@ impl CompareNet {
         for (i, skip) in [3usize, 2, 1].into_iter().enumerate() {
             let dvb = vb.pp(format!("dec{}", i + 1));
             let w = t.decoder[i];
-            lateral.push(Conv::new(&dvb.pp("lateral"), (w, d + outs[skip], 1, 1))?);
-            dec.push(Conv::new(&dvb.pp("conv"), (w, w, 3, 3))?);
+            lateral.push(Conv::new(&dvb.pp("lateral"), (w, d + outs[skip], 1, 1), w)?);
+            dec.push(Conv::new(&dvb.pp("conv"), (w, w, 3, 3), w)?);
             d = w;
         }
-        let head = Conv::new(&vb.pp("head"), (3, d, 1, 1))?;
-        let pooled: usize = level_widths(&t).iter().sum();
+        let head = Conv::new(&vb.pp("head"), (3, d, 1, 1), 3)?;
+        let pooled: usize = t.level_widths().iter().sum();
         let evb = vb.pp("embed");
         let fc0 = Linear::new(&evb.pp("fc0"), t.embed_hidden, pooled)?;
         let fc1 = Linear::new(&evb.pp("fc1"), t.embed_dim, t.embed_hidden)?;
@@ -501,18 +430,9 @@ pub fn window_origin(cx: f32, cy: f32, size: usize) -> (f32, f32) {
 /// order: He-normal weights (fan-in = kh·kw·Cin for convs, in for linears), zero biases,
 /// the centre head's bias at the focal prior, the temperature and margin at their starts.
 pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<(), ModelError> {
-    let mut rng = Rng::new(seed);
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| ModelError::Invalid("variable map lock poisoned".into()))?;
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for name in names {
-        let var = &data[name];
-        let dims = var.dims().to_vec();
-        let n = var.elem_count();
-        let values: Vec<f32> = match name.as_str() {
+    init_vars(varmap, seed, |name, dims, rng| {
+        let n = dims.iter().product();
+        Ok(match name {
             "match.log_tau" => vec![TAU_INIT.ln(); n],
             "match.margin" => vec![MARGIN_INIT; n],
             "head.bias" => (0..n)
@@ -520,21 +440,11 @@ pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<(), ModelError> {
                 .collect(),
             _ if name.ends_with(".bias") => vec![0.0; n],
             _ => {
-                let fan_in = match dims.as_slice() {
-                    [_, cin, kh, kw] => cin * kh * kw,
-                    [_, fan] => *fan,
-                    _ => return invalid(format!("init: no fan-in rule for {name} {dims:?}")),
-                };
-                let sigma = (2.0 / fan_in as f64).sqrt() as f32;
+                let sigma = (2.0 / fan_in_of(name, dims)? as f64).sqrt() as f32;
                 (0..n).map(|_| rng.normal() * sigma).collect()
             }
-        };
-        let t = Tensor::from_vec(values, dims.as_slice(), &Device::Cpu)?
-            .to_device(var.device())?
-            .to_dtype(var.dtype())?;
-        var.set(&t)?;
-    }
-    Ok(())
+        })
+    })
 }
 
 /// The centre head's targets for a batch: per image the pickup points (input pixels) of
@@ -700,9 +610,10 @@ pub fn match_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::preset::Channels;
     use crate::model::preset::Preset;
     use crate::model::test_util::{grad_check, uniform, vec_f64};
-    use candle_core::Var;
+    use candle_core::{Device, Var};
 
     fn build(seed: u64) -> (VarMap, CompareNet) {
         let vm = VarMap::new();
@@ -729,7 +640,7 @@ mod tests {
         assert_eq!(f.centre.dims(), &[2, 1, 24, 32]);
         assert_eq!(f.offset.dims(), &[2, 2, 24, 32]);
         let t = p.compare.as_ref().unwrap();
-        let widths = level_widths(t);
+        let widths = t.level_widths();
         for (l, (s, c)) in f.levels.iter().zip(t.level_strides().iter().zip(widths)) {
             assert_eq!(l.dims(), &[2, c, 48 / s, 64 / s]);
         }

@@ -17,6 +17,7 @@
 pub mod backbone;
 pub mod compare;
 pub mod kernels;
+pub mod layers;
 pub mod losses;
 pub mod net;
 pub mod ops;

@@ -28,8 +28,9 @@
 //!   (see [`OneShotNet::segment`]).
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{Init, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
 
+use super::layers::{fan_in_of, init_vars, Conv};
 use super::losses::min_max_normalize;
 use super::ops::{self, l2_normalize};
 use super::preset::{Channels, GateNorm, ModelConfig, BELIEF_CHANNEL, OUTPUT_CHANNELS};
@@ -43,27 +44,6 @@ pub const MEAN_PIXEL: [f32; 4] = [120.428_17, 121.605_78, 118.147_62, 172.405_24
 /// scale, and the leaky-ReLU stacks carry that scale to the output. 64 brings the 0..255
 /// range to about ±2, near unit variance for natural images, without a per-image statistic.
 pub const INPUT_SCALE: f32 = 64.0;
-
-#[derive(Debug, Clone)]
-struct Conv {
-    w: Tensor,
-    b: Tensor,
-}
-
-impl Conv {
-    fn new(
-        vb: &VarBuilder,
-        shape: (usize, usize, usize, usize),
-        cout: usize,
-    ) -> candle_core::Result<Self> {
-        // Created as zeros: `init_weights` fills them reproducibly from our seeded Rng;
-        // candle's own random init cannot be seeded on CPU.
-        Ok(Conv {
-            w: vb.get_with_hints(shape, "weight", Init::Const(0.0))?,
-            b: vb.get_with_hints(cout, "bias", Init::Const(0.0))?,
-        })
-    }
-}
 
 /// What the gates do in one encoder pass.
 enum Gates {
@@ -559,32 +539,17 @@ fn normals(rng: &mut Rng, n: usize, sigma: f32) -> Vec<f32> {
 /// linear `[out, in]` → in; the decoder's transposed convs `[Cin, Cout, k, k]` (names under
 /// `decoder.`) use k = 2·stride, so each output pixel sums Cin·(k/stride)² = 4·Cin inputs.
 pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<(), ModelError> {
-    let mut rng = Rng::new(seed);
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| ModelError::Invalid("variable map lock poisoned".into()))?;
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for name in names {
-        let var = &data[name];
-        let dims = var.dims().to_vec();
-        let value = if name.ends_with(".bias") {
-            var.zeros_like()?
-        } else {
-            let fan_in = match dims.as_slice() {
-                [cin, _, _, _] if name.starts_with("decoder.") => 4 * cin,
-                [_, cin, kh, kw] => cin * kh * kw,
-                [_, fan] => *fan,
-                _ => return invalid(format!("init: no fan-in rule for {name} {dims:?}")),
-            };
-            let sigma = (2.0 / fan_in as f64).sqrt() as f32;
-            let v = normals(&mut rng, var.elem_count(), sigma);
-            Tensor::from_vec(v, dims.as_slice(), var.device())?.to_dtype(var.dtype())?
+    init_vars(varmap, seed, |name, dims, rng| {
+        let n = dims.iter().product();
+        if name.ends_with(".bias") {
+            return Ok(vec![0.0; n]);
+        }
+        let fan = match dims {
+            [cin, _, _, _] if name.starts_with("decoder.") => 4 * cin,
+            _ => fan_in_of(name, dims)?,
         };
-        var.set(&value)?;
-    }
-    Ok(())
+        Ok(normals(rng, n, (2.0 / fan as f64).sqrt() as f32))
+    })
 }
 
 /// Input normalisation, in one place: rgb u8 HWC (`h·w·3`) and optional depth f32 (HW,

@@ -164,7 +164,7 @@ pub struct Preset {
     pub lr: f64,
     pub batch: usize,
     /// The compare method's layer table (`needle train --method compare`): when set, the
-    /// model is a [`super::compare::CompareNet`] and the paper-only fields above (`stacks`,
+    /// model is the compare method's network (`compare.rs`) and the paper-only fields above (`stacks`,
     /// `head`, `vector_convs`, `decoder`, `gate_norm`, `similarity*`, `dropout`) are empty
     /// and unused; `input_width`, `input_height`, `leaky_alpha`, `lr` and `batch` apply to
     /// both methods. Absent in every model trained before it existed: those are `paper`.
@@ -232,6 +232,44 @@ fn one() -> usize {
 }
 
 impl CompareTable {
+    /// The widths of the feature levels the embedding pools, in [`CompareTable::level_strides`]
+    /// order (the decoder's three levels, finest first, then encoder stage 5).
+    pub fn level_widths(&self) -> [usize; 4] {
+        let last = |s: &Vec<usize>| s.last().copied().unwrap_or(0);
+        [
+            self.decoder[2],
+            self.decoder[1],
+            self.decoder[0],
+            last(&self.encoder[4]),
+        ]
+    }
+
+    /// The parameter count of a compare table (what [`CompareNet::new`] creates).
+    pub fn parameter_count(&self, channels: Channels) -> usize {
+        let t = self;
+        let layer = |k: usize, cin: usize, cout: usize| k * cin * cout + cout;
+        let mut n = 0;
+        let mut cin = channels.in_channels() * t.space_to_depth * t.space_to_depth;
+        let mut outs = Vec::new();
+        for stage in &t.encoder {
+            for &c in stage {
+                n += layer(9, cin, c);
+                cin = c;
+            }
+            outs.push(cin);
+        }
+        let mut d = cin;
+        for (i, skip) in [3usize, 2, 1].into_iter().enumerate() {
+            n += layer(1, d + outs[skip], t.decoder[i]);
+            n += layer(9, t.decoder[i], t.decoder[i]);
+            d = t.decoder[i];
+        }
+        n += layer(1, d, 3);
+        let pooled: usize = t.level_widths().iter().sum();
+        n += layer(1, pooled, t.embed_hidden) + layer(1, t.embed_hidden, t.embed_dim);
+        n + 2
+    }
+
     /// Input sizes must be multiples of this.
     pub fn stride(&self) -> usize {
         16 * self.space_to_depth
@@ -533,7 +571,7 @@ impl Preset {
     /// Parameter count computed from the table (k_h·k_w·Cin·Cout + Cout per layer).
     pub fn parameter_count(&self, channels: Channels) -> usize {
         if let Some(t) = &self.compare {
-            return super::compare::parameter_count(t, channels);
+            return t.parameter_count(channels);
         }
         let layer = |k: usize, cin: usize, cout: usize| k * cin * cout + cout;
         let mut n = 0;

@@ -11,9 +11,10 @@ use std::fmt;
 use std::str::FromStr;
 
 use candle_core::{DType, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::layers::Linear;
 use super::ops;
 use super::{invalid, ModelError};
 
@@ -133,26 +134,6 @@ impl fmt::Display for Weighting {
 /// Width of the auxnet's hidden layers (the paper's two layers of 64).
 pub const AUX_HIDDEN: usize = 64;
 const AUX_ALPHA: f64 = 0.02;
-
-#[derive(Debug, Clone)]
-struct Linear {
-    w: Tensor,
-    b: Tensor,
-}
-
-impl Linear {
-    fn new(vb: &VarBuilder, out: usize, inp: usize) -> candle_core::Result<Self> {
-        Ok(Linear {
-            w: vb.get_with_hints((out, inp), "weight", Init::Const(0.0))?,
-            b: vb.get_with_hints(out, "bias", Init::Const(0.0))?,
-        })
-    }
-
-    /// x `[1, in]` → `[1, out]`.
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        x.matmul(&self.w.t()?)?.broadcast_add(&self.b)
-    }
-}
 
 /// The paper's auxiliary network: 12 → 64 → 64 → 4, leaky ReLU (0.02) after each hidden
 /// layer, output f = (|o| + 1e-6)/‖|o| + 1e-6‖₂ (one weight per task, unit norm). Its

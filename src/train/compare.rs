@@ -14,16 +14,13 @@
 //! position, so a resumed run continues exactly.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
-use super::adam::{Adam, AdamParams, NamedVars};
-use super::checkpoint::{self, CheckpointMeta};
-use super::{EvalHook, TrainConfig, TrainError, TrainEvent, TrainOutcome, TrainSet};
+use super::adam::NamedVars;
+use super::methods::{Step, TrainStep};
+use super::{TrainConfig, TrainError, TrainSet};
 use crate::domain::{ClassId, Rng};
 use crate::model::compare::{
     self, centre_targets, cosine, focal_loss, match_loss, offset_loss, window, window_origin,
@@ -443,212 +440,131 @@ pub fn step(net: &CompareNet, eps: &[Episode], rng: &mut Rng) -> Result<StepLoss
     })
 }
 
-/// What a compare run reports beside the shared [`TrainEvent`] fields: the four loss
-/// slots hold, in order, the matching loss, the haystacks' centre loss, the needles'
-/// centre loss and the offset loss (each weighted 1).
-pub const LOSS_NAMES: [&str; 4] = ["match", "centre (haystack)", "centre (needle)", "offset"];
+/// The compare method's training step: batches of episodes from a labelled set (the
+/// training side of the split, held-out classes never shown) or from the rendered stream
+/// the configuration names.
+pub struct CompareTrainer<'a> {
+    varmap: VarMap,
+    net: CompareNet,
+    source: Box<dyn EpisodeSource + 'a>,
+    batch: usize,
+}
 
-/// Trains (or resumes) a compare-method run in `run_dir`: `cfg.iterations` iterations of
-/// `cfg.batch` episodes from `source`; checkpoints every `cfg.checkpoint_every` and when
-/// `stop` is raised. `init` (a model's weights as safetensors) starts from a trained model
-/// instead of random weights: re-training.
-#[allow(clippy::too_many_arguments)]
-pub fn train(
-    cfg: &TrainConfig,
-    source: &mut dyn EpisodeSource,
-    init: Option<&[u8]>,
-    run_dir: &Path,
-    resume: bool,
-    stop: &AtomicBool,
-    device: &Device,
-    mut eval: Option<EvalHook<'_>>,
-    on_event: &mut dyn FnMut(TrainEvent),
-) -> Result<TrainOutcome, TrainError> {
-    cfg.validate()?;
-    if cfg.preset.compare.is_none() {
-        return Err(TrainError::Config(format!(
-            "preset {} is not a compare-method preset",
-            cfg.preset.name
-        )));
-    }
-    let mcfg = ModelConfig {
-        preset: cfg.preset.clone(),
-        channels: cfg.channels,
-    };
-    let (varmap, net) = build(&mcfg, device)?;
-    let vars: NamedVars = varmap
-        .data()
-        .lock()
-        .map_err(|_| TrainError::Config("variable map lock poisoned".into()))?
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let params = AdamParams::with_lr(cfg.lr);
-    let mut rng = Rng::derive(cfg.seed, 0xC0A1);
-    let mut adam = Adam::new(params);
-    let mut start = 0u64;
-    let mut seconds_before = 0.0f64;
-    let mut last_losses = [None; 4];
-    if resume {
-        let (found, _skipped) = checkpoint::latest(run_dir)?;
-        let l = found.ok_or_else(|| {
-            TrainError::Checkpoint(format!(
-                "no usable checkpoint in {} to resume from",
-                run_dir.display()
-            ))
-        })?;
-        if l.meta.config.preset != cfg.preset || l.meta.config.channels != cfg.channels {
-            return Err(TrainError::Checkpoint(
-                "the checkpoint was made with another preset or channels".into(),
-            ));
+impl<'a> CompareTrainer<'a> {
+    pub fn new(
+        cfg: &TrainConfig,
+        mcfg: &ModelConfig,
+        set: Option<&'a TrainSet>,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
+        if cfg.preset.compare.is_none() {
+            return Err(TrainError::Config(format!(
+                "preset {} is not a compare-method preset",
+                cfg.preset.name
+            )));
         }
-        weights::load_safetensors(&varmap, &l.weights)?;
-        let moments = candle_core::safetensors::load_buffer(&l.adam, device)?;
-        adam = Adam::restore(params, l.meta.adam_step, moments, &vars, device)?;
-        rng = l.meta.rng.clone();
-        start = l.meta.iteration;
-        seconds_before = l.meta.seconds;
-        last_losses = l.meta.last_losses;
-    } else {
-        compare::init_weights(&varmap, cfg.seed)?;
-        if let Some(bytes) = init {
-            weights::load_safetensors(&varmap, bytes)?;
-        }
-    }
-    source.skip_to(start * cfg.batch as u64);
-    let kinds = source.kinds();
-    on_event(TrainEvent::Started {
-        preset: cfg.preset.name.clone(),
-        iterations: cfg.iterations,
-        start_iteration: start,
-        pairs: source.pairs(),
-        classes: kinds.clone(),
-        parameters: weights::parameter_count(&varmap),
-    });
-    let save = |iteration: u64,
-                rng: &Rng,
-                adam: &Adam,
-                last: [Option<f32>; 4],
-                seconds: f64|
-     -> Result<PathBuf, TrainError> {
-        let w = weights::to_safetensors(&varmap)?;
-        let a = safetensors::serialize(adam.state_tensors(), None)
-            .map_err(|e| TrainError::Checkpoint(format!("cannot encode optimizer state: {e}")))?;
-        let meta = CheckpointMeta {
-            iteration,
-            config: cfg.clone(),
-            classes: kinds.clone(),
-            rng: rng.clone(),
-            loss_stats: LossStats::new(),
-            adam_step: adam.step,
-            weights_file: String::new(),
-            weights_sha256: String::new(),
-            adam_file: String::new(),
-            adam_sha256: String::new(),
-            last_losses: last,
-            seconds,
-        };
-        let side = checkpoint::save(run_dir, meta, &w, &a)?;
-        checkpoint::prune(run_dir, cfg.keep_checkpoints);
-        Ok(side)
-    };
-
-    let t0 = Instant::now();
-    let mut rate = 0.0f32;
-    let mut last_side = None;
-    let mut it = start;
-    while it < cfg.iterations {
-        if stop.load(Ordering::Relaxed) {
-            let secs = seconds_before + t0.elapsed().as_secs_f64();
-            let side = save(it, &rng, &adam, last_losses, secs)?;
-            on_event(TrainEvent::Stopped { iteration: it });
-            return Ok(TrainOutcome {
-                iterations_done: it,
-                stopped: true,
-                seconds: secs,
-                varmap,
-                last_losses,
-                checkpoint: side,
-                classes: kinds,
-            });
-        }
-        let step_start = Instant::now();
-        let eps = (0..cfg.batch)
-            .map(|_| source.next(&mut rng))
-            .collect::<Result<Vec<_>, _>>()?;
-        let s = step(&net, &eps, &mut rng)?;
-        let total = s.total.to_scalar::<f32>()?;
-        if !total.is_finite() {
-            return Err(TrainError::NotFinite(it + 1));
-        }
-        let grads = s.total.backward()?;
-        adam.step(&vars, &grads)?;
-        last_losses = [
-            Some(s.matching),
-            Some(s.centre_haystack),
-            Some(s.centre_needle),
-            Some(s.offset),
-        ];
-        it += 1;
-        let dt = step_start.elapsed().as_secs_f32().max(1e-6);
-        rate = if rate == 0.0 {
-            1.0 / dt
-        } else {
-            0.9 * rate + 0.1 / dt
-        };
-        on_event(TrainEvent::Iteration {
-            iteration: it,
-            total: cfg.iterations,
-            losses: last_losses,
-            weights: [1.0; 4],
-            total_loss: total,
-            similarity_loss: None,
-            pickup_px: s.pickup_px,
-            iterations_per_second: rate,
-            eta_seconds: (cfg.iterations - it) as f32 / rate.max(1e-6),
-        });
-        if let Some(hook) = eval.as_mut() {
-            if hook.every > 0 && (it.is_multiple_of(hook.every) || it == cfg.iterations) {
-                let model = crate::infer::Model::unsaved_network(
-                    crate::modelfile::Network::Compare(net.clone()),
+        let source: Box<dyn EpisodeSource + 'a> = match (set, &cfg.stream) {
+            (_, Some(stream)) => {
+                let spec = crate::infer::InputSpec::of_preset(&cfg.preset, cfg.channels);
+                let ecfg = stream.episode_config(&spec, &cfg.holdout)?;
+                Box::new(super::stream::StreamSource::new(
+                    ecfg,
+                    stream.seed,
+                    1,
+                    spec,
                     device,
-                );
-                let metrics = (hook.run)(it, &model)?;
-                on_event(TrainEvent::Eval {
-                    iteration: it,
-                    metrics,
-                });
+                ))
             }
-        }
-        if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
-            let secs = seconds_before + t0.elapsed().as_secs_f64();
-            let side = save(it, &rng, &adam, last_losses, secs)?;
-            on_event(TrainEvent::Checkpoint {
-                iteration: it,
-                file: side.display().to_string(),
-            });
-            last_side = Some(side);
-        }
+            (Some(set), None) => {
+                let holdout = set.class_ids(&cfg.holdout)?;
+                let skip = set.split_skip(&holdout, cfg.split_seed);
+                Box::new(LabelledSource::new(set, &skip, &holdout)?)
+            }
+            (None, None) => return Err(TrainError::Data("no training data was given".into())),
+        };
+        let (varmap, net) = build(mcfg, device)?;
+        Ok(Self {
+            varmap,
+            net,
+            source,
+            batch: cfg.batch,
+        })
     }
-    let seconds = seconds_before + t0.elapsed().as_secs_f64();
-    let checkpoint = match last_side {
-        Some(s) => s,
-        None => save(it, &rng, &adam, last_losses, seconds)?,
-    };
-    on_event(TrainEvent::Finished {
-        iterations: it,
-        seconds,
-        file: checkpoint.display().to_string(),
-    });
-    Ok(TrainOutcome {
-        iterations_done: it,
-        stopped: false,
-        seconds,
-        varmap,
-        last_losses,
-        checkpoint,
-        classes: kinds,
-    })
+}
+
+impl TrainStep for CompareTrainer<'_> {
+    fn vars(&self) -> NamedVars {
+        self.varmap
+            .data()
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    }
+
+    fn init(&mut self, seed: u64, init: Option<&[u8]>) -> Result<(), TrainError> {
+        compare::init_weights(&self.varmap, seed)?;
+        if let Some(bytes) = init {
+            weights::load_safetensors(&self.varmap, bytes)?;
+        }
+        Ok(())
+    }
+
+    fn checkpoint_weights(&self) -> Result<Vec<u8>, TrainError> {
+        Ok(weights::to_safetensors(&self.varmap)?)
+    }
+
+    fn load_checkpoint(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        Ok(weights::load_safetensors(&self.varmap, bytes)?)
+    }
+
+    fn model_weights(&self) -> Result<Vec<u8>, TrainError> {
+        self.checkpoint_weights()
+    }
+
+    fn parameters(&self) -> usize {
+        weights::parameter_count(&self.varmap)
+    }
+
+    fn skip_to(&mut self, iteration: u64) {
+        self.source.skip_to(iteration * self.batch as u64);
+    }
+
+    fn started(&self) -> (usize, Vec<String>) {
+        (self.source.pairs(), self.source.kinds())
+    }
+
+    fn classes(&self) -> Vec<String> {
+        self.source.kinds()
+    }
+
+    fn step(&mut self, rng: &mut Rng, _stats: &LossStats) -> Result<Step, TrainError> {
+        let eps = (0..self.batch)
+            .map(|_| self.source.next(rng))
+            .collect::<Result<Vec<_>, _>>()?;
+        let s = step(&self.net, &eps, rng)?;
+        Ok(Step {
+            total: s.total,
+            losses: [
+                Some(s.matching),
+                Some(s.centre_haystack),
+                Some(s.centre_needle),
+                Some(s.offset),
+            ],
+            weights: [1.0; 4],
+            similarity: None,
+            pickup_px: s.pickup_px,
+        })
+    }
+
+    fn model(&self, device: &Device) -> crate::infer::Model {
+        crate::infer::Model::unsaved(Box::new(self.net.clone()), device)
+    }
+
+    fn rng_salt(&self) -> u64 {
+        0xC0A1
+    }
 }
 
 #[cfg(test)]

@@ -12,6 +12,10 @@ pub enum TrainEvent {
         pairs: usize,
         classes: Vec<String>,
         parameters: usize,
+        /// What the four loss slots of the `Iteration` events hold, for the method being
+        /// trained (the paper's tasks, or the compare method's terms).
+        #[serde(default)]
+        loss_names: [String; 4],
     },
     Iteration {
         iteration: u64,

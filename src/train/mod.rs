@@ -9,6 +9,8 @@ pub mod adam;
 pub mod checkpoint;
 pub mod compare;
 pub mod events;
+pub mod methods;
+pub mod paper;
 pub mod run;
 pub mod runs;
 pub mod sampler;

@@ -1,27 +1,22 @@
-//! The training loop: one iteration = a batch of needle/haystack pairs, the passes that the
-//! active tasks need, the weighted total loss, one Adam step. Deterministic for a seed: all
-//! randomness (init, sampling, dropout) comes from one saved [`Rng`], so a run resumed from
-//! a checkpoint reaches the same weights as one that never stopped.
+//! The training loop, written once for every method: resume from the last checkpoint,
+//! iterations of the method's [`TrainStep`] with one Adam step each, checkpoints (every
+//! `checkpoint_every` iterations and when stopped), progress events, the evaluation hook and
+//! the finish. Deterministic for a seed: all randomness (init, sampling, dropout) comes from
+//! one saved [`Rng`], so a run resumed from a checkpoint reaches the same weights as one that
+//! never stopped.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
-use candle_nn::VarMap;
+use candle_core::Device;
 
-use super::adam::{Adam, AdamParams, NamedVars};
+use super::adam::{Adam, AdamParams};
 use super::checkpoint::{self, CheckpointMeta};
-use super::sampler::{Pair, PairSampler};
-use super::{TrainConfig, TrainError, TrainEvent, TrainSet};
-use crate::domain::geometry::target_mask;
-use crate::domain::{ClassId, Rng};
-use crate::model::losses::{self, TaskSet};
-use crate::model::net::init_weights;
-use crate::model::preset::ModelConfig;
-use crate::model::weighting::{self, LossStats, Weighting};
-use crate::model::weights;
-use crate::modelfile::{build, Built};
+use super::methods::TrainStep;
+use super::{TrainConfig, TrainError, TrainEvent};
+use crate::domain::Rng;
+use crate::model::weighting::LossStats;
 
 /// What a finished (or stopped) run leaves behind.
 pub struct TrainOutcome {
@@ -29,7 +24,8 @@ pub struct TrainOutcome {
     /// True when the stop flag ended the run before its last iteration.
     pub stopped: bool,
     pub seconds: f64,
-    pub varmap: VarMap,
+    /// The model file's weights (safetensors): the network alone.
+    pub weights: Vec<u8>,
     pub last_losses: [Option<f32>; 4],
     /// The sidecar of the last checkpoint written.
     pub checkpoint: PathBuf,
@@ -38,17 +34,22 @@ pub struct TrainOutcome {
 
 /// A periodic evaluation during training (`needle train --eval-every N`): called with the
 /// iteration and the network as it stands (an unsaved `infer::Model`, eval mode); its JSON
-/// result becomes a [`TrainEvent::Eval`]. Both methods' loops call it.
+/// result becomes a [`TrainEvent::Eval`].
 pub struct EvalHook<'a> {
     pub every: u64,
     #[allow(clippy::type_complexity)]
     pub run: &'a mut dyn FnMut(u64, &crate::infer::Model) -> Result<serde_json::Value, TrainError>,
 }
 
+/// Trains (or resumes) a run in `run_dir`: `cfg.iterations` iterations of `trainer`'s step;
+/// checkpoints every `cfg.checkpoint_every` and when `stop` is raised. `init` (a model's
+/// weights as safetensors) starts a new run from a trained model instead of random weights:
+/// re-training.
 #[allow(clippy::too_many_arguments)]
 pub fn train(
     cfg: &TrainConfig,
-    set: &TrainSet,
+    trainer: &mut dyn TrainStep,
+    init: Option<&[u8]>,
     run_dir: &Path,
     resume: bool,
     stop: &AtomicBool,
@@ -57,29 +58,9 @@ pub fn train(
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainOutcome, TrainError> {
     cfg.validate()?;
-    let tasks: TaskSet = cfg.tasks;
-    let weighting: Weighting = cfg.weighting;
-    let holdout = set.class_ids(&cfg.holdout)?;
-    let mut per_sample = set.sample_classes();
-    for (i, skip) in set
-        .split_skip(&holdout, cfg.split_seed)
-        .into_iter()
-        .enumerate()
-    {
-        if skip {
-            per_sample[i].classes.clear();
-        }
-    }
-    let sampler = PairSampler::new(&per_sample, &holdout)?;
-    let mcfg = ModelConfig {
-        preset: cfg.preset.clone(),
-        channels: cfg.channels,
-    };
-    let built = build(&mcfg, device)?;
-    let vars: NamedVars = built.named_vars();
+    let vars = trainer.vars();
     let params = AdamParams::with_lr(cfg.lr);
-
-    let mut rng = Rng::derive(cfg.seed, 0x7EA1);
+    let mut rng = Rng::derive(cfg.seed, trainer.rng_salt());
     let mut stats = LossStats::new();
     let mut adam = Adam::new(params);
     let mut start = 0u64;
@@ -98,7 +79,7 @@ pub fn train(
                 "the checkpoint was made with another preset or channels".into(),
             ));
         }
-        built.load_checkpoint_bytes(&l.weights)?;
+        trainer.load_checkpoint(&l.weights)?;
         let moments = candle_core::safetensors::load_buffer(&l.adam, device)?;
         adam = Adam::restore(params, l.meta.adam_step, moments, &vars, device)?;
         rng = l.meta.rng.clone();
@@ -107,38 +88,39 @@ pub fn train(
         seconds_before = l.meta.seconds;
         last_losses = l.meta.last_losses;
     } else {
-        init_weights(&built.varmap, cfg.seed)?;
-        init_weights(&built.aux_varmap, cfg.seed ^ 0xA0C5)?;
+        trainer.init(cfg.seed, init)?;
     }
+    trainer.skip_to(start);
 
-    let class_names: Vec<String> = set.classes.names().to_vec();
+    let classes = trainer.classes();
+    let (pairs, shown) = trainer.started();
     on_event(TrainEvent::Started {
         preset: cfg.preset.name.clone(),
         iterations: cfg.iterations,
         start_iteration: start,
-        pairs: sampler.pair_count(),
-        classes: sampler
-            .classes()
-            .iter()
-            .filter_map(|c| set.classes.name(*c).map(str::to_string))
-            .collect(),
-        parameters: weights::parameter_count(&built.varmap),
+        pairs,
+        classes: shown,
+        parameters: trainer.parameters(),
+        loss_names: crate::infer::method::info(&cfg.preset)
+            .loss_names
+            .map(str::to_string),
     });
 
-    let save = |iteration: u64,
+    let save = |trainer: &dyn TrainStep,
+                iteration: u64,
                 rng: &Rng,
                 stats: &LossStats,
                 adam: &Adam,
                 last: [Option<f32>; 4],
                 seconds: f64|
      -> Result<PathBuf, TrainError> {
-        let w = built.checkpoint_bytes()?;
+        let w = trainer.checkpoint_weights()?;
         let a = safetensors::serialize(adam.state_tensors(), None)
             .map_err(|e| TrainError::Checkpoint(format!("cannot encode optimizer state: {e}")))?;
         let meta = CheckpointMeta {
             iteration,
             config: cfg.clone(),
-            classes: class_names.clone(),
+            classes: classes.clone(),
             rng: rng.clone(),
             loss_stats: stats.clone(),
             adam_step: adam.step,
@@ -161,31 +143,25 @@ pub fn train(
     while it < cfg.iterations {
         if stop.load(Ordering::Relaxed) {
             let secs = seconds_before + t0.elapsed().as_secs_f64();
-            let side = save(it, &rng, &stats, &adam, last_losses, secs)?;
+            let side = save(&*trainer, it, &rng, &stats, &adam, last_losses, secs)?;
             on_event(TrainEvent::Stopped { iteration: it });
             return Ok(TrainOutcome {
                 iterations_done: it,
                 stopped: true,
                 seconds: secs,
-                varmap: built.varmap,
+                weights: trainer.model_weights()?,
                 last_losses,
                 checkpoint: side,
-                classes: class_names,
+                classes,
             });
         }
         let step_start = Instant::now();
-        let pairs = if cfg.switch_pairs {
-            sampler.switch_batch(&mut rng, cfg.batch)
-        } else {
-            sampler.batch(&mut rng, cfg.batch)
-        };
-        let step = step(
-            &built, set, &pairs, tasks, &weighting, &stats, &mut rng, device,
-        )?;
-        if !step.total.is_finite() {
+        let step = trainer.step(&mut rng, &stats)?;
+        let total = step.total.to_scalar::<f32>()?;
+        if !total.is_finite() {
             return Err(TrainError::NotFinite(it + 1));
         }
-        let grads = step.total_tensor.backward()?;
+        let grads = step.total.backward()?;
         adam.step(&vars, &grads)?;
         stats.update(step.losses);
         last_losses = step.losses;
@@ -202,7 +178,7 @@ pub fn train(
             total: cfg.iterations,
             losses: step.losses,
             weights: step.weights,
-            total_loss: step.total,
+            total_loss: total,
             similarity_loss: step.similarity,
             pickup_px: step.pickup_px,
             iterations_per_second: rate,
@@ -210,7 +186,7 @@ pub fn train(
         });
         if let Some(hook) = eval.as_mut() {
             if hook.every > 0 && (it.is_multiple_of(hook.every) || it == cfg.iterations) {
-                let model = crate::infer::Model::unsaved(&built.net, device);
+                let model = trainer.model(device);
                 let metrics = (hook.run)(it, &model)?;
                 on_event(TrainEvent::Eval {
                     iteration: it,
@@ -220,7 +196,7 @@ pub fn train(
         }
         if it.is_multiple_of(cfg.checkpoint_every) || it == cfg.iterations {
             let secs = seconds_before + t0.elapsed().as_secs_f64();
-            let side = save(it, &rng, &stats, &adam, last_losses, secs)?;
+            let side = save(&*trainer, it, &rng, &stats, &adam, last_losses, secs)?;
             on_event(TrainEvent::Checkpoint {
                 iteration: it,
                 file: side.display().to_string(),
@@ -232,7 +208,7 @@ pub fn train(
     let checkpoint = match last_side {
         Some(s) => s,
         // Resumed at the end already: the newest checkpoint is the result.
-        None => save(it, &rng, &stats, &adam, last_losses, seconds)?,
+        None => save(&*trainer, it, &rng, &stats, &adam, last_losses, seconds)?,
     };
     on_event(TrainEvent::Finished {
         iterations: it,
@@ -243,159 +219,11 @@ pub fn train(
         iterations_done: it,
         stopped: false,
         seconds,
-        varmap: built.varmap,
+        weights: trainer.model_weights()?,
         last_losses,
         checkpoint,
-        classes: class_names,
+        classes,
     })
-}
-
-struct Step {
-    total_tensor: Tensor,
-    total: f32,
-    losses: [Option<f32>; 4],
-    weights: [f32; 4],
-    /// The similarity loss before its weight; None when it is off.
-    similarity: Option<f32>,
-    pickup_px: f32,
-}
-
-/// Targets for a batch: [B,1,H,W] masks drawn from circles in network pixels.
-fn masks(
-    pairs: &[Pair],
-    set: &TrainSet,
-    pick: impl Fn(&Pair) -> (usize, Option<ClassId>),
-    needle_role: bool,
-    w: usize,
-    h: usize,
-    device: &Device,
-) -> Result<Tensor, TrainError> {
-    let mut data = Vec::with_capacity(pairs.len() * w * h);
-    for p in pairs {
-        let (idx, class) = pick(p);
-        let sample = if needle_role {
-            set.samples[idx].as_needle()
-        } else {
-            &set.samples[idx]
-        };
-        let m = target_mask(&sample.circles, w, h, |c| class.is_none_or(|k| k == c));
-        data.extend_from_slice(&m.data);
-    }
-    Ok(Tensor::from_vec(data, (pairs.len(), 1, h, w), device)?)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn step(
-    built: &Built,
-    set: &TrainSet,
-    pairs: &[Pair],
-    tasks: TaskSet,
-    weighting: &Weighting,
-    stats: &LossStats,
-    rng: &mut Rng,
-    device: &Device,
-) -> Result<Step, TrainError> {
-    let (w, h) = (
-        built.net.config().preset.input_width,
-        built.net.config().preset.input_height,
-    );
-    let needles: Vec<&Tensor> = pairs
-        .iter()
-        .map(|p| &set.samples[p.needle].as_needle().input)
-        .collect();
-    let needles = Tensor::cat(&needles, 0)?;
-    let haystacks: Vec<&Tensor> = pairs
-        .iter()
-        .map(|p| &set.samples[p.haystack].input)
-        .collect();
-    let haystacks = Tensor::cat(&haystacks, 0)?;
-    let vector = built.net.needle_vector(&needles, Some(rng))?;
-
-    let mut losses: [Option<Tensor>; 4] = [None, None, None, None];
-    let mut pickup_px = f32::NAN;
-    let mut similarity = None;
-    if tasks.t1 {
-        let preset = &built.net.config().preset;
-        let (pred, cosine) = built
-            .net
-            .segment_with_cosine(&haystacks, Some(&vector), Some(rng))?;
-        let target = masks(
-            pairs,
-            set,
-            |p| (p.haystack, Some(p.class)),
-            false,
-            w,
-            h,
-            device,
-        )?;
-        if let (Some(weight), Some(cos)) = (preset.similarity_loss, cosine) {
-            let l = losses::similarity_loss(&cos, &target, preset.similarity_cell())?;
-            similarity = Some((l, weight));
-        }
-        losses[0] = Some(losses::soft_iou_loss(&pred, &target)?);
-        pickup_px = mean_pickup_error(&pred, pairs, set)?;
-    }
-    if tasks.t2 {
-        let pred = built.net.segment(&haystacks, None, Some(rng))?;
-        let target = masks(pairs, set, |p| (p.haystack, None), false, w, h, device)?;
-        losses[1] = Some(losses::soft_iou_loss(&pred, &target)?);
-    }
-    if tasks.t3 {
-        let pred = built.net.segment(&needles, Some(&vector), Some(rng))?;
-        let target = masks(
-            pairs,
-            set,
-            |p| (p.needle, Some(p.class)),
-            true,
-            w,
-            h,
-            device,
-        )?;
-        losses[2] = Some(losses::soft_iou_loss(&pred, &target)?);
-    }
-    if tasks.t4 {
-        let classes: Vec<u32> = pairs.iter().map(|p| p.class.0).collect();
-        losses[3] = Some(losses::vector_spread_loss(&vector, &classes)?);
-    }
-    let values: [Option<f32>; 4] =
-        [0, 1, 2, 3].map(|k| losses[k].as_ref().and_then(|t| t.to_scalar::<f32>().ok()));
-    let aux = matches!(weighting, Weighting::Aux).then_some(&built.aux);
-    let (mut total_tensor, weights) = weighting::combine(weighting, &losses, aux, stats)?;
-    // Added after the weighting so that the paper's four-task weighting (and the auxnet's
-    // inputs) stay as they were without it.
-    let similarity = match similarity {
-        Some((l, weight)) => {
-            total_tensor = (total_tensor + l.affine(weight as f64, 0.0)?)?;
-            Some(l.to_scalar::<f32>()?)
-        }
-        None => None,
-    };
-    let total = total_tensor.to_scalar::<f32>()?;
-    Ok(Step {
-        total_tensor,
-        total,
-        losses: values,
-        weights,
-        similarity,
-        pickup_px,
-    })
-}
-
-/// Mean distance from the map's centroid to the nearest pickup point of the needle's class
-/// in each haystack (network pixels): the logged pickup distance.
-fn mean_pickup_error(pred: &Tensor, pairs: &[Pair], set: &TrainSet) -> Result<f32, TrainError> {
-    let pts = losses::pickup_points(&pred.detach())?.to_vec2::<f32>()?;
-    let mut sum = 0.0;
-    for (p, xy) in pairs.iter().zip(pts) {
-        let d = set.samples[p.haystack]
-            .circles
-            .iter()
-            .filter(|c| c.class == p.class)
-            .map(|c| ((c.x - xy[0]).powi(2) + (c.y - xy[1]).powi(2)).sqrt())
-            .fold(f32::INFINITY, f32::min);
-        sum += d;
-    }
-    Ok(sum / pairs.len().max(1) as f32)
 }
 
 #[cfg(test)]
@@ -403,6 +231,7 @@ mod tests {
     use super::*;
     use crate::model::ops::{with_backend, Backend};
     use crate::model::preset::{Channels, Preset};
+    use crate::train::TrainSet;
 
     fn curve(backend: Backend) -> Vec<[Option<f32>; 4]> {
         with_backend(backend, || {
@@ -417,11 +246,22 @@ mod tests {
             let dir = tempfile::tempdir().unwrap();
             let stop = AtomicBool::new(false);
             let mut losses = Vec::new();
-            train(&cfg, &set, dir.path(), false, &stop, &dev, None, &mut |e| {
-                if let TrainEvent::Iteration { losses: l, .. } = e {
-                    losses.push(l);
-                }
-            })
+            let mut t = crate::train::methods::trainer(&cfg, Some(&set), &dev).unwrap();
+            train(
+                &cfg,
+                &mut *t,
+                None,
+                dir.path(),
+                false,
+                &stop,
+                &dev,
+                None,
+                &mut |e| {
+                    if let TrainEvent::Iteration { losses: l, .. } = e {
+                        losses.push(l);
+                    }
+                },
+            )
             .unwrap();
             losses
         })

@@ -17,8 +17,7 @@ use tokio::runtime::Handle;
 use super::{EvalHook, TrainConfig, TrainError, TrainEvent, TrainSet};
 use crate::data::Frame;
 use crate::domain::Circle;
-use crate::infer::InputSpec;
-use crate::model::preset::{Channels, Method, ModelConfig};
+use crate::model::preset::{Channels, ModelConfig};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ModelRow, NewModel, Origin, RunRow, RunStatus, Store};
 use crate::workspace::{RunLock, Workspace};
@@ -225,50 +224,22 @@ fn execute_inner(
         }
         on_event(e);
     };
-    let outcome = match (cfg.preset.method(), &set) {
-        (Method::Paper, Some(set)) => {
-            super::train(cfg, set, &run_dir, resume, stop, device, eval, &mut events)?
-        }
-        (Method::Paper, None) => {
-            return Err(TrainError::Config(
-                "the paper's method trains on labelled frames, not on a synth: stream".into(),
-            ))
-        }
-        (Method::Compare, set) => {
-            let spec = InputSpec::of_preset(&cfg.preset, cfg.channels);
-            let mut labelled;
-            let mut streamed;
-            let source: &mut dyn super::compare::EpisodeSource = match (set, &cfg.stream) {
-                (_, Some(stream)) => {
-                    let ecfg = stream.episode_config(&spec, &cfg.holdout)?;
-                    streamed = super::stream::StreamSource::new(ecfg, stream.seed, 1, spec, device);
-                    &mut streamed
-                }
-                (Some(set), None) => {
-                    let holdout = set.class_ids(&cfg.holdout)?;
-                    let skip = set.split_skip(&holdout, cfg.split_seed);
-                    labelled = super::compare::LabelledSource::new(set, &skip, &holdout)?;
-                    &mut labelled
-                }
-                (None, None) => return Err(TrainError::Data("no training data was given".into())),
-            };
-            let init = match &cfg.init_weights {
-                Some(file) if !resume => Some(init_bytes(ws, file, cfg, device)?),
-                _ => None,
-            };
-            super::compare::train(
-                cfg,
-                source,
-                init.as_deref(),
-                &run_dir,
-                resume,
-                stop,
-                device,
-                eval,
-                &mut events,
-            )?
-        }
+    let mut trainer = super::methods::trainer(cfg, set.as_ref(), device)?;
+    let init = match &cfg.init_weights {
+        Some(file) if !resume => Some(init_bytes(ws, file, cfg)?),
+        _ => None,
     };
+    let outcome = super::train(
+        cfg,
+        &mut *trainer,
+        init.as_deref(),
+        &run_dir,
+        resume,
+        stop,
+        device,
+        eval,
+        &mut events,
+    )?;
     if outcome.stopped {
         rt.block_on(store.update_run_progress(
             run.id,
@@ -279,7 +250,7 @@ fn execute_inner(
             iteration: outcome.iterations_done,
         });
     }
-    let weights = crate::model::weights::to_safetensors(&outcome.varmap)?;
+    let weights = &outcome.weights;
     let metrics = json!({
         "final_losses": outcome.last_losses,
         "iterations": outcome.iterations_done,
@@ -299,7 +270,7 @@ fn execute_inner(
         sha256: String::new(),
         created_ms: modelfile::now_ms(),
     };
-    let path = modelfile::write(&ws.models_dir(), &weights, card)?;
+    let path = modelfile::write(&ws.models_dir(), weights, card)?;
     let row = rt.block_on(register_file(ws, store, &path, &metrics, Some(run.id)))?;
     rt.block_on(store.finish_run(run.id, Some(row.id), outcome.seconds, origin))?;
     Ok(RunEnd::Model {
@@ -310,21 +281,11 @@ fn execute_inner(
     })
 }
 
-/// The weights of the model file a run starts from, checked (sha256, shapes) and of the
-/// run's own network.
-fn init_bytes(
-    ws: &Workspace,
-    file: &str,
-    cfg: &TrainConfig,
-    device: &Device,
-) -> Result<Vec<u8>, TrainError> {
-    let p = Path::new(file);
-    let path = if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        ws.path(file)?
-    };
-    let m = modelfile::load(&path, device)?;
+/// The weights of the model file a run starts from, checked (sha256) and of the run's own
+/// network (the loop's loader checks every tensor's shape).
+fn init_bytes(ws: &Workspace, file: &str, cfg: &TrainConfig) -> Result<Vec<u8>, TrainError> {
+    let path = ws.resolve(file)?;
+    let m = modelfile::load(&path)?;
     if m.card.config.preset != cfg.preset || m.card.config.channels != cfg.channels {
         return Err(TrainError::Config(format!(
             "the model {} to start from is another network (preset {}, {}) than this run's ({}, {})",
@@ -335,7 +296,7 @@ fn init_bytes(
             cfg.channels
         )));
     }
-    Ok(crate::model::weights::to_safetensors(&m.varmap)?)
+    Ok(m.weights)
 }
 
 /// Registers a model file under the home as a candidate (its card gives the rest).

@@ -103,7 +103,8 @@ impl TrainSettings {
                 ))
             })?,
         };
-        if preset.method() == Method::Compare {
+        let method = crate::infer::method::info(&preset);
+        if !method.gated {
             let paper_only = [
                 (self.needle_crop.is_some(), "--needle-crop"),
                 (self.switch_pairs, "--switch-pairs"),
@@ -116,19 +117,22 @@ impl TrainSettings {
             ];
             if let Some((_, flag)) = paper_only.iter().find(|(set, _)| *set) {
                 return Err(bad(format!(
-                    "{flag} is an option of the paper's method; the compare method has no gates, tasks or crops (use --method paper)"
+                    "{flag} is an option of the paper's method; the {} method has no gates, tasks or crops (use --method paper)",
+                    method.name
                 )));
             }
-        } else if self.stream.is_some() {
-            return Err(bad(
-                "--data synth:KINDS trains the compare method on rendered episodes; add --method compare"
-                    .into(),
-            ));
-        } else if self.init_weights.is_some() {
-            return Err(bad(
-                "--init-from fine-tunes a compare-method model; the paper's method trains from scratch"
-                    .into(),
-            ));
+        }
+        if self.stream.is_some() && !method.streams {
+            return Err(bad(format!(
+                "--data synth:KINDS trains on rendered episodes, which the {} method does not; add --method compare",
+                method.name
+            )));
+        }
+        if self.init_weights.is_some() && !method.fine_tunes {
+            return Err(bad(format!(
+                "--init-from fine-tunes a model; the {} method trains from scratch",
+                method.name
+            )));
         }
         if let Some(g) = self.gate_norm {
             preset.gate_norm = g;

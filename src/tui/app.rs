@@ -348,6 +348,8 @@ pub struct Training {
     pub per_second: f32,
     pub losses: [VecDeque<f32>; 4],
     pub last_losses: [Option<f32>; 4],
+    /// What the run's method calls its four loss slots (its `started` event).
+    pub loss_names: [String; 4],
     /// The iterations of the next run.
     pub iterations: u64,
     pub outcome: Option<Outcome>,
@@ -366,6 +368,7 @@ impl Default for Training {
             per_second: 0.0,
             losses: Default::default(),
             last_losses: [None; 4],
+            loss_names: Default::default(),
             iterations: 4000,
             outcome: None,
             last: String::new(),
@@ -1279,8 +1282,10 @@ impl App {
                     TrainEvent::Started {
                         iterations,
                         start_iteration,
+                        loss_names,
                         ..
                     } => {
+                        t.loss_names = loss_names;
                         t.running = true;
                         t.total = iterations;
                         t.iteration = start_iteration;
@@ -1416,6 +1421,19 @@ impl App {
                     o.reason = reason.clone();
                 }
                 self.warn(format!("model {model_id} rejected: {reason}"));
+                fx.push(Effect::LoadModels);
+            }
+            EngineEvent::Held { model_id, reason } => {
+                if let Some(o) = self
+                    .training
+                    .outcome
+                    .as_mut()
+                    .filter(|o| o.model_id == Some(model_id))
+                {
+                    o.promoted = Some(false);
+                    o.reason = reason.clone();
+                }
+                self.warn(format!("model {model_id} stays a candidate: {reason}"));
                 fx.push(Effect::LoadModels);
             }
             EngineEvent::RolledBack { model_id, .. } => {

@@ -676,13 +676,18 @@ fn draw_training(f: &mut Frame, app: &App, body: Rect) {
             Layout::horizontal([Constraint::Ratio(1, 2), Constraint::Ratio(1, 2)]).areas(r2);
         [a, b, c, d]
     };
-    const TASKS: [&str; 4] = ["needle in haystack", "all parts", "own image", "spread"];
     for (k, area) in cells.into_iter().enumerate() {
         let hist = &t.losses[k];
         let last = t.last_losses[k]
             .map(|v| format!("{v:.3}"))
             .unwrap_or_else(|| "–".into());
-        let title = format!(" task {} {} {last} ", k + 1, TASKS[k]);
+        // The method names its loss slots in the run's first event; a slot it leaves unnamed
+        // (or a run started before that event was seen) is numbered.
+        let name = match t.loss_names[k].as_str() {
+            "" => format!("loss {}", k + 1),
+            n => n.to_string(),
+        };
+        let title = format!(" {name} {last} ");
         let block = Block::bordered().title(title);
         let w = block.inner(area).width as usize;
         let start = hist.len().saturating_sub(w);

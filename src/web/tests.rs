@@ -18,7 +18,6 @@ use super::*;
 use crate::data::synth::{render_scene, SynthConfig};
 use crate::data::Frame;
 use crate::engine::{EngineOptions, PrototypeImage, SynthSource};
-use crate::model::net::init_weights;
 use crate::model::preset::{Channels, ModelConfig, Preset};
 use crate::modelfile::{self, ModelCard};
 use crate::store::{ImageSource, LabelState, NewImage, Origin};
@@ -30,6 +29,9 @@ fn opts() -> EngineOptions {
     EngineOptions {
         bundled_model: crate::infer::BundledModel::Off,
         default_preset: "tiny".into(),
+        // The gate's minimum evidence (20 validation queries) is off here: these tests gate
+        // on a handful of frames to test the swap, not the evidence (its own test sets it).
+        min_validation_queries: 0,
         ..Default::default()
     }
 }
@@ -69,9 +71,7 @@ async fn add_model(e: &Engine, seed: u64) -> i64 {
         preset: Preset::tiny(),
         channels: Channels::Rgb,
     };
-    let built = modelfile::build(&cfg, &Device::Cpu).unwrap();
-    init_weights(&built.varmap, seed).unwrap();
-    let bytes = crate::model::weights::to_safetensors(&built.varmap).unwrap();
+    let bytes = crate::infer::method::random_weights(&cfg, seed, &Device::Cpu).unwrap();
     let card = ModelCard {
         format: modelfile::CARD_FORMAT.into(),
         version: 1,

@@ -384,8 +384,7 @@ fn the_network_runs_through_the_trait_deterministically() {
         preset: Preset::tiny(),
         channels: Channels::Rgb,
     };
-    let built = crate::modelfile::build(&cfg, &Device::Cpu).unwrap();
-    crate::model::net::init_weights(&built.varmap, 3).unwrap();
+    let weights = crate::infer::method::random_weights(&cfg, 3, &Device::Cpu).unwrap();
     let (w, h) = (cfg.preset.input_width, cfg.preset.input_height);
     let mut rng = crate::domain::Rng::new(5);
     let (v, classes) = data();
@@ -421,7 +420,7 @@ fn the_network_runs_through_the_trait_deterministically() {
         &classes,
     )
     .unwrap();
-    let model = Model::unsaved(&built.net, &Device::Cpu);
+    let model = Model::from_weights(&cfg, &weights, &Device::Cpu).unwrap();
     let a = evaluate(
         &model,
         &scenes,

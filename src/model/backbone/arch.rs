@@ -220,7 +220,7 @@ mod tests {
                 residual: false
             }
         );
-        assert_eq!(b[2].residual, true);
+        assert!(b[2].residual);
         for (i, &k) in STAGE_OUTPUTS.iter().enumerate() {
             assert_eq!(b[k].out, STAGE_CHANNELS[i]);
         }
