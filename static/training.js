@@ -99,6 +99,7 @@ document.addEventListener("DOMContentLoaded", () => {
   es.addEventListener("judged", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " judged on " + d.validation_frames + " validation frames (candidate vs active): " + sideBySide(d)); });
   es.addEventListener("promoted", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " promoted: " + d.reason, "ok"); });
   es.addEventListener("rejected", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " rejected: " + d.reason, "error"); });
+  es.addEventListener("held", (e) => { const d = JSON.parse(e.data); outcome("model #" + d.model_id + " stays a candidate: " + d.reason + " (promote it by hand on the Models panel if you trust it)", "error"); });
   es.addEventListener("lagged", () => outcome("(some progress events were skipped)"));
   // A plant's worker trains queued runs: its progress arrives as run changes.
   es.addEventListener("job_queued", (e) => { const d = JSON.parse(e.data); outcome("run #" + d.run_id + " queued for the plant's worker (" + d.iterations + " iterations, from " + d.origin + ")"); runs(); });

@@ -584,13 +584,22 @@ fn needle_train_goes_through_the_apps_gate_and_says_what_it_decided() {
     let o = run(&["--promote", "never"]);
     let m = model_event(&o);
     assert_eq!(m["state"], "candidate", "{m}");
-    // The gate's decision agrees with the state it leaves.
+    // Over a serving model, the fixture's validation fifth is too little evidence for the
+    // default minimum (20 queries): the candidate stays one, and the decision says why.
     let o = run(&[]);
     let m = model_event(&o);
+    assert_eq!(m["state"], "candidate", "{m}");
     let d = m["decision"].as_str().unwrap();
+    assert!(d.contains("validation queries, 20 needed"), "{m}");
+    // With the minimum lowered (--gate-min-queries 0), the gate's decision agrees with the
+    // state it leaves, and names the figures it compared with their intervals.
+    let o = run(&["--gate-min-queries", "0"]);
+    let m = model_event(&o);
+    let d = m["decision"].as_str().unwrap();
+    assert!(d.contains("queries") && d.contains('['), "{m}");
     match m["state"].as_str().unwrap() {
-        "active" => assert!(d.contains("at least the active model's"), "{m}"),
-        "rejected" => assert!(d.contains("below the active model's"), "{m}"),
+        "active" => assert!(d.contains("at least the active model"), "{m}"),
+        "rejected" => assert!(d.contains("below the active model"), "{m}"),
         other => panic!("{other}: {m}"),
     }
     // The readable form prints the decision on its own line.

@@ -63,6 +63,15 @@ pub struct Cli {
         hide = true
     )]
     pub lease_seconds: u64,
+    /// The gate replaces a serving model only with a candidate judged on at least this many
+    /// validation queries; below it the candidate stays a candidate (promote it by hand).
+    #[arg(
+        long,
+        global = true,
+        env = "NEEDLE_GATE_MIN_QUERIES",
+        default_value_t = 20
+    )]
+    pub gate_min_queries: usize,
     /// More log output on stderr (also RUST_LOG).
     #[arg(long, short, global = true)]
     pub verbose: bool,
@@ -111,6 +120,8 @@ pub struct Home {
     pub store: Option<String>,
     pub shared: needle::store::SharedOptions,
     pub trainer: needle::engine::Trainer,
+    /// The gate's minimum evidence (`EngineOptions::min_validation_queries`).
+    pub gate_min_queries: usize,
 }
 
 impl Home {
@@ -145,6 +156,7 @@ impl Home {
                 ..Default::default()
             },
             trainer,
+            gate_min_queries: cli.gate_min_queries,
         })
     }
 
@@ -249,6 +261,7 @@ pub(crate) async fn open_engine(home: &Home) -> Result<needle::engine::Engine> {
             trainer: home.trainer,
             device: device()?,
             crash_point: CrashPoint::from_env(),
+            min_validation_queries: home.gate_min_queries,
             ..EngineOptions::default()
         },
     )

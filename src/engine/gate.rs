@@ -29,6 +29,37 @@ pub struct GateDecision {
     pub reason: String,
     pub candidate_score: Option<f64>,
     pub active_score: Option<f64>,
+    /// The 95 % (Wilson) intervals of the two scores.
+    pub candidate_ci95: Option<[f64; 2]>,
+    pub active_ci95: Option<[f64; 2]>,
+    /// The validation queries both were judged on.
+    pub queries: usize,
+    /// Left a candidate for too little evidence (not rejected).
+    pub held: bool,
+}
+
+impl GateDecision {
+    fn new(model_id: i64, promoted: bool, reason: String) -> Self {
+        Self {
+            model_id,
+            promoted,
+            reason,
+            candidate_score: None,
+            active_score: None,
+            candidate_ci95: None,
+            active_ci95: None,
+            queries: 0,
+            held: false,
+        }
+    }
+}
+
+/// A score with its interval and query count, as people read it: "0.812 [0.74, 0.87]".
+fn figure(score: f64, ci: Option<[f64; 2]>) -> String {
+    match ci {
+        Some([lo, hi]) => format!("{score:.3} [{lo:.2}, {hi:.2}]"),
+        None => format!("{score:.3}"),
+    }
 }
 
 /// The gate's state: who judges.
@@ -60,6 +91,9 @@ impl ValidationSet {
 #[derive(Clone, Serialize)]
 pub struct Judgement {
     pub score: f64,
+    /// The score's 95 % interval, where the judge knows it.
+    #[serde(default)]
+    pub ci95: Option<[f64; 2]>,
     pub metrics: serde_json::Value,
     /// The whole evaluation, for the report pictures (when the judge ran one).
     #[serde(skip)]
@@ -113,6 +147,7 @@ impl Judge for EvalJudge {
         let score = main.accuracy.unwrap_or(0.0);
         Ok(Judgement {
             score,
+            ci95: main.accuracy_ci95,
             metrics,
             outcome: Some(Arc::new(out)),
         })
@@ -265,12 +300,25 @@ impl Engine {
                 .reject(candidate_id, "its card lists no classes".into(), None, None)
                 .await;
         }
-        let (cand, cand_j, active_j, n, report) = self
+        // A deliberate change of method (a run trained with another preset than the one
+        // serving) is allowed, and said so.
+        let change = match &active {
+            Some(a) if a.model.config().preset.name != cand.config().preset.name => format!(
+                "a change of method: {} ({}) replaces {} ({}); ",
+                cand.config().preset.method(),
+                cand.config().preset.name,
+                a.model.config().preset.method(),
+                a.model.config().preset.name
+            ),
+            _ => String::new(),
+        };
+        let (cand, cand_j, active_j, n, queries, report) = self
             .blocking(move |e| {
                 let val = e.validation_set_blocking()?;
                 let n = val.frame_ids.len();
+                let queries = val.protocol.as_ref().map_or(0, |p| p.queries.len());
                 if val.is_empty() {
-                    return Ok((cand, None, None, n, None));
+                    return Ok((cand, None, None, n, queries, None));
                 }
                 let judge = e.inner.gate.judge.clone();
                 let c = match judge.judge(&cand, &val) {
@@ -279,6 +327,7 @@ impl Engine {
                         tracing::warn!("judging candidate {candidate_id} failed: {err}");
                         Judgement {
                             score: f64::NAN,
+                            ci95: None,
                             metrics: json!({ "error": err.to_string() }),
                             outcome: None,
                         }
@@ -308,7 +357,7 @@ impl Engine {
                         ),
                     }
                 }
-                Ok((cand, Some(c), a, n, report))
+                Ok((cand, Some(c), a, n, queries, report))
             })
             .await?;
         // The report's pictures, for the model pages of every station of a plant.
@@ -328,6 +377,7 @@ impl Engine {
             };
             m["validation"] = j.metrics.clone();
             m["validation_frames"] = json!(n);
+            m["validation_queries"] = json!(queries);
             // Where the model pages find the report and its pictures.
             if let Some(serde_json::Value::Object(r)) = &report {
                 for (k, v) in r {
@@ -343,6 +393,8 @@ impl Engine {
                 tracing::warn!("could not store the metrics of model {candidate_id}: {e}");
             }
         }
+        let cand_ci = cand_j.as_ref().and_then(|j| j.ci95);
+        let active_ci = active_j.as_ref().and_then(|j| j.ci95);
         self.emit(EngineEvent::Judged {
             model_id: candidate_id,
             candidate_score: cand_score,
@@ -353,48 +405,77 @@ impl Engine {
         });
         let margin = self.inner.opts.gate_margin;
         let has_active = self.active().is_some();
+        let decided = |promoted: bool, reason: String| GateDecision {
+            candidate_score: cand_score,
+            active_score,
+            candidate_ci95: cand_ci,
+            active_ci95: active_ci,
+            queries,
+            ..GateDecision::new(candidate_id, promoted, reason)
+        };
+        let compared = |c: f64| {
+            match active_score {
+            Some(a) => format!(
+                "validation accuracy {} against the active model's {} on {queries} queries (margin {margin})",
+                figure(c, cand_ci),
+                figure(a, active_ci)
+            ),
+            None => format!("validation accuracy {} on {queries} queries", figure(c, cand_ci)),
+        }
+        };
         let reason = match (cand_score, active_score) {
             (Some(c), _) if !c.is_finite() => {
-                return self
+                let d = self
                     .reject(
                         candidate_id,
-                        "its validation metrics could not be computed (NaN or a failed evaluation)".into(),
+                        "its validation metrics could not be computed (NaN or a failed evaluation)"
+                            .into(),
                         cand_score,
                         active_score,
                     )
-                    .await
+                    .await?;
+                return Ok(decided(false, d.reason));
+            }
+            // Too little evidence either way: neither promoted nor rejected.
+            _ if has_active && queries < self.inner.opts.min_validation_queries => {
+                let need = self.inner.opts.min_validation_queries;
+                let reason = format!(
+                    "{queries} validation queries, {need} needed to replace the serving model \
+                     (label more frames, or promote it by hand){}",
+                    cand_score.map_or(String::new(), |c| format!("; {}", compared(c)))
+                );
+                return self.hold(candidate_id, reason, origin, decided).await;
             }
             (Some(c), Some(a)) if c < a - margin => {
-                return self
+                let d = self
                     .reject(
                         candidate_id,
-                        format!(
-                            "its validation accuracy {c:.4} is below the active model's {a:.4} (margin {margin})"
-                        ),
+                        format!("{change}below the active model: {}", compared(c)),
                         cand_score,
                         active_score,
                     )
-                    .await
+                    .await?;
+                return Ok(decided(false, d.reason));
             }
-            (Some(c), Some(a)) => format!(
-                "its validation accuracy {c:.4} is at least the active model's {a:.4} (margin {margin})"
-            ),
+            (Some(c), Some(_)) => format!("{change}at least the active model: {}", compared(c)),
             (Some(c), None) if !has_active => {
-                format!("first model of this workspace (validation accuracy {c:.4})")
+                format!("first model of this workspace ({})", compared(c))
             }
             (Some(c), None) => format!(
-                "its validation accuracy is {c:.4}; the active model could not be judged on the validation split"
+                "{change}{}; the active model could not be judged on the validation split",
+                compared(c)
             ),
             (None, _) if !has_active => "first model of this workspace".into(),
             (None, _) => {
-                return self
+                let d = self
                     .reject(
                         candidate_id,
                         "there are no labelled validation frames to compare it with the active model".into(),
                         None,
                         None,
                     )
-                    .await
+                    .await?;
+                return Ok(decided(false, d.reason));
             }
         };
         self.audit(
@@ -402,7 +483,9 @@ impl Engine {
             origin,
             &format!("model:{candidate_id}"),
             json!({ "candidate_score": cand_score, "active_score": active_score,
-                    "margin": margin, "validation_frames": n }),
+                    "candidate_ci95": cand_ci, "active_ci95": active_ci,
+                    "margin": margin, "validation_frames": n, "validation_queries": queries,
+                    "method_change": !change.is_empty() }),
         )
         .await;
         let promoted = self
@@ -423,21 +506,48 @@ impl Engine {
                 json!({ "judged_against": judged_against, "active": now, "reason": reason }),
             )
             .await;
-            return Ok(GateDecision {
-                model_id: candidate_id,
-                promoted: false,
-                reason,
-                candidate_score: cand_score,
-                active_score,
-            });
+            return Ok(decided(false, reason));
         }
-        Ok(GateDecision {
+        Ok(decided(true, reason))
+    }
+
+    /// Leaves a candidate a candidate for too little evidence: the reason goes on its row
+    /// (the front ends show it), into the audit log and to the subscribers.
+    async fn hold(
+        &self,
+        candidate_id: i64,
+        reason: String,
+        origin: Origin,
+        decided: impl Fn(bool, String) -> GateDecision,
+    ) -> Result<GateDecision> {
+        let row = self.inner.store.model(candidate_id).await?;
+        let mut m = match &row.metrics {
+            serde_json::Value::Object(o) => serde_json::Value::Object(o.clone()),
+            _ => json!({}),
+        };
+        m["gate_hold"] = json!(reason);
+        if let Err(e) = self
+            .inner
+            .store
+            .set_model_metrics(candidate_id, &m.to_string())
+            .await
+        {
+            tracing::warn!("could not store the gate's hold of model {candidate_id}: {e}");
+        }
+        self.audit(
+            "gate.hold",
+            origin,
+            &format!("model:{candidate_id}"),
+            json!({ "reason": reason }),
+        )
+        .await;
+        self.emit(EngineEvent::Held {
             model_id: candidate_id,
-            promoted: true,
-            reason,
-            candidate_score: cand_score,
-            active_score,
-        })
+            reason: reason.clone(),
+        });
+        let mut d = decided(false, reason);
+        d.held = true;
+        Ok(d)
     }
 
     pub(super) async fn reject(
@@ -457,11 +567,9 @@ impl Engine {
         });
         self.prune().await;
         Ok(GateDecision {
-            model_id,
-            promoted: false,
-            reason,
             candidate_score,
             active_score,
+            ..GateDecision::new(model_id, false, reason)
         })
     }
 }

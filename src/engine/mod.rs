@@ -230,6 +230,12 @@ pub enum EngineEvent {
         model_id: i64,
         reason: String,
     },
+    /// The gate left a candidate a candidate: too little evidence to replace the serving
+    /// model (the operator may promote it by hand).
+    Held {
+        model_id: i64,
+        reason: String,
+    },
     RolledBack {
         model_id: i64,
         previous: Option<i64>,
@@ -338,6 +344,11 @@ pub struct EngineOptions {
     pub validation_seed: u64,
     /// At most this many (haystack, needle) pairs per evaluation.
     pub max_validation_pairs: usize,
+    /// The gate promotes a candidate over a serving model only on at least this many
+    /// validation queries; below it the candidate stays a candidate, with the reason (an
+    /// operator can still promote it by hand). A model replaces nothing without it only
+    /// when nothing serves.
+    pub min_validation_queries: usize,
     /// Belief above this is part of an instance.
     pub threshold: f32,
     /// The preset a training job uses when none is given and no model is active.
@@ -362,6 +373,7 @@ impl Default for EngineOptions {
             gate_margin: 0.01,
             validation_seed: 1,
             max_validation_pairs: 64,
+            min_validation_queries: 20,
             threshold: 0.5,
             default_preset: "cpu".into(),
             follow_every: Some(std::time::Duration::from_millis(500)),

@@ -122,6 +122,7 @@ impl Judge for ByModel {
             .expect("a score for every judged model");
         Ok(Judgement {
             score,
+            ci95: None,
             metrics: serde_json::json!({ "score": score }),
             outcome: None,
         })
@@ -162,7 +163,7 @@ async fn the_gate_promotes_a_better_candidate_over_a_worse_active_model() {
         (Some(0.75), Some(0.25))
     );
     assert!(
-        d.reason.contains("at least the active model's"),
+        d.reason.contains("at least the active model"),
         "{}",
         d.reason
     );

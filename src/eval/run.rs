@@ -406,6 +406,7 @@ impl EvalReport {
         let m = self.main();
         serde_json::json!({
             "accuracy": m.and_then(|g| g.accuracy),
+            "accuracy_ci95": m.and_then(|g| g.accuracy_ci95),
             "accuracy_code": m.and_then(|g| g.accuracy_code),
             "iou": m.and_then(|g| g.soft_iou),
             "hard_iou": m.and_then(|g| g.hard_iou),
