@@ -35,11 +35,17 @@ fn main() -> ExitCode {
     // A command that owns the terminal logs to a file, so that no line tears its screen.
     let log_file = cli::log_file(&cli).and_then(|p| {
         std::fs::create_dir_all(p.parent()?).ok()?;
-        std::fs::OpenOptions::new()
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+        // Private like every file of the home (the log names frames, classes and errors);
+        // a log an older version left 0644 is made private too.
+        let f = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
+            .mode(0o600)
             .open(p)
-            .ok()
+            .ok()?;
+        let _ = f.set_permissions(std::fs::Permissions::from_mode(0o600));
+        Some(f)
     });
     let _ = match log_file {
         Some(f) => tracing_subscriber::fmt()
