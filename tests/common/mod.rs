@@ -1,6 +1,8 @@
 //! Helpers for the integration tests: they drive the real `needle` binary in a temp dir.
 #![allow(dead_code)]
 
+pub mod pty;
+
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
@@ -81,4 +83,46 @@ pub fn http(addr: &str, head: &str) -> (u16, String) {
         .unwrap_or("")
         .to_string();
     (code, body)
+}
+
+/// One HTTP/1.1 request with a JSON body; returns the status code and the JSON answer
+/// (`Null` when the body is not JSON).
+pub fn request(
+    addr: &str,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+) -> (u16, serde_json::Value) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(std::time::Duration::from_secs(120)))
+        .unwrap();
+    let body = body.unwrap_or("");
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\
+         Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).unwrap();
+    let out = String::from_utf8_lossy(&out).into_owned();
+    let code = out[9..12].parse().unwrap();
+    let text = out.split_once("\r\n\r\n").map(|x| x.1).unwrap_or("");
+    (
+        code,
+        serde_json::from_str(text).unwrap_or(serde_json::Value::Null),
+    )
+}
+
+/// Polls `f` every 50 ms until it gives a value; fails the test after `limit`.
+pub fn wait_for<T>(what: &str, limit: std::time::Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
 }
