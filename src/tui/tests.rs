@@ -1186,6 +1186,19 @@ fn training_screen_shows_the_gauge_sparklines_and_outcome() {
         resumed: false,
         origin: Origin::Tui,
     })));
+    // The run names its loss slots (the compare method's terms here).
+    a.update(Action::Msg(Msg::Engine(EngineEvent::Training {
+        run_id: 8,
+        progress: TrainEvent::Started {
+            preset: "compare".into(),
+            iterations: 4000,
+            start_iteration: 0,
+            pairs: 0,
+            classes: Vec::new(),
+            parameters: 1,
+            loss_names: ["match", "centre", "needle centre", "offset"].map(String::from),
+        },
+    })));
     for i in 1..=40u64 {
         a.update(Action::Msg(Msg::Engine(EngineEvent::Training {
             run_id: 8,
@@ -1215,8 +1228,8 @@ fn training_screen_shows_the_gauge_sparklines_and_outcome() {
                 "iteration 2000/4000",
                 "2.5 it/s",
                 "ETA 13m20s",
-                "task 1",
-                "task 4",
+                "match",
+                "offset",
                 "0.025",
                 "training 50%",
                 "cancel",
