@@ -105,6 +105,7 @@ pub fn info(preset: &Preset) -> MethodInfo {
     match preset.method() {
         Method::Paper => super::paper::INFO,
         Method::Compare => super::compare::INFO,
+        Method::Match => super::matching::INFO,
     }
 }
 
@@ -116,6 +117,7 @@ pub fn build(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, Box<dyn OneS
     let net: Box<dyn OneShot> = match cfg.preset.method() {
         Method::Paper => Box::new(OneShotNet::new(cfg, vb)?),
         Method::Compare => Box::new(crate::model::compare::CompareNet::new(cfg, vb)?),
+        Method::Match => Box::new(super::matching::MatchNet::new(cfg, vb)?),
     };
     Ok((varmap, net))
 }
@@ -125,7 +127,9 @@ pub fn build(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, Box<dyn OneS
 pub fn init(cfg: &ModelConfig, varmap: &VarMap, seed: u64) -> Result<(), ModelError> {
     match cfg.preset.method() {
         Method::Paper => crate::model::net::init_weights(varmap, seed),
-        Method::Compare => crate::model::compare::init_weights(varmap, seed),
+        // The match method's only variables are its candidate head's (the backbone is
+        // frozen and built in).
+        Method::Compare | Method::Match => crate::model::compare::init_weights(varmap, seed),
     }
 }
 

@@ -18,6 +18,7 @@
 //! end; train (the training loop owns the network's training passes); print.
 
 pub mod bundled;
+pub mod matching;
 pub mod compare;
 pub mod instances;
 pub mod method;

@@ -212,3 +212,72 @@ fn a_model_says_where_it_came_from() {
     m.source = Source::Bundled(None);
     assert!(m.label().starts_with("bundled"));
 }
+
+fn match_model() -> Model {
+    let cfg = ModelConfig {
+        preset: Preset::match_tiny(),
+        channels: Channels::Rgb,
+    };
+    let weights = method::random_weights(&cfg, 5, &Device::Cpu).unwrap();
+    Model::from_weights(&cfg, &weights, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn the_match_method_describes_a_needle_as_a_candidate_and_answers_in_frame_pixels() {
+    let m = match_model();
+    assert_eq!(m.method().name, "match");
+    // At 640x480 the tiny input (64x48) is a tenth: a 75 px box is the label disc's
+    // diameter at the network's resolution (2 x 3.75 px).
+    let needle = frame(3, 640, 480, false);
+    let part = CropBox {
+        x: 300,
+        y: 200,
+        width: 75,
+        height: 75,
+    };
+    let p = m.prototype(&needle, Some(&part)).unwrap();
+    assert_eq!(p.method, "match");
+    // The needle's own part, cut the same way from the same frame as a candidate there,
+    // is described identically: the three stage cosines are 1.
+    let x = m.input(&needle).unwrap();
+    let (sx, sy) = x.scale();
+    let at = (337.5 * sx, 237.5 * sy);
+    let s = m.score_points(&x, &[at], &p).unwrap().expect("match scores points");
+    assert!((s[0] - 1.0).abs() < 1e-4, "{s:?}");
+    // Elsewhere in random pixels it is less alike.
+    let far = m
+        .score_points(&x, &[(5.0 * sx, 5.0 * sy)], &p)
+        .unwrap()
+        .unwrap();
+    assert!(far[0] < s[0] - 1e-3, "{far:?} vs {s:?}");
+    // An answer keeps the contract: instances inside the frame, best first.
+    let hay = frame(4, 160, 120, false);
+    let a = m.answer(&m.input(&hay).unwrap(), &[&p], 0.0).unwrap();
+    assert_eq!(a.len(), 1);
+    for w in a[0].instances.windows(2) {
+        assert!(w[0].score >= w[1].score);
+    }
+    for i in &a[0].instances {
+        assert!(i.x >= 0.0 && i.x <= 159.0 && i.y >= 0.0 && i.y <= 119.0, "{i:?}");
+    }
+    // A prototype of another method is refused, not misread.
+    let compare = Model::from_weights(
+        &ModelConfig {
+            preset: Preset::compare_tiny(),
+            channels: Channels::Rgb,
+        },
+        &method::random_weights(
+            &ModelConfig {
+                preset: Preset::compare_tiny(),
+                channels: Channels::Rgb,
+            },
+            5,
+            &Device::Cpu,
+        )
+        .unwrap(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let cp = compare.prototype(&needle, Some(&part)).unwrap();
+    assert!(m.answer(&m.input(&hay).unwrap(), &[&cp], 0.5).is_err());
+}

@@ -170,7 +170,29 @@ pub struct Preset {
     /// both methods. Absent in every model trained before it existed: those are `paper`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub compare: Option<CompareTable>,
+    /// The match method (`needle train --method match`): when set (with [`Self::compare`]
+    /// for its candidate head), every candidate is described by the frozen pretrained
+    /// backbone (`model::backbone`) over its upscaled crop. Absent in every model trained
+    /// before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub matcher: Option<MatchTable>,
 }
+
+/// How the match method cuts and describes candidates (`infer/matching.rs`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MatchTable {
+    /// Side S of the square crop each candidate is upscaled to, pixels (a multiple of 32).
+    pub crop: usize,
+    /// At most this many candidates per frame are described (best objectness first).
+    pub candidates: usize,
+    /// The crop's square is the candidate's disc plus this share on each side.
+    pub margin: f32,
+    /// A candidate matches when σ(τ·(cos − m)) is above the threshold: the temperature τ
+    /// and the cosine m at which the score is one half, until an adapter learns them.
+    pub tau: f32,
+    pub cos_half: f32,
+}
+
 
 /// Which one-shot method a model implements.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -181,6 +203,9 @@ pub enum Method {
     /// Class-agnostic candidates from an objectness map, each compared with the needle by
     /// the cosine of pooled embeddings: the decision is made by similarity alone.
     Compare,
+    /// The compare method's candidates, each described by a frozen ImageNet backbone over
+    /// its upscaled crop (EfficientNet-Lite0's pooled stages 2, 4 and 6).
+    Match,
 }
 
 impl FromStr for Method {
@@ -189,7 +214,10 @@ impl FromStr for Method {
         match s {
             "paper" => Ok(Method::Paper),
             "compare" => Ok(Method::Compare),
-            _ => invalid(format!("unknown method '{s}', expected compare or paper")),
+            "match" => Ok(Method::Match),
+            _ => invalid(format!(
+                "unknown method '{s}', expected match, compare or paper"
+            )),
         }
     }
 }
@@ -199,6 +227,7 @@ impl fmt::Display for Method {
         f.write_str(match self {
             Method::Paper => "paper",
             Method::Compare => "compare",
+            Method::Match => "match",
         })
     }
 }
@@ -323,12 +352,15 @@ impl Preset {
             lr: 1e-5,
             batch: 6,
             compare: None,
+            matcher: None,
         }
     }
 
     /// The method this table builds.
     pub fn method(&self) -> Method {
-        if self.compare.is_some() {
+        if self.matcher.is_some() {
+            Method::Match
+        } else if self.compare.is_some() {
             Method::Compare
         } else {
             Method::Paper
@@ -361,7 +393,38 @@ impl Preset {
             lr,
             batch,
             compare: Some(table),
+            matcher: None,
         }
+    }
+
+    /// The match method (`match`): the compare preset's candidate head at 256x192, and
+    /// crops of 128x128 for the backbone, 12 candidates a frame.
+    pub fn match_cpu() -> Self {
+        let mut p = Self::compare_cpu();
+        p.name = "match".into();
+        p.matcher = Some(MatchTable {
+            crop: 128,
+            candidates: 12,
+            margin: 0.15,
+            tau: 20.0,
+            cos_half: 0.75,
+        });
+        p
+    }
+
+    /// The match method for tests (`match-tiny`): the compare-tiny head, 32x32 crops, 4
+    /// candidates.
+    pub fn match_tiny() -> Self {
+        let mut p = Self::compare_tiny();
+        p.name = "match-tiny".into();
+        p.matcher = Some(MatchTable {
+            crop: 32,
+            candidates: 4,
+            margin: 0.15,
+            tau: 20.0,
+            cos_half: 0.75,
+        });
+        p
     }
 
     /// The compare method at CPU size (`compare`): 256x192 so that the smallest parts are
@@ -440,6 +503,8 @@ impl Preset {
             (Method::Compare, "cpu") => Self::compare_cpu(),
             (Method::Compare, "tiny") => Self::compare_tiny(),
             (Method::Compare, "paper") => Self::compare_paper(),
+            (Method::Match, "cpu") => Self::match_cpu(),
+            (Method::Match, "tiny") => Self::match_tiny(),
             _ => Self::by_name(name)?,
         };
         (p.method() == method).then_some(p)
@@ -467,6 +532,8 @@ impl Preset {
             "compare",
             "compare-tiny",
             "compare-paper",
+            "match",
+            "match-tiny",
         ]
     }
 
@@ -478,6 +545,8 @@ impl Preset {
             "compare" => Some(Self::compare_cpu()),
             "compare-tiny" => Some(Self::compare_tiny()),
             "compare-paper" => Some(Self::compare_paper()),
+            "match" => Some(Self::match_cpu()),
+            "match-tiny" => Some(Self::match_tiny()),
             _ => None,
         }
     }
@@ -603,6 +672,25 @@ impl Preset {
     /// head, decoder widths equal to the skips they are added to, sane hyperparameters.
     pub fn validate(&self) -> Result<(), ModelError> {
         let p = &self.name;
+        if let Some(m) = &self.matcher {
+            if self.compare.is_none() {
+                return invalid(format!(
+                    "preset {p}: the match method needs a compare table for its candidate head"
+                ));
+            }
+            if m.crop < 32 || m.crop % 32 != 0 || m.crop > 512 {
+                return invalid(format!(
+                    "preset {p}: the match crop must be a multiple of 32 from 32 to 512, not {}",
+                    m.crop
+                ));
+            }
+            if m.candidates == 0 || m.candidates > 64 {
+                return invalid(format!("preset {p}: match candidates must be 1 to 64"));
+            }
+            if !(m.margin >= 0.0 && m.margin <= 1.0 && m.tau > 0.0 && m.cos_half.is_finite()) {
+                return invalid(format!("preset {p}: match margin, tau or cos_half out of range"));
+            }
+        }
         if let Some(t) = &self.compare {
             return self.validate_compare(t);
         }

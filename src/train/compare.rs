@@ -559,6 +559,14 @@ impl TrainStep for CompareTrainer<'_> {
     }
 
     fn model(&self, device: &Device) -> crate::infer::Model {
+        // A match run trains this head for the match network, which is what its evaluation
+        // must judge.
+        if self.net.config().preset.matcher.is_some() {
+            match crate::infer::matching::MatchNet::from_head(self.net.clone(), device) {
+                Ok(m) => return crate::infer::Model::unsaved(Box::new(m), device),
+                Err(e) => tracing::warn!("evaluating the bare candidate head: {e}"),
+            }
+        }
         crate::infer::Model::unsaved(Box::new(self.net.clone()), device)
     }
 

@@ -79,6 +79,11 @@ pub fn trainer<'a>(
         "compare" => Ok(Box::new(super::compare::CompareTrainer::new(
             cfg, &mcfg, set, device,
         )?)),
+        // The match method trains its candidate head (a compare network); its backbone
+        // is frozen.
+        "match" => Ok(Box::new(super::compare::CompareTrainer::new(
+            cfg, &mcfg, set, device,
+        )?)),
         other => Err(TrainError::Config(format!(
             "the {other} method cannot be trained here"
         ))),
