@@ -344,7 +344,9 @@ pub fn instances(
             y: s.candidate.y / sy,
             area,
             score: s.score,
-            peak: s.candidate.objectness,
+            // The highest belief of its region: the belief map paints the disc with the
+            // score (the objectness is the candidate's, not the map's).
+            peak: s.score,
         })
         .collect()
 }
