@@ -330,3 +330,81 @@ pub fn run(
         },
     })
 }
+
+/// The backbone's work `needle bench --backbone` measures: (crops, size) of 8 x 128², 1 x
+/// 128² and 8 x 96², the batches a frame's candidates make (the peer,
+/// `bench/peer_backbone.py`, runs the same).
+pub const BACKBONE_WORKS: [(usize, usize); 3] = [(8, 128), (1, 128), (8, 96)];
+
+/// One backbone forward measured on one path.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct BackboneBench {
+    /// "fast-avx2", "fast-scalar", "candle" (needle) or "pytorch" (the peer).
+    pub path: String,
+    pub batch: usize,
+    pub size: usize,
+    pub threads: usize,
+    pub runs: usize,
+    pub median_ms: f64,
+    pub min_ms: f64,
+    /// At the median.
+    pub gflops: f64,
+    pub gflop_per_forward: f64,
+}
+
+/// Times the frozen backbone's forward (up to stage 6, the built-in weights, through
+/// [`crate::model::backbone::Backbone::forward_stages`], NCHW tensors in and out) on each of
+/// [`BACKBONE_WORKS`], on each of `paths`: `runs` timed runs after two untimed ones, crops
+/// uniform in [-1, 1].
+pub fn backbone(
+    runs: usize,
+    paths: &[crate::model::backbone::Path],
+) -> Result<Vec<BackboneBench>, crate::model::ModelError> {
+    use crate::domain::Rng;
+    use crate::model::backbone::{Backbone, Path};
+    use crate::model::kernels::avx2::Isa;
+
+    let dev = candle_core::Device::Cpu;
+    let threads = candle_core::utils::get_num_threads();
+    let runs = runs.max(1);
+    let mut out = Vec::new();
+    for &path in paths {
+        let bb = Backbone::bundled_on(&dev, path)?;
+        let name = match (path, bb.isa()) {
+            (Path::Fast, Some(Isa::Avx2)) => "fast-avx2",
+            (Path::Fast, _) => "fast-scalar",
+            (Path::Candle, _) => "candle",
+        };
+        for (batch, size) in BACKBONE_WORKS {
+            let mut rng = Rng::new((batch * 1000 + size) as u64);
+            let crops: Vec<f32> = (0..batch * size * size * 3)
+                .map(|_| rng.range(-1.0, 1.0))
+                .collect();
+            let x = candle_core::Tensor::from_vec(crops, (batch, 3, size, size), &dev)?;
+            let mut v = Vec::with_capacity(runs);
+            for i in 0..runs + 2 {
+                let t = std::time::Instant::now();
+                let y = bb.forward_stages(&x)?;
+                std::hint::black_box(&y);
+                if i >= 2 {
+                    v.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            let min_ms = v.iter().copied().fold(f64::INFINITY, f64::min);
+            let median_ms = median(v);
+            let gflop = Backbone::flops(batch, size, size) / 1e9;
+            out.push(BackboneBench {
+                path: name.to_string(),
+                batch,
+                size,
+                threads,
+                runs,
+                median_ms,
+                min_ms,
+                gflops: gflop / (median_ms * 1e-3),
+                gflop_per_forward: gflop,
+            });
+        }
+    }
+    Ok(out)
+}

@@ -32,6 +32,25 @@ pub struct BenchArgs {
     /// while a training job runs (the bundled model, the synthetic camera, a throw-away home).
     #[arg(long)]
     pub live: bool,
+    /// Instead: the frozen backbone's forward (EfficientNet-Lite0 to stage 6, the built-in
+    /// weights) on 8 x 128², 1 x 128² and 8 x 96² crops, on the fast kernels and on
+    /// candle's pass.
+    #[arg(long)]
+    pub backbone: bool,
+    /// Timed forwards per work of --backbone (after two untimed ones).
+    #[arg(long, default_value_t = 15)]
+    pub runs: usize,
+    /// --backbone without candle's (slow) pass.
+    #[arg(long)]
+    pub no_candle: bool,
+    /// --backbone: also run PyTorch's peer (`bench/peer_backbone.py`, batch-norm folded,
+    /// channels-last, fp32, the same thread count) with this Python interpreter, right
+    /// after needle's runs, and print needle / PyTorch per work.
+    #[arg(long, value_name = "PYTHON")]
+    pub peer: Option<PathBuf>,
+    /// The peer script --peer runs.
+    #[arg(long, default_value = "bench/peer_backbone.py")]
+    pub peer_script: PathBuf,
     /// Seconds per phase of --live.
     #[arg(long, default_value_t = 15.0)]
     pub live_seconds: f64,
@@ -45,6 +64,9 @@ pub struct BenchArgs {
 pub(super) fn run(a: BenchArgs) -> Result<()> {
     if a.live {
         return live(a);
+    }
+    if a.backbone {
+        return backbone(a);
     }
     let channels = parse_channels(&a.channels)?;
     let dev = device()?;
@@ -106,6 +128,87 @@ pub(super) fn run(a: BenchArgs) -> Result<()> {
                 r.train_iteration_s, 1.0 / r.train_iteration_s, r.train_gflops, r.train_gflops / ceiling, r.inference_ms,
                 r.inference_gflops, r.inference_gflops / ceiling, r.frame_320x240_ms,
                 r.train_iteration_s * 4000.0 / 60.0
+            );
+        }
+    }
+    Ok(())
+}
+
+fn backbone(a: BenchArgs) -> Result<()> {
+    use needle::bench::BackboneBench;
+    use needle::model::backbone::Path;
+
+    needle::model::kernels::tune_allocator();
+    if let Some(_py) = &a.peer {
+        if !a.peer_script.is_file() {
+            return Err(BadInput(format!(
+                "--peer: no peer script at {} (run from the repository root, or give --peer-script)",
+                a.peer_script.display()
+            ))
+            .into());
+        }
+    }
+    let avx2 = needle::model::kernels::avx2::avx2_fma_detected();
+    let mut paths = vec![Path::detect()];
+    if !a.no_candle && paths[0] != Path::Candle {
+        paths.push(Path::Candle);
+    }
+    let mut rows = needle::bench::backbone(a.runs, &paths)?;
+    let threads = rows.first().map_or(1, |r| r.threads);
+    if let Some(py) = &a.peer {
+        let out = std::process::Command::new(py)
+            .arg(&a.peer_script)
+            .args(["--json", "--threads", &threads.to_string()])
+            .args(["--runs", &a.runs.to_string()])
+            .output()
+            .map_err(|e| BadInput(format!("--peer: cannot run {}: {e}", py.display())))?;
+        if !out.status.success() {
+            let err = String::from_utf8_lossy(&out.stderr);
+            return Err(BadInput(format!(
+                "--peer: {} {} failed: {}",
+                py.display(),
+                a.peer_script.display(),
+                err.lines().last().unwrap_or("(no message)")
+            ))
+            .into());
+        }
+        for line in String::from_utf8_lossy(&out.stdout).lines() {
+            if line.starts_with('{') {
+                rows.push(serde_json::from_str::<BackboneBench>(line)?);
+            }
+        }
+    }
+    if a.json {
+        for r in &rows {
+            println!("{}", serde_json::to_string(r)?);
+        }
+        return Ok(());
+    }
+    println!(
+        "frozen backbone (EfficientNet-Lite0 to stage 6, fp32, forward), {threads} threads, CPU AVX2+FMA: {}, NEEDLE_KERNELS: {}",
+        if avx2 { "yes" } else { "no" },
+        std::env::var("NEEDLE_KERNELS").unwrap_or_else(|_| "(unset)".into())
+    );
+    for r in &rows {
+        println!(
+            "  {:<12} {} x {:>3}x{:<3} {:>8.2} ms median {:>8.2} ms min  ({} runs, {:.2} GFLOP, {:.1} GFLOP/s)",
+            r.path, r.batch, r.size, r.size, r.median_ms, r.min_ms, r.runs, r.gflop_per_forward, r.gflops
+        );
+    }
+    let peer = |b: usize, s: usize| {
+        rows.iter()
+            .find(|r| r.path == "pytorch" && r.batch == b && r.size == s)
+    };
+    for r in rows.iter().filter(|r| r.path != "pytorch") {
+        if let Some(p) = peer(r.batch, r.size) {
+            println!(
+                "ratio {}/pytorch (<= 1.0: needle at least as fast; target <= 0.7) {} x {}x{}: {:.2} (min {:.2})",
+                r.path,
+                r.batch,
+                r.size,
+                r.size,
+                r.median_ms / p.median_ms,
+                r.min_ms / p.min_ms
             );
         }
     }

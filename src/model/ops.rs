@@ -33,10 +33,12 @@ thread_local! {
 /// The process default: `NEEDLE_KERNELS=candle|fast`, else `Fast` where available.
 fn default_backend() -> Backend {
     static DEFAULT: OnceLock<Backend> = OnceLock::new();
-    *DEFAULT.get_or_init(|| match std::env::var("NEEDLE_KERNELS").as_deref() {
-        Ok("candle") => Backend::Candle,
-        _ if kernels::is_available() => Backend::Fast,
-        _ => Backend::Candle,
+    *DEFAULT.get_or_init(|| {
+        if kernels::forced_off() || !kernels::is_available() {
+            Backend::Candle
+        } else {
+            Backend::Fast
+        }
     })
 }
 

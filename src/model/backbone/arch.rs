@@ -127,6 +127,25 @@ pub fn same_pad(n: usize, kernel: usize, stride: usize) -> (usize, usize, usize)
     (out, total / 2, total - total / 2)
 }
 
+/// Multiply-accumulates of one `h` x `w` crop up to stage 6 (stem, and per block its
+/// expansion, depthwise and projection), to state GFLOP/s.
+pub fn macs(h: usize, w: usize) -> u64 {
+    let (mut h, mut w) = (same_pad(h, 3, 2).0, same_pad(w, 3, 2).0);
+    let mut total = (h * w * 27 * STEM_OUT) as u64;
+    for b in blocks().iter().take(STAGE_OUTPUTS[2] + 1) {
+        let (ho, wo) = (
+            same_pad(h, b.kernel, b.stride).0,
+            same_pad(w, b.kernel, b.stride).0,
+        );
+        if b.hidden != b.input {
+            total += (h * w * b.input * b.hidden) as u64;
+        }
+        total += (ho * wo * b.hidden * (b.kernel * b.kernel + b.out)) as u64;
+        (h, w) = (ho, wo);
+    }
+    total
+}
+
 /// One convolution with its batch-norm folded in: `y = conv(x, weight) + bias`, then ReLU6
 /// when `relu6`.
 #[derive(Debug, Clone, PartialEq)]

@@ -20,6 +20,9 @@
 //!   network's small channel counts on big images im2col+GEMM is memory bound (the column
 //!   matrix is 9x the input), while this kernel reads each input vector once per 8 outputs
 //!   (measured 3.5x faster than im2col+GEMM at 8→8 on 192x256).
+//! - [`avx2`]: channels-last (NHWC) inference kernels for AVX2 + FMA with scalar paths:
+//!   the 1x1 convolution as a packed GEMM, depthwise convolutions and the stem, what the
+//!   frozen backbone (`backbone::fast`) runs on.
 //! - [`amx`]: the direct 3x3 convolution's forward pass and input gradient on Intel AMX
 //!   (bf16 products, fp32 sums), where the CPU has it.
 //! - `tiling`: the 3x3 convolution's shapes, vector positions and work chunks, which
@@ -32,6 +35,7 @@
 //! choices and the measurements behind them are in `bench/KERNELS.md`.
 
 pub mod amx;
+pub mod avx2;
 pub mod bench;
 pub mod direct;
 pub mod elementwise;
@@ -83,6 +87,14 @@ pub fn tune_allocator() {
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
+}
+
+/// Whether `NEEDLE_KERNELS=candle` switches the fast kernels off everywhere (read once): the
+/// model's ops then run candle's stock ops, the frozen backbone candle's forward pass, and
+/// the channels-last kernels ([`avx2`]) their scalar path.
+pub fn forced_off() -> bool {
+    static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *OFF.get_or_init(|| std::env::var("NEEDLE_KERNELS").as_deref() == Ok("candle"))
 }
 
 /// True when `t` can take a fast path: f32 on the CPU.
@@ -422,7 +434,7 @@ fn tensor_from(v: Vec<f32>, dims: &[usize]) -> Result<Tensor> {
 /// A raw pointer that may be shared between the threads of a parallel loop, each writing a
 /// disjoint part of the buffer it points into.
 #[derive(Clone, Copy)]
-struct SyncPtr(*mut f32);
+pub(crate) struct SyncPtr(pub(crate) *mut f32);
 // SAFETY: only used for buffers whose parts written by different threads are disjoint, and
 // which outlive the parallel loop (the pool joins all tasks before returning).
 unsafe impl Send for SyncPtr {}
@@ -431,7 +443,7 @@ unsafe impl Sync for SyncPtr {}
 
 impl SyncPtr {
     /// The pointer (a method, so closures capture the whole `Sync` wrapper).
-    fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }
@@ -440,12 +452,12 @@ impl SyncPtr {
 /// thread). The kernels run on that pool rather than on rayon's, so that one set of threads
 /// serves candle's elementwise ops and ours: with two pools on 2 cores, candle's workers
 /// spin (25k pauses, about a millisecond) after each of its ops while ours want the cores.
-fn threads() -> usize {
+pub(crate) fn threads() -> usize {
     candle_core::utils::barrier_pool().n_workers() + 1
 }
 
 /// Calls `f(i)` for every i in 0..n, in dynamically grabbed chunks on candle's pool.
-fn par_for(n: usize, f: impl Fn(usize) + Sync) {
+pub(crate) fn par_for(n: usize, f: impl Fn(usize) + Sync) {
     if n <= 1 {
         (0..n).for_each(f);
         return;
