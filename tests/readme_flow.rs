@@ -198,7 +198,7 @@ fn the_readme_flow_works_from_the_default_relative_home_and_after_the_home_moves
         &["--home", moved_s, "status", "--json"],
     ));
     assert_eq!(status["serving"]["model_id"], new_id, "{status}");
-    assert_eq!(status["serving"]["method"], "compare", "{status}");
+    assert_eq!(status["serving"]["method"], "match", "{status}");
     let o = run_in(
         other.path(),
         &[

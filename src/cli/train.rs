@@ -28,17 +28,19 @@ use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Home, Int
 pub struct TrainArgs {
     #[arg(long)]
     pub iterations: Option<u64>,
-    /// The one-shot method: compare (candidates compared with the needle by the cosine of
-    /// their embeddings) or paper (the paper's gated network). Default: the preset's.
+    /// The one-shot method: match (candidates described by a frozen ImageNet backbone; its
+    /// training trains the candidate head), compare (candidates compared by the cosine of
+    /// learned embeddings) or paper (the paper's gated network). Default: the preset's.
     #[arg(long)]
     pub method: Option<String>,
-    /// The network: a full name (compare, compare-tiny, compare-paper, cpu, tiny, paper;
-    /// cpu, tiny and paper are the paper's method), or with --method a size (cpu, tiny,
-    /// paper) of that method's table. Default: compare (the method that won the one-shot
-    /// figures, BENCHMARKS.md), or cpu with --method paper.
+    /// The network: a full name (match, match-tiny, compare, compare-tiny, compare-paper,
+    /// cpu, tiny, paper; cpu, tiny and paper are the paper's method), or with --method a
+    /// size (cpu, tiny, paper) of that method's table. Default: match (the method that won
+    /// the one-shot figures, BENCHMARKS.md), or that method's cpu size with --method.
     #[arg(long)]
     pub preset: Option<String>,
-    /// Start from this model file's weights (a compare-method model of the same preset):
+    /// Start from this model file's weights (a match- or compare-method model of the same
+    /// preset):
     /// re-training fine-tunes instead of starting from random weights.
     #[arg(long, value_name = "MODEL")]
     pub init_from: Option<PathBuf>,
@@ -209,11 +211,11 @@ fn settings(a: &TrainArgs) -> Result<TrainSettings> {
             None
         }
     };
-    // A stream trains the compare method unless told otherwise.
+    // A stream with a size for a preset (cpu, tiny, paper) trains the default method, match
+    // (its candidate head), unless told otherwise: the paper's network does not stream.
     let method = method.or_else(|| {
-        stream
-            .as_ref()
-            .map(|_| needle::model::preset::Method::Compare)
+        let sized = matches!(preset_name(a).as_str(), "cpu" | "tiny" | "paper");
+        (stream.is_some() && sized).then_some(needle::model::preset::Method::Match)
     });
     Ok(TrainSettings {
         stream,
@@ -518,13 +520,13 @@ fn dataset_dir(a: &TrainArgs) -> Option<PathBuf> {
         .map(PathBuf::from)
 }
 
-/// `--preset`, or the default: the compare method's CPU table, or the paper's with
-/// `--method paper`.
+/// `--preset`, or the default: the match method's CPU table, or a method's CPU size with
+/// `--method`.
 fn preset_name(a: &TrainArgs) -> String {
     match (&a.preset, a.method.as_deref()) {
         (Some(p), _) => p.clone(),
         (None, Some("paper")) => "cpu".into(),
         (None, Some(_)) => "cpu".into(),
-        (None, None) => "compare".into(),
+        (None, None) => "match".into(),
     }
 }

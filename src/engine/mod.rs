@@ -375,7 +375,7 @@ impl Default for EngineOptions {
             max_validation_pairs: 64,
             min_validation_queries: 20,
             threshold: 0.5,
-            default_preset: "cpu".into(),
+            default_preset: "match".into(),
             follow_every: Some(std::time::Duration::from_millis(500)),
             crash_point: CrashPoint::Never,
         }

@@ -178,6 +178,13 @@ pub struct Preset {
     pub matcher: Option<MatchTable>,
 }
 
+/// The match score's temperature and half-way cosine until an adapter learns them: set from
+/// the mean stage cosines of the bundled head's candidates on 60 episodes of *training*
+/// kinds (p00000-p03699, seed 4242): the needle's own kind at a median of 0.59, the others at
+/// 0.44; half-way between is 0.52. No evaluation set was used.
+pub const MATCH_TAU: f32 = 15.0;
+pub const MATCH_COS_HALF: f32 = 0.52;
+
 /// How the match method cuts and describes candidates (`infer/matching.rs`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MatchTable {
@@ -406,8 +413,8 @@ impl Preset {
             crop: 128,
             candidates: 12,
             margin: 0.15,
-            tau: 20.0,
-            cos_half: 0.75,
+            tau: MATCH_TAU,
+            cos_half: MATCH_COS_HALF,
         });
         p
     }
@@ -421,8 +428,8 @@ impl Preset {
             crop: 32,
             candidates: 4,
             margin: 0.15,
-            tau: 20.0,
-            cos_half: 0.75,
+            tau: MATCH_TAU,
+            cos_half: MATCH_COS_HALF,
         });
         p
     }
