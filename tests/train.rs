@@ -617,15 +617,19 @@ fn needle_train_goes_through_the_apps_gate_and_says_what_it_decided() {
     );
 
     // A home served by the bundled model, trained from a folder (no labelled frames in
-    // the store to compare on): a few tiny iterations do not replace the bundled model.
+    // the store to compare on): a few tiny iterations do not replace the bundled model. With
+    // no validation query at all it stays a candidate, and the decision says why.
     let fresh = tmp.path().join("fresh");
     let data = fixture();
     let o = needle(&fresh, &tiny_train("3", data.to_str().unwrap(), &[]));
     assert!(o.status.success(), "{}", stderr(&o));
     let m = model_event(&o);
-    assert_eq!(m["state"], "rejected", "{m}");
+    assert_eq!(m["state"], "candidate", "{m}");
     assert!(
-        m["decision"].as_str().unwrap().contains("validation"),
+        m["decision"]
+            .as_str()
+            .unwrap()
+            .contains("0 validation queries, 20 needed"),
         "{m}"
     );
     let o = needle(&fresh, &["status", "--json"]);
