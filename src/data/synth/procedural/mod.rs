@@ -2151,4 +2151,6 @@ fn block(rng: &mut Rng) -> Built {
 }
 
 #[cfg(test)]
+mod golden_tests;
+#[cfg(test)]
 mod tests;
