@@ -168,6 +168,19 @@ pub fn body_timeout() -> ApiError {
     )
 }
 
+/// A multipart body that could not be read: too large (413), or not multipart.
+pub fn multipart_error(e: axum::extract::multipart::MultipartError) -> ApiError {
+    let status = e.status();
+    if status == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::new(status, "the upload is larger than the server accepts")
+    } else {
+        ApiError::new(
+            status,
+            format!("the upload is not valid multipart data: {}", e.body_text()),
+        )
+    }
+}
+
 fn json_rejection(e: JsonRejection) -> ApiError {
     let status = e.status();
     let msg = match &e {
