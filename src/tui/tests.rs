@@ -13,7 +13,7 @@ use ratatui::Terminal;
 
 use super::app::*;
 use super::ui::{self, Graphics};
-use super::{keys, layout, Runner};
+use super::{keys, Runner};
 use crate::data::Frame;
 use crate::engine::live::LiveStats;
 use crate::engine::{
@@ -25,12 +25,12 @@ use crate::store::{
 };
 use crate::train::TrainEvent;
 
-fn frame(w: u32, h: u32) -> Arc<Frame> {
+pub(super) fn frame(w: u32, h: u32) -> Arc<Frame> {
     let rgb = RgbImage::from_fn(w, h, |x, y| Rgb([(x * 3) as u8, (y * 5) as u8, 90]));
     Arc::new(Frame { rgb, depth: None })
 }
 
-fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
+pub(super) fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
     let (mw, mh) = (32, 24);
     let mut belief = vec![0.0f32; mw * mh];
     for y in 8..14 {
@@ -72,7 +72,7 @@ fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
     }
 }
 
-fn live(seq: u64, ok: bool) -> Arc<LiveResult> {
+pub(super) fn live(seq: u64, ok: bool) -> Arc<LiveResult> {
     Arc::new(LiveResult {
         seq,
         frame_id: format!("synth-7-{seq}"),
@@ -85,7 +85,7 @@ fn live(seq: u64, ok: bool) -> Arc<LiveResult> {
     })
 }
 
-fn live_msg(seq: u64, ok: bool, at: Instant) -> Action {
+pub(super) fn live_msg(seq: u64, ok: bool, at: Instant) -> Action {
     Action::Msg(Msg::Live {
         result: live(seq, ok),
         stats: LiveStats::default(),
@@ -93,7 +93,7 @@ fn live_msg(seq: u64, ok: bool, at: Instant) -> Action {
     })
 }
 
-fn class(id: i64, name: &str) -> ClassRow {
+pub(super) fn class(id: i64, name: &str) -> ClassRow {
     ClassRow {
         id,
         name: name.into(),
@@ -102,7 +102,7 @@ fn class(id: i64, name: &str) -> ClassRow {
     }
 }
 
-fn proto(id: i64, name: &str) -> PrototypeInfo {
+pub(super) fn proto(id: i64, name: &str) -> PrototypeInfo {
     PrototypeInfo {
         class_id: id,
         class_name: name.into(),
@@ -110,7 +110,7 @@ fn proto(id: i64, name: &str) -> PrototypeInfo {
     }
 }
 
-fn image_row(id: i64, state: LabelState, confidence: Option<f64>) -> ImageRow {
+pub(super) fn image_row(id: i64, state: LabelState, confidence: Option<f64>) -> ImageRow {
     ImageRow {
         id,
         sha256: "cd".repeat(32),
@@ -128,7 +128,7 @@ fn image_row(id: i64, state: LabelState, confidence: Option<f64>) -> ImageRow {
     }
 }
 
-fn labels(image_id: i64, version: i64, circles: &[(i64, f64, f64)]) -> FrameLabels {
+pub(super) fn labels(image_id: i64, version: i64, circles: &[(i64, f64, f64)]) -> FrameLabels {
     FrameLabels {
         image_id,
         labels_version: version,
@@ -151,7 +151,7 @@ fn labels(image_id: i64, version: i64, circles: &[(i64, f64, f64)]) -> FrameLabe
     }
 }
 
-fn model(id: i64, state: ModelState) -> ModelRow {
+pub(super) fn model(id: i64, state: ModelState) -> ModelRow {
     ModelRow {
         id,
         file: format!("models/m{id}.safetensors"),
@@ -166,7 +166,7 @@ fn model(id: i64, state: ModelState) -> ModelRow {
     }
 }
 
-fn app() -> App {
+pub(super) fn app() -> App {
     let mut a = App::new(Some("http://127.0.0.1:8080".into()), (80, 24));
     a.update(Action::Msg(Msg::Classes(vec![
         class(1, "Widget"),
@@ -183,7 +183,7 @@ fn app() -> App {
 }
 
 /// An app on the labels screen editing image 10 (two circles, version 4).
-fn editing_app() -> App {
+pub(super) fn editing_app() -> App {
     let mut a = app();
     a.update(Action::Show(Screen::Labels));
     let fx = a.update(Action::Msg(Msg::Queue(vec![
@@ -199,7 +199,7 @@ fn editing_app() -> App {
     a
 }
 
-fn render(a: &App, w: u16, h: u16) -> String {
+pub(super) fn render(a: &App, w: u16, h: u16) -> String {
     let mut t = Terminal::new(TestBackend::new(w, h)).unwrap();
     t.draw(|f| ui::draw(f, a, &mut Graphics::halfblocks()))
         .unwrap();
@@ -214,601 +214,15 @@ fn render(a: &App, w: u16, h: u16) -> String {
     s
 }
 
-fn status(a: &App) -> String {
+pub(super) fn status(a: &App) -> String {
     a.status.as_ref().map(|s| s.1.clone()).unwrap_or_default()
 }
 
-fn key(code: KeyCode) -> Event {
+pub(super) fn key(code: KeyCode) -> Event {
     Event::Key(KeyEvent::new(code, KeyModifiers::NONE))
 }
 
 // ---------------------------------------------------------------- flows through update
-
-#[test]
-fn live_results_give_fps_a_tinted_picture_and_keep() {
-    let mut a = app();
-    let t0 = Instant::now();
-    for k in 0..4 {
-        a.update(live_msg(k + 1, true, t0 + Duration::from_millis(100 * k)));
-    }
-    assert!((a.live.fps - 10.0).abs() < 0.01, "{}", a.live.fps);
-    // The belief is tinted in the class colour where it is high, not elsewhere.
-    let pic = a.live.picture.clone().unwrap();
-    let orig = &a.live.result.as_ref().unwrap().frame.rgb;
-    assert_ne!(pic.get_pixel(65, 55), orig.get_pixel(65, 55));
-    assert_eq!(pic.get_pixel(2, 2), orig.get_pixel(2, 2));
-    assert_eq!(a.shown_detection().unwrap().instances.len(), 2);
-
-    let fx = a.update(Action::KeepFrame);
-    match &fx[..] {
-        [Effect::KeepFrame { segmentation, .. }] => {
-            assert_eq!(segmentation.detections[0].instances.len(), 2)
-        }
-        other => panic!("{other:?}"),
-    }
-    let fx = a.update(Action::Msg(Msg::Kept {
-        image_id: 5,
-        instances: 2,
-    }));
-    assert!(status(&a).contains("image 5"));
-    assert!(matches!(fx[..], [Effect::LoadQueue]));
-
-    // A frame without segmentation cannot be kept.
-    a.update(live_msg(9, false, t0 + Duration::from_secs(1)));
-    assert!(a.update(Action::KeepFrame).is_empty());
-    assert!(status(&a).contains("no segmentation"), "{}", status(&a));
-    assert_eq!(
-        a.live.error(),
-        Some("no class has a prototype yet: capture one first")
-    );
-}
-
-#[test]
-fn prototypes_cycle_and_missing_ones_clear_the_selection() {
-    let mut a = app();
-    a.update(live_msg(1, true, Instant::now()));
-    a.update(Action::CyclePrototype(1));
-    assert_eq!(a.selected_class, Some(2));
-    a.update(Action::CyclePrototype(1));
-    assert_eq!(a.selected_class, Some(1));
-    a.update(Action::CyclePrototype(-1));
-    assert_eq!(a.selected_class, Some(2));
-    // The detection shown falls back to the first when the selected class is not in it.
-    assert_eq!(a.shown_detection().unwrap().class_id, 1);
-    a.update(Action::Msg(Msg::Prototypes(vec![proto(1, "Widget")])));
-    assert_eq!(a.selected_class, None);
-}
-
-#[test]
-fn capture_freezes_moves_sizes_names_and_switches_the_live_view() {
-    let mut a = app();
-    // Without a frame there is nothing to freeze.
-    a.update(Action::StartCapture);
-    assert!(a.capture.is_none());
-    assert_eq!(a.screen, Screen::Live);
-
-    a.update(live_msg(1, false, Instant::now()));
-    a.update(Action::StartCapture);
-    assert_eq!(a.screen, Screen::Capture);
-    let c = a.capture.clone().unwrap();
-    assert_eq!(
-        c.crop,
-        CropBox {
-            x: 53,
-            y: 40,
-            width: 53,
-            height: 40
-        }
-    );
-    // A newer live frame does not change the frozen one.
-    a.update(live_msg(2, false, Instant::now()));
-    assert!(Arc::ptr_eq(&a.capture.as_ref().unwrap().frame, &c.frame));
-
-    a.update(Action::MoveBox {
-        dx: 1,
-        dy: 0,
-        big: false,
-    });
-    assert_eq!(a.capture.as_ref().unwrap().crop.x, 55);
-    a.update(Action::MoveBox {
-        dx: 1,
-        dy: 1,
-        big: true,
-    });
-    assert_eq!(a.capture.as_ref().unwrap().crop.x, 65);
-    assert_eq!(a.capture.as_ref().unwrap().crop.y, 50);
-    // The box stays inside the frame.
-    for _ in 0..50 {
-        a.update(Action::MoveBox {
-            dx: 1,
-            dy: 1,
-            big: true,
-        });
-    }
-    let b = a.capture.as_ref().unwrap().crop;
-    assert_eq!((b.x + b.width, b.y + b.height), (160, 120));
-    a.update(Action::ToggleBoxMode);
-    assert_eq!(a.capture.as_ref().unwrap().mode, BoxMode::Size);
-    for _ in 0..50 {
-        a.update(Action::SizeBox {
-            dw: -1,
-            dh: -1,
-            big: true,
-        });
-    }
-    let b = a.capture.as_ref().unwrap().crop;
-    assert_eq!((b.width, b.height), (4, 4));
-    a.update(Action::SizeBox {
-        dw: 1,
-        dh: 1,
-        big: false,
-    });
-    assert_eq!(a.capture.as_ref().unwrap().crop.width, 6);
-
-    // Enter names the box; an empty name is refused.
-    assert!(a.update(Action::Submit).is_empty());
-    assert_eq!(a.capture.as_ref().unwrap().naming.as_deref(), Some(""));
-    assert!(a.update(Action::Submit).is_empty());
-    assert!(status(&a).contains("must not be empty"));
-    for ch in "Gear x".chars() {
-        a.update(Action::TypeChar(ch));
-    }
-    a.update(Action::Backspace);
-    a.update(Action::Backspace);
-    a.update(Action::TypeChar('\u{7}')); // control characters are not typed
-                                         // Arrows do nothing while naming.
-    a.update(Action::MoveBox {
-        dx: -1,
-        dy: 0,
-        big: false,
-    });
-    assert_eq!(a.capture.as_ref().unwrap().crop, {
-        let mut b = b;
-        b.width = 6;
-        b.height = 6;
-        b
-    });
-    let fx = a.update(Action::Submit);
-    let crop = match &fx[..] {
-        [Effect::Capture { name, crop, .. }] => {
-            assert_eq!(name, "Gear");
-            *crop
-        }
-        other => panic!("{other:?}"),
-    };
-    assert_eq!((crop.width, crop.height), (6, 6));
-    // While it saves, keys change nothing and Enter does not send it twice.
-    assert!(a.update(Action::Submit).is_empty());
-    a.update(Action::Cancel);
-    assert!(a.capture.is_some());
-
-    let fx = a.update(Action::Msg(Msg::Captured(proto(7, "Gear"))));
-    assert!(matches!(fx[..], [Effect::LoadClasses]));
-    assert_eq!(a.screen, Screen::Live);
-    assert!(a.capture.is_none());
-    assert_eq!(a.selected_class, Some(7));
-    assert!(a.prototypes.iter().any(|p| p.class_name == "Gear"));
-    assert!(status(&a).contains("captured the prototype of Gear"));
-}
-
-#[test]
-fn a_tiny_frame_keeps_the_box_inside() {
-    let mut a = app();
-    a.update(Action::Msg(Msg::Live {
-        result: Arc::new(LiveResult {
-            seq: 1,
-            frame_id: "tiny".into(),
-            frame: frame(5, 5),
-            result: Err("no model".into()),
-        }),
-        stats: LiveStats::default(),
-        at: Instant::now(),
-    }));
-    a.update(Action::StartCapture);
-    for (dw, dh) in [(-1, -1), (1, 1), (5, 5), (-9, -9)] {
-        a.update(Action::SizeBox { dw, dh, big: true });
-        a.update(Action::MoveBox {
-            dx: dw,
-            dy: dh,
-            big: true,
-        });
-        let b = a.capture.as_ref().unwrap().crop;
-        assert!(
-            b.width >= 1 && b.height >= 1 && b.x + b.width <= 5 && b.y + b.height <= 5,
-            "{b:?}"
-        );
-    }
-}
-
-#[test]
-fn capture_failures_and_escape() {
-    let mut a = app();
-    a.update(live_msg(1, true, Instant::now()));
-    a.update(Action::Show(Screen::Capture));
-    assert_eq!(a.screen, Screen::Capture);
-    a.update(Action::Submit);
-    a.update(Action::TypeChar('A'));
-    a.update(Action::Submit);
-    a.update(Action::Msg(Msg::Failed {
-        what: "capturing the prototype".into(),
-        error: "the class name must not contain control characters".into(),
-    }));
-    assert!(!a.capture.as_ref().unwrap().busy);
-    assert!(status(&a).contains("control characters"));
-    // Esc leaves naming, then the capture.
-    a.update(Action::Cancel);
-    assert!(a.capture.as_ref().unwrap().naming.is_none());
-    a.update(Action::Cancel);
-    assert!(a.capture.is_none());
-    assert_eq!(a.screen, Screen::Live);
-}
-
-#[test]
-fn labels_edit_undo_and_confirm_with_the_version_read() {
-    let mut a = editing_app();
-    let e = a.labels.current.as_ref().unwrap();
-    assert_eq!((e.image_id, e.base_version, e.selected), (10, 4, Some(0)));
-
-    a.update(Action::MoveCircle {
-        dx: 1,
-        dy: 0,
-        big: false,
-    });
-    a.update(Action::MoveCircle {
-        dx: 0,
-        dy: -1,
-        big: true,
-    });
-    let c = a.labels.current.as_ref().unwrap().circles[0];
-    assert_eq!((c.x, c.y), (42.0, 20.0));
-    a.update(Action::Undo);
-    let c = a.labels.current.as_ref().unwrap().circles[0];
-    assert_eq!((c.x, c.y), (42.0, 30.0));
-
-    a.update(Action::CycleCircle(1));
-    assert_eq!(a.labels.current.as_ref().unwrap().selected, Some(1));
-    a.update(Action::CycleClass);
-    assert_eq!(a.labels.current.as_ref().unwrap().circles[1].class_id, 1);
-    a.update(Action::SizeCircle(1));
-    assert_eq!(a.labels.current.as_ref().unwrap().circles[1].radius, 10.25);
-    a.update(Action::AddCircle);
-    let e = a.labels.current.as_ref().unwrap();
-    assert_eq!(e.circles.len(), 3);
-    assert_eq!(e.selected, Some(2));
-    assert_eq!(e.circles[2].class_id, 1);
-    a.update(Action::DeleteCircle);
-    a.update(Action::CycleCircle(-1));
-    a.update(Action::DeleteCircle);
-    let e = a.labels.current.as_ref().unwrap();
-    assert_eq!(e.circles.len(), 1);
-    assert!(e.dirty);
-
-    let fx = a.update(Action::ConfirmLabels);
-    match &fx[..] {
-        [Effect::SaveLabels {
-            image_id,
-            expected_version,
-            circles,
-            state,
-        }] => {
-            assert_eq!((*image_id, *expected_version), (10, 4));
-            assert_eq!(circles.len(), 1);
-            assert_eq!(*state, LabelState::Confirmed);
-        }
-        other => panic!("{other:?}"),
-    }
-    // No edits while it saves; no second save.
-    assert!(a.update(Action::ConfirmLabels).is_empty());
-    a.update(Action::AddCircle);
-    assert_eq!(a.labels.current.as_ref().unwrap().circles.len(), 1);
-
-    let mut saved = labels(10, 5, &[(1, 42.0, 30.0)]);
-    saved.label_state = LabelState::Confirmed;
-    let fx = a.update(Action::Msg(Msg::Saved(saved)));
-    assert!(status(&a).contains("confirmed (version 5)"));
-    assert_eq!(a.labels.queue[0].state, LabelState::Confirmed);
-    // On to the next frame.
-    assert!(matches!(fx[..], [Effect::LoadFrame(11)]), "{fx:?}");
-    assert_eq!(a.labels.pos, 1);
-}
-
-#[test]
-fn a_stale_save_is_shown_not_overwritten_and_the_edits_stay_one_undo_away() {
-    let mut a = editing_app();
-    a.update(Action::MoveCircle {
-        dx: 1,
-        dy: 0,
-        big: true,
-    });
-    a.update(Action::ConfirmLabels);
-    let theirs = labels(10, 6, &[(2, 10.0, 10.0)]);
-    a.update(Action::Msg(Msg::Conflict(theirs.clone())));
-    let e = a.labels.current.as_ref().unwrap();
-    assert_eq!(e.changed_elsewhere, Some(6));
-    assert!(e.conflict.is_some());
-    assert!(!e.saving);
-    assert!(status(&a).contains("changed elsewhere"), "{}", status(&a));
-    // Confirming again is refused until the current labels are loaded.
-    assert!(a.update(Action::ConfirmLabels).is_empty());
-    let fx = a.update(Action::Reload);
-    assert!(matches!(fx[0], Effect::LoadFrame(10)));
-    a.update(Action::Msg(Msg::FrameLoaded {
-        row: image_row(10, LabelState::Draft, Some(0.2)),
-        frame: frame(160, 120),
-        labels: theirs,
-    }));
-    let e = a.labels.current.as_ref().unwrap();
-    assert_eq!(e.base_version, 6);
-    assert_eq!(e.circles[0].x, 10.0);
-    assert!(e.conflict.is_none());
-    // u brings the operator's edit back, now based on version 6.
-    a.update(Action::Undo);
-    let e = a.labels.current.as_ref().unwrap();
-    assert_eq!(e.circles[0].x, 50.0);
-    assert_eq!(e.circles.len(), 2);
-    match &a.update(Action::ConfirmLabels)[..] {
-        [Effect::SaveLabels {
-            expected_version, ..
-        }] => assert_eq!(*expected_version, 6),
-        other => panic!("{other:?}"),
-    }
-}
-
-#[test]
-fn changes_from_the_web_reload_a_clean_frame_and_warn_on_a_dirty_one() {
-    let mut a = editing_app();
-    let ev = |v| {
-        Action::Msg(Msg::Engine(EngineEvent::LabelChanged {
-            image_id: 10,
-            labels_version: v,
-            origin: Origin::Web,
-        }))
-    };
-    // Our own version (or older) is nothing new.
-    assert!(a.update(ev(4)).is_empty());
-    let fx = a.update(ev(5));
-    assert!(matches!(fx[..], [Effect::LoadFrame(10)]));
-    assert!(status(&a).contains("changed by web"));
-
-    let mut a = editing_app();
-    a.update(Action::DeleteCircle);
-    assert!(a.update(ev(5)).is_empty());
-    assert_eq!(
-        a.labels.current.as_ref().unwrap().changed_elsewhere,
-        Some(5)
-    );
-    assert!(status(&a).contains("will be refused"));
-}
-
-#[test]
-fn leaving_a_frame_with_edits_asks_twice() {
-    let mut a = editing_app();
-    a.update(Action::DeleteCircle);
-    assert!(a.update(Action::NextFrame).is_empty());
-    assert!(status(&a).contains("unsaved edits"));
-    assert!(matches!(
-        a.update(Action::NextFrame)[..],
-        [Effect::LoadFrame(11)]
-    ));
-    // The queue's ends.
-    a.update(Action::Msg(Msg::FrameLoaded {
-        row: image_row(11, LabelState::Draft, Some(0.7)),
-        frame: frame(160, 120),
-        labels: labels(11, 2, &[]),
-    }));
-    assert_eq!(a.labels.current.as_ref().unwrap().selected, None);
-    assert!(matches!(
-        a.update(Action::NextFrame)[..],
-        [Effect::LoadQueue]
-    ));
-    assert!(status(&a).contains("last frame"));
-    assert!(matches!(
-        a.update(Action::PrevFrame)[..],
-        [Effect::LoadFrame(10)]
-    ));
-    // A late answer for another frame (11, at a newer version, with a circle) is ignored:
-    // the frame on screen is untouched and frame 10 is still awaited.
-    a.update(Action::Msg(Msg::FrameLoaded {
-        row: image_row(11, LabelState::Draft, Some(0.7)),
-        frame: frame(160, 120),
-        labels: labels(11, 5, &[(1, 30.0, 30.0)]),
-    }));
-    assert_eq!(a.labels.loading, Some(10));
-    let cur = a.labels.current.as_ref().unwrap();
-    assert_eq!((cur.image_id, cur.base_version), (11, 2));
-    assert!(cur.circles.is_empty());
-    // The awaited answer is taken.
-    a.update(Action::Msg(Msg::FrameLoaded {
-        row: image_row(10, LabelState::Draft, Some(0.7)),
-        frame: frame(160, 120),
-        labels: labels(10, 3, &[]),
-    }));
-    assert_eq!(a.labels.loading, None);
-    let cur = a.labels.current.as_ref().unwrap();
-    assert_eq!((cur.image_id, cur.base_version), (10, 3));
-}
-
-#[test]
-fn a_click_selects_the_nearest_circle() {
-    let mut a = editing_app();
-    let area = layout::labels_image_area(ratatui::layout::Rect::new(0, 0, 80, 24));
-    let (pw, ph) = super::picture::fit(area.width, area.height, 160, 120);
-    let at = super::picture::placement(area, pw, ph);
-    // The second circle, at (100, 80) in the frame.
-    let col = at.x + (100.0 * pw as f64 / 160.0) as u16;
-    let row = at.y + (80.0 * ph as f64 / 120.0 / 2.0) as u16;
-    a.update(Action::Click(col, row));
-    assert_eq!(a.labels.current.as_ref().unwrap().selected, Some(1));
-    // Outside the picture: nothing changes.
-    a.update(Action::Click(0, 0));
-    assert_eq!(a.labels.current.as_ref().unwrap().selected, Some(1));
-}
-
-#[test]
-fn training_start_progress_outcome_and_cancel() {
-    let mut a = app();
-    a.update(Action::Show(Screen::Training));
-    a.update(Action::AdjustIterations(1));
-    a.update(Action::AdjustIterations(-1));
-    assert!(matches!(
-        a.update(Action::StartTraining)[..],
-        [Effect::StartTraining { iterations: 4000 }]
-    ));
-    // Not twice.
-    assert!(a.update(Action::StartTraining).is_empty());
-    a.update(Action::Msg(Msg::Engine(EngineEvent::JobStarted {
-        run_id: 8,
-        iterations: 4000,
-        resumed: false,
-        origin: Origin::Tui,
-    })));
-    for i in 1..=3u64 {
-        a.update(Action::Msg(Msg::Engine(EngineEvent::Training {
-            run_id: 8,
-            progress: TrainEvent::Iteration {
-                iteration: i * 100,
-                total: 4000,
-                losses: [Some(1.0 / i as f32), Some(0.5), None, Some(f32::NAN)],
-                weights: [1.0; 4],
-                total_loss: 1.0,
-                similarity_loss: None,
-                pickup_px: 3.0,
-                iterations_per_second: 2.5,
-                eta_seconds: 1500.0,
-            },
-        })));
-    }
-    let t = &a.training;
-    assert!(t.running);
-    assert_eq!((t.iteration, t.total), (300, 4000));
-    assert_eq!(t.losses[0].len(), 3);
-    assert_eq!(t.losses[2].len(), 0);
-    assert_eq!(t.losses[3].len(), 0, "NaN losses are not plotted");
-
-    a.update(Action::CancelTraining);
-    assert_eq!(a.confirm, Some(Confirm::CancelTraining));
-    assert!(matches!(
-        a.update(Action::Yes)[..],
-        [Effect::CancelTraining]
-    ));
-
-    a.update(Action::Msg(Msg::Engine(EngineEvent::JobFinished {
-        run_id: 8,
-        model_id: 4,
-        seconds: 1600.0,
-    })));
-    a.update(Action::Msg(Msg::Engine(EngineEvent::Judged {
-        model_id: 4,
-        candidate_score: Some(0.61),
-        active_score: Some(0.55),
-        candidate_metrics: Some(serde_json::json!({"accuracy": 0.61, "switch": 0.7})),
-        active_metrics: Some(serde_json::json!({"accuracy": 0.55, "switch": 0.4})),
-        validation_frames: 6,
-    })));
-    let fx = a.update(Action::Msg(Msg::Engine(EngineEvent::Promoted {
-        model_id: 4,
-        previous: Some(3),
-        reason: "it scored 0.61".into(),
-        origin: Origin::Engine,
-    })));
-    assert!(matches!(fx[..], [Effect::LoadModels]));
-    let o = a.training.outcome.clone().unwrap();
-    assert_eq!(o.promoted, Some(true));
-    assert_eq!(
-        (o.candidate_score, o.active_score),
-        (Some(0.61), Some(0.55))
-    );
-    assert_eq!(o.previous, Some(3));
-    assert_eq!(a.models.active, Some(4));
-    assert!(!a.training.running);
-
-    // A rejected run.
-    a.update(Action::Msg(Msg::Engine(EngineEvent::JobStarted {
-        run_id: 9,
-        iterations: 500,
-        resumed: false,
-        origin: Origin::Web,
-    })));
-    assert!(a.training.outcome.is_none());
-    a.update(Action::Msg(Msg::Engine(EngineEvent::JobFinished {
-        run_id: 9,
-        model_id: 5,
-        seconds: 10.0,
-    })));
-    a.update(Action::Msg(Msg::Engine(EngineEvent::Rejected {
-        model_id: 5,
-        reason: "it scored 0.2, below".into(),
-    })));
-    assert_eq!(a.training.outcome.as_ref().unwrap().promoted, Some(false));
-    assert!(status(&a).contains("rejected"));
-}
-
-#[test]
-fn a_failed_start_and_a_cancel_without_a_run() {
-    let mut a = app();
-    a.update(Action::StartTraining);
-    a.update(Action::Msg(Msg::Failed {
-        what: "training".into(),
-        error: "there are no confirmed labels".into(),
-    }));
-    assert!(!a.training.starting);
-    assert!(status(&a).contains("no confirmed labels"));
-    assert!(a.update(Action::CancelTraining).is_empty());
-    assert!(a.confirm.is_none());
-    for _ in 0..300 {
-        a.update(Action::AdjustIterations(1));
-    }
-    assert_eq!(a.training.iterations, 100_000);
-}
-
-#[test]
-fn models_promote_and_roll_back_only_after_a_yes() {
-    let mut a = app();
-    a.update(Action::Show(Screen::Models));
-    a.update(Action::Msg(Msg::Models {
-        rows: vec![
-            model(3, ModelState::Candidate),
-            model(2, ModelState::Active),
-            model(1, ModelState::Retired),
-            model(0, ModelState::Rejected),
-        ],
-        active: Some(2),
-        bundled: false,
-    }));
-    // A candidate can be promoted, not rolled back to.
-    assert!(a.update(Action::Rollback).is_empty());
-    assert!(a.confirm.is_none());
-    assert!(status(&a).contains("only a retired"));
-    a.update(Action::Promote);
-    assert_eq!(a.confirm, Some(Confirm::Promote(3)));
-    // Other keys wait for the answer.
-    assert!(a.update(Action::SelectModel(1)).is_empty());
-    assert_eq!(a.models.selected, 0);
-    assert!(matches!(a.update(Action::Yes)[..], [Effect::Promote(3)]));
-
-    a.update(Action::SelectModel(1));
-    a.update(Action::Promote);
-    assert!(status(&a).contains("already active"));
-    a.update(Action::SelectModel(1));
-    a.update(Action::Rollback);
-    assert_eq!(a.confirm, Some(Confirm::Rollback(1)));
-    assert!(a.update(Action::No).is_empty());
-    assert!(a.confirm.is_none());
-    a.update(Action::SelectModel(5));
-    assert_eq!(a.models.selected, 3);
-    a.update(Action::Promote);
-    assert!(status(&a).contains("rejected"));
-    // A refresh keeps the selected model selected.
-    a.update(Action::Msg(Msg::Models {
-        rows: vec![
-            model(4, ModelState::Candidate),
-            model(0, ModelState::Rejected),
-        ],
-        active: Some(2),
-        bundled: false,
-    }));
-    assert_eq!(a.models.selected, 1);
-}
 
 #[test]
 fn quit_asks_when_something_would_be_lost() {

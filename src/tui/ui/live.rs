@@ -1,0 +1,160 @@
+//! The live screen: the frame with the selected prototype's belief, the instances found and
+//! the model that found them.
+
+use std::sync::Arc;
+
+use ratatui::layout::{Constraint, Layout, Rect};
+use ratatui::style::{Color, Style, Stylize};
+use ratatui::text::{Line, Span};
+use ratatui::widgets::{Block, List, ListItem, Paragraph};
+use ratatui::Frame;
+use ratatui_image::StatefulImage;
+
+use super::{model_label, placeholder, small, Graphics, BEST, OTHER};
+use crate::tui::app::App;
+use crate::tui::layout::image_split;
+use crate::tui::picture::{self, class_color_term, HalfBlocks};
+
+pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
+    let (img_area, side) = image_split(body);
+    let title = match &app.live.camera {
+        Some(c) => format!(" Live · {c} · {:.1} fps ", app.live.fps),
+        None => " Live ".into(),
+    };
+    let block = Block::bordered().title(title);
+    let inner = block.inner(img_area);
+    f.render_widget(block, img_area);
+    let det = app.shown_detection();
+    match &app.live.picture {
+        None => placeholder(
+            f,
+            inner,
+            if app.live.camera.is_some() {
+                "waiting for the first frame…"
+            } else {
+                "no camera: start needle tui with --camera"
+            },
+        ),
+        Some(pic) => {
+            let pts: Vec<(f64, f64)> = det
+                .map(|d| {
+                    d.instances
+                        .iter()
+                        .map(|i| (i.x as f64, i.y as f64))
+                        .collect()
+                })
+                .unwrap_or_default();
+            // (A graphics protocol draws over the cells: not under the help or a question.)
+            let picker = gfx
+                .picker
+                .as_ref()
+                .filter(|_| !app.help && app.confirm.is_none());
+            if let Some(p) = picker {
+                let key = Arc::as_ptr(pic) as usize;
+                if gfx.cached.as_ref().map(|c| c.0) != Some(key) {
+                    let mut big = (**pic).clone();
+                    let arm = (big.width() as i64 / 40).max(3);
+                    for (k, &(x, y)) in pts.iter().enumerate() {
+                        let c = if k == 0 { BEST } else { OTHER };
+                        for o in [-1.0, 0.0, 1.0] {
+                            picture::cross(&mut big, x + o, y, arm, c);
+                            picture::cross(&mut big, x, y + o, arm, c);
+                        }
+                    }
+                    gfx.cached = Some((
+                        key,
+                        p.new_resize_protocol(image::DynamicImage::ImageRgb8(big)),
+                    ));
+                }
+                if let Some((_, proto)) = gfx.cached.as_mut() {
+                    f.render_stateful_widget(StatefulImage::default(), inner, proto);
+                }
+            } else if let Some((mut s, sx, sy)) = small(pic, inner) {
+                let arm = (s.width() as i64 / 30).max(1);
+                for (k, &(x, y)) in pts.iter().enumerate().rev() {
+                    let c = if k == 0 { BEST } else { OTHER };
+                    picture::cross(&mut s, x * sx, y * sy, arm, c);
+                }
+                f.render_widget(HalfBlocks(&s), inner);
+            }
+            if let Some(e) = app.live.error() {
+                f.render_widget(
+                    Line::from(format!(" {e} "))
+                        .fg(Color::Yellow)
+                        .bg(Color::Black),
+                    Rect::new(inner.x, inner.bottom().saturating_sub(1), inner.width, 1),
+                );
+            }
+        }
+    }
+    // The side panel: prototypes, then what the model found.
+    let np = app.prototypes.len().clamp(1, 6) as u16 + 2;
+    let [protos, found] =
+        Layout::vertical([Constraint::Length(np), Constraint::Min(3)]).areas(side);
+    let shown = det.map(|d| d.class_id);
+    let items: Vec<ListItem> = if app.prototypes.is_empty() {
+        vec![ListItem::new("none yet: c captures one").fg(Color::DarkGray)]
+    } else {
+        app.prototypes
+            .iter()
+            .map(|p| {
+                let mark = if Some(p.class_id) == shown {
+                    "▶ "
+                } else {
+                    "  "
+                };
+                ListItem::new(Line::from(vec![
+                    Span::raw(mark),
+                    Span::styled("■ ", class_color_term(p.class_id)),
+                    Span::raw(p.class_name.clone()),
+                ]))
+            })
+            .collect()
+    };
+    f.render_widget(
+        List::new(items).block(Block::bordered().title(" Prototypes ")),
+        protos,
+    );
+    let seg = app.live.segmentation();
+    let mut lines = Vec::new();
+    if let Some(s) = seg {
+        lines.push(Line::from(vec![
+            Span::styled(
+                model_label(s.model_id, s.model_id.is_none()),
+                Style::new().bold(),
+            ),
+            Span::raw(format!(" · {:.0} ms", s.elapsed_ms)),
+        ]));
+    }
+    match det {
+        Some(d) if d.instances.is_empty() => {
+            lines.push(Line::from(format!("{}: not found", d.class_name)).fg(Color::DarkGray))
+        }
+        Some(d) => {
+            lines.push(Line::from(format!(
+                "{}: {} found",
+                d.class_name,
+                d.instances.len()
+            )));
+            lines.push(Line::from(" #  pickup (x, y)  score").fg(Color::DarkGray));
+            for (k, i) in d.instances.iter().enumerate() {
+                let c = if k == 0 { BEST } else { OTHER };
+                lines.push(Line::from(vec![
+                    Span::styled(format!("{:>2}", k + 1), Color::Rgb(c[0], c[1], c[2])),
+                    Span::raw(format!("  ({:>4.0}, {:>4.0})  {:.2}", i.x, i.y, i.score)),
+                ]));
+            }
+        }
+        None => {}
+    }
+    if app.live.stats.frames_dropped > 0 {
+        lines.push(
+            Line::from(format!("{} frames skipped", app.live.stats.frames_dropped))
+                .fg(Color::DarkGray),
+        );
+    }
+    f.render_widget(
+        Paragraph::new(lines).block(Block::bordered().title(" Found ")),
+        found,
+    );
+}
