@@ -142,7 +142,10 @@ impl MatchNet {
             let mask = disc_cells(gw, gh, 1.0 / (1.0 + self.table.margin));
             let m = Tensor::from_vec(mask.clone(), (1, 1, gh, gw), st.device())?;
             let n: f32 = mask.iter().sum::<f32>().max(1.0);
-            let pooled = st.broadcast_mul(&m)?.sum((2, 3))?.affine(1.0 / n as f64, 0.0)?;
+            let pooled = st
+                .broadcast_mul(&m)?
+                .sum((2, 3))?
+                .affine(1.0 / n as f64, 0.0)?;
             let norm = pooled
                 .sqr()?
                 .sum_keepdim(1)?
@@ -342,7 +345,14 @@ impl OneShot for MatchNet {
     fn baselines(&self, x: &Tensor) -> Result<Vec<Map>> {
         let (b, _, h, w) = x.dims4()?;
         (0..b)
-            .map(|i| Ok(baseline(&self.top_candidates(x, i)?, self.head.radius(), w, h)))
+            .map(|i| {
+                Ok(baseline(
+                    &self.top_candidates(x, i)?,
+                    self.head.radius(),
+                    w,
+                    h,
+                ))
+            })
             .collect()
     }
 }

@@ -242,7 +242,10 @@ fn the_match_method_describes_a_needle_as_a_candidate_and_answers_in_frame_pixel
     let x = m.input(&needle).unwrap();
     let (sx, sy) = x.scale();
     let at = (337.5 * sx, 237.5 * sy);
-    let s = m.score_points(&x, &[at], &p).unwrap().expect("match scores points");
+    let s = m
+        .score_points(&x, &[at], &p)
+        .unwrap()
+        .expect("match scores points");
     assert!((s[0] - 1.0).abs() < 1e-4, "{s:?}");
     // Elsewhere in random pixels it is less alike.
     let far = m
@@ -258,7 +261,10 @@ fn the_match_method_describes_a_needle_as_a_candidate_and_answers_in_frame_pixel
         assert!(w[0].score >= w[1].score);
     }
     for i in &a[0].instances {
-        assert!(i.x >= 0.0 && i.x <= 159.0 && i.y >= 0.0 && i.y <= 119.0, "{i:?}");
+        assert!(
+            i.x >= 0.0 && i.x <= 159.0 && i.y >= 0.0 && i.y <= 119.0,
+            "{i:?}"
+        );
     }
     // A prototype of another method is refused, not misread.
     let compare = Model::from_weights(

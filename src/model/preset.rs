@@ -200,7 +200,6 @@ pub struct MatchTable {
     pub cos_half: f32,
 }
 
-
 /// Which one-shot method a model implements.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -695,7 +694,9 @@ impl Preset {
                 return invalid(format!("preset {p}: match candidates must be 1 to 64"));
             }
             if !(m.margin >= 0.0 && m.margin <= 1.0 && m.tau > 0.0 && m.cos_half.is_finite()) {
-                return invalid(format!("preset {p}: match margin, tau or cos_half out of range"));
+                return invalid(format!(
+                    "preset {p}: match margin, tau or cos_half out of range"
+                ));
             }
         }
         if let Some(t) = &self.compare {

@@ -8,6 +8,7 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod compare;
+pub mod episodes;
 pub mod events;
 pub mod methods;
 pub mod paper;
@@ -169,5 +170,32 @@ impl TrainConfig {
             ));
         }
         Ok(())
+    }
+}
+
+/// The training step of `cfg`'s method, on `set` (labelled frames), or on the stream the
+/// configuration names. A method that needs labelled frames refuses a run without them.
+pub fn trainer<'a>(
+    cfg: &TrainConfig,
+    set: Option<&'a TrainSet>,
+    device: &candle_core::Device,
+) -> Result<Box<dyn methods::TrainStep + 'a>, TrainError> {
+    let mcfg = crate::model::preset::ModelConfig {
+        preset: cfg.preset.clone(),
+        channels: cfg.channels,
+    };
+    match crate::infer::method::info(&cfg.preset).name {
+        "paper" => Ok(Box::new(paper::PaperTrainer::new(cfg, &mcfg, set, device)?)),
+        "compare" => Ok(Box::new(compare::CompareTrainer::new(
+            cfg, &mcfg, set, device,
+        )?)),
+        // The match method trains its candidate head (a compare network); its backbone
+        // is frozen.
+        "match" => Ok(Box::new(compare::CompareTrainer::new(
+            cfg, &mcfg, set, device,
+        )?)),
+        other => Err(TrainError::Config(format!(
+            "the {other} method cannot be trained here"
+        ))),
     }
 }

@@ -117,15 +117,7 @@ pub fn blocks() -> Vec<BlockSpec> {
     v
 }
 
-/// "Same" padding of one spatial axis: `(output size, padding before, padding after)`.
-/// The output is ceil(n / stride); the total padding makes the last window fit, and the
-/// extra pixel of an odd total goes after (TensorFlow's rule, which the weights were trained
-/// with: a stride-2 3x3 layer on an even size pads 0 before and 1 after).
-pub fn same_pad(n: usize, kernel: usize, stride: usize) -> (usize, usize, usize) {
-    let out = n.div_ceil(stride);
-    let total = ((out - 1) * stride + kernel).saturating_sub(n);
-    (out, total / 2, total - total / 2)
-}
+pub use crate::model::kernels::avx2::same_pad;
 
 /// Multiply-accumulates of one `h` x `w` crop up to stage 6 (stem, and per block its
 /// expansion, depthwise and projection), to state GFLOP/s.

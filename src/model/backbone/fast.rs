@@ -556,7 +556,8 @@ fn grow(v: &mut Vec<f32>, n: usize) {
 mod tests {
     use super::*;
     use crate::domain::Rng;
-    use crate::model::kernels::avx2::{avx2_fma_detected, reference};
+    use crate::model::backbone::reference;
+    use crate::model::kernels::avx2::avx2_fma_detected;
 
     fn crops(seed: u64, n: usize) -> Vec<f32> {
         let mut r = Rng::new(seed);

@@ -31,6 +31,9 @@ pub mod fast;
 pub mod weights;
 
 #[cfg(test)]
+pub(crate) mod reference;
+
+#[cfg(test)]
 mod tests;
 
 use std::sync::{Arc, OnceLock};

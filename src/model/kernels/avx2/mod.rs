@@ -21,8 +21,6 @@ pub mod pointwise;
 pub mod stem;
 
 #[cfg(test)]
-pub(crate) mod reference;
-#[cfg(test)]
 mod tests;
 
 /// The instruction set the kernels run with.
@@ -65,4 +63,14 @@ pub fn avx2_fma_detected() -> bool {
     {
         false
     }
+}
+
+/// "Same" padding of one spatial axis: `(output size, padding before, padding after)`.
+/// The output is ceil(n / stride); the total padding makes the last window fit, and the
+/// extra pixel of an odd total goes after (TensorFlow's rule, which the weights were trained
+/// with: a stride-2 3x3 layer on an even size pads 0 before and 1 after).
+pub fn same_pad(n: usize, kernel: usize, stride: usize) -> (usize, usize, usize) {
+    let out = n.div_ceil(stride);
+    let total = ((out - 1) * stride + kernel).saturating_sub(n);
+    (out, total / 2, total - total / 2)
 }

@@ -5,8 +5,8 @@
 //! rows are small (a 64-pixel output row: 7 KB) and stay in L1 for the product.
 
 use super::pointwise::Pointwise;
+use super::same_pad;
 use super::Isa;
-use crate::model::backbone::arch::same_pad;
 
 /// A dense convolution of few input channels, its weights packed as a product over patches.
 #[derive(Debug, Clone)]

@@ -7,10 +7,10 @@
 use super::depthwise::Depthwise;
 use super::pointwise::Pointwise;
 use super::reference;
+use super::same_pad;
 use super::stem::Stem;
 use super::{avx2_fma_detected, Isa};
 use crate::domain::Rng;
-use crate::model::backbone::arch::same_pad;
 
 const TOL: f32 = 2e-5;
 
@@ -68,8 +68,17 @@ fn pointwise_matches_plain_loops() {
                 let w = rand(&mut rng, n * k, 3.0 / (k as f32).sqrt());
                 let b = rand(&mut rng, n, 1.0);
                 let r = rand(&mut rng, m * n, 1.0);
-                let (mut want, _) =
-                    reference::conv(&x, (1, m, 1, k), &w, &b, n, 1, 1, false, relu6);
+                let (mut want, _) = crate::model::backbone::reference::conv(
+                    &x,
+                    (1, m, 1, k),
+                    &w,
+                    &b,
+                    n,
+                    1,
+                    1,
+                    false,
+                    relu6,
+                );
                 if relu6 && k >= 16 {
                     assert_clamps("pointwise", &want);
                 }
@@ -154,8 +163,17 @@ fn depthwise_matches_plain_loops() {
                     let x = rand(&mut rng, b * h * w * c, 3.0);
                     let wt = rand(&mut rng, c * k * k, 1.0);
                     let bias = rand(&mut rng, c, 1.0);
-                    let (want, _) =
-                        reference::conv(&x, (b, h, w, c), &wt, &bias, c, k, s, true, relu6);
+                    let (want, _) = crate::model::backbone::reference::conv(
+                        &x,
+                        (b, h, w, c),
+                        &wt,
+                        &bias,
+                        c,
+                        k,
+                        s,
+                        true,
+                        relu6,
+                    );
                     if relu6 && h * w >= 30 {
                         assert_clamps("depthwise", &want);
                     }
@@ -189,7 +207,17 @@ fn stem_matches_plain_loops() {
             let x = rand(&mut rng, h * w * cin, 1.0);
             let wt = rand(&mut rng, n * cin * k * k, 1.5);
             let bias = rand(&mut rng, n, 1.0);
-            let (want, _) = reference::conv(&x, (1, h, w, cin), &wt, &bias, n, k, s, false, relu6);
+            let (want, _) = crate::model::backbone::reference::conv(
+                &x,
+                (1, h, w, cin),
+                &wt,
+                &bias,
+                n,
+                k,
+                s,
+                false,
+                relu6,
+            );
             if relu6 && h * w >= 64 {
                 assert_clamps("stem", &want);
             }

@@ -2,7 +2,7 @@
 //! with TF "same" padding (dense or depthwise), summed in f64, and the whole backbone built
 //! from it. Written for obviousness, not speed; shares no code with the kernels.
 
-use crate::model::backbone::arch::{same_pad, FoldedBackbone, FoldedConv, STAGE_OUTPUTS};
+use super::arch::{same_pad, FoldedBackbone, FoldedConv, STAGE_OUTPUTS};
 
 /// `x` `[b][h][w][cin]` → `[b][ho][wo][cout]`, `weight` OIHW (`[cout][1][k][k]` when
 /// depthwise), then ReLU6 when `relu6`.
