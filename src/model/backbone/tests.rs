@@ -396,3 +396,22 @@ fn needle_kernels_candle_forces_the_candle_pass() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// `bench/backbone.sh`'s needle half: the backbone's forward on each work of
+/// [`crate::bench::BACKBONE_WORKS`], one JSON line per path (`BACKBONE {...}`).
+/// `NEEDLE_BENCH_RUNS` timed runs (default 15); `NEEDLE_BENCH_CANDLE=0` skips candle's pass.
+#[test]
+#[ignore = "a benchmark: bench/backbone.sh runs it"]
+fn bench_backbone() {
+    let runs = std::env::var("NEEDLE_BENCH_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(15);
+    let mut paths = vec![Path::detect()];
+    if paths[0] != Path::Candle && std::env::var("NEEDLE_BENCH_CANDLE").as_deref() != Ok("0") {
+        paths.push(Path::Candle);
+    }
+    for r in crate::bench::backbone(runs, &paths).unwrap() {
+        println!("BACKBONE {}", serde_json::to_string(&r).unwrap());
+    }
+}
