@@ -250,11 +250,11 @@ fn a_damaged_or_wrong_file_is_a_clear_error() {
         .iter()
         .position(|t| t.0 == "_blocks.3._depthwise_conv.weight")
         .unwrap();
-    reshaped[i].2 = vec![144, 1, 9, 1];
+    reshaped[i].2 = vec![144, 1, 25, 1];
     let (bytes, sha) = serialize(&reshaped);
     let e = err(&bytes, &sha);
     assert!(
-        e.contains("_blocks.3._depthwise_conv.weight has shape [144, 1, 9, 1]"),
+        e.contains("_blocks.3._depthwise_conv.weight has shape [144, 1, 25, 1]"),
         "{e}"
     );
 
