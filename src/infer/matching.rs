@@ -376,7 +376,7 @@ fn planes01(x: &Tensor) -> Result<Vec<f32>> {
 pub fn crop_square(rgb: &[f32], w: usize, h: usize, at: &CropAt, s: usize) -> Vec<f32> {
     let n = w * h;
     let mut out = vec![2.0 * GREY - 1.0; 3 * s * s];
-    if n == 0 || rgb.len() < 3 * n || !(at.half > 0.0) {
+    if n == 0 || rgb.len() < 3 * n || at.half.is_nan() || at.half <= 0.0 {
         return out;
     }
     let step = 2.0 * at.half / s as f32;

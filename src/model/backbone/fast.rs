@@ -294,6 +294,7 @@ impl FastBackbone {
         // Whole crops, one task each, through every block.
         kernels::par_for(whole, |b| {
             let mut sc = self.take_scratch();
+            #[allow(clippy::needless_range_loop)]
             for i in 0..self.blocks.len() {
                 // SAFETY: task b writes only crop b's slice of each block's output buffer and
                 // reads crop b's slice of its input, written by this same task before.

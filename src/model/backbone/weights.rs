@@ -142,7 +142,7 @@ impl File<'_, '_> {
         let beta = self.f32s(&format!("{bn}.bias"), &[out_ch])?;
         let mean = self.f32s(&format!("{bn}.running_mean"), &[out_ch])?;
         let var = self.f32s(&format!("{bn}.running_var"), &[out_ch])?;
-        if let Some(v) = var.iter().find(|v| !(**v >= 0.0)) {
+        if let Some(v) = var.iter().find(|v| v.is_nan() || **v < 0.0) {
             return invalid(format!(
                 "{}: {bn}.running_var holds {v}, not a variance",
                 self.name

@@ -242,6 +242,7 @@ impl App {
     }
 
     /// Frames kept and labels changed anywhere.
+    #[allow(clippy::collapsible_match)]
     pub(super) fn labels_event(&mut self, e: EngineEvent, fx: &mut Vec<Effect>) {
         match e {
             EngineEvent::FrameKept { .. } => {

@@ -130,6 +130,7 @@ impl App {
     }
 
     /// The run's progress and end, and how the gate judged its model.
+    #[allow(clippy::collapsible_match)]
     pub(super) fn training_event(&mut self, e: EngineEvent, fx: &mut Vec<Effect>) {
         match e {
             EngineEvent::Training { run_id, progress } => {

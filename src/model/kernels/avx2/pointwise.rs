@@ -345,6 +345,7 @@ mod simd {
                 w = w.add(8 * NV);
             }
             let (zero, six) = (_mm256_setzero_ps(), _mm256_set1_ps(6.0));
+            #[allow(clippy::needless_range_loop)]
             for r in 0..R {
                 for v in 0..NV {
                     let mut y = acc[r][v];

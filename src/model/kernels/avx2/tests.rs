@@ -6,7 +6,6 @@
 
 use super::depthwise::Depthwise;
 use super::pointwise::Pointwise;
-use crate::model::backbone::reference;
 use super::same_pad;
 use super::stem::Stem;
 use super::{avx2_fma_detected, Isa};
