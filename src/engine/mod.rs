@@ -44,6 +44,7 @@ pub mod livebench;
 mod prototypes;
 mod registry;
 mod segment;
+pub mod serving;
 pub mod source;
 pub mod worker;
 
@@ -250,6 +251,14 @@ pub enum EngineEvent {
     /// Another process changed the classes' prototypes; this one read them again.
     PrototypesReloaded {
         classes: usize,
+    },
+    /// The operator set (None: cleared) a class's confidence threshold; `effective` is the
+    /// one used now.
+    ThresholdChanged {
+        class_id: i64,
+        threshold: Option<f32>,
+        effective: f32,
+        origin: Origin,
     },
     Pruned {
         model_id: i64,

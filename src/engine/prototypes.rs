@@ -107,9 +107,21 @@ pub enum PrototypeImage {
 pub(super) struct Prototypes {
     table: ArcSwap<HashMap<i64, Arc<Prototype>>>,
     write: tokio::sync::Mutex<()>,
-    /// The store's (class, prototype image) pairs the table was made from, those that did
-    /// not load included: what "the store changed them" is compared with.
-    seen: std::sync::Mutex<Vec<(i64, i64)>>,
+    /// The store's (class, prototype image, threshold) of the classes the table was made
+    /// from, those that did not load included: what "the store changed them" is compared
+    /// with.
+    seen: std::sync::Mutex<Vec<Seen>>,
+    /// The operator's confidence threshold of each class that has one.
+    thresholds: ArcSwap<HashMap<i64, f32>>,
+}
+
+/// A class as the prototypes' table saw it: id, prototype image, threshold (as bits, so
+/// that it compares exactly).
+type Seen = (i64, i64, Option<u32>);
+
+fn seen_of(c: &crate::store::ClassRow) -> Option<Seen> {
+    c.prototype_image_id
+        .map(|i| (c.id, i, c.threshold.map(|t| (t as f32).to_bits())))
 }
 
 impl Prototypes {
@@ -118,19 +130,38 @@ impl Prototypes {
             table: ArcSwap::from_pointee(HashMap::new()),
             write: tokio::sync::Mutex::new(()),
             seen: std::sync::Mutex::new(Vec::new()),
+            thresholds: ArcSwap::from_pointee(HashMap::new()),
         }
     }
 
-    fn set_seen(&self, mut pairs: Vec<(i64, i64)>) {
-        pairs.sort_unstable();
-        *self.seen.lock().unwrap_or_else(|p| p.into_inner()) = pairs;
+    fn set_seen(&self, classes: &[crate::store::ClassRow]) {
+        let mut seen: Vec<Seen> = classes.iter().filter_map(seen_of).collect();
+        seen.sort_unstable();
+        *self.seen.lock().unwrap_or_else(|p| p.into_inner()) = seen;
+        self.thresholds.store(Arc::new(
+            classes
+                .iter()
+                .filter_map(|c| c.threshold.map(|t| (c.id, t as f32)))
+                .collect(),
+        ));
     }
 
-    fn note_seen(&self, class_id: i64, image_id: i64) {
+    fn note_seen(&self, class: &crate::store::ClassRow) {
         let mut s = self.seen.lock().unwrap_or_else(|p| p.into_inner());
-        s.retain(|(c, _)| *c != class_id);
-        s.push((class_id, image_id));
+        s.retain(|(c, _, _)| *c != class.id);
+        s.extend(seen_of(class));
         s.sort_unstable();
+        let mut t: HashMap<i64, f32> = (**self.thresholds.load()).clone();
+        match class.threshold {
+            Some(v) => t.insert(class.id, v as f32),
+            None => t.remove(&class.id),
+        };
+        self.thresholds.store(Arc::new(t));
+    }
+
+    /// The class's own confidence threshold, when the operator set one.
+    pub(super) fn threshold(&self, class_id: i64) -> Option<f32> {
+        self.thresholds.load().get(&class_id).copied()
     }
 
     /// The table now (one atomic load).
@@ -192,13 +223,13 @@ impl Engine {
     /// Whether the store's prototypes are the ones in the table (same classes, same
     /// images): false after another process captured one.
     pub(super) async fn prototypes_current(&self) -> Result<bool> {
-        let mut with: Vec<(i64, i64)> = self
+        let mut with: Vec<Seen> = self
             .inner
             .store
             .classes()
             .await?
             .iter()
-            .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
+            .filter_map(seen_of)
             .collect();
         with.sort_unstable();
         let seen = self
@@ -217,12 +248,7 @@ impl Engine {
         let mut table = HashMap::new();
         let size = self.keep_size();
         let classes = self.inner.store.classes().await?;
-        self.inner.prototypes.set_seen(
-            classes
-                .iter()
-                .filter_map(|c| c.prototype_image_id.map(|i| (c.id, i)))
-                .collect(),
-        );
+        self.inner.prototypes.set_seen(&classes);
         for class in classes {
             let Some(image_id) = class.prototype_image_id else {
                 continue;
@@ -445,7 +471,10 @@ impl Engine {
                 }),
             );
             self.inner.prototypes.table.store(Arc::new(table));
-            self.inner.prototypes.note_seen(class.id, row.id);
+            self.inner.prototypes.note_seen(&crate::store::ClassRow {
+                prototype_image_id: Some(row.id),
+                ..class.clone()
+            });
         }
         self.emit(EngineEvent::PrototypeCaptured {
             class_id: class.id,
@@ -458,6 +487,40 @@ impl Engine {
             class_name: class.name,
             image_id: row.id,
         })
+    }
+
+    /// Sets (None: clears) a class's confidence threshold: kept in the home's store, used
+    /// from the next frame on by the live view, `/api/segment` and kept frames' drafts.
+    pub async fn set_threshold(
+        &self,
+        class_id: i64,
+        threshold: Option<f32>,
+        origin: Origin,
+    ) -> Result<crate::store::ClassRow> {
+        let row = self
+            .inner
+            .store
+            .set_class_threshold(class_id, threshold.map(f64::from), origin)
+            .await?;
+        {
+            let _w = self.inner.prototypes.write.lock().await;
+            self.inner.prototypes.note_seen(&row);
+        }
+        self.emit(EngineEvent::ThresholdChanged {
+            class_id,
+            threshold: row.threshold.map(|t| t as f32),
+            effective: self.threshold_of(class_id),
+            origin,
+        });
+        Ok(row)
+    }
+
+    /// The confidence threshold a class's instances must pass: its own, else the engine's.
+    pub fn threshold_of(&self, class_id: i64) -> f32 {
+        self.inner
+            .prototypes
+            .threshold(class_id)
+            .unwrap_or(self.inner.opts.threshold)
     }
 }
 

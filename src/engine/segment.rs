@@ -48,9 +48,20 @@ impl Engine {
     /// one) on the model active when the call starts. Blocking CPU work: call it from a
     /// thread of your own, or use [`Engine::segment_async`] from async code.
     pub fn segment(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
+        self.segment_at(frame, class_ids, None)
+    }
+
+    /// [`Engine::segment`] with one confidence threshold for every class (a request's own),
+    /// instead of each class's ([`Engine::threshold_of`]).
+    pub fn segment_at(
+        &self,
+        frame: &Frame,
+        class_ids: &[i64],
+        threshold: Option<f32>,
+    ) -> Result<Segmentation> {
         // A panic inside the tensor code must not take a front end's thread down with it.
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            self.segment_inner(frame, class_ids)
+            self.segment_inner(frame, class_ids, threshold)
         }))
         .unwrap_or_else(|_| {
             Err(EngineError::Model(
@@ -59,7 +70,12 @@ impl Engine {
         })
     }
 
-    fn segment_inner(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
+    fn segment_inner(
+        &self,
+        frame: &Frame,
+        class_ids: &[i64],
+        threshold: Option<f32>,
+    ) -> Result<Segmentation> {
         let t0 = Instant::now();
         // One load per request: a swap meanwhile does not change what this call uses.
         let handle = self.active().ok_or(EngineError::NoModel)?;
@@ -73,15 +89,32 @@ impl Engine {
             .iter()
             .map(|p| handle.prototype(p, || Ok(self.inner.ws.read_frame(&p.row, true)?)))
             .collect::<Result<Vec<_>>>()?;
-        let refs: Vec<&crate::infer::Prototype> = protos.iter().collect();
-        // All prototypes in one call: a method whose candidates do not depend on the needle
-        // (compare) passes the frame through the network once for all of them.
-        let answers = handle
-            .model
-            .answer(&input, &refs, self.inner.opts.threshold)?;
-        if answers.len() != chosen.len() {
-            return Err(EngineError::Model("the model gave no answer".into()));
+        // The prototypes of one threshold in one call: a method whose candidates do not
+        // depend on the needle (compare, match) passes the frame through its network once
+        // for all of them. Classes with thresholds of their own make a call each.
+        let wanted: Vec<f32> = chosen
+            .iter()
+            .map(|p| threshold.unwrap_or_else(|| self.threshold_of(p.class_id)))
+            .collect();
+        let mut answers: Vec<Option<crate::infer::Answer>> = vec![None; chosen.len()];
+        let mut levels: Vec<f32> = wanted.clone();
+        levels.sort_by(f32::total_cmp);
+        levels.dedup();
+        for t in levels {
+            let at: Vec<usize> = (0..chosen.len()).filter(|&i| wanted[i] == t).collect();
+            let refs: Vec<&crate::infer::Prototype> = at.iter().map(|&i| &protos[i]).collect();
+            let got = handle.model.answer(&input, &refs, t)?;
+            if got.len() != at.len() {
+                return Err(EngineError::Model("the model gave no answer".into()));
+            }
+            for (i, a) in at.into_iter().zip(got) {
+                answers[i] = Some(a);
+            }
         }
+        let answers: Vec<crate::infer::Answer> = answers
+            .into_iter()
+            .map(|a| a.ok_or_else(|| EngineError::Model("the model gave no answer".into())))
+            .collect::<Result<_>>()?;
         let detections = chosen
             .iter()
             .zip(answers)
@@ -109,6 +142,36 @@ impl Engine {
         })
     }
 
+    /// The parts the active model proposes in a frame whatever their class (its candidates,
+    /// frame pixels, most confident first): where the capture box of a new part snaps to.
+    /// A method without candidates (the paper's) proposes none.
+    pub async fn proposals_async(&self, frame: Arc<Frame>) -> Result<Vec<(f32, f32)>> {
+        self.blocking(move |e| {
+            let handle = e.active().ok_or(EngineError::NoModel)?;
+            let input = handle.model.input(&frame)?;
+            let (sx, sy) = input.scale();
+            if !(sx > 0.0 && sy > 0.0) {
+                return Ok(Vec::new());
+            }
+            let (w, h) = (frame.width(), frame.height());
+            Ok(handle
+                .model
+                .candidates(&[&input])?
+                .into_iter()
+                .next()
+                .unwrap_or_default()
+                .into_iter()
+                .map(|(x, y)| {
+                    (
+                        (x / sx).clamp(0.0, w.saturating_sub(1) as f32),
+                        (y / sy).clamp(0.0, h.saturating_sub(1) as f32),
+                    )
+                })
+                .collect())
+        })
+        .await
+    }
+
     /// Whether [`Engine::segment`] of these classes can run now (a model is active, each
     /// class has a prototype): what a request checks before it decodes its image.
     pub fn can_segment(&self, class_ids: &[i64]) -> Result<()> {
@@ -119,14 +182,18 @@ impl Engine {
 
     /// [`Engine::segment_async`] of a frame reduced from an image of `full` size (see
     /// `data::image_io::decode_rgb_within`): the answer in the full image's pixels.
+    /// `threshold`: one for every class (a request's own), else each class's.
     pub async fn segment_reduced_async(
         &self,
         frame: Arc<Frame>,
         full: (u32, u32),
         class_ids: Vec<i64>,
+        threshold: Option<f32>,
     ) -> Result<Segmentation> {
         let (w, h) = (frame.width(), frame.height());
-        let mut seg = self.segment_async(frame, class_ids).await?;
+        let mut seg = self
+            .blocking(move |e| e.segment_at(&frame, &class_ids, threshold))
+            .await?;
         if (w, h) != full && w > 0 && h > 0 {
             for d in &mut seg.detections {
                 for i in &mut d.instances {

@@ -131,4 +131,51 @@ impl Db {
         tx.commit().await?;
         Ok(row)
     }
+
+    /// Sets (or with `None` clears) the class's confidence threshold, audit-logged. Other
+    /// stations hear of it as a change of the class's prototype entry, which holds it.
+    pub async fn set_class_threshold(
+        &self,
+        class_id: i64,
+        threshold: Option<f64>,
+        origin: Origin,
+    ) -> Result<ClassRow> {
+        if let Some(t) = threshold {
+            if !(t.is_finite() && (0.0..1.0).contains(&t)) {
+                return Err(StoreError::Invalid(format!(
+                    "a threshold is at least 0 and below 1, not {t}"
+                )));
+            }
+        }
+        let mut tx = self.write().await?;
+        let previous: Option<Option<f64>> =
+            sqlx::query_scalar("SELECT threshold FROM classes WHERE id = $1")
+                .bind(class_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some(previous) = previous else {
+            return Err(StoreError::NotFound {
+                what: "class",
+                id: class_id,
+            });
+        };
+        let row: ClassRow =
+            sqlx::query_as("UPDATE classes SET threshold = $1 WHERE id = $2 RETURNING *")
+                .bind(threshold)
+                .bind(class_id)
+                .fetch_one(&mut *tx)
+                .await?;
+        append_event(
+            &mut tx,
+            "class.threshold",
+            origin,
+            &format!("class:{class_id}"),
+            &json!({ "threshold": threshold, "previous": previous }),
+        )
+        .await?;
+        self.notify(&mut tx, &Change::Prototype { class_id })
+            .await?;
+        tx.commit().await?;
+        Ok(row)
+    }
 }

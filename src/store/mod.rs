@@ -376,6 +376,16 @@ impl Store {
         on_backend!(self, db => db.set_prototype(class_id, image_id, origin).await)
     }
 
+    /// A class's confidence threshold (None: the engine's default), audit-logged.
+    pub async fn set_class_threshold(
+        &self,
+        class_id: i64,
+        threshold: Option<f64>,
+        origin: Origin,
+    ) -> Result<ClassRow> {
+        on_backend!(self, db => db.set_class_threshold(class_id, threshold, origin).await)
+    }
+
     // ---- events ----------------------------------------------------------------------
 
     /// Records an event that is not part of a store change: a caller's own, like `import`

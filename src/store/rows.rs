@@ -16,6 +16,9 @@ pub struct ClassRow {
     pub name: String,
     pub prototype_image_id: Option<i64>,
     pub created_at: i64,
+    /// The operator's confidence threshold for this class (None: the engine's default).
+    #[serde(default)]
+    pub threshold: Option<f64>,
 }
 
 // ---- events ----------------------------------------------------------------------

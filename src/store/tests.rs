@@ -225,6 +225,35 @@ async fn story(store: Store) {
         store.set_prototype(999, img2.id, Origin::Tui).await,
         Err(StoreError::NotFound { what: "class", .. })
     ));
+    // The operator's threshold per class: kept, cleared, checked, audit-logged.
+    assert_eq!(proto.threshold, None);
+    let t = store
+        .set_class_threshold(motor.id, Some(0.65), Origin::Web)
+        .await
+        .unwrap();
+    assert_eq!(t.threshold, Some(0.65));
+    assert_eq!(store.class(motor.id).await.unwrap().threshold, Some(0.65));
+    let ev = all_events(&store).await.pop().unwrap();
+    assert_eq!(ev.kind, "class.threshold");
+    assert_eq!(ev.subject, format!("class:{}", motor.id));
+    assert_eq!(ev.detail["threshold"], 0.65);
+    for bad in [1.0, -0.1, f64::NAN] {
+        assert!(matches!(
+            store
+                .set_class_threshold(motor.id, Some(bad), Origin::Web)
+                .await,
+            Err(StoreError::Invalid(_))
+        ));
+    }
+    assert!(matches!(
+        store.set_class_threshold(999, Some(0.5), Origin::Web).await,
+        Err(StoreError::NotFound { what: "class", .. })
+    ));
+    let cleared = store
+        .set_class_threshold(motor.id, None, Origin::Tui)
+        .await
+        .unwrap();
+    assert_eq!(cleared.threshold, None);
 
     // Labels, with versions.
     let l1 = store
@@ -727,6 +756,16 @@ async fn story(store: Store) {
         ),
         o("class.create", Origin::Import, format!("class:{}", axis.id)),
         o("prototype.set", Origin::Tui, format!("class:{}", motor.id)),
+        o(
+            "class.threshold",
+            Origin::Web,
+            format!("class:{}", motor.id),
+        ),
+        o(
+            "class.threshold",
+            Origin::Tui,
+            format!("class:{}", motor.id),
+        ),
         o("label.add", Origin::Web, format!("label:{}", l1.id)),
         o("label.update", Origin::Tui, format!("label:{}", l1.id)),
         o("label.add", Origin::Web, format!("label:{}", l2.id)),

@@ -1068,6 +1068,86 @@ async fn segment_a_stored_frame_or_an_upload() {
     .await;
     assert_eq!(r.status, StatusCode::OK, "{}", r.text());
     assert_eq!(r.json()["image_id"], Value::Null);
+
+    // Thresholds: the request's own, else the class's (kept in the home), else the default.
+    let found = |v: Value| v["detections"][0]["instances"].as_array().unwrap().clone();
+    let at = |t: Option<f64>| {
+        let mut body = json!({ "class_id": f.class, "image_id": f.frame });
+        if let Some(t) = t {
+            body["threshold"] = json!(t);
+        }
+        let app = f.app.clone();
+        async move {
+            let r = send_json(&app, Method::POST, "/api/segment", body).await;
+            assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+            found(r.json())
+        }
+    };
+    let all = at(Some(0.0)).await;
+    let strict = at(Some(0.9)).await;
+    assert!(strict.len() <= all.len());
+    assert!(strict.iter().all(|i| i["score"].as_f64().unwrap() > 0.9));
+    assert!(all.iter().all(|i| i["score"].as_f64().unwrap() > 0.0));
+    let uri = format!("/api/classes/{}/threshold", f.class);
+    let r = send_json(&f.app, Method::PUT, &uri, json!({ "threshold": 0.9 })).await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+    assert!((r.json()["effective_threshold"].as_f64().unwrap() - 0.9).abs() < 1e-6);
+    assert_eq!(
+        at(None).await,
+        strict,
+        "the class's threshold serves requests without one"
+    );
+    assert_eq!(at(Some(0.0)).await, all, "a request's own threshold wins");
+    let classes = get(&f.app, "/api/classes").await.json();
+    let c = classes
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["id"].as_i64() == Some(f.class))
+        .unwrap()
+        .clone();
+    assert!((c["threshold"].as_f64().unwrap() - 0.9).abs() < 1e-6, "{c}");
+    assert!(f
+        .engine
+        .store()
+        .events(10_000, None)
+        .await
+        .unwrap()
+        .iter()
+        .any(|e| e.kind == "class.threshold" && e.origin == crate::store::Origin::Web));
+    for (body, status) in [
+        (json!({ "threshold": 1.0 }), StatusCode::BAD_REQUEST),
+        (json!({ "threshold": -0.5 }), StatusCode::BAD_REQUEST),
+        (
+            json!({ "threshold": "high" }),
+            StatusCode::UNPROCESSABLE_ENTITY,
+        ),
+        (json!({ "level": 0.5 }), StatusCode::UNPROCESSABLE_ENTITY),
+    ] {
+        send_json(&f.app, Method::PUT, &uri, body)
+            .await
+            .assert_error(status);
+    }
+    send_json(
+        &f.app,
+        Method::PUT,
+        "/api/classes/999/threshold",
+        json!({ "threshold": 0.5 }),
+    )
+    .await
+    .assert_error(StatusCode::NOT_FOUND);
+    let r = send_json(&f.app, Method::PUT, &uri, json!({ "threshold": null })).await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+    assert_eq!(r.json()["threshold"], Value::Null);
+    send_json(
+        &f.app,
+        Method::POST,
+        "/api/segment",
+        json!({ "class_id": f.class, "image_id": f.frame, "threshold": 2 }),
+    )
+    .await
+    .assert_error(StatusCode::BAD_REQUEST);
+
     for (body, status) in [
         (json!({ "image_id": f.frame }), StatusCode::BAD_REQUEST),
         (
@@ -1130,7 +1210,7 @@ async fn live_camera_keep_and_capture() {
         depth: false,
     };
     f.engine
-        .start_camera(Box::new(SynthSource::new(cfg, 3, 20.0)), vec![])
+        .start_camera(Box::new(SynthSource::new(cfg, 3, 20.0, 20.0)), vec![])
         .unwrap();
     let t0 = Instant::now();
     let v = loop {

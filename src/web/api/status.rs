@@ -9,7 +9,7 @@ use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::header;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use axum::{Json, Router};
 use futures_util::Stream;
 use serde::{Deserialize, Serialize};
@@ -26,6 +26,7 @@ pub(super) fn routes() -> Router<AppState> {
     Router::new()
         .route("/api/status", get(status))
         .route("/api/classes", get(classes))
+        .route("/api/classes/{id}/threshold", put(set_threshold))
         .route("/api/events", get(events))
 }
 
@@ -55,6 +56,17 @@ pub struct ClassJson {
     pub name: String,
     pub color: String,
     pub prototype_image_id: Option<i64>,
+    /// The operator's threshold for the class (null: the station's default).
+    pub threshold: Option<f64>,
+    /// The threshold its instances must pass now: its own, else the default.
+    pub effective_threshold: f32,
+}
+
+impl ClassJson {
+    /// The effective threshold as the slider shows it (two decimals).
+    pub fn threshold_text(&self) -> String {
+        format!("{:.2}", self.effective_threshold)
+    }
 }
 
 pub async fn class_list(s: &AppState) -> ApiResult<Vec<ClassJson>> {
@@ -65,11 +77,39 @@ pub async fn class_list(s: &AppState) -> ApiResult<Vec<ClassJson>> {
         .into_iter()
         .map(|c| ClassJson {
             color: class_css_color(c.id),
+            effective_threshold: s.engine.threshold_of(c.id),
             id: c.id,
             name: c.name,
             prototype_image_id: c.prototype_image_id,
+            threshold: c.threshold,
         })
         .collect())
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ThresholdJson {
+    /// null clears it (the station's default applies again).
+    threshold: Option<f32>,
+}
+
+/// `PUT /api/classes/{id}/threshold` `{"threshold": 0.6}` (or null): the class's own
+/// confidence threshold, kept in the home, used from the next frame on.
+async fn set_threshold(
+    State(s): State<AppState>,
+    axum::extract::Path(id): axum::extract::Path<String>,
+    ApiJson(body): ApiJson<ThresholdJson>,
+) -> ApiResult<Json<Value>> {
+    let id = parse_id("class", &id)?;
+    let threshold = threshold_from(body.threshold)?;
+    let row = s
+        .engine
+        .set_threshold(id, threshold, crate::store::Origin::Web)
+        .await?;
+    Ok(Json(json!({
+        "id": row.id, "name": row.name, "threshold": row.threshold,
+        "effective_threshold": s.engine.threshold_of(row.id),
+    })))
 }
 
 async fn classes(State(s): State<AppState>) -> ApiResult<Json<Vec<ClassJson>>> {
@@ -131,6 +171,19 @@ struct SegmentJson {
     #[serde(default)]
     class_ids: Vec<i64>,
     image_id: i64,
+    /// The request's own confidence threshold, instead of each class's.
+    #[serde(default)]
+    threshold: Option<f32>,
+}
+
+/// A request's threshold, checked: at least 0 and below 1.
+fn threshold_from(t: Option<f32>) -> ApiResult<Option<f32>> {
+    match t {
+        Some(v) if !(v.is_finite() && (0.0..1.0).contains(&v)) => Err(ApiError::bad_request(
+            format!("threshold must be at least 0 and below 1, not {v}"),
+        )),
+        t => Ok(t),
+    }
 }
 
 fn classes_from(one: Option<i64>, many: Vec<i64>) -> ApiResult<Vec<i64>> {
@@ -163,44 +216,52 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
     } else {
         None
     };
-    let (frame, full, class_ids, image_id, slot) = if ty.starts_with("multipart/form-data") {
-        let mp = Multipart::from_request(req, &s)
-            .await
-            .map_err(|e| ApiError::new(e.status(), e.body_text()))?;
-        let up = read_upload(&s, mp).await?;
-        let mut ids = Vec::new();
-        for raw in up.all("class_id") {
-            ids.push(parse_id("class", raw.trim())?);
-        }
-        let ids = classes_from(None, ids)?;
-        let bytes = up
-            .image
-            .ok_or_else(|| ApiError::bad_request("attach the image (field image)"))?;
-        // Cheap refusals first: no model or no prototype costs no decode.
-        s.engine.can_segment(&ids)?;
-        check_upload_header(&bytes)?;
-        let slot = decode_slot(&s).await?;
-        let (frame, full) = decode_upload(bytes).await?;
-        (frame, full, ids, None, slot)
-    } else {
-        let ApiJson(body) = ApiJson::<SegmentJson>::from_request(req, &s).await?;
-        let ids = classes_from(body.class_id, body.class_ids)?;
-        s.engine.can_segment(&ids)?;
-        let row = s.engine.store().image(body.image_id).await?;
-        let slot = decode_slot(&s).await?;
-        let ws = s.engine.workspace().clone();
-        ws.fetch_image(s.engine.store(), &row).await?;
-        let frame = tokio::task::spawn_blocking(move || ws.read_frame(&row, true))
-            .await
-            .map_err(ApiError::internal)??;
-        let full = (frame.width(), frame.height());
-        (frame, full, ids, Some(body.image_id), slot)
-    };
+    let (frame, full, class_ids, image_id, threshold, slot) =
+        if ty.starts_with("multipart/form-data") {
+            let mp = Multipart::from_request(req, &s)
+                .await
+                .map_err(|e| ApiError::new(e.status(), e.body_text()))?;
+            let up = read_upload(&s, mp).await?;
+            let mut ids = Vec::new();
+            for raw in up.all("class_id") {
+                ids.push(parse_id("class", raw.trim())?);
+            }
+            let ids = classes_from(None, ids)?;
+            let threshold = match up.all("threshold").first() {
+                Some(raw) => threshold_from(Some(raw.trim().parse::<f32>().map_err(|_| {
+                    ApiError::bad_request(format!("threshold {raw:?} is not a number"))
+                })?))?,
+                None => None,
+            };
+            let bytes = up
+                .image
+                .ok_or_else(|| ApiError::bad_request("attach the image (field image)"))?;
+            // Cheap refusals first: no model or no prototype costs no decode.
+            s.engine.can_segment(&ids)?;
+            check_upload_header(&bytes)?;
+            let slot = decode_slot(&s).await?;
+            let (frame, full) = decode_upload(bytes).await?;
+            (frame, full, ids, None, threshold, slot)
+        } else {
+            let ApiJson(body) = ApiJson::<SegmentJson>::from_request(req, &s).await?;
+            let ids = classes_from(body.class_id, body.class_ids)?;
+            let threshold = threshold_from(body.threshold)?;
+            s.engine.can_segment(&ids)?;
+            let row = s.engine.store().image(body.image_id).await?;
+            let slot = decode_slot(&s).await?;
+            let ws = s.engine.workspace().clone();
+            ws.fetch_image(s.engine.store(), &row).await?;
+            let frame = tokio::task::spawn_blocking(move || ws.read_frame(&row, true))
+                .await
+                .map_err(ApiError::internal)??;
+            let full = (frame.width(), frame.height());
+            (frame, full, ids, Some(body.image_id), threshold, slot)
+        };
     // The body's bytes are gone; the decoded frame stays until the answer is done.
     drop(room);
     let seg = s
         .engine
-        .segment_reduced_async(Arc::new(frame), full, class_ids)
+        .segment_reduced_async(Arc::new(frame), full, class_ids, threshold)
         .await?;
     drop(slot);
     let mut v = serde_json::to_value(&seg).map_err(ApiError::internal)?;
