@@ -536,6 +536,10 @@ fn a_sequence_loops_and_the_synthetic_camera_moves_on() {
     assert_eq!(ids, ["0.png", "1.png", "0.png"]);
     let mut synth = SynthSource::demo();
     let a = synth.latest().unwrap().unwrap();
+    // The demo holds a scene for a while (so a chosen frame can be kept), and the step key
+    // asks for the next one.
+    assert_eq!(synth.latest().unwrap().unwrap().id, a.id);
+    synth.advance();
     let b = synth.latest().unwrap().unwrap();
     assert_ne!(a.id, b.id);
     assert!(a.frame.depth.is_some());

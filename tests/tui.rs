@@ -107,7 +107,12 @@ fn needle_alone_runs_the_terminal_app_and_the_web_page_on_one_engine() {
     // The web page is served by the same process, and sees the same camera and model.
     let body = http_get_ok(&addr, "/api/live");
     let v: serde_json::Value = serde_json::from_str(&body).expect(&body);
-    assert_eq!(v["camera"], "synthetic scenes, seed 2019", "{v}");
+    assert!(
+        v["camera"]
+            .as_str()
+            .is_some_and(|c| c.starts_with("synthetic scenes, seed 2019, a new scene every 2.0 s")),
+        "{v}"
+    );
     let (code, body) = http(&addr, "GET /api/models HTTP/1.1\r\n");
     assert_eq!(code, 200, "{body}");
     assert!(body.contains("\"bundled_active\":true"), "{body}");

@@ -85,6 +85,8 @@ pub struct LiveHandle {
     results: watch::Receiver<Option<Arc<LiveResult>>>,
     selection: Arc<ArcSwap<Vec<i64>>>,
     stop: Arc<AtomicBool>,
+    /// Set by [`LiveHandle::advance`], taken by the camera thread.
+    advance: Arc<AtomicBool>,
     counters: Arc<Counters>,
     threads: Vec<JoinHandle<()>>,
     describe: String,
@@ -123,6 +125,12 @@ impl LiveHandle {
 
     pub fn describe(&self) -> &str {
         &self.describe
+    }
+
+    /// Asks the source for its next scene (the live view's step key): the synthetic camera
+    /// changes scene; a real camera is not asked anything.
+    pub fn advance(&self) {
+        self.advance.store(true, Ordering::SeqCst);
     }
 
     /// Stops both threads, waits for them, and returns the final counters.
@@ -207,17 +215,26 @@ impl Engine {
         let describe = source.describe();
         let mailbox: Arc<Mailbox<SourceFrame>> = Arc::new(Mailbox::default());
         let stop = Arc::new(AtomicBool::new(false));
+        let advance = Arc::new(AtomicBool::new(false));
         let counters = Arc::new(Counters::default());
         let selection = Arc::new(ArcSwap::from_pointee(class_ids));
         let (tx, rx) = watch::channel(None);
         let spawn_err =
             |e: std::io::Error| EngineError::Io(format!("cannot start a live thread: {e}"));
 
-        let (mb, st, c) = (mailbox.clone(), stop.clone(), counters.clone());
+        let (mb, st, c, next) = (
+            mailbox.clone(),
+            stop.clone(),
+            counters.clone(),
+            advance.clone(),
+        );
         let producer = std::thread::Builder::new()
             .name("needle-camera".into())
             .spawn(move || {
                 while !st.load(Ordering::Relaxed) {
+                    if next.swap(false, Ordering::SeqCst) {
+                        source.advance();
+                    }
                     match source.latest() {
                         Ok(Some(f)) => {
                             c.frames_in.fetch_add(1, Ordering::Relaxed);
@@ -233,7 +250,10 @@ impl Engine {
                     }
                     // Sleep in ticks so that stop is prompt.
                     let mut left = source.interval();
-                    while !left.is_zero() && !st.load(Ordering::Relaxed) {
+                    while !left.is_zero()
+                        && !st.load(Ordering::Relaxed)
+                        && !next.load(Ordering::Relaxed)
+                    {
                         let d = left.min(TICK);
                         std::thread::sleep(d);
                         left -= d;
@@ -281,6 +301,7 @@ impl Engine {
             results: rx,
             selection,
             stop,
+            advance,
             counters,
             threads: vec![producer, consumer],
             describe,

@@ -126,7 +126,7 @@ pub async fn live_bench(
             Origin::Cli,
         )
         .await?;
-    let fast = SynthSource::new(cam.config().clone(), 2019, 240.0);
+    let fast = SynthSource::new(cam.config().clone(), 2019, 240.0, 240.0);
     let live = engine.start_camera(Box::new(fast), vec![proto.class_id])?;
     // Warm up: the first frames pay for the needle vector and the allocator.
     tokio::time::sleep(Duration::from_millis(500)).await;

@@ -29,6 +29,9 @@ pub trait FrameSource: Send {
     fn interval(&self) -> Duration;
     /// A few words for the status line ("folder /srv/cam", "synthetic scenes, seed 7").
     fn describe(&self) -> String;
+    /// The operator asked for the next scene (a step key). Only a source that can be asked
+    /// acts on it (the synthetic camera); a real camera shows what it sees.
+    fn advance(&mut self) {}
 }
 
 fn is_image_name(p: &Path) -> bool {
@@ -253,21 +256,38 @@ impl FrameSource for SequenceSource {
     }
 }
 
-/// The synthetic camera: scene after scene of `synth::render_scene`, with depth.
+/// The synthetic camera: scenes of `synth::render_scene`, with depth, delivered at a
+/// camera's frame rate. A scene stays in view for a while (as a bin does under a fixed
+/// camera) and changes at its own rate, or only when asked ([`FrameSource::advance`]), so
+/// an operator can keep the frame they chose.
 pub struct SynthSource {
     cfg: SynthConfig,
     seed: u64,
     index: u64,
     interval: Duration,
+    /// How long one scene stays (None: until asked).
+    scene_every: Option<Duration>,
+    shown_since: Option<std::time::Instant>,
+    current: Option<Arc<Frame>>,
 }
 
+/// The demo camera's scene rate: one new scene every 2 s, slow enough to keep a chosen one.
+pub const DEMO_SCENES_PER_S: f64 = 0.5;
+
 impl SynthSource {
-    pub fn new(cfg: SynthConfig, seed: u64, fps: f64) -> Self {
+    /// Frames at `fps`, a new scene at `scenes_per_s` (0: only when asked; at most one per
+    /// frame).
+    pub fn new(cfg: SynthConfig, seed: u64, fps: f64, scenes_per_s: f64) -> Self {
+        let scene_every = (scenes_per_s.is_finite() && scenes_per_s > 0.0)
+            .then(|| Duration::from_secs_f64(1.0 / scenes_per_s.min(240.0)));
         Self {
             cfg,
             seed,
             index: 0,
             interval: fps_interval(fps),
+            scene_every,
+            shown_since: None,
+            current: None,
         }
     }
 
@@ -275,8 +295,13 @@ impl SynthSource {
         &self.cfg
     }
 
-    /// The demo default: 320x240 scenes (haystacks mostly) at 10 frames per second.
+    /// The demo default: 320x240 scenes (haystacks mostly) at 10 frames per second, a new
+    /// scene every 2 s.
     pub fn demo() -> Self {
+        Self::with_seed(2019, DEMO_SCENES_PER_S)
+    }
+
+    fn with_seed(seed: u64, scenes_per_s: f64) -> Self {
         Self::new(
             SynthConfig {
                 width: 320,
@@ -284,23 +309,45 @@ impl SynthSource {
                 needle_share: 0.2,
                 depth: true,
             },
-            2019,
+            seed,
             10.0,
+            scenes_per_s,
         )
+    }
+
+    /// The scene shown now (its index in the seed's stream).
+    pub fn scene(&self) -> u64 {
+        self.index
     }
 }
 
 impl FrameSource for SynthSource {
     fn latest(&mut self) -> Result<Option<SourceFrame>> {
-        let scene = synth::render_scene(&self.cfg, self.seed, self.index);
-        let id = format!("synth-{}-{}", self.seed, self.index);
-        self.index = self.index.wrapping_add(1);
+        let now = std::time::Instant::now();
+        let due = match (self.shown_since, self.scene_every) {
+            (Some(since), Some(every)) => now.duration_since(since) >= every,
+            _ => false,
+        };
+        if due {
+            self.index = self.index.wrapping_add(1);
+            self.current = None;
+        }
+        let frame = match &self.current {
+            Some(f) => f.clone(),
+            None => {
+                let scene = synth::render_scene(&self.cfg, self.seed, self.index);
+                let f = Arc::new(Frame {
+                    rgb: scene.rgb,
+                    depth: scene.depth,
+                });
+                self.current = Some(f.clone());
+                self.shown_since = Some(now);
+                f
+            }
+        };
         Ok(Some(SourceFrame {
-            id,
-            frame: Arc::new(Frame {
-                rgb: scene.rgb,
-                depth: scene.depth,
-            }),
+            id: format!("synth-{}-{}", self.seed, self.index),
+            frame,
         }))
     }
 
@@ -309,18 +356,28 @@ impl FrameSource for SynthSource {
     }
 
     fn describe(&self) -> String {
-        format!("synthetic scenes, seed {}", self.seed)
+        let rate = match self.scene_every {
+            Some(d) => format!("a new scene every {:.1} s", d.as_secs_f64()),
+            None => "each scene held until the next is asked for".into(),
+        };
+        format!("synthetic scenes, seed {}, {rate}", self.seed)
+    }
+
+    fn advance(&mut self) {
+        self.index = self.index.wrapping_add(1);
+        self.current = None;
     }
 }
 
 /// Opens a source from the command line's `--camera` spelling:
-/// `synth` (the demo default), `synth:SEED`, `folder:DIR` (a camera program writes into
+/// `synth` (the demo default), `synth:SEED`, `synth:SEED@RATE` (a new scene RATE times a
+/// second; 0 holds each scene until the step key asks for the next), `folder:DIR` (a camera program writes into
 /// DIR; only files that appear after the start), `sequence:DIR` (DIR's images in a loop, at
 /// 10 frames per second) or `sequence:DIR@FPS`.
 pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
     let bad = || {
         EngineError::Invalid(format!(
-            "unknown camera {spec:?}: use synth, synth:SEED, folder:DIR, sequence:DIR or sequence:DIR@FPS"
+            "unknown camera {spec:?}: use synth, synth:SEED, synth:SEED@SCENES_PER_S, folder:DIR, sequence:DIR or sequence:DIR@FPS"
         ))
     };
     let (kind, arg) = match spec.split_once(':') {
@@ -329,10 +386,16 @@ pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
     };
     match (kind, arg) {
         ("synth", None) => Ok(Box::new(SynthSource::demo())),
-        ("synth", Some(seed)) => {
+        ("synth", Some(rest)) => {
+            let (seed, rate) = match rest.split_once('@') {
+                Some((s, r)) => (s, r.parse::<f64>().map_err(|_| bad())?),
+                None => (rest, DEMO_SCENES_PER_S),
+            };
             let seed: u64 = seed.parse().map_err(|_| bad())?;
-            let demo = SynthSource::demo();
-            Ok(Box::new(SynthSource::new(demo.cfg, seed, 10.0)))
+            if !(rate.is_finite() && rate >= 0.0) {
+                return Err(bad());
+            }
+            Ok(Box::new(SynthSource::with_seed(seed, rate)))
         }
         ("folder", Some(dir)) if !dir.is_empty() => Ok(Box::new(FolderSource::new(
             Path::new(dir),
@@ -357,10 +420,18 @@ mod spec_tests {
     fn camera_specs() {
         assert!(from_spec("synth").unwrap().describe().contains("seed 2019"));
         assert!(from_spec("synth:7").unwrap().describe().contains("seed 7"));
+        assert!(from_spec("synth:7@0")
+            .unwrap()
+            .describe()
+            .contains("held until"));
+        assert!(from_spec("synth:7@4").unwrap().describe().contains("0.2 s"));
         for bad in [
             "",
             "webcam",
             "synth:x",
+            "synth:7@",
+            "synth:7@-1",
+            "synth:7@fast",
             "folder:",
             "sequence:",
             "sequence:d@x",
@@ -372,5 +443,24 @@ mod spec_tests {
         assert!(from_spec(&format!("folder:{}", dir.path().display())).is_ok());
         // An empty folder cannot be a sequence.
         assert!(from_spec(&format!("sequence:{}", dir.path().display())).is_err());
+    }
+
+    #[test]
+    fn the_synthetic_camera_holds_a_scene_until_it_is_due_or_asked() {
+        let mut held = SynthSource::with_seed(7, 0.0);
+        let a = held.latest().unwrap().unwrap();
+        let b = held.latest().unwrap().unwrap();
+        // The same scene, the same pixels, without rendering it again.
+        assert_eq!(a.id, b.id);
+        assert!(Arc::ptr_eq(&a.frame, &b.frame));
+        held.advance();
+        let c = held.latest().unwrap().unwrap();
+        assert_ne!(a.id, c.id);
+        assert_ne!(a.frame.rgb, c.frame.rgb);
+        // At a rate: the next scene once its time is up.
+        let mut fast = SynthSource::with_seed(7, 200.0);
+        let first = fast.latest().unwrap().unwrap().id;
+        std::thread::sleep(Duration::from_millis(20));
+        assert_ne!(fast.latest().unwrap().unwrap().id, first);
     }
 }
