@@ -7,6 +7,9 @@ use super::{runtime, Home};
 
 #[derive(Args, Debug)]
 pub struct StatusArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
+    /// One JSON object on stdout instead of text.
     #[arg(long)]
     pub json: bool,
 }
@@ -25,7 +28,7 @@ pub(super) fn run(home: &Home, a: StatusArgs) -> Result<()> {
             store.active_model().await?,
         ))
     })?;
-    let serving = serving(active.as_ref());
+    let serving = needle::engine::serving::describe(active.as_ref());
     if a.json {
         println!(
             "{}",
@@ -72,59 +75,6 @@ pub(super) fn run(home: &Home, a: StatusArgs) -> Result<()> {
         }
     }
     Ok(())
-}
-
-/// What serves: the store's active model, else the bundled one built into the binary
-/// (unless `NEEDLE_BUNDLED=off`), with its method, training and validation figures.
-fn serving(active: Option<&needle::store::ModelRow>) -> serde_json::Value {
-    let figures = |m: &serde_json::Value| {
-        let v = m.get("validation").unwrap_or(m);
-        match (v["accuracy"].as_f64(), v["queries"].as_u64()) {
-            (Some(a), Some(q)) => format!(", validation accuracy {a:.3} on {q} queries"),
-            (Some(a), None) => format!(", validation accuracy {a:.3}"),
-            _ => String::new(),
-        }
-    };
-    if let Some(m) = active {
-        let preset = m.preset["preset"]["name"]
-            .as_str()
-            .or(m.preset["name"].as_str())
-            .unwrap_or("?");
-        let method = needle::model::preset::Preset::by_name(preset)
-            .map(|p| p.method().to_string())
-            .unwrap_or_else(|| "?".into());
-        let iterations = m.metrics["iterations"].as_u64();
-        return serde_json::json!({
-            "model_id": m.id, "bundled": false, "method": method, "preset": preset,
-            "file": m.file, "metrics": m.metrics,
-            "summary": format!(
-                "model {} ({method}, preset {preset}{}{})",
-                m.id,
-                iterations.map_or(String::new(), |i| format!(", {i} iterations")),
-                figures(&m.metrics)
-            ),
-        });
-    }
-    if needle::infer::bundled::switched_off() {
-        return serde_json::json!({ "bundled": false, "summary": "none (NEEDLE_BUNDLED=off)" });
-    }
-    match needle::modelfile::parse_card(needle::infer::bundled::CARD, "bundled") {
-        Ok(card) => {
-            let method = card.config.preset.method().to_string();
-            serde_json::json!({
-                "model_id": null, "bundled": true, "method": method,
-                "preset": card.config.preset.name, "iterations": card.iterations,
-                "classes": card.classes.len(), "training": card.training, "metrics": card.metrics,
-                "summary": format!(
-                    "the bundled model ({method}, preset {}, {} iterations{}; built into needle, see datasets/bundled/README.md)",
-                    card.config.preset.name, card.iterations, figures(&card.metrics)
-                ),
-            })
-        }
-        Err(e) => {
-            serde_json::json!({ "bundled": true, "summary": format!("the bundled model, whose card does not read: {e}") })
-        }
-    }
 }
 
 /// A message as one line (a stored error may hold a chain across lines).

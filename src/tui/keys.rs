@@ -43,6 +43,10 @@ pub fn key(app: &App, k: &KeyEvent) -> Option<Action> {
             _ => None,
         };
     }
+    // An alert goes with Enter or Esc; every other key does what it always does.
+    if app.alert.is_some() && matches!(k.code, KeyCode::Enter | KeyCode::Esc) {
+        return Some(Action::Dismiss);
+    }
     if app.help {
         return match k.code {
             KeyCode::Char('q') => Some(Action::Quit),
@@ -73,6 +77,10 @@ pub fn key(app: &App, k: &KeyEvent) -> Option<Action> {
         Screen::Live => match k.code {
             KeyCode::Char('k') | KeyCode::Char(' ') => Some(Action::KeepFrame),
             KeyCode::Char('c') => Some(Action::StartCapture),
+            KeyCode::Char('f') => Some(Action::ToggleFreeze),
+            KeyCode::Char('n') => Some(Action::StepFrame),
+            KeyCode::Char(']') => Some(Action::NudgeThreshold(1)),
+            KeyCode::Char('[') => Some(Action::NudgeThreshold(-1)),
             KeyCode::Up => Some(Action::CyclePrototype(-1)),
             KeyCode::Down => Some(Action::CyclePrototype(1)),
             _ => None,
@@ -92,6 +100,7 @@ pub fn key(app: &App, k: &KeyEvent) -> Option<Action> {
             }
             match k.code {
                 KeyCode::Tab | KeyCode::BackTab | KeyCode::Char('m') => Some(Action::ToggleBoxMode),
+                KeyCode::Char('p') => Some(Action::NextProposal),
                 KeyCode::Char('+') | KeyCode::Char('=') => Some(Action::SizeBox {
                     dw: 1,
                     dh: 1,

@@ -203,15 +203,28 @@ async fn label_queue(engine: &Engine) -> Result<Vec<crate::store::ImageRow>, Sto
     Ok(rows)
 }
 
+fn needle_serving(row: Option<&crate::store::ModelRow>) -> String {
+    crate::engine::serving::describe(row)["summary"]
+        .as_str()
+        .unwrap_or("?")
+        .to_string()
+}
+
 async fn models_msg(engine: &Engine) -> Msg {
     match engine.store().models().await {
         Ok(mut rows) => {
             rows.sort_by_key(|m| std::cmp::Reverse(m.id));
             let active = engine.active();
+            let id = active.as_ref().and_then(|m| m.id);
+            let serving = match &active {
+                None => "no model serves yet".to_string(),
+                Some(_) => needle_serving(rows.iter().find(|r| Some(r.id) == id)),
+            };
             Msg::Models {
                 rows,
-                active: active.as_ref().and_then(|m| m.id),
+                active: id,
                 bundled: active.as_ref().is_some_and(|m| m.id.is_none()),
+                serving,
             }
         }
         Err(e) => failed("listing the models", e),
@@ -342,6 +355,32 @@ impl Runner {
                 Ok(_) => models_msg(engine).await,
                 Err(e) => failed(&format!("rolling back to model {id}"), e),
             },
+            Effect::SetThreshold {
+                class_id,
+                threshold,
+            } => match engine
+                .set_threshold(class_id, Some(threshold), Origin::Tui)
+                .await
+            {
+                // The engine's event says it (to every front end).
+                Ok(_) => Msg::Info(format!("threshold set to {threshold:.2}")),
+                Err(e) => failed("setting the threshold", e),
+            },
+            Effect::LoadProposals(frame) => match engine.proposals_async(frame.clone()).await {
+                Ok(points) => Msg::Proposals { frame, points },
+                // No model yet, or a method without candidates: the box stays where it is.
+                Err(_) => Msg::Proposals {
+                    frame,
+                    points: Vec::new(),
+                },
+            },
+            Effect::AdvanceCamera => match engine.camera() {
+                Some(cam) => {
+                    cam.advance();
+                    Msg::Info("next frame asked for; the view holds it (f goes live)".into())
+                }
+                None => Msg::Info("no camera runs".into()),
+            },
         }
     }
 }
@@ -403,6 +442,7 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
 
     let mut app = App::new(opts.web_url.clone(), (size.width, size.height));
     app.graphics = gfx.name();
+    app.default_threshold = engine.options().threshold;
     let runner = Runner {
         engine: engine.clone(),
         rt: rt.clone(),

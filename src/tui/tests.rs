@@ -99,6 +99,7 @@ pub(super) fn class(id: i64, name: &str) -> ClassRow {
         name: name.into(),
         prototype_image_id: Some(id),
         created_at: 0,
+        threshold: None,
     }
 }
 
@@ -654,6 +655,7 @@ fn training_screen_shows_the_gauge_sparklines_and_outcome() {
         rows: vec![model(4, ModelState::Active), model(3, ModelState::Retired)],
         active: Some(3),
         bundled: false,
+        serving: String::new(),
     }));
     a.update(Action::Msg(Msg::Engine(EngineEvent::JobFinished {
         run_id: 8,
@@ -702,8 +704,16 @@ fn models_screen_marks_the_active_model_and_asks_before_a_swap() {
         rows: vec![],
         active: None,
         bundled: true,
+        serving: "the bundled model (match, preset match, 1500 iterations)".into(),
     }));
-    assert_has(&render(&a, 80, 24), &["no trained models", "bundled model"]);
+    assert_has(
+        &render(&a, 80, 24),
+        &[
+            "no trained models",
+            "Serving now",
+            "the bundled model (match, preset",
+        ],
+    );
     a.update(Action::Msg(Msg::Models {
         rows: vec![
             model(3, ModelState::Candidate),
@@ -712,6 +722,7 @@ fn models_screen_marks_the_active_model_and_asks_before_a_swap() {
         ],
         active: Some(2),
         bundled: false,
+        serving: String::new(),
     }));
     for (w, h) in SIZES {
         assert_has(
@@ -924,6 +935,7 @@ fn print_screens() {
         rows: vec![model(3, ModelState::Active), model(2, ModelState::Retired)],
         active: Some(3),
         bundled: false,
+        serving: String::new(),
     }));
     println!("{}", render(&a, 80, 24));
     a.update(Action::StartCapture);
@@ -942,6 +954,7 @@ fn print_screens() {
         ],
         active: Some(2),
         bundled: false,
+        serving: String::new(),
     }));
     println!("{}", render(&b, 80, 24));
     b.update(Action::ToggleHelp);

@@ -11,6 +11,7 @@ pub(super) const KEYS: &[(&str, &str)] = &[
     ("←↑→↓", "move/size"),
     ("Tab", "move⇄size"),
     ("Enter", "name / confirm"),
+    ("p", "next part"),
     ("Shift", "bigger steps"),
     ("+-", "size"),
     ("c", "new frame"),
@@ -33,6 +34,10 @@ pub struct Capture {
     /// The class name being typed (Some once the box is accepted).
     pub naming: Option<String>,
     pub busy: bool,
+    /// The parts the model proposes in the frame (frame pixels, best first), once known.
+    pub proposals: Vec<(f32, f32)>,
+    /// The proposal the box is round now, if it snapped to one.
+    pub proposal: Option<usize>,
 }
 
 pub const MAX_CLASS_NAME: usize = 64;
@@ -50,6 +55,7 @@ impl App {
                     };
                 }
             }
+            Action::NextProposal => self.next_proposal(),
             Action::Submit => self.submit_capture(fx),
             Action::TypeChar(ch) => {
                 if let Some(name) = self.capture.as_mut().and_then(|c| c.naming.as_mut()) {
@@ -69,6 +75,26 @@ impl App {
 
     /// The engine captured the prototype: the live view looks for it now.
     pub(super) fn capture_message(&mut self, m: Msg, fx: &mut Vec<Effect>) {
+        if let Msg::Proposals { frame, points } = m {
+            let Some(c) = &mut self.capture else { return };
+            // An answer about a frame the capture no longer shows is stale.
+            if !Arc::ptr_eq(&c.frame, &frame) {
+                return;
+            }
+            c.proposals = points;
+            if c.proposals.is_empty() {
+                self.info(
+                    "frame frozen: no part proposed; put the box around the new part, then Enter",
+                );
+            } else if c.proposal.is_none() && c.naming.is_none() {
+                self.snap_to(0);
+                let n = self.capture.as_ref().map_or(0, |c| c.proposals.len());
+                self.info(format!(
+                    "the box is round the most likely part (1 of {n}): p for the next, arrows to adjust, Enter"
+                ));
+            }
+            return;
+        }
         let Msg::Captured(p) = m else { return };
         self.selected_class = Some(p.class_id);
         if !self.prototypes.iter().any(|x| x.class_id == p.class_id) {
@@ -91,7 +117,8 @@ impl App {
         fx.push(Effect::LoadClasses);
     }
 
-    pub(super) fn start_capture(&mut self) {
+    /// Freezes the live frame for a capture and asks the model for its proposals there.
+    pub(super) fn start_capture(&mut self, fx: &mut Vec<Effect>) {
         let Some(r) = &self.live.result else {
             self.warn("no camera frame yet to capture from");
             return;
@@ -110,7 +137,12 @@ impl App {
             mode: BoxMode::Move,
             naming: None,
             busy: false,
+            proposals: Vec::new(),
+            proposal: None,
         });
+        if let Some(c) = &self.capture {
+            fx.push(Effect::LoadProposals(c.frame.clone()));
+        }
         self.screen = Screen::Capture;
         self.info("frame frozen: put the box around the new part, then Enter");
     }
@@ -132,6 +164,58 @@ impl App {
         }
     }
 
+    /// The box round proposal `k`: a square of a label circle's diameter and a half (the
+    /// part and a little table), inside the frame.
+    fn snap_to(&mut self, k: usize) {
+        let Some(c) = &mut self.capture else { return };
+        let Some(&(px, py)) = c.proposals.get(k) else {
+            return;
+        };
+        let (w, h) = (c.frame.width().max(1), c.frame.height().max(1));
+        let side = (crate::domain::Circle::default_radius(w) * 3.0)
+            .round()
+            .max(4.0) as u32;
+        let (bw, bh) = (side.min(w), side.min(h));
+        c.crop = CropBox {
+            x: (px.round() as i64 - bw as i64 / 2).clamp(0, (w - bw) as i64) as u32,
+            y: (py.round() as i64 - bh as i64 / 2).clamp(0, (h - bh) as i64) as u32,
+            width: bw,
+            height: bh,
+        };
+        c.proposal = Some(k);
+    }
+
+    /// `p`: the next proposal (after the one the box is round, else the one nearest the
+    /// box's centre: the part under it).
+    fn next_proposal(&mut self) {
+        let Some(c) = &self.capture else { return };
+        if c.naming.is_some() || c.busy {
+            return;
+        }
+        if c.proposals.is_empty() {
+            self.warn("the model proposes no part in this frame: move the box by hand");
+            return;
+        }
+        let n = c.proposals.len();
+        let k = match c.proposal {
+            Some(k) => (k + 1) % n,
+            None => {
+                let (cx, cy) = (
+                    c.crop.x as f32 + c.crop.width as f32 / 2.0,
+                    c.crop.y as f32 + c.crop.height as f32 / 2.0,
+                );
+                (0..n)
+                    .min_by(|&a, &b| {
+                        let d = |i: usize| (c.proposals[i].0 - cx).hypot(c.proposals[i].1 - cy);
+                        d(a).total_cmp(&d(b))
+                    })
+                    .unwrap_or(0)
+            }
+        };
+        self.snap_to(k);
+        self.info(format!("proposed part {} of {n}", k + 1));
+    }
+
     fn box_step(frame: &Frame, big: bool) -> (i64, i64) {
         let sx = (frame.width() as i64 / 80).max(1);
         let sy = (frame.height() as i64 / 60).max(1);
@@ -149,6 +233,7 @@ impl App {
         }
         let (sx, sy) = Self::box_step(&c.frame, big);
         let (w, h) = (c.frame.width() as i64, c.frame.height() as i64);
+        c.proposal = None;
         let b = &mut c.crop;
         b.x = (b.x as i64 + dx as i64 * sx).clamp(0, w - b.width as i64) as u32;
         b.y = (b.y as i64 + dy as i64 * sy).clamp(0, h - b.height as i64) as u32;

@@ -159,11 +159,62 @@ fn capture_failures_and_escape() {
         error: "the class name must not contain control characters".into(),
     }));
     assert!(!a.capture.as_ref().unwrap().busy);
-    assert!(status(&a).contains("control characters"));
+    assert!(a.alert.as_deref().unwrap().contains("control characters"));
+    a.update(Action::Dismiss);
     // Esc leaves naming, then the capture.
     a.update(Action::Cancel);
     assert!(a.capture.as_ref().unwrap().naming.is_none());
     a.update(Action::Cancel);
     assert!(a.capture.is_none());
     assert_eq!(a.screen, Screen::Live);
+}
+
+#[test]
+fn the_box_snaps_to_the_proposed_parts_and_p_cycles_them() {
+    let mut a = app();
+    a.update(live_msg(1, false, Instant::now()));
+    let fx = a.update(Action::StartCapture);
+    let frame = a.capture.as_ref().unwrap().frame.clone();
+    match &fx[..] {
+        [Effect::LoadProposals(f)] => assert!(Arc::ptr_eq(f, &frame)),
+        other => panic!("{other:?}"),
+    }
+    // An answer about another frame is stale.
+    a.update(Action::Msg(Msg::Proposals {
+        frame: crate::tui::tests::frame(160, 120),
+        points: vec![(10.0, 10.0)],
+    }));
+    assert!(a.capture.as_ref().unwrap().proposals.is_empty());
+    a.update(Action::Msg(Msg::Proposals {
+        frame: frame.clone(),
+        points: vec![(100.0, 60.0), (20.0, 20.0), (159.0, 119.0)],
+    }));
+    let side = (crate::domain::Circle::default_radius(160) * 3.0).round() as u32;
+    let centre = |a: &App| {
+        let b = a.capture.as_ref().unwrap().crop;
+        (b.x + b.width / 2, b.y + b.height / 2, b.width)
+    };
+    // Round the most likely part at once.
+    assert_eq!(centre(&a), (100, 60, side));
+    assert_eq!(a.capture.as_ref().unwrap().proposal, Some(0));
+    a.update(Action::NextProposal);
+    assert_eq!(centre(&a), (20, 20, side));
+    // At the frame's corner the box stays inside it.
+    a.update(Action::NextProposal);
+    let b = a.capture.as_ref().unwrap().crop;
+    assert_eq!((b.x + b.width, b.y + b.height), (160, 120));
+    a.update(Action::NextProposal);
+    assert_eq!(centre(&a), (100, 60, side));
+    // Moved by hand, `p` starts from the part under the box.
+    for _ in 0..40 {
+        a.update(Action::MoveBox {
+            dx: -1,
+            dy: -1,
+            big: false,
+        });
+    }
+    assert_eq!(a.capture.as_ref().unwrap().proposal, None);
+    a.update(Action::NextProposal);
+    assert_eq!(centre(&a), (20, 20, side));
+    assert!(status(&a).contains("proposed part 2 of 3"));
 }

@@ -213,8 +213,10 @@ impl App {
                 {
                     item.state = f.label_state;
                 }
+                // Named as the header names it: "image N" is the stored frame, "frame
+                // k/n" only its place in the queue.
                 self.info(format!(
-                    "frame {} confirmed (version {})",
+                    "image {} confirmed (version {})",
                     f.image_id, f.labels_version
                 ));
                 // On to the next frame of the queue.
@@ -231,7 +233,9 @@ impl App {
                         let v = f.labels_version;
                         e.conflict = Some(f);
                         let base = e.base_version;
-                        self.error(format!(
+                        // The screen shows the conflict in red beside the circles: a
+                        // warning here, not an alert over them.
+                        self.warn(format!(
                             "not saved: this frame was changed elsewhere (version {base} → {v}); r loads the current labels, then u brings yours back"
                         ));
                     }

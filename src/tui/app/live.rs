@@ -14,6 +14,9 @@ use crate::engine::{EngineEvent, LiveResult, Segmentation};
 pub(super) const KEYS: &[(&str, &str)] = &[
     ("k", "keep frame"),
     ("c", "capture prototype"),
+    ("f", "freeze/go live"),
+    ("n", "next frame"),
+    ("[ ]", "threshold"),
     ("↑↓", "prototype"),
 ];
 
@@ -27,6 +30,12 @@ pub struct Live {
     arrivals: VecDeque<Instant>,
     pub fps: f64,
     pub camera: Option<String>,
+    /// The view holds its frame: newer results are counted, not shown (`f`).
+    pub frozen: bool,
+    /// Show the next result of another frame, then hold again (`n`).
+    pub step: bool,
+    /// Results that arrived while the view was held.
+    pub held_back: u64,
 }
 
 impl Live {
@@ -66,7 +75,37 @@ impl App {
         match action {
             Action::KeepFrame => self.keep(fx),
             Action::CyclePrototype(d) => self.cycle_prototype(d),
-            Action::StartCapture => self.start_capture(),
+            Action::StartCapture => self.start_capture(fx),
+            Action::ToggleFreeze => {
+                self.live.frozen = !self.live.frozen;
+                self.live.step = false;
+                self.live.held_back = 0;
+                if self.live.frozen {
+                    self.info("frozen: k keeps this frame, n shows the next, f goes live");
+                } else {
+                    self.info("live");
+                }
+            }
+            Action::NudgeThreshold(d) => {
+                let Some(id) = self
+                    .shown_detection()
+                    .map(|d| d.class_id)
+                    .or(self.selected_class)
+                else {
+                    self.warn("no class is shown: capture a prototype first (c)");
+                    return;
+                };
+                let t = ((self.threshold_of(id) + 0.05 * d as f32) * 20.0).round() / 20.0;
+                fx.push(Effect::SetThreshold {
+                    class_id: id,
+                    threshold: t.clamp(0.0, 0.95),
+                });
+            }
+            Action::StepFrame => {
+                self.live.frozen = true;
+                self.live.step = true;
+                fx.push(Effect::AdvanceCamera);
+            }
             _ => {}
         }
     }
@@ -77,6 +116,19 @@ impl App {
             Msg::Live { result, stats, at } => {
                 self.live.arrived(at);
                 self.live.stats = stats;
+                if self.live.frozen {
+                    let another = self
+                        .live
+                        .result
+                        .as_ref()
+                        .is_none_or(|r| r.frame_id != result.frame_id);
+                    if !(self.live.step && another) {
+                        self.live.held_back += 1;
+                        return;
+                    }
+                    self.live.step = false;
+                    self.live.held_back = 0;
+                }
                 self.live.result = Some(result);
                 self.refresh_picture();
             }
@@ -106,9 +158,27 @@ impl App {
 
     /// A prototype captured or reloaded anywhere: the list and the classes, again.
     pub(super) fn live_event(&mut self, e: EngineEvent, fx: &mut Vec<Effect>) {
-        if let EngineEvent::PrototypeCaptured { .. } | EngineEvent::PrototypesReloaded { .. } = e {
-            fx.push(Effect::LoadPrototypes);
-            fx.push(Effect::LoadClasses);
+        match e {
+            EngineEvent::PrototypeCaptured { .. } | EngineEvent::PrototypesReloaded { .. } => {
+                fx.push(Effect::LoadPrototypes);
+                fx.push(Effect::LoadClasses);
+            }
+            EngineEvent::ThresholdChanged {
+                class_id,
+                threshold,
+                effective,
+                ..
+            } => {
+                if let Some(c) = self.classes.iter_mut().find(|c| c.id == class_id) {
+                    c.threshold = threshold.map(f64::from);
+                }
+                let name = self.class_name(class_id);
+                self.info(format!(
+                    "threshold of {name}: {effective:.2} (from the next frame on)"
+                ));
+                fx.push(Effect::LoadClasses);
+            }
+            _ => {}
         }
     }
 
@@ -160,7 +230,9 @@ impl App {
             self.live.picture = None;
             return;
         };
-        let pic = match self.shown_detection() {
+        // A class that was not found tints nothing: the method's map still shows its best
+        // guess, which would contradict the list beside it.
+        let pic = match self.shown_detection().filter(|d| !d.instances.is_empty()) {
             Some(d) => crate::data::draw::tint(
                 &r.frame.rgb,
                 &d.belief,

@@ -105,6 +105,14 @@ pub enum Action {
     CyclePrototype(i32),
     /// Freeze the current frame for a prototype capture.
     StartCapture,
+    /// `f`: hold the live view on its frame (results keep coming; none is shown), or go on.
+    ToggleFreeze,
+    /// `n`: show the next frame and hold it (asks a synthetic camera for its next scene).
+    StepFrame,
+    /// `]` / `[`: raise or lower the shown class's confidence threshold by one step.
+    NudgeThreshold(i32),
+    /// Enter or Esc on an alert: it goes.
+    Dismiss,
     // Capture
     /// Move the box by steps (Shift: big steps).
     MoveBox {
@@ -119,6 +127,8 @@ pub enum Action {
         big: bool,
     },
     ToggleBoxMode,
+    /// `p`: the box goes round the next part the model proposes.
+    NextProposal,
     /// Enter: name the box, then confirm the name.
     Submit,
     TypeChar(char),
@@ -165,6 +175,11 @@ pub enum Msg {
     },
     /// The shared camera's description (None: no camera runs).
     Camera(Option<String>),
+    /// The proposals in a capture's frame (frame pixels, best first).
+    Proposals {
+        frame: Arc<Frame>,
+        points: Vec<(f32, f32)>,
+    },
     Engine(EngineEvent),
     Prototypes(Vec<PrototypeInfo>),
     Classes(Vec<ClassRow>),
@@ -172,6 +187,8 @@ pub enum Msg {
         rows: Vec<ModelRow>,
         active: Option<i64>,
         bundled: bool,
+        /// What serves, in one sentence (`engine::serving::describe`).
+        serving: String,
     },
     Queue(Vec<ImageRow>),
     FrameLoaded {
@@ -227,6 +244,15 @@ pub enum Effect {
     CancelTraining,
     Promote(i64),
     Rollback(i64),
+    /// Ask the shared camera for its next scene.
+    AdvanceCamera,
+    /// The model's class-agnostic proposals in a capture's frame.
+    LoadProposals(Arc<Frame>),
+    /// Set a class's confidence threshold (kept in the home).
+    SetThreshold {
+        class_id: i64,
+        threshold: f32,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -268,6 +294,9 @@ pub struct App {
     pub size: (u16, u16),
     pub web_url: Option<String>,
     pub status: Option<(Level, String)>,
+    /// A failure the operator must see (a failed start, a failed run, a refused call): a box
+    /// over the screen until dismissed (Enter or Esc), never a status line that sticks.
+    pub alert: Option<String>,
     pub live: Live,
     /// The prototype whose segmentation the live view tints (None: the first).
     pub selected_class: Option<i64>,
@@ -279,6 +308,8 @@ pub struct App {
     pub models: Models,
     /// Whether the graphics protocol in use draws the live frame (status line).
     pub graphics: &'static str,
+    /// The engine's confidence threshold for a class without its own.
+    pub default_threshold: f32,
 }
 
 impl App {
@@ -291,6 +322,7 @@ impl App {
             size,
             web_url,
             status: None,
+            alert: None,
             live: Live::default(),
             selected_class: None,
             prototypes: Vec::new(),
@@ -300,6 +332,7 @@ impl App {
             training: Training::default(),
             models: Models::default(),
             graphics: "half blocks",
+            default_threshold: 0.5,
         }
     }
 
@@ -321,8 +354,22 @@ impl App {
         self.status = Some((Level::Warn, s.into()));
     }
 
+    /// A failure: an alert, dismissed by the operator (the status line says how).
     fn error(&mut self, s: impl Into<String>) {
-        self.status = Some((Level::Error, s.into()));
+        self.alert = Some(s.into());
+        self.status = Some((
+            Level::Error,
+            "see the alert: Enter or Esc dismisses it".into(),
+        ));
+    }
+
+    /// The confidence threshold a class's instances must pass: its own, else the default.
+    pub fn threshold_of(&self, class_id: i64) -> f32 {
+        self.classes
+            .iter()
+            .find(|c| c.id == class_id)
+            .and_then(|c| c.threshold)
+            .map_or(self.default_threshold, |t| t as f32)
     }
 
     /// The class's name, or its id.
@@ -372,8 +419,15 @@ impl App {
             Action::ForceQuit => self.quit = true,
             Action::Show(s) => self.show(s, &mut fx),
             Action::ToggleHelp => self.help = !self.help,
+            Action::Dismiss => {
+                self.alert = None;
+                self.status = None;
+            }
             Action::Cancel => {
-                if self.help {
+                if self.alert.is_some() {
+                    self.alert = None;
+                    self.status = None;
+                } else if self.help {
                     self.help = false;
                 } else if self.screen == Screen::Capture {
                     self.cancel_capture();
@@ -388,12 +442,16 @@ impl App {
                 Screen::Models => self.models_action(action, &mut fx),
                 _ => {}
             },
-            Action::KeepFrame | Action::CyclePrototype(_) | Action::StartCapture => {
-                self.live_action(action, &mut fx)
-            }
+            Action::KeepFrame
+            | Action::CyclePrototype(_)
+            | Action::StartCapture
+            | Action::ToggleFreeze
+            | Action::StepFrame
+            | Action::NudgeThreshold(_) => self.live_action(action, &mut fx),
             Action::MoveBox { .. }
             | Action::SizeBox { .. }
             | Action::ToggleBoxMode
+            | Action::NextProposal
             | Action::Submit
             | Action::TypeChar(_)
             | Action::Backspace => self.capture_action(action, &mut fx),
@@ -440,7 +498,7 @@ impl App {
     fn show(&mut self, s: Screen, fx: &mut Vec<Effect>) {
         self.help = false;
         if s == Screen::Capture && self.capture.is_none() {
-            self.start_capture();
+            self.start_capture(fx);
             if self.capture.is_none() {
                 return;
             }
@@ -463,7 +521,7 @@ impl App {
             Msg::Live { .. } | Msg::Camera(_) | Msg::Prototypes(_) | Msg::Kept { .. } => {
                 self.live_message(m, fx)
             }
-            Msg::Captured(_) => self.capture_message(m, fx),
+            Msg::Captured(_) | Msg::Proposals { .. } => self.capture_message(m, fx),
             Msg::Queue(_) | Msg::FrameLoaded { .. } | Msg::Saved(_) | Msg::Conflict(_) => {
                 self.labels_message(m, fx)
             }
@@ -512,9 +570,9 @@ impl App {
             | EngineEvent::Held { .. }
             | EngineEvent::JobQueued { .. }
             | EngineEvent::RunChanged { .. } => self.training_event(e, fx),
-            EngineEvent::PrototypeCaptured { .. } | EngineEvent::PrototypesReloaded { .. } => {
-                self.live_event(e, fx)
-            }
+            EngineEvent::PrototypeCaptured { .. }
+            | EngineEvent::PrototypesReloaded { .. }
+            | EngineEvent::ThresholdChanged { .. } => self.live_event(e, fx),
             EngineEvent::FrameKept { .. } | EngineEvent::LabelChanged { .. } => {
                 self.labels_event(e, fx)
             }

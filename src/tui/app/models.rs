@@ -19,6 +19,8 @@ pub struct Models {
     pub active: Option<i64>,
     pub bundled: bool,
     pub loaded: bool,
+    /// What serves, in one sentence: the bundled model included, with its figures.
+    pub serving: String,
 }
 
 impl App {
@@ -43,10 +45,12 @@ impl App {
             rows,
             active,
             bundled,
+            serving,
         } = m
         else {
             return;
         };
+        self.models.serving = serving;
         let keep = self.models.rows.get(self.models.selected).map(|m| m.id);
         self.models.rows = rows;
         self.models.active = active;

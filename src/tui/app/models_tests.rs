@@ -17,6 +17,7 @@ fn models_promote_and_roll_back_only_after_a_yes() {
         ],
         active: Some(2),
         bundled: false,
+        serving: String::new(),
     }));
     // A candidate can be promoted, not rolled back to.
     assert!(a.update(Action::Rollback).is_empty());
@@ -49,6 +50,7 @@ fn models_promote_and_roll_back_only_after_a_yes() {
         ],
         active: Some(2),
         bundled: false,
+        serving: String::new(),
     }));
     assert_eq!(a.models.selected, 1);
 }

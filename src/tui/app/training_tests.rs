@@ -113,7 +113,7 @@ fn a_failed_start_and_a_cancel_without_a_run() {
         error: "there are no confirmed labels".into(),
     }));
     assert!(!a.training.starting);
-    assert!(status(&a).contains("no confirmed labels"));
+    assert!(a.alert.as_deref().unwrap().contains("no confirmed labels"));
     assert!(a.update(Action::CancelTraining).is_empty());
     assert!(a.confirm.is_none());
     for _ in 0..300 {

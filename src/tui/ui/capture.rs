@@ -26,6 +26,10 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect) {
         (None, BoxMode::Size) => [255, 0, 255],
     };
     if let Some((mut s, sx, sy)) = small(&c.frame.rgb, inner) {
+        // The model's proposed parts, where `p` moves the box.
+        for &(x, y) in &c.proposals {
+            picture::cross(&mut s, x as f64 * sx, y as f64 * sy, 1, [0, 200, 255]);
+        }
         let b = c.crop;
         picture::rect(
             &mut s,
@@ -50,6 +54,11 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect) {
             Span::raw("arrows: "),
             Span::styled(mode, Style::new().bold()),
         ]),
+        Line::from(match (c.proposal, c.proposals.len()) {
+            (_, 0) => "no part proposed".to_string(),
+            (Some(k), n) => format!("proposed part {} of {n} (p: next)", k + 1),
+            (None, n) => format!("{n} parts proposed (p: snap)"),
+        }),
         Line::from(""),
     ];
     match &c.naming {

@@ -6,7 +6,7 @@ use ratatui::text::{Line, Span};
 use ratatui::widgets::{Block, Paragraph};
 use ratatui::Frame;
 
-use super::{placeholder, small};
+use super::{fit, placeholder, small};
 use crate::data::draw::store_class_color;
 use crate::store::LabelState;
 use crate::tui::app::App;
@@ -68,8 +68,10 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect) {
             Some(c) => format!(" · conf {c:.2}"),
             None => String::new(),
         }),
-        Span::raw(if e.dirty { " · edited" } else { "" }),
     ])];
+    if e.dirty {
+        lines.push(Line::from("edited, not saved yet (Enter confirms)").fg(Color::Yellow));
+    }
     if let Some(m) = e.draft_model_id {
         lines.push(Line::from(format!("draft by model {m}")).fg(Color::DarkGray));
     }
@@ -90,8 +92,11 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect) {
             Span::raw(if sel { "▶" } else { " " }),
             Span::styled("● ", class_color_term(c.class_id)),
             Span::raw(format!(
-                "{:<10.10} ({:>3.0},{:>3.0}) r{:.0}",
-                name, c.x, c.y, c.radius
+                "{:<11} ({:>3.0},{:>3.0}) r{:.0}",
+                fit(&name, 11),
+                c.x,
+                c.y,
+                c.radius
             )),
         ]);
         lines.push(if sel {

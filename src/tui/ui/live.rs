@@ -6,19 +6,24 @@ use std::sync::Arc;
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Style, Stylize};
 use ratatui::text::{Line, Span};
-use ratatui::widgets::{Block, List, ListItem, Paragraph};
+use ratatui::widgets::{Block, List, ListItem, Paragraph, Wrap};
 use ratatui::Frame;
 use ratatui_image::StatefulImage;
 
-use super::{model_label, placeholder, small, Graphics, BEST, OTHER};
+use super::{fit, model_label, placeholder, small, Graphics, BEST, OTHER};
 use crate::tui::app::App;
 use crate::tui::layout::image_split;
 use crate::tui::picture::{self, class_color_term, HalfBlocks};
 
 pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     let (img_area, side) = image_split(body);
+    let held = if app.live.frozen {
+        " · FROZEN (f: live, n: next)"
+    } else {
+        ""
+    };
     let title = match &app.live.camera {
-        Some(c) => format!(" Live · {c} · {:.1} fps ", app.live.fps),
+        Some(c) => format!(" Live · {c} · {:.1} fps{held} ", app.live.fps),
         None => " Live ".into(),
     };
     let block = Block::bordered().title(title);
@@ -48,7 +53,7 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
             let picker = gfx
                 .picker
                 .as_ref()
-                .filter(|_| !app.help && app.confirm.is_none());
+                .filter(|_| !app.help && app.confirm.is_none() && app.alert.is_none());
             if let Some(p) = picker {
                 let key = Arc::as_ptr(pic) as usize;
                 if gfx.cached.as_ref().map(|c| c.0) != Some(key) {
@@ -106,7 +111,7 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
                 ListItem::new(Line::from(vec![
                     Span::raw(mark),
                     Span::styled("■ ", class_color_term(p.class_id)),
-                    Span::raw(p.class_name.clone()),
+                    Span::raw(fit(&p.class_name, side.width.saturating_sub(6) as usize)),
                 ]))
             })
             .collect()
@@ -126,15 +131,20 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
             Span::raw(format!(" · {:.0} ms", s.elapsed_ms)),
         ]));
     }
+    let room = side.width.saturating_sub(2) as usize;
     match det {
-        Some(d) if d.instances.is_empty() => {
-            lines.push(Line::from(format!("{}: not found", d.class_name)).fg(Color::DarkGray))
-        }
+        Some(d) if d.instances.is_empty() => lines.push(
+            Line::from(format!(
+                "{}: not found",
+                fit(&d.class_name, room.saturating_sub(11))
+            ))
+            .fg(Color::DarkGray),
+        ),
         Some(d) => {
+            let found = format!(": {} found", d.instances.len());
             lines.push(Line::from(format!(
-                "{}: {} found",
-                d.class_name,
-                d.instances.len()
+                "{}{found}",
+                fit(&d.class_name, room.saturating_sub(found.chars().count()))
             )));
             lines.push(Line::from(" #  pickup (x, y)  score").fg(Color::DarkGray));
             for (k, i) in d.instances.iter().enumerate() {
@@ -147,14 +157,34 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
         }
         None => {}
     }
+    if let Some(d) = det {
+        lines.push(
+            Line::from(format!(
+                "score above {:.2} ([ ] changes it)",
+                app.threshold_of(d.class_id)
+            ))
+            .fg(Color::DarkGray),
+        );
+    }
     if app.live.stats.frames_dropped > 0 {
         lines.push(
-            Line::from(format!("{} frames skipped", app.live.stats.frames_dropped))
+            Line::from(format!(
+                "{} frames skipped: they came in while one was being segmented",
+                app.live.stats.frames_dropped
+            ))
+            .fg(Color::DarkGray),
+        );
+    }
+    if app.live.frozen && app.live.held_back > 0 {
+        lines.push(
+            Line::from(format!("{} newer results held back", app.live.held_back))
                 .fg(Color::DarkGray),
         );
     }
     f.render_widget(
-        Paragraph::new(lines).block(Block::bordered().title(" Found ")),
+        Paragraph::new(lines)
+            .wrap(Wrap { trim: false })
+            .block(Block::bordered().title(" Found ")),
         found,
     );
 }

@@ -84,9 +84,31 @@ pub fn draw(f: &mut Frame, app: &App, gfx: &mut Graphics) {
     if app.help {
         draw_help(f, app);
     }
+    if let Some(a) = &app.alert {
+        draw_alert(f, a);
+    }
     if let Some(c) = &app.confirm {
         draw_confirm(f, &c.question());
     }
+}
+
+fn draw_alert(f: &mut Frame, text: &str) {
+    let area = centered(f.area(), 64, 8);
+    f.render_widget(Clear, area);
+    f.render_widget(
+        Paragraph::new(vec![
+            Line::from(text.to_string()),
+            Line::from(""),
+            Line::from(key_spans(&[("Enter", "dismiss"), ("Esc", "dismiss")])),
+        ])
+        .wrap(Wrap { trim: true })
+        .block(
+            Block::bordered()
+                .title(" Failed ")
+                .border_style(Style::new().fg(Color::Red).bold()),
+        ),
+        area,
+    );
 }
 
 fn key_style() -> Style {
@@ -124,6 +146,20 @@ fn draw_top(f: &mut Frame, app: &App, area: Rect) {
     .areas(area);
     f.render_widget(Line::from(spans), l);
     f.render_widget(Line::from(right).fg(Color::Yellow).right_aligned(), r);
+}
+
+/// `s` in at most `n` characters: cut with a visible `…` when it is longer, so a cut name
+/// never passes for a whole one ("quad_wash…", not "quad_washe").
+fn fit(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        return s.to_string();
+    }
+    if n == 0 {
+        return String::new();
+    }
+    let mut out: String = s.chars().take(n - 1).collect();
+    out.push('…');
+    out
 }
 
 fn model_label(id: Option<i64>, bundled: bool) -> String {

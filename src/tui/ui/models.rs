@@ -38,7 +38,22 @@ fn state_color(s: ModelState) -> Color {
 
 pub(super) fn draw(f: &mut Frame, app: &App, body: Rect) {
     let m = &app.models;
-    let [list, detail] = Layout::vertical([Constraint::Min(4), Constraint::Length(6)]).areas(body);
+    let [serving, list, detail] = Layout::vertical([
+        Constraint::Length(4),
+        Constraint::Min(4),
+        Constraint::Length(6),
+    ])
+    .areas(body);
+    f.render_widget(
+        Paragraph::new(if m.serving.is_empty() {
+            "loading…".to_string()
+        } else {
+            m.serving.clone()
+        })
+        .wrap(Wrap { trim: true })
+        .block(Block::bordered().title(" Serving now ")),
+        serving,
+    );
     let header = Row::new(vec!["", "id", "state", "iter", "metrics"]).style(Style::new().bold());
     let rows: Vec<Row> = m
         .rows
