@@ -11,11 +11,18 @@ use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct AppArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
+    #[command(flatten)]
+    pub gate: super::GateArgs,
+    #[command(flatten)]
+    pub trainer_args: super::TrainerArgs,
     /// Where the web page listens (loopback by default; elsewhere it needs the token). When
     /// the default port is taken, a free one is used and shown in the status bar.
     #[arg(long, default_value = needle::web::DEFAULT_ADDR)]
     pub addr: std::net::SocketAddr,
-    /// The camera: synth (demo scenes), synth:SEED, folder:DIR, sequence:DIR[@FPS].
+    /// The camera: synth (demo scenes, a new one every 2 s), synth:SEED[@SCENES_PER_S] (@0:
+    /// held until `n`), folder:DIR, sequence:DIR[@FPS].
     #[arg(long, default_value = "synth")]
     pub camera: String,
     /// The web page only, even on a terminal.
@@ -30,6 +37,9 @@ impl AppArgs {
     /// What `needle` with no subcommand runs: the embedded default.
     pub(super) fn embedded_default() -> Self {
         Self {
+            place: Default::default(),
+            gate: Default::default(),
+            trainer_args: Default::default(),
             addr: std::net::SocketAddr::from(([127, 0, 0, 1], 8080)),
             camera: "synth".into(),
             no_tui: false,

@@ -16,6 +16,7 @@ pub struct BenchArgs {
     /// Presets to measure, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "cpu")]
     pub preset: Vec<String>,
+    /// The input channels: rgb or rgbd.
     #[arg(long, default_value = "rgb")]
     pub channels: String,
     /// Also scaled variants of the paper's table, as WIDTH@WxH (e.g. 0.125@128x96), to choose
@@ -57,6 +58,7 @@ pub struct BenchArgs {
     /// The model file --live serves (default the bundled one, built into the binary).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// One JSON object on stdout instead of a table.
     #[arg(long)]
     pub json: bool,
 }

@@ -13,6 +13,8 @@ use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
     /// A model: a store id (see needle status) or a model file; default the home's active
     /// model, then the bundled one.
     #[arg(long)]

@@ -9,8 +9,11 @@ use super::{runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ExportArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
     /// The file to write.
     pub file: PathBuf,
+    /// The file format: coco (circles as polygons and keypoints).
     #[arg(long, default_value = "coco")]
     pub format: String,
 }

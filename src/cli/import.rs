@@ -13,11 +13,14 @@ use super::{runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ImportArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
     /// The dataset folder.
     pub dir: PathBuf,
     /// needle (dataset.json), robocup (the authors' RGBD PNG + coords .npy), folder (plain images, unlabelled).
     #[arg(long, default_value = "needle")]
     pub format: String,
+    /// One JSON object on stdout (the counts and the skipped files) instead of text.
     #[arg(long)]
     pub json: bool,
 }

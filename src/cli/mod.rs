@@ -37,46 +37,62 @@ use needle::model::preset::Channels;
                   (the haystack) with a pickup point, then re-trains in the background."
 )]
 pub struct Cli {
-    /// The workspace folder: needle.db (SQLite), images, models, training runs.
-    #[arg(
-        long,
-        global = true,
-        env = "NEEDLE_HOME",
-        default_value = "./needle-home"
-    )]
+    /// The workspace folder: needle.db (SQLite), images, models, training runs. This and the
+    /// options below also go after a command that uses them (`needle status --home DIR`).
+    #[arg(long, env = "NEEDLE_HOME", default_value = "./needle-home")]
     pub home: PathBuf,
     /// A plant's shared store instead of the home's own needle.db: a postgres:// URL (the
     /// home then caches its files). Every station and the worker of a plant name the same.
-    #[arg(long, global = true, env = "NEEDLE_STORE", hide_env_values = true)]
+    #[arg(long, env = "NEEDLE_STORE", hide_env_values = true)]
     pub store: Option<String>,
     /// Who trains the runs `t` (terminal app) and POST /api/training start: local (this
     /// process) or worker (queued in the shared store for `needle worker`).
-    #[arg(long, global = true, env = "NEEDLE_TRAINER", default_value = "local")]
+    #[arg(long, env = "NEEDLE_TRAINER", default_value = "local")]
     pub trainer: String,
     /// How long a run this process trains stays its own without a renewal, in seconds (a
     /// shared store; a killed process's run is taken over after it).
-    #[arg(
-        long,
-        global = true,
-        env = "NEEDLE_LEASE_SECONDS",
-        default_value_t = 30,
-        hide = true
-    )]
+    #[arg(long, env = "NEEDLE_LEASE_SECONDS", default_value_t = 30, hide = true)]
     pub lease_seconds: u64,
     /// The gate replaces a serving model only with a candidate judged on at least this many
     /// validation queries; below it the candidate stays a candidate (promote it by hand).
-    #[arg(
-        long,
-        global = true,
-        env = "NEEDLE_GATE_MIN_QUERIES",
-        default_value_t = 20
-    )]
+    #[arg(long, env = "NEEDLE_GATE_MIN_QUERIES", default_value_t = 20)]
     pub gate_min_queries: usize,
     /// More log output on stderr (also RUST_LOG).
     #[arg(long, short, global = true)]
     pub verbose: bool,
     #[command(subcommand)]
     pub command: Option<Command>,
+}
+
+/// The home's options on a command that opens one: the same as before the command
+/// (`needle --home DIR status` or `needle status --home DIR`); given here, they win.
+#[derive(clap::Args, Debug, Default, Clone)]
+pub struct HomeArgs {
+    /// The workspace folder (default ./needle-home, or NEEDLE_HOME).
+    #[arg(long = "home", value_name = "DIR")]
+    pub home: Option<PathBuf>,
+    /// A plant's shared store (a postgres:// URL) instead of the home's needle.db (or
+    /// NEEDLE_STORE).
+    #[arg(long = "store", value_name = "URL")]
+    pub store: Option<String>,
+}
+
+/// The gate's option on a command that trains or promotes.
+#[derive(clap::Args, Debug, Default, Clone)]
+pub struct GateArgs {
+    /// The gate replaces a serving model only with a candidate judged on at least this many
+    /// validation queries (default 20, or NEEDLE_GATE_MIN_QUERIES).
+    #[arg(long = "gate-min-queries", value_name = "N")]
+    pub gate_min_queries: Option<usize>,
+}
+
+/// Who trains, on a front end.
+#[derive(clap::Args, Debug, Default, Clone)]
+pub struct TrainerArgs {
+    /// Who trains the runs started here: local (this process) or worker (queued in the
+    /// shared store for `needle worker`); default local, or NEEDLE_TRAINER.
+    #[arg(long = "trainer", value_name = "WHO")]
+    pub trainer: Option<String>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -124,17 +140,61 @@ pub struct Home {
     pub gate_min_queries: usize,
 }
 
+impl Command {
+    /// The home's, the gate's and the trainer's options given after the command, where it
+    /// takes them.
+    fn after(&self) -> (Option<&HomeArgs>, Option<&GateArgs>, Option<&TrainerArgs>) {
+        match self {
+            Command::Import(a) => (Some(&a.place), None, None),
+            Command::Export(a) => (Some(&a.place), None, None),
+            Command::Status(a) => (Some(&a.place), None, None),
+            Command::Eval(a) => (Some(&a.place), None, None),
+            Command::Segment(a) => (Some(&a.place), None, None),
+            Command::Train(a) => (Some(&a.place), Some(&a.gate), None),
+            Command::Worker(a) => (Some(&a.place), Some(&a.gate), None),
+            Command::Tui(a) => (Some(&a.place), Some(&a.gate), Some(&a.trainer_args)),
+            Command::Serve(a) => (Some(&a.place), Some(&a.gate), Some(&a.trainer_args)),
+            Command::App(a) => (Some(&a.place), Some(&a.gate), Some(&a.trainer_args)),
+            Command::Synth(_) | Command::Bench(_) | Command::PlotLosses(_) => (None, None, None),
+        }
+    }
+}
+
+impl Cli {
+    /// The home folder: after the command, else before it (or NEEDLE_HOME, or the default).
+    fn home_dir(&self) -> PathBuf {
+        self.command
+            .as_ref()
+            .and_then(|c| c.after().0)
+            .and_then(|p| p.home.clone())
+            .unwrap_or_else(|| self.home.clone())
+    }
+}
+
 impl Home {
     fn from_cli(cli: &Cli) -> Result<Home> {
-        let store = match cli.store.as_deref().map(str::trim) {
+        let (place, gate, who) = cli
+            .command
+            .as_ref()
+            .map(Command::after)
+            .unwrap_or((None, None, None));
+        let store = place
+            .and_then(|p| p.store.clone())
+            .or_else(|| cli.store.clone());
+        let trainer = who
+            .and_then(|t| t.trainer.clone())
+            .unwrap_or_else(|| cli.trainer.clone());
+        let gate_min_queries = gate
+            .and_then(|g| g.gate_min_queries)
+            .unwrap_or(cli.gate_min_queries);
+        let store = match store.as_deref().map(str::trim) {
             None | Some("") => None,
             Some(url) => {
                 needle::store::Location::parse(url).map_err(|e| BadInput(e.to_string()))?;
                 Some(url.to_string())
             }
         };
-        let trainer: needle::engine::Trainer = cli
-            .trainer
+        let trainer: needle::engine::Trainer = trainer
             .parse()
             .map_err(|e: String| BadInput(format!("--trainer: {e}")))?;
         if trainer == needle::engine::Trainer::Worker && store.is_none() {
@@ -149,14 +209,14 @@ impl Home {
             ));
         }
         Ok(Home {
-            dir: cli.home.clone(),
+            dir: cli.home_dir(),
             store,
             shared: needle::store::SharedOptions {
                 lease: std::time::Duration::from_secs(cli.lease_seconds),
                 ..Default::default()
             },
             trainer,
-            gate_min_queries: cli.gate_min_queries,
+            gate_min_queries,
         })
     }
 
@@ -238,12 +298,11 @@ pub fn run(cli: Cli) -> Result<()> {
 /// Where the log goes instead of stderr while a command owns the terminal (the TUI): a
 /// file in the home folder.
 pub fn log_file(cli: &Cli) -> Option<PathBuf> {
+    let home = cli.home_dir();
     match &cli.command {
-        Some(Command::Tui(_)) => Some(cli.home.join("needle-tui.log")),
-        Some(Command::App(a)) if a.with_tui() => Some(cli.home.join("needle-tui.log")),
-        None if app::AppArgs::embedded_default().with_tui() => {
-            Some(cli.home.join("needle-tui.log"))
-        }
+        Some(Command::Tui(_)) => Some(home.join("needle-tui.log")),
+        Some(Command::App(a)) if a.with_tui() => Some(home.join("needle-tui.log")),
+        None if app::AppArgs::embedded_default().with_tui() => Some(home.join("needle-tui.log")),
         _ => None,
     }
 }
@@ -321,4 +380,95 @@ pub(crate) async fn stop_signal() {
         }
     }
     let _ = tokio::signal::ctrl_c().await;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    fn without_help(cmd: &clap::Command, path: &str, out: &mut Vec<String>) {
+        for a in cmd.get_arguments() {
+            let id = a.get_id().as_str();
+            if a.is_hide_set() || id == "help" || id == "version" {
+                continue;
+            }
+            if a.get_help().is_none() && a.get_long_help().is_none() {
+                out.push(format!("{path} {id}"));
+            }
+        }
+        for s in cmd.get_subcommands() {
+            without_help(s, &format!("{path} {}", s.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn every_flag_has_help_text() {
+        let mut cmd = Cli::command();
+        cmd.build();
+        let mut missing = Vec::new();
+        without_help(&cmd, "needle", &mut missing);
+        assert!(missing.is_empty(), "options without help text: {missing:?}");
+    }
+
+    #[test]
+    fn commands_list_only_the_options_that_apply_to_them() {
+        let mut cmd = Cli::command();
+        cmd.build();
+        let longs = |sub: &str| -> Vec<String> {
+            cmd.find_subcommand(sub)
+                .unwrap()
+                .get_arguments()
+                .filter_map(|a| a.get_long().map(str::to_string))
+                .collect()
+        };
+        let lists = |sub: &str, flag: &str| longs(sub).iter().any(|l| l == flag);
+        for sub in ["synth", "bench", "plot-losses"] {
+            for flag in ["home", "store", "trainer", "gate-min-queries"] {
+                assert!(!lists(sub, flag), "`needle {sub} --help` lists --{flag}");
+            }
+        }
+        for sub in ["import", "export", "status", "eval", "segment"] {
+            assert!(lists(sub, "home") && lists(sub, "store"), "{sub}");
+            assert!(
+                !lists(sub, "trainer") && !lists(sub, "gate-min-queries"),
+                "{sub}"
+            );
+        }
+        assert!(lists("train", "gate-min-queries") && !lists("train", "trainer"));
+        for sub in ["tui", "serve", "app"] {
+            assert!(
+                lists(sub, "trainer") && lists(sub, "gate-min-queries"),
+                "{sub}"
+            );
+        }
+        assert!(Cli::try_parse_from(["needle", "synth", "--store", "x"]).is_err());
+        // Before the command or after it; after it wins.
+        let home = |args: &[&str]| {
+            let cli = Cli::try_parse_from(args).unwrap();
+            let h = Home::from_cli(&cli).unwrap();
+            (h.dir, h.gate_min_queries)
+        };
+        assert_eq!(
+            home(&["needle", "--home", "a", "--gate-min-queries", "3", "train"]),
+            ("a".into(), 3)
+        );
+        assert_eq!(
+            home(&[
+                "needle",
+                "--home",
+                "a",
+                "train",
+                "--home",
+                "b",
+                "--gate-min-queries",
+                "0"
+            ]),
+            ("b".into(), 0)
+        );
+        assert_eq!(
+            home(&["needle", "status", "--home", "c"]).0,
+            PathBuf::from("c")
+        );
+    }
 }

@@ -14,6 +14,7 @@ pub struct PlotLossesArgs {
     /// Training event logs; each becomes one group of lines, named by its file name.
     #[arg(required = true)]
     pub logs: Vec<PathBuf>,
+    /// The PNG picture to write.
     #[arg(long)]
     pub out: PathBuf,
     /// Moving-average window in iterations.
@@ -22,6 +23,7 @@ pub struct PlotLossesArgs {
     /// Only these tasks (e.g. 1 or 1,2).
     #[arg(long, value_delimiter = ',')]
     pub task: Vec<usize>,
+    /// The plot's title.
     #[arg(long, default_value = "Training loss per task")]
     pub title: String,
 }

@@ -15,6 +15,8 @@ use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct SegmentArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
     /// The example image of the part (PNG or JPEG, any size).
     #[arg(long)]
     pub needle: PathBuf,
@@ -30,6 +32,7 @@ pub struct SegmentArgs {
     /// A model: a store id or a model file; default the active model, then the bundled one.
     #[arg(long)]
     pub model: Option<String>,
+    /// One JSON object on stdout (instances with pickup point, area, score and peak) instead of text.
     #[arg(long)]
     pub json: bool,
     /// Write the belief map at the haystack's size as an 8-bit grey PNG.

@@ -7,10 +7,17 @@ use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
+    #[command(flatten)]
+    pub gate: super::GateArgs,
+    #[command(flatten)]
+    pub trainer_args: super::TrainerArgs,
     /// Where to listen. Loopback by default; any other address requires the access token.
     #[arg(long, default_value = needle::web::DEFAULT_ADDR)]
     pub addr: std::net::SocketAddr,
-    /// The shared camera: synth, synth:SEED, folder:DIR, sequence:DIR[@FPS], or none.
+    /// The shared camera: synth, synth:SEED[@SCENES_PER_S] (@0: held until asked),
+    /// folder:DIR, sequence:DIR[@FPS], or none.
     #[arg(long, default_value = "synth")]
     pub camera: String,
     /// The access token (16+ characters); without it, off loopback, the home's web-token

@@ -15,13 +15,16 @@ pub struct SynthArgs {
     /// Output folder (created; must be empty or not exist).
     #[arg(long)]
     pub out: PathBuf,
+    /// The random seed: the same seed renders the same dataset.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Number of scenes (needles and haystacks together).
     #[arg(long, default_value_t = 1000)]
     pub scenes: usize,
+    /// Image width in pixels.
     #[arg(long, default_value_t = 640)]
     pub width: u32,
+    /// Image height in pixels.
     #[arg(long, default_value_t = 480)]
     pub height: u32,
     /// Share of single-part scenes (needles), 0..1.

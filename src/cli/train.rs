@@ -26,6 +26,11 @@ use super::{bar, device, parse_channels, parse_wxh, runtime, BadInput, Home, Int
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
+    #[command(flatten)]
+    pub gate: super::GateArgs,
+    /// Training iterations (default: the preset's, 4000 as in the paper).
     #[arg(long)]
     pub iterations: Option<u64>,
     /// The one-shot method: match (candidates described by a frozen ImageNet backbone; its
@@ -63,6 +68,7 @@ pub struct TrainArgs {
     /// Adam's learning rate (default: the preset's).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// The random seed of the initialisation, the batches and the episodes.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Train on a dataset folder instead of the workspace's labels, or on a stream of
@@ -86,6 +92,7 @@ pub struct TrainArgs {
     /// --episodes` set of held-out kinds.
     #[arg(long, value_name = "DIR")]
     pub eval_data: Option<PathBuf>,
+    /// Save a resumable checkpoint every N iterations.
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: u64,
     /// Continue the last interrupted or stopped run from its last checkpoint.

@@ -9,7 +9,14 @@ use super::{open_engine, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct TuiArgs {
-    /// The camera: synth (demo scenes), synth:SEED, folder:DIR (a camera program writes
+    #[command(flatten)]
+    pub place: super::HomeArgs,
+    #[command(flatten)]
+    pub gate: super::GateArgs,
+    #[command(flatten)]
+    pub trainer_args: super::TrainerArgs,
+    /// The camera: synth (demo scenes, a new one every 2 s), synth:SEED[@SCENES_PER_S] (@0:
+    /// held until `n`), folder:DIR (a camera program writes
     /// into DIR), sequence:DIR or sequence:DIR@FPS (DIR's images in a loop).
     #[arg(long, default_value = "synth")]
     pub camera: String,

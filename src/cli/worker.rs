@@ -13,6 +13,10 @@ use super::{open_engine, runtime, stop_signal, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct WorkerArgs {
+    #[command(flatten)]
+    pub place: super::HomeArgs,
+    #[command(flatten)]
+    pub gate: super::GateArgs,
     /// How often to look for work without an announcement, in seconds (a dead worker's
     /// run is found this way once its lease runs out).
     #[arg(long, default_value_t = 2.0)]
