@@ -151,7 +151,10 @@ fn the_readme_flow_works_from_the_default_relative_home_and_after_the_home_moves
             .iter()
             .find(|r| r["training_run_id"] == run_id)?
             .clone();
-        row["metrics"].get("validation").is_some().then_some(row)
+        // The validation figures are stored first, the gate's decision (a hold, or the state
+        // it leaves) right after.
+        let decided = row["metrics"].get("gate_hold").is_some() || row["state"] != "candidate";
+        (row["metrics"].get("validation").is_some() && decided).then_some(row)
     });
     let queries = model["metrics"]["validation_queries"].as_u64().unwrap();
     assert!(queries > 0, "{model}");

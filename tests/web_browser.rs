@@ -57,11 +57,16 @@ fn free_port() -> u16 {
 
 /// `needle serve` on a free port; returns the child and its URL (read from its stdout).
 fn start_server(home: &Path) -> (Reaper, String) {
+    start_server_with(home, "none")
+}
+
+/// [`start_server`] with a camera.
+fn start_server_with(home: &Path, camera: &str) -> (Reaper, String) {
     let mut child = Command::new(bin())
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["--home"])
         .arg(home)
-        .args(["serve", "--addr", "127.0.0.1:0", "--camera", "none"])
+        .args(["serve", "--addr", "127.0.0.1:0", "--camera", camera])
         .env_remove("NEEDLE_HOME")
         .env_remove("NEEDLE_TOKEN")
         .env("RUST_LOG", "warn")
@@ -443,6 +448,147 @@ async fn editor_in_a_real_browser() {
     .catch_unwind()
     .await;
     // Close the browser before the reapers end chromedriver and the server.
+    let _ = c.close().await;
+    if let Err(panic) = result {
+        std::panic::resume_unwind(panic);
+    }
+}
+
+/// Boxes `[x, y, w, h]` that overlap.
+fn overlapping(boxes: &[Value]) -> Vec<(usize, usize)> {
+    let b: Vec<[f64; 4]> = boxes
+        .iter()
+        .map(|v| {
+            let a = v.as_array().unwrap();
+            [0, 1, 2, 3].map(|i| a[i].as_f64().unwrap())
+        })
+        .collect();
+    let mut out = Vec::new();
+    for i in 0..b.len() {
+        for j in i + 1..b.len() {
+            let (p, q) = (b[i], b[j]);
+            if p[0] < q[0] + q[2] && q[0] < p[0] + p[2] && p[1] < q[1] + q[3] && q[1] < p[1] + p[3]
+            {
+                out.push((i, j));
+            }
+        }
+    }
+    out
+}
+
+/// The live page in a real browser: the frame fills its panel, the labels of many found
+/// parts never overlap, and the threshold slider sets the class's threshold in the home.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_page_in_a_real_browser() {
+    let chromium = tool("NEEDLE_CHROMIUM", "/usr/bin/chromium");
+    let driver = tool("NEEDLE_CHROMEDRIVER", "/usr/bin/chromedriver");
+    let tmp = tempfile::tempdir().unwrap();
+    let home = tmp.path().join("home");
+    // One scene held (the bundled model serves it), so the page draws a frame that stays.
+    let (_server, url) = start_server_with(&home, "synth:11@0");
+    let addr = url.trim_start_matches("http://").to_string();
+    let seq = wait_for("a live frame", Duration::from_secs(60), || {
+        let (code, v) = request(&addr, "GET", "/api/live", None);
+        (code == 200).then(|| v["seq"].as_u64()).flatten()
+    });
+    // Three classes from the same frame, each reporting every candidate (threshold 0): the
+    // same parts found three times over, so three labels want every spot.
+    let mut classes = Vec::new();
+    for (k, name) in ["quad_washer_with_a_long_name", "Bracket", "M20"]
+        .iter()
+        .enumerate()
+    {
+        let (code, v) = request(
+            &addr,
+            "POST",
+            "/api/prototypes/from-camera",
+            Some(
+                &json!({"class_name": name, "seq": seq,
+                        "crop": {"x": 60 + 60 * k, "y": 70, "width": 60, "height": 60}})
+                .to_string(),
+            ),
+        );
+        assert_eq!(code, 201, "{v}");
+        let class = v["class_id"].as_i64().unwrap();
+        let (code, v) = request(
+            &addr,
+            "PUT",
+            &format!("/api/classes/{class}/threshold"),
+            Some(r#"{"threshold": 0.0}"#),
+        );
+        assert_eq!(code, 200, "{v}");
+        classes.push(class);
+    }
+    let class = classes[0];
+
+    let (_driver, driver_url) = start_chromedriver(&driver);
+    let c = browser(&driver_url, &chromium, &tmp.path().join("profile")).await;
+    let result = std::panic::AssertUnwindSafe(async {
+        c.goto(&format!("{url}/live")).await.unwrap();
+        let t0 = Instant::now();
+        let labels = loop {
+            let canvas = c.find(Locator::Css("#live-canvas")).await.unwrap();
+            let labels = canvas
+                .attr("data-labels")
+                .await
+                .unwrap()
+                .and_then(|s| serde_json::from_str::<Vec<Value>>(&s).ok())
+                .unwrap_or_default();
+            if labels.len() >= 3 {
+                break labels;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "no live frame with three labels: {labels:?}"
+            );
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        assert!(overlapping(&labels).is_empty(), "{labels:?}");
+        // The frame fills the stage's width, or the height the window leaves it (the stage
+        // is at most 100vh - 90px high), and never more.
+        let fit = c
+            .execute(
+                "const c = document.getElementById('live-canvas'); const s = c.parentElement; \
+                 const top = s.getBoundingClientRect().top; \
+                 const room = Math.min(innerHeight - top - 16, innerHeight - 94); \
+                 return [c.width / (s.clientWidth - 4), c.height / room];",
+                vec![],
+            )
+            .await
+            .unwrap();
+        let (wide, tall) = (fit[0].as_f64().unwrap(), fit[1].as_f64().unwrap());
+        assert!(
+            wide > 0.97 || tall > 0.97,
+            "the frame fills {wide:.2} of the width, {tall:.2} of the height"
+        );
+        assert!(wide <= 1.01 && tall <= 1.01, "{wide} {tall}");
+        std::fs::write(
+            std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("live-page.png"),
+            c.screenshot().await.unwrap(),
+        )
+        .unwrap();
+        // The slider: the class's threshold, kept in the home.
+        c.execute(
+            "const s = document.querySelector('#thresholds input[type=range]'); \
+             s.value = '0.35'; s.dispatchEvent(new Event('change'));",
+            vec![],
+        )
+        .await
+        .unwrap();
+        wait_until("the slider's save", || async {
+            let (_, v) = request(&addr, "GET", "/api/classes", None);
+            v.as_array()
+                .and_then(|a| a.iter().find(|x| x["id"].as_i64() == Some(class)).cloned())
+                .is_some_and(|x| (x["threshold"].as_f64().unwrap_or(-1.0) - 0.35).abs() < 1e-6)
+        })
+        .await;
+        let html = c.find(Locator::Css("html")).await.unwrap();
+        for what in ["data-js-errors", "data-csp-violations"] {
+            assert_eq!(html.attr(what).await.unwrap(), None, "{what}");
+        }
+    })
+    .catch_unwind()
+    .await;
     let _ = c.close().await;
     if let Err(panic) = result {
         std::panic::resume_unwind(panic);
