@@ -513,6 +513,53 @@ fn live_screen_shows_the_frame_instances_model_and_keys() {
 }
 
 #[test]
+fn live_screen_says_frozen_fits_long_names_and_shows_an_alert_until_dismissed() {
+    let mut a = app();
+    a.update(Action::Msg(Msg::Prototypes(vec![proto(
+        1,
+        "quad_washer_with_a_long_name",
+    )])));
+    a.update(live_msg(1, true, Instant::now()));
+    a.update(Action::ToggleFreeze);
+    let mut stats = LiveStats::default();
+    stats.frames_dropped = 4;
+    a.update(Action::Msg(Msg::Live {
+        result: live(2, true),
+        stats,
+        at: Instant::now(),
+    }));
+    let s = render(&a, 80, 24);
+    assert_has(
+        &s,
+        &[
+            "FROZEN",
+            "quad_washer_with_a_long…",
+            "4 frames skipped: they came",
+            "segmented",
+            "1 newer result held back",
+            "score above 0.50",
+        ],
+    );
+    // Never a name cut without the mark.
+    assert!(!s.contains("quad_washer_with_a_lon "), "{s}");
+    a.update(Action::Msg(Msg::Failed {
+        what: "training".into(),
+        error: "there are no confirmed labels".into(),
+    }));
+    a.update(Action::Show(Screen::Training));
+    assert_has(
+        &render(&a, 80, 24),
+        &[
+            "Failed",
+            "training: there are no confirmed labels",
+            "dismiss",
+        ],
+    );
+    a.update(Action::Dismiss);
+    assert!(!render(&a, 80, 24).contains("no confirmed labels"));
+}
+
+#[test]
 fn capture_screen_shows_the_box_and_the_name() {
     let mut a = app();
     a.update(live_msg(1, true, Instant::now()));

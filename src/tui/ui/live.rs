@@ -17,14 +17,15 @@ use crate::tui::picture::{self, class_color_term, HalfBlocks};
 
 pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     let (img_area, side) = image_split(body);
+    // First in the title, so a narrow terminal cuts the camera's name, not this.
     let held = if app.live.frozen {
         " · FROZEN (f: live, n: next)"
     } else {
         ""
     };
     let title = match &app.live.camera {
-        Some(c) => format!(" Live · {c} · {:.1} fps{held} ", app.live.fps),
-        None => " Live ".into(),
+        Some(c) => format!(" Live{held} · {c} · {:.1} fps ", app.live.fps),
+        None => format!(" Live{held} "),
     };
     let block = Block::bordered().title(title);
     let inner = block.inner(img_area);
@@ -177,8 +178,12 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     }
     if app.live.frozen && app.live.held_back > 0 {
         lines.push(
-            Line::from(format!("{} newer results held back", app.live.held_back))
-                .fg(Color::DarkGray),
+            Line::from(format!(
+                "{} newer result{} held back",
+                app.live.held_back,
+                if app.live.held_back == 1 { "" } else { "s" }
+            ))
+            .fg(Color::DarkGray),
         );
     }
     f.render_widget(
