@@ -110,7 +110,7 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
     let prototype = model.prototype(&needle_frame, None).map_err(infer_err)?;
     let input = model.input(&hay_frame).map_err(infer_err)?;
     let answer = model
-        .answer(&input, &[&prototype], a.threshold)
+        .answer_in(&hay_frame, &input, &[&prototype], a.threshold)
         .map_err(infer_err)?
         .pop()
         .context("the model gave no answer")?;

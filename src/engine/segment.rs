@@ -103,7 +103,7 @@ impl Engine {
         for t in levels {
             let at: Vec<usize> = (0..chosen.len()).filter(|&i| wanted[i] == t).collect();
             let refs: Vec<&crate::infer::Prototype> = at.iter().map(|&i| &protos[i]).collect();
-            let got = handle.model.answer(&input, &refs, t)?;
+            let got = handle.model.answer_in(frame, &input, &refs, t)?;
             if got.len() != at.len() {
                 return Err(EngineError::Model("the model gave no answer".into()));
             }

@@ -33,6 +33,7 @@ pub(super) const INFO: MethodInfo = MethodInfo {
     fine_tunes: true,
     gated: false,
     streams: true,
+    point_instances: true,
 };
 
 /// The compare method's belief maps for the evaluation show the candidates whose match

@@ -41,6 +41,7 @@ pub(super) const INFO: MethodInfo = MethodInfo {
     fine_tunes: true,
     gated: false,
     streams: true,
+    point_instances: true,
 };
 
 /// Width of a descriptor: the three pooled stages side by side.

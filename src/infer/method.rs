@@ -97,6 +97,10 @@ pub struct MethodInfo {
     pub gated: bool,
     /// Whether it can train on a stream of rendered episodes (`--data synth:KINDS`).
     pub streams: bool,
+    /// Whether its instances are candidate points whose region is only the label disc (the
+    /// frame's pixels then give their real extent: `extent::measured`), rather than regions
+    /// of its own belief map.
+    pub point_instances: bool,
 }
 
 // The dispatch over the methods lives in the parent (`infer/mod.rs`), which may name its

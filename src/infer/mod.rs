@@ -19,6 +19,7 @@
 
 pub mod bundled;
 pub mod compare;
+pub mod extent;
 pub mod instances;
 pub mod matching;
 pub mod method;
@@ -536,6 +537,26 @@ impl Model {
         threshold: f32,
     ) -> Result<Vec<Answer>> {
         self.net.answer(input, prototypes, threshold)
+    }
+
+    /// [`Model::answer`] on a frame whose pixels are at hand (`input` made from it): a method
+    /// whose instances are points gets their real extent measured in the frame, and one
+    /// detection per part (`extent::measured`).
+    pub fn answer_in(
+        &self,
+        frame: &Frame,
+        input: &Input,
+        prototypes: &[&Prototype],
+        threshold: f32,
+    ) -> Result<Vec<Answer>> {
+        let mut answers = self.answer(input, prototypes, threshold)?;
+        if self.method().point_instances {
+            let radius = crate::domain::Circle::default_radius(frame.width());
+            for a in &mut answers {
+                a.instances = extent::measured(&frame.rgb, &a.instances, radius);
+            }
+        }
+        Ok(answers)
     }
 
     /// The best point of each input's answer for the prototype at the same position, in

@@ -20,6 +20,7 @@ pub(super) const INFO: MethodInfo = MethodInfo {
     fine_tunes: false,
     gated: true,
     streams: false,
+    point_instances: false,
 };
 
 /// The needle vectors of a batch `[B, C, H, W]`, one `[1, V]` per image.
