@@ -140,7 +140,12 @@ fn grow(
 /// The extent of the part at frame point (x, y), for parts of label radius `radius` (frame
 /// pixels); `None` where it does not stand out from its surroundings.
 pub fn extent(rgb: &RgbImage, (x, y): (f32, f32), radius: f32) -> Option<Extent> {
-    if rgb.width() == 0 || rgb.height() == 0 || !(radius > 0.0) || !x.is_finite() || !y.is_finite()
+    if rgb.width() == 0
+        || rgb.height() == 0
+        || radius.is_nan()
+        || radius <= 0.0
+        || !x.is_finite()
+        || !y.is_finite()
     {
         return None;
     }
@@ -170,7 +175,7 @@ pub fn extent(rgb: &RgbImage, (x, y): (f32, f32), radius: f32) -> Option<Extent>
     if ring_cells.len() < 8 {
         return None;
     }
-    let mut channel = |k: usize| median(&mut ring_cells.iter().map(|c| c[k]).collect::<Vec<_>>());
+    let channel = |k: usize| median(&mut ring_cells.iter().map(|c| c[k]).collect::<Vec<_>>());
     let background = [channel(0), channel(1), channel(2)];
     let spread = median(
         &mut ring_cells

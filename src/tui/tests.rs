@@ -521,8 +521,10 @@ fn live_screen_says_frozen_fits_long_names_and_shows_an_alert_until_dismissed() 
     )])));
     a.update(live_msg(1, true, Instant::now()));
     a.update(Action::ToggleFreeze);
-    let mut stats = LiveStats::default();
-    stats.frames_dropped = 4;
+    let stats = LiveStats {
+        frames_dropped: 4,
+        ..Default::default()
+    };
     a.update(Action::Msg(Msg::Live {
         result: live(2, true),
         stats,
