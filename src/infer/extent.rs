@@ -31,6 +31,9 @@ const MIN_CONTRAST: f32 = 18.0;
 /// An extent that runs along more than this share of its window's edge did not separate
 /// from its surroundings: unknown.
 const MAX_EDGE_SHARE: f32 = 0.5;
+/// An extent smaller than this share of the label disc is a speck of texture or glare, not
+/// a part (a label circle is drawn round the part): unknown.
+const MIN_DISC_SHARE: f32 = 0.125;
 
 /// One part's extent: its cells on the frame's work grid.
 #[derive(Debug, Clone, PartialEq)]
@@ -208,7 +211,9 @@ pub fn extent(rgb: &RgbImage, (x, y): (f32, f32), radius: f32) -> Option<Extent>
         .map(|&i| ((i % side) as i32 + u0, (i / side) as i32 + v0))
         .collect();
     let edge = 2.0 * std::f32::consts::PI * reach;
-    if on_edge as f32 > MAX_EDGE_SHARE * edge {
+    if on_edge as f32 > MAX_EDGE_SHARE * edge
+        || (region.len() as f32) < MIN_DISC_SHARE * std::f32::consts::PI * r * r
+    {
         return None;
     }
     cells.sort_unstable();
@@ -296,6 +301,10 @@ mod tests {
     fn a_part_that_does_not_stand_out_has_no_extent() {
         let img = table(320, 240);
         assert!(extent(&img, (100.0, 100.0), 20.0).is_none());
+        // A speck (a glint, a scratch) is not a part: 2 x 2 pixels under a circle of 20.
+        let mut specked = table(320, 240);
+        paint(&mut specked, 100, 100, 2, 2, [0, 0, 0]);
+        assert!(extent(&specked, (100.5, 100.5), 20.0).is_none());
         // The point on a region that fills the whole window: not separated.
         let mut img = table(320, 240);
         paint(&mut img, 0, 0, 320, 240, [10, 10, 10]);
