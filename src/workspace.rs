@@ -612,6 +612,7 @@ mod tests {
                 mask: None,
                 width: 64,
                 height: 48,
+                calibration: None,
                 objects: objs
                     .into_iter()
                     .map(|(c, x, y)| ObjectMeta {
@@ -620,6 +621,8 @@ mod tests {
                         y,
                         radius: 3.75,
                         depth_mm: None,
+                        robot_mm: None,
+                        table_mm: None,
                     })
                     .collect(),
             });

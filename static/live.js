@@ -44,7 +44,9 @@ document.addEventListener("DOMContentLoaded", () => {
       const r = await api("GET", "/api/live");
       if (!r.ok) { document.getElementById("camera").textContent = errorText(r); return; }
       const d = r.data;
-      document.getElementById("camera").textContent = d.camera + " · frame " + d.seq;
+      const cam = document.getElementById("camera");
+      cam.textContent = d.camera + " · " + d.camera_line + " · frame " + d.seq;
+      cam.classList.toggle("error", !!(d.camera_status && d.camera_status.lost));
       if (shown && shown.seq === d.seq) return;
       const img = new Image();
       img.onload = () => { shown = d; drawResult(d, img); };

@@ -604,6 +604,7 @@ impl FrameSource for Burst {
         Ok(Some(needle::engine::SourceFrame {
             id: self.n.to_string(),
             frame: self.frame.clone(),
+            calibration: None,
         }))
     }
     fn interval(&self) -> Duration {

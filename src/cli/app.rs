@@ -7,7 +7,7 @@ use clap::Args;
 
 use needle::store::Origin;
 
-use super::{open_engine, runtime, stop_signal, BadInput, Home};
+use super::{open_camera_engine, runtime, stop_signal, BadInput, CameraArgs, Home};
 
 #[derive(Args, Debug)]
 pub struct AppArgs {
@@ -15,9 +15,8 @@ pub struct AppArgs {
     /// the default port is taken, a free one is used and shown in the status bar.
     #[arg(long, default_value = needle::web::DEFAULT_ADDR)]
     pub addr: std::net::SocketAddr,
-    /// The camera: synth (demo scenes), synth:SEED, folder:DIR, sequence:DIR[@FPS].
-    #[arg(long, default_value = "synth")]
-    pub camera: String,
+    #[command(flatten)]
+    pub camera: CameraArgs,
     /// The web page only, even on a terminal.
     #[arg(long)]
     pub no_tui: bool,
@@ -31,7 +30,7 @@ impl AppArgs {
     pub(super) fn embedded_default() -> Self {
         Self {
             addr: std::net::SocketAddr::from(([127, 0, 0, 1], 8080)),
-            camera: "synth".into(),
+            camera: CameraArgs::embedded_default(),
             no_tui: false,
             graphics: "auto".into(),
         }
@@ -52,10 +51,10 @@ pub(super) fn run(home: &Home, a: AppArgs) -> Result<()> {
     use needle::tui::{GraphicsMode, TuiOptions};
     use needle::web::{self, ServeOptions};
     let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
-    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
+    let source = camera_from_spec(&a.camera.camera).map_err(|e| BadInput(e.to_string()))?;
     let with_tui = a.with_tui();
     let rt = runtime()?;
-    let engine = rt.block_on(open_engine(home))?;
+    let engine = rt.block_on(open_camera_engine(home, &a.camera))?;
     engine.start_camera(source, vec![])?;
     let bind = |addr| {
         web::bind(

@@ -236,10 +236,90 @@ pub fn log_file(cli: &Cli) -> Option<PathBuf> {
     }
 }
 
+/// The camera flags of the front ends (`needle`, `app`, `serve`, `tui`).
+#[derive(clap::Args, Debug, Clone)]
+pub struct CameraArgs {
+    /// The camera: synth (demo scenes), synth:SEED, folder:DIR (a camera program writes
+    /// into DIR), sequence:DIR[@FPS] (DIR's images in a loop); with the camera-gst build,
+    /// gst:'PIPELINE', rtsp://HOST/PATH or v4l2:/dev/videoN.
+    #[arg(long, default_value = "synth")]
+    pub camera: String,
+    /// The camera's calibration (ROS camera_info YAML plus camera_to_robot): pickup points
+    /// then carry millimetres in the robot's frame. Default: the home's calibration.yaml.
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
+    /// The oldest camera frame, in seconds, that the robot's live request is answered
+    /// from (older: 503 with the reason); also how long a network camera may be silent
+    /// before it counts as lost.
+    #[arg(long, value_name = "SECONDS", default_value_t = 1.0)]
+    pub max_frame_age: f64,
+}
+
+impl CameraArgs {
+    pub(super) fn embedded_default() -> Self {
+        Self {
+            camera: "synth".into(),
+            calibration: None,
+            max_frame_age: 1.0,
+        }
+    }
+}
+
+/// The calibration named by `--calibration`, else the home's `calibration.yaml` when
+/// there is one; a bad file is one line and exit code 2.
+pub(crate) fn load_calibration(
+    home: &Home,
+    given: Option<&std::path::Path>,
+) -> Result<Option<std::sync::Arc<needle::domain::camera::Calibration>>> {
+    use needle::data::calibration;
+    let path = match given {
+        Some(p) => p.to_path_buf(),
+        None => {
+            let p = home.dir.join(calibration::HOME_FILE);
+            if !p.is_file() {
+                return Ok(None);
+            }
+            p
+        }
+    };
+    let c = calibration::read(&path).map_err(|e| BadInput(e.to_string()))?;
+    Ok(Some(std::sync::Arc::new(c)))
+}
+
 /// The engine the front-end commands (tui, serve, the default app, the worker) share:
 /// the store, who trains, the device, the test crash hook, and what happened while
 /// opening, logged.
 pub(crate) async fn open_engine(home: &Home) -> Result<needle::engine::Engine> {
+    open_engine_with(home, needle::engine::EngineOptions::default()).await
+}
+
+/// [`open_engine`] with the camera flags: the calibration and the frame age.
+pub(crate) async fn open_camera_engine(
+    home: &Home,
+    cam: &CameraArgs,
+) -> Result<needle::engine::Engine> {
+    let age = cam.max_frame_age;
+    if !(age.is_finite() && (0.05..=3600.0).contains(&age)) {
+        bail!(BadInput(
+            "--max-frame-age must be between 0.05 and 3600 seconds".into()
+        ));
+    }
+    let calibration = load_calibration(home, cam.calibration.as_deref())?;
+    open_engine_with(
+        home,
+        needle::engine::EngineOptions {
+            calibration,
+            max_frame_age: std::time::Duration::from_secs_f64(age),
+            ..Default::default()
+        },
+    )
+    .await
+}
+
+async fn open_engine_with(
+    home: &Home,
+    base: needle::engine::EngineOptions,
+) -> Result<needle::engine::Engine> {
     use needle::engine::{CrashPoint, Engine, EngineOptions};
     let engine = Engine::open(
         &home.dir,
@@ -249,7 +329,7 @@ pub(crate) async fn open_engine(home: &Home) -> Result<needle::engine::Engine> {
             trainer: home.trainer,
             device: device()?,
             crash_point: CrashPoint::from_env(),
-            ..EngineOptions::default()
+            ..base
         },
     )
     .await?;

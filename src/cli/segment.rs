@@ -1,5 +1,6 @@
 //! `needle segment`: one-shot segmentation of two files through `infer` (the model from
-//! `infer::resolve`): pickup points and scores, optionally the belief map and an overlay.
+//! `infer::resolve`): pickup points and scores, in millimetres in the robot's frame with a
+//! calibration (`engine::locate`), optionally the belief map and an overlay.
 
 use std::path::PathBuf;
 
@@ -10,7 +11,7 @@ use needle::data::draw::tint;
 use needle::data::image_io::DecodeLimits;
 use needle::infer::{self, BundledModel};
 
-use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
+use super::{check_threshold, device, infer_err, load_calibration, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct SegmentArgs {
@@ -40,6 +41,11 @@ pub struct SegmentArgs {
     /// Belief above which a pixel belongs to an instance.
     #[arg(long, default_value_t = 0.5)]
     pub threshold: f32,
+    /// The haystack camera's calibration (ROS camera_info YAML plus camera_to_robot): each
+    /// instance then gets x_mm, y_mm, z_mm in the robot's frame, from --haystack-depth or
+    /// on the table plane. Default: the home's calibration.yaml.
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
 }
 
 /// A frame from a colour file and an optional 16-bit depth file of the same size.
@@ -103,13 +109,41 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
                 .into()
         ));
     }
+    let calibration = load_calibration(home, a.calibration.as_deref())?;
+    if let (Some(c), Some(_)) = (&calibration, &a.calibration) {
+        // Given for this image: it must be this camera's.
+        c.check_size(hay_frame.width(), hay_frame.height())
+            .map_err(|e| {
+                BadInput(format!(
+                    "{}: {e}",
+                    a.calibration
+                        .as_ref()
+                        .map(|p| p.display().to_string())
+                        .unwrap_or_default()
+                ))
+            })?;
+    }
     let prototype = model.prototype(&needle_frame, None).map_err(infer_err)?;
     let input = model.input(&hay_frame).map_err(infer_err)?;
-    let answer = model
+    let mut answer = model
         .answer(&input, &[&prototype], a.threshold)
         .map_err(infer_err)?
         .pop()
         .context("the model gave no answer")?;
+    let robot_frame = calibration.as_ref().map(|c| {
+        let full = (hay_frame.width(), hay_frame.height());
+        let belief = needle::engine::locate::Belief {
+            width: answer.belief.width,
+            height: answer.belief.height,
+            data: &answer.belief.data,
+            threshold: a.threshold,
+        };
+        needle::engine::locate::locate(c, &hay_frame, full, &mut answer.instances, Some(&belief))
+    });
+    if let Some(e) = robot_frame.as_ref().and_then(|r| r.error.as_ref()) {
+        // The home's calibration is another camera's: no millimetres, and why.
+        eprintln!("needle: no millimetres: {e}");
+    }
     let map = &answer.belief;
     let (w, h) = (map.width, map.height);
     let (fw, fh) = (hay_frame.width(), hay_frame.height());
@@ -117,13 +151,19 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
         .instances
         .iter()
         .map(|i| {
-            serde_json::json!({
+            let mut v = serde_json::json!({
                 "x": round_to(i.x.clamp(0.0, fw as f32 - 1.0), 100.0),
                 "y": round_to(i.y.clamp(0.0, fh as f32 - 1.0), 100.0),
                 "area": (i.area as f64).round(),
                 "score": round_to(i.score, 1000.0),
                 "peak": round_to(i.peak, 1000.0),
-            })
+            });
+            if let (Some(x), Some(y), Some(z)) = (i.x_mm, i.y_mm, i.z_mm) {
+                v["x_mm"] = serde_json::json!(round_to(x, 10.0));
+                v["y_mm"] = serde_json::json!(round_to(y, 10.0));
+                v["z_mm"] = serde_json::json!(round_to(z, 10.0));
+            }
+            v
         })
         .collect();
     // The belief map at the haystack's size.
@@ -161,16 +201,17 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
         needle::data::write_atomic(p, &png_bytes(&image::DynamicImage::ImageRgb8(img))?)?;
     }
     if a.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "model": model.label(),
-                "width": fw,
-                "height": fh,
-                "threshold": round_to(a.threshold, 1000.0),
-                "instances": instances,
-            })
-        );
+        let mut out = serde_json::json!({
+            "model": model.label(),
+            "width": fw,
+            "height": fh,
+            "threshold": round_to(a.threshold, 1000.0),
+            "instances": instances,
+        });
+        if let Some(rf) = &robot_frame {
+            out["robot_frame"] = serde_json::to_value(rf)?;
+        }
+        println!("{out}");
     } else if instances.is_empty() {
         println!(
             "no instance of the part found in {} ({fw}x{fh})",
@@ -183,8 +224,12 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
             a.haystack.display()
         );
         for (k, i) in instances.iter().enumerate() {
+            let mm = match (i.get("x_mm"), i.get("y_mm"), i.get("z_mm")) {
+                (Some(x), Some(y), Some(z)) => format!(", robot ({x}, {y}, {z}) mm"),
+                _ => String::new(),
+            };
             println!(
-                "  {:>2}. pickup at ({}, {}), area {} px, score {}",
+                "  {:>2}. pickup at ({}, {}){mm}, area {} px, score {}",
                 k + 1,
                 i["x"],
                 i["y"],

@@ -3,16 +3,16 @@
 use anyhow::{bail, Result};
 use clap::Args;
 
-use super::{open_engine, runtime, stop_signal, BadInput, Home};
+use super::{open_camera_engine, runtime, stop_signal, BadInput, CameraArgs, Home};
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
     /// Where to listen. Loopback by default; any other address requires the access token.
     #[arg(long, default_value = needle::web::DEFAULT_ADDR)]
     pub addr: std::net::SocketAddr,
-    /// The shared camera: synth, synth:SEED, folder:DIR, sequence:DIR[@FPS], or none.
-    #[arg(long, default_value = "synth")]
-    pub camera: String,
+    /// The shared camera (`--camera none`: no camera) and its calibration.
+    #[command(flatten)]
+    pub camera: CameraArgs,
     /// The access token (16+ characters); without it, off loopback, the home's web-token
     /// file is used (created on first start).
     #[arg(long, env = "NEEDLE_TOKEN", hide_env_values = true)]
@@ -63,9 +63,13 @@ pub(super) fn run(home: &Home, a: ServeArgs) -> Result<()> {
     }
     let rt = runtime()?;
     rt.block_on(async {
-        let engine = open_engine(home).await?;
-        if a.camera != "none" {
-            let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
+        // The camera first: a typo in its spelling is reported before the store opens.
+        let source = match a.camera.camera.as_str() {
+            "none" => None,
+            spec => Some(camera_from_spec(spec).map_err(|e| BadInput(e.to_string()))?),
+        };
+        let engine = open_camera_engine(home, &a.camera).await?;
+        if let Some(source) = source {
             engine.start_camera(source, vec![])?;
         }
         if a.max_connections == 0 || a.header_timeout_s == 0 || a.body_timeout_s == 0 {

@@ -5,14 +5,12 @@ use std::io::IsTerminal;
 use anyhow::{bail, Result};
 use clap::Args;
 
-use super::{open_engine, runtime, BadInput, Home};
+use super::{open_camera_engine, runtime, BadInput, CameraArgs, Home};
 
 #[derive(Args, Debug)]
 pub struct TuiArgs {
-    /// The camera: synth (demo scenes), synth:SEED, folder:DIR (a camera program writes
-    /// into DIR), sequence:DIR or sequence:DIR@FPS (DIR's images in a loop).
-    #[arg(long, default_value = "synth")]
-    pub camera: String,
+    #[command(flatten)]
+    pub camera: CameraArgs,
     /// How the live frame is drawn: auto (sixel or kitty where the terminal answers, else
     /// half blocks) or halfblocks.
     #[arg(long, default_value = "auto")]
@@ -23,14 +21,14 @@ pub(super) fn run(home: &Home, a: TuiArgs) -> Result<()> {
     use needle::engine::camera_from_spec;
     use needle::tui::{GraphicsMode, TuiOptions};
     let graphics: GraphicsMode = a.graphics.parse().map_err(BadInput)?;
-    let source = camera_from_spec(&a.camera).map_err(|e| BadInput(e.to_string()))?;
+    let source = camera_from_spec(&a.camera.camera).map_err(|e| BadInput(e.to_string()))?;
     if !std::io::stdout().is_terminal() || !std::io::stdin().is_terminal() {
         bail!(BadInput(
             "needle tui needs a terminal (stdin and stdout must be a TTY)".into()
         ));
     }
     let rt = runtime()?;
-    let engine = rt.block_on(open_engine(home))?;
+    let engine = rt.block_on(open_camera_engine(home, &a.camera))?;
     engine.start_camera(source, vec![])?;
     let res = needle::tui::run(
         engine.clone(),

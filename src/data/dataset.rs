@@ -8,6 +8,7 @@ use std::path::{Component, Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::calibration::CalibrationFile;
 use super::DataError;
 use crate::domain::{Circle, ClassTable};
 
@@ -71,6 +72,10 @@ pub struct SceneMeta {
     pub width: u32,
     pub height: u32,
     pub objects: Vec<ObjectMeta>,
+    /// The camera that took the scene, in the calibration file's layout
+    /// (`data::calibration`): `needle synth` writes each scene's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationFile>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -84,6 +89,14 @@ pub struct ObjectMeta {
     /// Distance from the camera at the pickup point, for errors in cm.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_mm: Option<f32>,
+    /// The pickup point in the scene calibration's robot frame, mm: what the pickup pixel
+    /// shows at `depth_mm` (the truth for a point measured with depth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_mm: Option<[f32; 3]>,
+    /// Where the renderer put the pickup point on the table, robot frame x, y in mm (the
+    /// truth for a point found on the table plane, without depth).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub table_mm: Option<[f32; 2]>,
 }
 
 impl SceneMeta {
@@ -278,12 +291,15 @@ mod tests {
             mask: None,
             width: 64,
             height: 48,
+            calibration: None,
             objects: vec![ObjectMeta {
                 class: "Gear".into(),
                 x: 1.0,
                 y: 1.0,
                 radius: 3.0,
                 depth_mm: None,
+                robot_mm: None,
+                table_mm: None,
             }],
         };
         let meta = DatasetMeta {
@@ -310,12 +326,15 @@ mod tests {
             mask: None,
             width: 64,
             height: 48,
+            calibration: None,
             objects: vec![ObjectMeta {
                 class: "Axis".into(),
                 x: 1.0,
                 y: 1.0,
                 radius: 3.0,
                 depth_mm: None,
+                robot_mm: None,
+                table_mm: None,
             }],
         };
         let mut meta = DatasetMeta {

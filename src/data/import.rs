@@ -285,6 +285,8 @@ fn robocup_item(
             y,
             radius,
             depth_mm,
+            robot_mm: None,
+            table_mm: None,
         });
     }
     let (rgb, depth_png) = split_rgbd(&img)?;

@@ -2,6 +2,7 @@
 //! the authors' RoboCup@Work layout and of plain folders, COCO export, and the synthetic
 //! RoboCup@Work scenes. Knows files and pixels; knows nothing of tensors, SQL or the UI.
 
+pub mod calibration;
 pub mod dataset;
 pub mod draw;
 pub mod export;

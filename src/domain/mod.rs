@@ -2,6 +2,7 @@
 //! geometry that turns circles into masks. No IO, no tensors, no SQL: every other layer
 //! depends on this one and this one depends on nothing of needle's.
 
+pub mod camera;
 pub mod class;
 pub mod geometry;
 pub mod instances;

@@ -38,9 +38,12 @@
 
 mod follow;
 mod gate;
+#[cfg(feature = "camera-gst")]
+pub mod gst;
 pub mod job;
 pub mod live;
 pub mod livebench;
+pub mod locate;
 mod prototypes;
 mod registry;
 mod segment;
@@ -71,13 +74,13 @@ use crate::workspace::{Workspace, WorkspaceError};
 pub use crate::infer::CropBox;
 pub use gate::{EvalJudge, GateDecision, Judge, Judgement, ValidationSet};
 pub use job::JobEnd;
-pub use live::{LiveHandle, LiveResult};
+pub use live::{CameraStatus, LiveHandle, LiveResult};
 pub use prototypes::{PrototypeImage, PrototypeInfo};
 pub use registry::{ActiveRecord, ModelHandle};
 pub use segment::{Detection, Instance, Segmentation};
 pub use source::{
     from_spec as camera_from_spec, FolderSource, FrameSource, SequenceSource, SourceFrame,
-    SynthSource,
+    SynthSource, GST_MISSING,
 };
 pub use worker::WorkerOptions;
 
@@ -110,6 +113,10 @@ pub enum EngineError {
     Infer(#[from] InferError),
     #[error("{0}")]
     Io(String),
+    /// The camera cannot give a frame fresh enough now (lost, or silent): the robot's
+    /// live request answers 503 with this.
+    #[error("{0}")]
+    CameraUnavailable(String),
     /// A test hook stopped the operation where a crash would have.
     #[error("simulated crash: {0}")]
     Injected(&'static str),
@@ -342,6 +349,14 @@ pub struct EngineOptions {
     pub threshold: f32,
     /// The preset a training job uses when none is given and no model is active.
     pub default_preset: String,
+    /// The camera's calibration (`--calibration FILE`, or the home's calibration.yaml):
+    /// with it, instances carry their pickup point in millimetres in the robot's frame.
+    /// A synthetic camera's frames carry their own, which wins.
+    pub calibration: Option<Arc<crate::domain::camera::Calibration>>,
+    /// The newest camera frame the robot's live request (`/api/segment` with `live`) may
+    /// be answered from; an older one is refused (503) with the reason. Also the age at
+    /// which a network camera that sends nothing counts as lost (needle's own watchdog).
+    pub max_frame_age: std::time::Duration,
     /// How often the engine looks whether another process changed the store (a promote
     /// by a scripted `needle train`, a second server on the home), to follow its active
     /// model and prototypes; `None`: never.
@@ -365,6 +380,8 @@ impl Default for EngineOptions {
             threshold: 0.5,
             default_preset: "cpu".into(),
             follow_every: Some(std::time::Duration::from_millis(500)),
+            calibration: None,
+            max_frame_age: std::time::Duration::from_secs(1),
             crash_point: CrashPoint::Never,
         }
     }

@@ -7,8 +7,10 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use super::locate::RobotFrame;
 use super::{encode_frame, Engine, EngineError, EngineEvent, Result};
 use crate::data::Frame;
+use crate::domain::camera::Calibration;
 use crate::domain::Circle;
 use crate::store::{ImageSource, NewCircle, NewImage, Origin};
 
@@ -41,6 +43,10 @@ pub struct Segmentation {
     pub height: u32,
     pub detections: Vec<Detection>,
     pub elapsed_ms: f64,
+    /// With a calibration: how the instances' `x_mm`, `y_mm`, `z_mm` were found, or why
+    /// they are missing (see [`super::locate`]); absent without one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robot_frame: Option<RobotFrame>,
 }
 
 impl Engine {
@@ -48,6 +54,60 @@ impl Engine {
     /// one) on the model active when the call starts. Blocking CPU work: call it from a
     /// thread of your own, or use [`Engine::segment_async`] from async code.
     pub fn segment(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
+        self.segment_calibrated(frame, class_ids, None)
+    }
+
+    /// [`Engine::segment`] with the pickup points in millimetres from `calibration` (a
+    /// frame's own, from the synthetic camera) or, without one, the engine's.
+    pub fn segment_calibrated(
+        &self,
+        frame: &Frame,
+        class_ids: &[i64],
+        calibration: Option<&Calibration>,
+    ) -> Result<Segmentation> {
+        let mut seg = self.segment_pixels(frame, class_ids)?;
+        let full = (frame.width(), frame.height());
+        self.locate(&mut seg, frame, full, calibration);
+        Ok(seg)
+    }
+
+    /// The millimetres of `seg`'s instances (pixels of a `full`-size image; `frame` may be
+    /// a reduction of it), when a calibration is known.
+    fn locate(
+        &self,
+        seg: &mut Segmentation,
+        frame: &Frame,
+        full: (u32, u32),
+        calibration: Option<&Calibration>,
+    ) {
+        let Some(cal) = calibration.or(self.inner.opts.calibration.as_deref()) else {
+            return;
+        };
+        let threshold = self.inner.opts.threshold;
+        let mut rf = None;
+        for d in &mut seg.detections {
+            let belief = super::locate::Belief {
+                width: d.belief_size.0,
+                height: d.belief_size.1,
+                data: &d.belief,
+                threshold,
+            };
+            rf = Some(super::locate::locate(
+                cal,
+                frame,
+                full,
+                &mut d.instances,
+                Some(&belief),
+            ));
+        }
+        seg.robot_frame = rf.or_else(|| {
+            // No detection to place: still say how points would be found, or why not.
+            Some(super::locate::locate(cal, frame, full, &mut [], None))
+        });
+    }
+
+    /// The segmentation in pixels only.
+    fn segment_pixels(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
         // A panic inside the tensor code must not take a front end's thread down with it.
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             self.segment_inner(frame, class_ids)
@@ -106,6 +166,7 @@ impl Engine {
             height: h,
             detections,
             elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
+            robot_frame: None,
         })
     }
 
@@ -126,7 +187,10 @@ impl Engine {
         class_ids: Vec<i64>,
     ) -> Result<Segmentation> {
         let (w, h) = (frame.width(), frame.height());
-        let mut seg = self.segment_async(frame, class_ids).await?;
+        let f = frame.clone();
+        let mut seg = self
+            .blocking(move |e| e.segment_pixels(&f, &class_ids))
+            .await?;
         if (w, h) != full && w > 0 && h > 0 {
             let (sx, sy) = (full.0 as f32 / w as f32, full.1 as f32 / h as f32);
             for d in &mut seg.detections {
@@ -139,6 +203,7 @@ impl Engine {
             seg.width = full.0;
             seg.height = full.1;
         }
+        self.locate(&mut seg, &frame, full, None);
         Ok(seg)
     }
 

@@ -1,7 +1,9 @@
 //! Frame sources behind one trait: a folder that a camera program writes into, a looping
-//! image sequence, and the synthetic scene stream (the demo default). A source answers
+//! image sequence, the synthetic scene stream (the demo default) and, with the `camera-gst`
+//! feature, any GStreamer pipeline (`super::gst`: RTSP and V4L2 cameras). A source answers
 //! "the newest frame you have not given me yet"; the live loop ([`super::live`]) polls it
-//! on its own thread and keeps only the latest frame.
+//! on its own thread, keeps only the latest frame, and owns retrying and the watchdog: a
+//! source only reports what went wrong and reopens itself when asked.
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -12,23 +14,36 @@ use super::{EngineError, Result};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::synth::{self, SynthConfig};
 use crate::data::Frame;
+use crate::domain::camera::Calibration;
 
 /// One frame from a source, with a name that says where it came from.
 #[derive(Debug, Clone)]
 pub struct SourceFrame {
     pub id: String,
     pub frame: Arc<Frame>,
+    /// The camera that took this frame, when the source knows it better than the cell's
+    /// calibration file (the synthetic camera: every scene has its own).
+    pub calibration: Option<Arc<Calibration>>,
 }
 
 /// A camera, or something that stands in for one.
 pub trait FrameSource: Send {
     /// The newest frame not returned before; `None` when there is nothing new. Decoding
-    /// happens here, on the caller's (source) thread.
+    /// happens here, on the caller's (source) thread. An error means the camera is lost;
+    /// the caller calls [`FrameSource::reset`] and tries again later.
     fn latest(&mut self) -> Result<Option<SourceFrame>>;
     /// How long the caller waits between calls (the frame rate or the poll interval).
     fn interval(&self) -> Duration;
     /// A few words for the status line ("folder /srv/cam", "synthetic scenes, seed 7").
     fn describe(&self) -> String;
+    /// Whether the source should deliver frames all the time, so that silence means it is
+    /// lost (a network or USB camera), rather than wait for frames that come when they
+    /// come (a folder a camera program writes into).
+    fn watched(&self) -> bool {
+        false
+    }
+    /// Closes whatever the source holds open, so that the next `latest` opens it again.
+    fn reset(&mut self) {}
 }
 
 fn is_image_name(p: &Path) -> bool {
@@ -158,6 +173,7 @@ impl FrameSource for FolderSource {
                     return Ok(Some(SourceFrame {
                         id,
                         frame: Arc::new(frame),
+                        calibration: None,
                     }));
                 }
                 Err(e) => {
@@ -241,6 +257,7 @@ impl FrameSource for SequenceSource {
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default(),
             frame: Arc::new(frame),
+            calibration: None,
         }))
     }
 
@@ -253,7 +270,8 @@ impl FrameSource for SequenceSource {
     }
 }
 
-/// The synthetic camera: scene after scene of `synth::render_scene`, with depth.
+/// The synthetic camera: scene after scene of `synth::render_scene`, with depth and each
+/// scene's own calibration.
 pub struct SynthSource {
     cfg: SynthConfig,
     seed: u64,
@@ -301,6 +319,7 @@ impl FrameSource for SynthSource {
                 rgb: scene.rgb,
                 depth: scene.depth,
             }),
+            calibration: scene.calibration.map(Arc::new),
         }))
     }
 
@@ -313,16 +332,23 @@ impl FrameSource for SynthSource {
     }
 }
 
+/// What `--camera` accepts, for the error message.
+const SPECS: &str = "synth, synth:SEED, folder:DIR, sequence:DIR, sequence:DIR@FPS, gst:PIPELINE, rtsp://HOST/PATH or v4l2:/dev/videoN";
+
+/// How to get the GStreamer cameras into a build without them, in one line.
+pub const GST_MISSING: &str = "this needle was built without GStreamer cameras: install Debian's libgstreamer1.0-dev, libgstreamer-plugins-base1.0-dev, gstreamer1.0-plugins-base and gstreamer1.0-plugins-good, then build with `cargo build --release --features camera-gst` (README: Connecting a real camera and a robot)";
+
 /// Opens a source from the command line's `--camera` spelling:
 /// `synth` (the demo default), `synth:SEED`, `folder:DIR` (a camera program writes into
 /// DIR; only files that appear after the start), `sequence:DIR` (DIR's images in a loop, at
-/// 10 frames per second) or `sequence:DIR@FPS`.
+/// 10 frames per second) or `sequence:DIR@FPS`; with the `camera-gst` feature,
+/// `gst:PIPELINE` (a GStreamer pipeline ending in raw video), `rtsp://…` (an IP camera) and
+/// `v4l2:/dev/videoN` (a USB camera).
 pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
-    let bad = || {
-        EngineError::Invalid(format!(
-            "unknown camera {spec:?}: use synth, synth:SEED, folder:DIR, sequence:DIR or sequence:DIR@FPS"
-        ))
-    };
+    let bad = || EngineError::Invalid(format!("unknown camera {spec:?}: use {SPECS}"));
+    if spec.starts_with("rtsp://") || spec.starts_with("rtsps://") {
+        return gst_source(GstSpec::Rtsp(spec.to_string()));
+    }
     let (kind, arg) = match spec.split_once(':') {
         Some((k, a)) => (k, Some(a)),
         None => (spec, None),
@@ -345,8 +371,28 @@ pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
             };
             Ok(Box::new(SequenceSource::from_dir(Path::new(dir), fps)?))
         }
+        ("gst", Some(p)) if !p.trim().is_empty() => gst_source(GstSpec::Pipeline(p.to_string())),
+        ("v4l2", Some(dev)) if !dev.is_empty() => gst_source(GstSpec::V4l2(dev.to_string())),
         _ => Err(bad()),
     }
+}
+
+/// The GStreamer cameras' spellings.
+#[cfg_attr(not(feature = "camera-gst"), allow(dead_code))]
+pub(super) enum GstSpec {
+    Pipeline(String),
+    Rtsp(String),
+    V4l2(String),
+}
+
+#[cfg(feature = "camera-gst")]
+fn gst_source(spec: GstSpec) -> Result<Box<dyn FrameSource>> {
+    Ok(Box::new(super::gst::GstSource::new(spec)?))
+}
+
+#[cfg(not(feature = "camera-gst"))]
+fn gst_source(_: GstSpec) -> Result<Box<dyn FrameSource>> {
+    Err(EngineError::Invalid(GST_MISSING.into()))
 }
 
 #[cfg(test)]
@@ -364,6 +410,8 @@ mod spec_tests {
             "folder:",
             "sequence:",
             "sequence:d@x",
+            "gst:",
+            "v4l2:",
         ] {
             let e = from_spec(bad).err().expect(bad).to_string();
             assert!(e.contains("camera") || e.contains("cannot"), "{bad}: {e}");

@@ -399,6 +399,9 @@ async fn kept_frames_carry_the_model_answer_as_draft_labels() {
             area: 50.0,
             score: 0.7,
             peak: 0.8,
+            x_mm: None,
+            y_mm: None,
+            z_mm: None,
         });
     }
     let n = s.detections[0].instances.len();

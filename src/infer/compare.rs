@@ -217,6 +217,9 @@ pub fn instances(
             area,
             score: s.score,
             peak: s.candidate.objectness,
+            x_mm: None,
+            y_mm: None,
+            z_mm: None,
         })
         .collect()
 }

@@ -21,6 +21,14 @@ pub struct Instance {
     /// API's answer does not carry it).
     #[serde(skip)]
     pub peak: f32,
+    /// The pickup point in millimetres in the robot's base frame, when a calibration is
+    /// known (`engine::locate` fills them; absent otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub x_mm: Option<f32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub y_mm: Option<f32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub z_mm: Option<f32>,
 }
 
 /// The regions of `map` above `threshold` in map pixels, best first (specks dropped, see
@@ -61,6 +69,9 @@ pub fn in_frame(map: &Map, threshold: f32, (sx, sy): (f32, f32)) -> Vec<Instance
             area: i.area as f32 / (sx * sy),
             score: i.score,
             peak: i.peak,
+            x_mm: None,
+            y_mm: None,
+            z_mm: None,
         })
         .collect()
 }

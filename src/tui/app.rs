@@ -13,7 +13,7 @@ use image::RgbImage;
 
 use super::picture;
 use crate::data::Frame;
-use crate::engine::live::LiveStats;
+use crate::engine::live::{CameraStatus, LiveStats};
 use crate::engine::{CropBox, EngineEvent, LiveResult, PrototypeInfo, Segmentation};
 use crate::store::{ClassRow, FrameLabels, ImageRow, LabelState, ModelRow, ModelState, NewCircle};
 use crate::train::TrainEvent;
@@ -140,6 +140,8 @@ pub enum Msg {
     },
     /// The shared camera's description (None: no camera runs).
     Camera(Option<String>),
+    /// The shared camera's health (rate, dropped frames, the newest frame's age, a loss).
+    CameraStatus(Box<CameraStatus>),
     Engine(EngineEvent),
     Prototypes(Vec<PrototypeInfo>),
     Classes(Vec<ClassRow>),
@@ -243,6 +245,8 @@ pub struct Live {
     arrivals: VecDeque<Instant>,
     pub fps: f64,
     pub camera: Option<String>,
+    /// The camera's own health, polled by the loop.
+    pub status: Option<CameraStatus>,
 }
 
 impl Live {
@@ -1071,6 +1075,7 @@ impl App {
                 self.refresh_picture();
             }
             Msg::Camera(c) => self.live.camera = c,
+            Msg::CameraStatus(st) => self.live.status = Some(*st),
             Msg::Engine(e) => self.engine_event(e, fx),
             Msg::Prototypes(p) => {
                 self.prototypes = p;

@@ -366,6 +366,8 @@ fn graphics(mode: GraphicsMode) -> ui::Graphics {
 
 /// How long the loop waits for a key before it looks at messages and the camera again.
 const POLL: Duration = Duration::from_millis(30);
+/// How often the camera's health is shown anew.
+const STATUS_EVERY: Duration = Duration::from_millis(250);
 
 /// Runs the terminal app on the calling thread until the operator quits. Engine calls run
 /// on `rt` (tasks and its blocking pool), never on this thread.
@@ -425,6 +427,7 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
     // For the pseudo-terminal test of the panic path only.
     let test_panic = std::env::var_os("NEEDLE_TUI_TEST_PANIC").is_some();
     let mut last_seq = 0;
+    let mut last_status = Instant::now() - STATUS_EVERY;
     let mut dirty = true;
     let result = loop {
         if dirty {
@@ -456,6 +459,12 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
         }
         // The shared camera may be started or replaced by another front end.
         if let Some(cam) = engine.camera() {
+            // Its health, a few times a second: a lost camera sends no results to show.
+            if last_status.elapsed() >= STATUS_EVERY {
+                last_status = Instant::now();
+                effects.extend(app.update(Action::Msg(Msg::CameraStatus(Box::new(cam.status())))));
+                dirty = true;
+            }
             if let Some(r) = cam.latest() {
                 if r.seq != last_seq || app.live.result.is_none() {
                     last_seq = r.seq;

@@ -55,6 +55,9 @@ fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
                     area: 300.0,
                     score: 0.91,
                     peak: 0.97,
+                    x_mm: None,
+                    y_mm: None,
+                    z_mm: None,
                 },
                 Instance {
                     x: 120.0,
@@ -62,6 +65,9 @@ fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
                     area: 100.0,
                     score: 0.55,
                     peak: 0.6,
+                    x_mm: None,
+                    y_mm: None,
+                    z_mm: None,
                 },
             ],
             model_id: Some(3),
@@ -69,6 +75,7 @@ fn segmentation(class_id: i64, w: u32, h: u32) -> Segmentation {
             belief_size: (mw, mh),
         }],
         elapsed_ms: 42.0,
+        robot_frame: None,
     }
 }
 

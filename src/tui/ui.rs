@@ -300,13 +300,17 @@ const OTHER: [u8; 3] = [0, 255, 255];
 
 fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     let (img_area, side) = image_split(body);
-    let title = match &app.live.camera {
-        Some(c) => format!(" Live · {c} · {:.1} fps ", app.live.fps),
-        None => " Live ".into(),
+    let title = match (&app.live.camera, &app.live.status) {
+        // The camera's own rate, its dropped frames and the newest frame's age.
+        (Some(c), Some(st)) if st.lost.is_none() => format!(" Live · {c} · {} ", st.line()),
+        (Some(c), _) => format!(" Live · {c} · {:.1} fps ", app.live.fps),
+        (None, _) => " Live ".into(),
     };
     let block = Block::bordered().title(title);
     let inner = block.inner(img_area);
     f.render_widget(block, img_area);
+    // A lost camera says so at once, over whatever frame was last seen.
+    let lost = app.live.status.as_ref().and_then(|s| s.lost.clone());
     let det = app.shown_detection();
     match &app.live.picture {
         None => placeholder(
@@ -369,6 +373,12 @@ fn draw_live(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
                 );
             }
         }
+    }
+    if let Some(l) = lost {
+        f.render_widget(
+            Line::from(format!(" {l} ")).fg(Color::White).bg(Color::Red),
+            Rect::new(inner.x, inner.y, inner.width, 1.min(inner.height)),
+        );
     }
     // The side panel: prototypes, then what the model found.
     let np = app.prototypes.len().clamp(1, 6) as u16 + 2;

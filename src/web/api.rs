@@ -80,6 +80,7 @@ async fn status(State(s): State<AppState>) -> ApiResult<Json<Value>> {
         })),
         "training_run": s.engine.training_run(),
         "camera": s.engine.camera().map(|c| c.describe().to_string()),
+        "camera_status": s.engine.camera().map(|c| c.status()),
         "images": s.engine.store().count_images().await?,
         "uptime_s": s.engine.uptime_s(),
     })))
@@ -473,7 +474,12 @@ struct SegmentJson {
     class_id: Option<i64>,
     #[serde(default)]
     class_ids: Vec<i64>,
-    image_id: i64,
+    #[serde(default)]
+    image_id: Option<i64>,
+    /// The shared camera's newest frame instead of a stored one (503 while it is older
+    /// than `--max-frame-age` or the camera is lost).
+    #[serde(default)]
+    live: bool,
 }
 
 fn classes_from(one: Option<i64>, many: Vec<i64>) -> ApiResult<Vec<i64>> {
@@ -528,8 +534,20 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
     } else {
         let ApiJson(body) = ApiJson::<SegmentJson>::from_request(req, &s).await?;
         let ids = classes_from(body.class_id, body.class_ids)?;
+        let image_id = match (body.image_id, body.live) {
+            (Some(id), false) => id,
+            (None, true) => {
+                let live = s.engine.segment_live(ids).await?;
+                return Ok(Json(live).into_response());
+            }
+            _ => {
+                return Err(ApiError::bad_request(
+                    "give either image_id (a stored frame) or \"live\": true (the camera's newest frame)",
+                ))
+            }
+        };
         s.engine.can_segment(&ids)?;
-        let row = s.engine.store().image(body.image_id).await?;
+        let row = s.engine.store().image(image_id).await?;
         let slot = decode_slot(&s).await?;
         let ws = s.engine.workspace().clone();
         ws.fetch_image(s.engine.store(), &row).await?;
@@ -537,7 +555,7 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
             .await
             .map_err(ApiError::internal)??;
         let full = (frame.width(), frame.height());
-        (frame, full, ids, Some(body.image_id), slot)
+        (frame, full, ids, Some(image_id), slot)
     };
     // The body's bytes are gone; the decoded frame stays until the answer is done.
     drop(room);
@@ -581,7 +599,12 @@ async fn live(State(s): State<AppState>) -> ApiResult<Json<Value>> {
         .latest()
         .ok_or_else(|| ApiError::not_found("the camera has not delivered a frame yet"))?;
     let h = s.live.hold(latest);
-    Ok(Json(live_json(&h, cam.describe(), &cam.selection())))
+    let mut v = live_json(&h, cam.describe(), &cam.selection());
+    // The camera's health: the page says "camera lost: …" over the last frame it has.
+    let st = cam.status();
+    v["camera_line"] = json!(st.line());
+    v["camera_status"] = json!(st);
+    Ok(Json(v))
 }
 
 async fn live_png(State(s): State<AppState>, Path(seq): Path<String>) -> ApiResult<Response> {
@@ -646,6 +669,7 @@ async fn live_keep(State(s): State<AppState>, ApiJson(body): ApiJson<Keep>) -> A
             height: r.frame.height(),
             detections: Vec::new(),
             elapsed_ms: 0.0,
+            robot_frame: None,
         },
     };
     let id = s

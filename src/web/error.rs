@@ -63,7 +63,10 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if self.status.is_server_error() && self.message != INTERNAL {
+        // A 503 is a state the client waits out (the camera is lost): its reason is
+        // written for the client; other server errors' details are for the log only.
+        let for_client = self.status == StatusCode::SERVICE_UNAVAILABLE;
+        if self.status.is_server_error() && !for_client && self.message != INTERNAL {
             tracing::error!("web request failed: {}", self.message);
             return (self.status, Json(json!({ "error": INTERNAL }))).into_response();
         }
@@ -138,6 +141,7 @@ impl From<EngineError> for ApiError {
                 ApiError::unprocessable(e.to_string())
             }
             EngineError::Infer(_) => ApiError::internal(e),
+            EngineError::CameraUnavailable(m) => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, m),
             EngineError::Model(_) | EngineError::Io(_) | EngineError::Injected(_) => {
                 ApiError::internal(e)
             }

@@ -38,6 +38,7 @@ use image::{ExtendedColorType, ImageEncoder};
 
 use super::dataset::{FORMAT_NAME, FORMAT_VERSION};
 use super::{DataError, Dataset, DatasetMeta, EpisodeMeta, ObjectMeta, SceneMeta};
+use crate::domain::camera::Calibration;
 use crate::domain::ROBOCUP_CLASSES;
 
 /// What `needle synth` renders.
@@ -89,6 +90,21 @@ pub struct SynthScene {
     pub mask: image::GrayImage,
     /// In painting order: later objects occlude earlier ones.
     pub objects: Vec<ObjectMeta>,
+    /// The scene's own camera (each scene has its own distance, focal length and tilt),
+    /// with the robot frame on the table: origin under the optical axis, z up.
+    pub calibration: Option<Calibration>,
+}
+
+/// The truth of a pickup point in the robot frame: the point its pixel shows at its true
+/// depth (what a perfect depth reading gives through the scene's camera), to 0.1 mm.
+pub(crate) fn truth_mm(c: &Calibration, x: f32, y: f32, depth_mm: f32) -> Option<[f32; 3]> {
+    let p = c.point_at_depth(x as f64, y as f64, depth_mm as f64)?;
+    Some([mm(p.x), mm(p.y), mm(p.z)])
+}
+
+/// Millimetres to 0.1 mm, as `dataset.json` keeps them.
+pub(crate) fn mm(v: f64) -> f32 {
+    ((v * 10.0).round() / 10.0) as f32
 }
 
 /// Scene `index` of the dataset with `seed`: a pure function of (cfg, seed, index), so any
@@ -175,6 +191,10 @@ fn save_scene(out: &Path, id: &str, scene: SynthScene) -> Result<SceneMeta, Data
         width: w,
         height: h,
         objects: scene.objects,
+        calibration: scene
+            .calibration
+            .as_ref()
+            .map(|c| super::calibration::CalibrationFile::from_calibration(c, None)),
     })
 }
 

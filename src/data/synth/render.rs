@@ -7,7 +7,9 @@ use super::noise;
 use super::parts::{self, Part, V3};
 use super::{SynthConfig, SynthScene};
 use crate::data::ObjectMeta;
+use crate::domain::camera::{Calibration, Intrinsics};
 use crate::domain::{Circle, Rng, ROBOCUP_CLASSES};
+use nalgebra::{Point3, Vector3};
 
 /// Placement keeps every earlier part at least this share visible, comfortably above the
 /// 25 % below which a label stops meaning much.
@@ -532,7 +534,8 @@ pub(super) fn render(cfg: &SynthConfig, seed: u64, index: u64) -> Rendered {
     let lum = (table.mean() * table_shade).max(0.05);
     let exposure = (rng.range(0.45, 0.65) / lum).powf(0.6).clamp(0.8, 1.35);
     let rgb8 = finish_rgb(&mut rng, w, h, size, exposure, rgb);
-    let (true_depth, depth) = depth_image(&mut rng, cfg, &look, w, h, size, &height, &spec);
+    let (true_depth, depth, tilt) = depth_image(&mut rng, cfg, &look, w, h, size, &height, &spec);
+    let camera = camera_of(&look, w, h, tilt);
 
     // Ground truth from the instance mask: the pickup point is the centre of gravity of
     // what is visible.
@@ -568,12 +571,28 @@ pub(super) fn render(cfg: &SynthConfig, seed: u64, index: u64) -> Rendered {
             } else {
                 look.cam
             };
+            // Where this renderer put the point on the table (its pixels are the table's
+            // millimetres times `scale`, the table tilted in depth only).
+            let on_table = camera.as_ref().map(|c| {
+                let (tx, ty) = tilt;
+                let plane = look.cam + tx * (x / w as f32 - 0.5) + ty * (y / h as f32 - 0.5);
+                let p = Point3::new(
+                    ((x - w as f32 * 0.5) / look.scale) as f64,
+                    ((y - h as f32 * 0.5) / look.scale) as f64,
+                    plane as f64,
+                );
+                c.to_robot(&p)
+            });
             ObjectMeta {
                 class: ROBOCUP_CLASSES[pl.class].to_string(),
                 x,
                 y,
                 radius,
                 depth_mm: Some((depth_mm * 10.0).round() / 10.0),
+                robot_mm: camera
+                    .as_ref()
+                    .and_then(|c| super::truth_mm(c, x, y, depth_mm)),
+                table_mm: on_table.map(|p| [super::mm(p.x), super::mm(p.y)]),
             }
         })
         .collect();
@@ -585,6 +604,7 @@ pub(super) fn render(cfg: &SynthConfig, seed: u64, index: u64) -> Rendered {
             depth: if cfg.depth { Some(depth) } else { None },
             mask,
             objects,
+            calibration: camera,
         },
         full_area,
     }
@@ -789,7 +809,7 @@ fn depth_image(
     size: f32,
     height: &[f32],
     spec: &[f32],
-) -> (Vec<f32>, Vec<u16>) {
+) -> (Vec<f32>, Vec<u16>, (f32, f32)) {
     let tx = rng.range(-15.0, 15.0);
     let ty = rng.range(-15.0, 15.0);
     let sigma = rng.range(0.7, 1.6) * (look.cam / 500.0).powi(2);
@@ -820,7 +840,7 @@ fn depth_image(
         }
     }
     if !cfg.depth {
-        return (truth, Vec::new());
+        return (truth, Vec::new(), (tx, ty));
     }
     let mut out = vec![0u16; w * h];
     let wobble = noise::coarse(w, h, 8, |x, y| {
@@ -873,7 +893,22 @@ fn depth_image(
             }
         }
     }
-    (truth, out)
+    (truth, out, (tx, ty))
+}
+
+/// This renderer's camera as a calibration: focal length `scale * cam`, the principal
+/// point under the eye (the image's middle, `w / 2`), and the table as the plane its depth
+/// image draws, `cam + tx (x / w - 0.5) + ty (y / h - 0.5)`, taken in millimetres at the
+/// table's distance. The renderer maps pixels to the table orthographically, so a pinhole
+/// model matches it to the table's tilt (at most 1.5 % of the distance from the middle).
+fn camera_of(look: &Look, w: usize, h: usize, (tx, ty): (f32, f32)) -> Option<Calibration> {
+    let f = (look.scale * look.cam) as f64;
+    let intr = Intrinsics::ideal(w as u32, h as u32, f, w as f64 * 0.5, h as f64 * 0.5).ok()?;
+    let cam = look.cam as f64;
+    // dZ/dX = tx / (w / scale) at the table's distance.
+    let a = tx as f64 * look.scale as f64 / w as f64;
+    let b = ty as f64 * look.scale as f64 / h as f64;
+    Calibration::over_table(intr, Vector3::new(-a, -b, 1.0), cam).ok()
 }
 
 /// The centre of gravity of each object's visible pixels in an instance mask (`owner`:

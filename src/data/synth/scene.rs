@@ -17,6 +17,7 @@ use super::render::overlap_share;
 use super::surface::Table;
 use super::SynthScene;
 use crate::data::ObjectMeta;
+use crate::domain::camera::{Calibration, Intrinsics};
 use crate::domain::{Circle, Rng};
 
 /// Focal length in pixels at 640 wide (about a 55° horizontal field of view).
@@ -169,6 +170,16 @@ impl Cam {
         let (a, b) = (x / self.k, y / self.k);
         let d = (1.0 - self.gx * a - self.gy * b).max(0.2);
         (self.cx + a / d, self.cy + b / d)
+    }
+
+    /// This camera as a calibration: a pinhole of focal length `dist / k` (both axes), the
+    /// principal point at (cx, cy), no distortion, and the table `gx f X + gy f Y + Z =
+    /// dist` in the camera's frame (what `plane` draws).
+    fn calibration(&self, width: u32, height: u32) -> Option<Calibration> {
+        let f = (self.dist / self.k) as f64;
+        let intr = Intrinsics::ideal(width, height, f, self.cx as f64, self.cy as f64).ok()?;
+        let normal = nalgebra::Vector3::new(self.gx as f64 * f, self.gy as f64 * f, 1.0);
+        Calibration::over_table(intr, normal, self.dist as f64).ok()
     }
 
     /// Distance of the bare table at a pixel, along the optical axis.
@@ -611,6 +622,7 @@ pub(super) fn render(
 
     // Ground truth from the instance mask: the pickup point is the centre of gravity of
     // what is visible.
+    let calibration = cam.calibration(width, height);
     let k = placed.len();
     let cents = super::render::mask_centroids(&owner, w, k);
     let truth = |p: usize| cam.plane((p % w) as f32, (p / w) as f32) - hgt[p];
@@ -642,12 +654,26 @@ pub(super) fn render(
             } else {
                 dist
             };
+            // Where the renderer put the point on the table, through its own camera.
+            let on_table = calibration.as_ref().map(|c| {
+                let (tx, ty, _) = cam.table(x, y);
+                let p = c.to_robot(&nalgebra::Point3::new(
+                    tx as f64,
+                    ty as f64,
+                    cam.plane(x, y) as f64,
+                ));
+                [super::mm(p.x), super::mm(p.y)]
+            });
             ObjectMeta {
                 class: items[pl.item].class.clone(),
                 x,
                 y,
                 radius,
                 depth_mm: Some((depth_mm * 10.0).round() / 10.0),
+                robot_mm: calibration
+                    .as_ref()
+                    .and_then(|c| super::truth_mm(c, x, y, depth_mm)),
+                table_mm: on_table,
             }
         })
         .collect();
@@ -658,6 +684,7 @@ pub(super) fn render(
             depth: depth_img,
             mask,
             objects,
+            calibration,
         },
         placed: placed.iter().map(|p| p.item).collect(),
     }
