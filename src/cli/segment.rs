@@ -7,9 +7,10 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use needle::data::draw::tint;
+use needle::data::draw::{draw_points, tint};
 use needle::data::image_io::DecodeLimits;
 use needle::infer::{self, BundledModel};
+use serde::Serialize;
 
 use super::{check_threshold, device, infer_err, load_calibration, runtime, BadInput, Home};
 
@@ -110,18 +111,10 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
         ));
     }
     let calibration = load_calibration(home, a.calibration.as_deref())?;
-    if let (Some(c), Some(_)) = (&calibration, &a.calibration) {
+    if let (Some(c), Some(path)) = (&calibration, &a.calibration) {
         // Given for this image: it must be this camera's.
         c.check_size(hay_frame.width(), hay_frame.height())
-            .map_err(|e| {
-                BadInput(format!(
-                    "{}: {e}",
-                    a.calibration
-                        .as_ref()
-                        .map(|p| p.display().to_string())
-                        .unwrap_or_default()
-                ))
-            })?;
+            .map_err(|e| BadInput(format!("{}: {e}", path.display())))?;
     }
     let prototype = model.prototype(&needle_frame, None).map_err(infer_err)?;
     let input = model.input(&hay_frame).map_err(infer_err)?;
@@ -130,89 +123,52 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
         .map_err(infer_err)?
         .pop()
         .context("the model gave no answer")?;
+    let (fw, fh) = (hay_frame.width(), hay_frame.height());
     let robot_frame = calibration.as_ref().map(|c| {
-        let full = (hay_frame.width(), hay_frame.height());
         let belief = needle::engine::locate::Belief {
             width: answer.belief.width,
             height: answer.belief.height,
             data: &answer.belief.data,
             threshold: a.threshold,
         };
-        needle::engine::locate::locate(c, &hay_frame, full, &mut answer.instances, Some(&belief))
+        needle::engine::locate::locate(
+            c,
+            &hay_frame,
+            (fw, fh),
+            &mut answer.instances,
+            Some(&belief),
+        )
     });
     if let Some(e) = robot_frame.as_ref().and_then(|r| r.error.as_ref()) {
         // The home's calibration is another camera's: no millimetres, and why.
         eprintln!("needle: no millimetres: {e}");
     }
-    let map = &answer.belief;
-    let (w, h) = (map.width, map.height);
-    let (fw, fh) = (hay_frame.width(), hay_frame.height());
-    let instances: Vec<serde_json::Value> = answer
-        .instances
-        .iter()
-        .map(|i| {
-            let mut v = serde_json::json!({
-                "x": round_to(i.x.clamp(0.0, fw as f32 - 1.0), 100.0),
-                "y": round_to(i.y.clamp(0.0, fh as f32 - 1.0), 100.0),
-                "area": (i.area as f64).round(),
-                "score": round_to(i.score, 1000.0),
-                "peak": round_to(i.peak, 1000.0),
-            });
-            if let (Some(x), Some(y), Some(z)) = (i.x_mm, i.y_mm, i.z_mm) {
-                v["x_mm"] = serde_json::json!(round_to(x, 10.0));
-                v["y_mm"] = serde_json::json!(round_to(y, 10.0));
-                v["z_mm"] = serde_json::json!(round_to(z, 10.0));
-            }
-            v
-        })
-        .collect();
-    // The belief map at the haystack's size.
-    let small = image::GrayImage::from_raw(
-        w as u32,
-        h as u32,
-        map.data
-            .iter()
-            .map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect(),
-    )
-    .context("belief map buffer")?;
-    let big = image::imageops::resize(&small, fw, fh, image::imageops::FilterType::Triangle);
+    let out = Output {
+        height: fh,
+        instances: answer.instances.iter().map(Shown::of).collect(),
+        model: model.label(),
+        robot_frame,
+        threshold: round_to(a.threshold, 1000.0),
+        width: fw,
+    };
+    let belief = infer::instances::belief_image(&answer.belief, (fw, fh));
     if let Some(p) = &a.mask_out {
         needle::data::write_atomic(
             p,
-            &png_bytes(&image::DynamicImage::ImageLuma8(big.clone()))?,
+            &png_bytes(&image::DynamicImage::ImageLuma8(belief.clone()))?,
         )?;
     }
     if let Some(p) = &a.overlay_out {
-        let belief: Vec<f32> = big.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
-        let mut img = tint(
-            &hay_frame.rgb,
-            &belief,
-            (fw as usize, fh as usize),
-            [255, 0, 0],
-        );
-        let pts: Vec<(f32, f32)> = instances
-            .iter()
-            .filter_map(|i| Some((i["x"].as_f64()? as f32, i["y"].as_f64()? as f32)))
-            .collect();
+        let b: Vec<f32> = belief.as_raw().iter().map(|&v| v as f32 / 255.0).collect();
+        let mut img = tint(&hay_frame.rgb, &b, (fw as usize, fh as usize), [255, 0, 0]);
+        let pts: Vec<(f32, f32)> = answer.instances.iter().map(|i| (i.x, i.y)).collect();
         let size = ((fw.max(fh) as f32 / 60.0).round() as i32).clamp(4, 40);
-        needle::eval::report::draw_points(&mut img, &pts, size)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        draw_points(&mut img, &pts, size).map_err(|e| anyhow::anyhow!("{e}"))?;
         needle::data::write_atomic(p, &png_bytes(&image::DynamicImage::ImageRgb8(img))?)?;
     }
     if a.json {
-        let mut out = serde_json::json!({
-            "model": model.label(),
-            "width": fw,
-            "height": fh,
-            "threshold": round_to(a.threshold, 1000.0),
-            "instances": instances,
-        });
-        if let Some(rf) = &robot_frame {
-            out["robot_frame"] = serde_json::to_value(rf)?;
-        }
-        println!("{out}");
-    } else if instances.is_empty() {
+        println!("{}", serde_json::to_string(&out)?);
+    } else if out.instances.is_empty() {
         println!(
             "no instance of the part found in {} ({fw}x{fh})",
             a.haystack.display()
@@ -220,23 +176,69 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
     } else {
         println!(
             "{} instance(s) in {} ({fw}x{fh}), best first:",
-            instances.len(),
+            out.instances.len(),
             a.haystack.display()
         );
-        for (k, i) in instances.iter().enumerate() {
-            let mm = match (i.get("x_mm"), i.get("y_mm"), i.get("z_mm")) {
+        for (k, i) in out.instances.iter().enumerate() {
+            let mm = match (i.x_mm, i.y_mm, i.z_mm) {
                 (Some(x), Some(y), Some(z)) => format!(", robot ({x}, {y}, {z}) mm"),
                 _ => String::new(),
             };
             println!(
                 "  {:>2}. pickup at ({}, {}){mm}, area {} px, score {}",
                 k + 1,
-                i["x"],
-                i["y"],
-                i["area"],
-                i["score"]
+                i.x,
+                i.y,
+                i.area,
+                i.score
             );
         }
     }
     Ok(())
+}
+
+/// What `needle segment --json` prints (fields in the order scripts have always seen).
+#[derive(Serialize)]
+struct Output {
+    height: u32,
+    instances: Vec<Shown>,
+    model: String,
+    /// With a calibration: how the millimetres were found, or why there are none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    robot_frame: Option<needle::engine::locate::RobotFrame>,
+    threshold: f64,
+    width: u32,
+}
+
+/// One instance as printed: the pickup point to 0.01 px, the area to whole pixels, the
+/// score and peak to 0.001.
+#[derive(Serialize)]
+struct Shown {
+    area: f64,
+    peak: f64,
+    score: f64,
+    x: f64,
+    /// The pickup point in the robot's frame, mm (with a calibration).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    x_mm: Option<f64>,
+    y: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    y_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    z_mm: Option<f64>,
+}
+
+impl Shown {
+    fn of(i: &infer::Instance) -> Self {
+        Self {
+            area: (i.area as f64).round(),
+            peak: round_to(i.peak, 1000.0),
+            score: round_to(i.score, 1000.0),
+            x: round_to(i.x, 100.0),
+            x_mm: i.x_mm.map(|v| round_to(v, 10.0)),
+            y: round_to(i.y, 100.0),
+            y_mm: i.y_mm.map(|v| round_to(v, 10.0)),
+            z_mm: i.z_mm.map(|v| round_to(v, 10.0)),
+        }
+    }
 }
