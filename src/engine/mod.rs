@@ -390,7 +390,7 @@ impl Default for EngineOptions {
             max_validation_pairs: 64,
             min_validation_queries: 20,
             threshold: 0.5,
-            default_preset: "cpu".into(),
+            default_preset: "match".into(),
             follow_every: Some(std::time::Duration::from_millis(500)),
             calibration: None,
             max_frame_age: std::time::Duration::from_secs(1),

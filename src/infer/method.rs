@@ -1,20 +1,19 @@
 //! The seam where a one-shot method plugs in: the [`OneShot`] trait that every method's
-//! inference implements (`paper.rs`, `compare.rs`), and [`build`], the one place that turns
-//! a model's configuration into its method's network.
+//! inference implements (`paper.rs`, `compare.rs`, `matching.rs`), and [`build`] (in the
+//! parent module), the one place that turns a model's configuration into its method's
+//! network.
 //!
 //! A new method implements [`OneShot`] in its own file of this module, adds one arm to
 //! [`build`] and to [`info`], and a training step in `train::methods` (see ARCHITECTURE.md).
 //! Nothing outside `infer` and the methods' own files names a method.
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::Tensor;
 
 use super::{Answer, CropBox, Input, MapAndPoint, Prototype, Result};
 use crate::data::Frame;
 use crate::domain::geometry::Map;
 use crate::model::net::OneShotNet;
-use crate::model::preset::{Method, ModelConfig, Preset};
-use crate::model::ModelError;
+use crate::model::preset::ModelConfig;
 use crate::modelfile::ModelCard;
 
 /// What a method's network does at inference, on batches already at the network's input
@@ -100,43 +99,7 @@ pub struct MethodInfo {
     pub streams: bool,
 }
 
-/// The method of a preset, described.
-pub fn info(preset: &Preset) -> MethodInfo {
-    match preset.method() {
-        Method::Paper => super::paper::INFO,
-        Method::Compare => super::compare::INFO,
-    }
-}
-
-/// The network of `cfg`'s method, with its variables in a new `VarMap` (random init
-/// pending: fill them from a file or a checkpoint).
-pub fn build(cfg: &ModelConfig, device: &Device) -> Result<(VarMap, Box<dyn OneShot>), ModelError> {
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-    let net: Box<dyn OneShot> = match cfg.preset.method() {
-        Method::Paper => Box::new(OneShotNet::new(cfg, vb)?),
-        Method::Compare => Box::new(crate::model::compare::CompareNet::new(cfg, vb)?),
-    };
-    Ok((varmap, net))
-}
-
-/// Seeded random initial weights for the variables of [`build`]'s network (each method's
-/// own initialisation, as its training starts).
-pub fn init(cfg: &ModelConfig, varmap: &VarMap, seed: u64) -> Result<(), ModelError> {
-    match cfg.preset.method() {
-        Method::Paper => crate::model::net::init_weights(varmap, seed),
-        Method::Compare => crate::model::compare::init_weights(varmap, seed),
-    }
-}
-
-/// The weights (safetensors) of a freshly initialised network of `cfg` from `seed`: what a
-/// run starts from before its first step (tests and benchmarks make models this way).
-pub fn random_weights(
-    cfg: &ModelConfig,
-    seed: u64,
-    device: &Device,
-) -> Result<Vec<u8>, ModelError> {
-    let (varmap, _) = build(cfg, device)?;
-    init(cfg, &varmap, seed)?;
-    crate::model::weights::to_safetensors(&varmap)
-}
+// The dispatch over the methods lives in the parent (`infer/mod.rs`), which may name its
+// children; here they are only re-exported, so that each method imports this trait and
+// nothing imports back.
+pub use super::{build, info, init, random_weights};

@@ -20,6 +20,7 @@
 pub mod bundled;
 pub mod compare;
 pub mod instances;
+pub mod matching;
 pub mod method;
 mod paper;
 mod resolve;
@@ -27,14 +28,15 @@ mod resolve;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::data::prepare::Prepared;
 use crate::data::Frame;
 use crate::domain::geometry::Map;
 use crate::model::net::OneShotNet;
-use crate::model::preset::{Channels, ModelConfig, Preset};
+use crate::model::preset::{Channels, Method, ModelConfig, Preset};
 use crate::model::ModelError;
 use crate::modelfile::{self, LoadedModel, ModelCard, ModelFileError};
 use crate::store::{ModelRow, StoreError};
@@ -640,6 +642,54 @@ pub fn crop_needle(frame: &Frame, part: &CropBox, model: Option<&Model>) -> Resu
         Some(m) => m.net.crop_needle(frame, part, &m.card),
         None => crate::data::prepare::crop(frame, part.x, part.y, part.width, part.height),
     })
+}
+
+/// The method of a preset, described.
+pub fn info(preset: &Preset) -> MethodInfo {
+    match preset.method() {
+        Method::Paper => paper::INFO,
+        Method::Compare => compare::INFO,
+        Method::Match => matching::INFO,
+    }
+}
+
+/// The network of `cfg`'s method, with its variables in a new `VarMap` (random init
+/// pending: fill them from a file or a checkpoint).
+pub fn build(
+    cfg: &ModelConfig,
+    device: &Device,
+) -> std::result::Result<(VarMap, Box<dyn OneShot>), ModelError> {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    let net: Box<dyn OneShot> = match cfg.preset.method() {
+        Method::Paper => Box::new(OneShotNet::new(cfg, vb)?),
+        Method::Compare => Box::new(crate::model::compare::CompareNet::new(cfg, vb)?),
+        Method::Match => Box::new(matching::MatchNet::new(cfg, vb)?),
+    };
+    Ok((varmap, net))
+}
+
+/// Seeded random initial weights for the variables of [`build`]'s network (each method's
+/// own initialisation, as its training starts).
+pub fn init(cfg: &ModelConfig, varmap: &VarMap, seed: u64) -> std::result::Result<(), ModelError> {
+    match cfg.preset.method() {
+        Method::Paper => crate::model::net::init_weights(varmap, seed),
+        // The match method's only variables are its candidate head's (the backbone is
+        // frozen and built in).
+        Method::Compare | Method::Match => crate::model::compare::init_weights(varmap, seed),
+    }
+}
+
+/// The weights (safetensors) of a freshly initialised network of `cfg` from `seed`: what a
+/// run starts from before its first step (tests and benchmarks make models this way).
+pub fn random_weights(
+    cfg: &ModelConfig,
+    seed: u64,
+    device: &Device,
+) -> std::result::Result<Vec<u8>, ModelError> {
+    let (varmap, _) = build(cfg, device)?;
+    init(cfg, &varmap, seed)?;
+    crate::model::weights::to_safetensors(&varmap)
 }
 
 #[cfg(test)]

@@ -9,9 +9,8 @@
 use candle_core::{Device, Tensor};
 
 use super::adam::NamedVars;
-use super::{TrainConfig, TrainError, TrainSet};
+use super::TrainError;
 use crate::domain::Rng;
-use crate::model::preset::ModelConfig;
 use crate::model::weighting::LossStats;
 
 /// What one iteration measured.
@@ -61,26 +60,6 @@ pub trait TrainStep {
     fn rng_salt(&self) -> u64;
 }
 
-/// The training step of `cfg`'s method, on `set` (labelled frames), or on the stream the
-/// configuration names. A method that needs labelled frames refuses a run without them.
-pub fn trainer<'a>(
-    cfg: &TrainConfig,
-    set: Option<&'a TrainSet>,
-    device: &Device,
-) -> Result<Box<dyn TrainStep + 'a>, TrainError> {
-    let mcfg = ModelConfig {
-        preset: cfg.preset.clone(),
-        channels: cfg.channels,
-    };
-    match crate::infer::method::info(&cfg.preset).name {
-        "paper" => Ok(Box::new(super::paper::PaperTrainer::new(
-            cfg, &mcfg, set, device,
-        )?)),
-        "compare" => Ok(Box::new(super::compare::CompareTrainer::new(
-            cfg, &mcfg, set, device,
-        )?)),
-        other => Err(TrainError::Config(format!(
-            "the {other} method cannot be trained here"
-        ))),
-    }
-}
+// The dispatch over the methods is in the parent (`train/mod.rs`), which may name its
+// children; it is re-exported here beside the trait.
+pub use super::trainer;

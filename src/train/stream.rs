@@ -10,7 +10,7 @@ use std::str::FromStr;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use super::compare::{Episode, EpisodeSource, Needle, Part, NEEDLES_PER_HAYSTACK};
+use super::episodes::{Episode, EpisodeSource, Needle, Part, NEEDLES_PER_HAYSTACK};
 use super::TrainError;
 use crate::data::synth::{EpisodeConfig, EpisodeOptions, EpisodeStream, SynthScene};
 use crate::data::Frame;
