@@ -15,7 +15,6 @@ use std::time::Duration;
 
 use gstreamer as gst;
 use gstreamer::prelude::*;
-use gstreamer_app::prelude::*;
 use gstreamer_app::AppSink;
 use gstreamer_video::{self as gst_video, prelude::*};
 

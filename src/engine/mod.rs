@@ -84,6 +84,17 @@ pub use source::{
 };
 pub use worker::WorkerOptions;
 
+/// A GStreamer camera, or the one line that says how to get them into this build.
+#[cfg(feature = "camera-gst")]
+fn gst_source(spec: source::GstSpec) -> Result<Box<dyn FrameSource>> {
+    Ok(Box::new(gst::GstSource::new(spec)?))
+}
+
+#[cfg(not(feature = "camera-gst"))]
+fn gst_source(_: source::GstSpec) -> Result<Box<dyn FrameSource>> {
+    Err(EngineError::Invalid(GST_MISSING.into()))
+}
+
 /// The engine's errors: one clear sentence each.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {

@@ -347,7 +347,7 @@ pub const GST_MISSING: &str = "this needle was built without GStreamer cameras: 
 pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
     let bad = || EngineError::Invalid(format!("unknown camera {spec:?}: use {SPECS}"));
     if spec.starts_with("rtsp://") || spec.starts_with("rtsps://") {
-        return gst_source(GstSpec::Rtsp(spec.to_string()));
+        return super::gst_source(GstSpec::Rtsp(spec.to_string()));
     }
     let (kind, arg) = match spec.split_once(':') {
         Some((k, a)) => (k, Some(a)),
@@ -371,28 +371,19 @@ pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
             };
             Ok(Box::new(SequenceSource::from_dir(Path::new(dir), fps)?))
         }
-        ("gst", Some(p)) if !p.trim().is_empty() => gst_source(GstSpec::Pipeline(p.to_string())),
-        ("v4l2", Some(dev)) if !dev.is_empty() => gst_source(GstSpec::V4l2(dev.to_string())),
+        ("gst", Some(p)) if !p.trim().is_empty() => super::gst_source(GstSpec::Pipeline(p.to_string())),
+        ("v4l2", Some(dev)) if !dev.is_empty() => super::gst_source(GstSpec::V4l2(dev.to_string())),
         _ => Err(bad()),
     }
 }
 
-/// The GStreamer cameras' spellings.
+/// The GStreamer cameras' spellings (the parent opens them: `gst` needs this module's
+/// `FrameSource`, so this module does not name `gst`).
 #[cfg_attr(not(feature = "camera-gst"), allow(dead_code))]
-pub(super) enum GstSpec {
+pub enum GstSpec {
     Pipeline(String),
     Rtsp(String),
     V4l2(String),
-}
-
-#[cfg(feature = "camera-gst")]
-fn gst_source(spec: GstSpec) -> Result<Box<dyn FrameSource>> {
-    Ok(Box::new(super::gst::GstSource::new(spec)?))
-}
-
-#[cfg(not(feature = "camera-gst"))]
-fn gst_source(_: GstSpec) -> Result<Box<dyn FrameSource>> {
-    Err(EngineError::Invalid(GST_MISSING.into()))
 }
 
 #[cfg(test)]
