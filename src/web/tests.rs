@@ -1042,6 +1042,31 @@ async fn uploads_are_limited_checked_and_never_crash_the_server() {
     assert_eq!(get(&f.app, "/api/status").await.status, StatusCode::OK);
 }
 
+/// The live form without a camera is a 503 with the reason (the robot waits it out), and
+/// a body that names both a stored frame and the live one is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_live_form_of_segment_without_a_camera_is_a_503() {
+    let f = fixture().await;
+    let msg = send_json(
+        &f.app,
+        Method::POST,
+        "/api/segment",
+        json!({ "class_id": f.class, "live": true }),
+    )
+    .await
+    .assert_error(StatusCode::SERVICE_UNAVAILABLE);
+    assert!(msg.contains("no camera is running"), "{msg}");
+    let msg = send_json(
+        &f.app,
+        Method::POST,
+        "/api/segment",
+        json!({ "class_id": f.class, "live": true, "image_id": f.frame }),
+    )
+    .await
+    .assert_error(StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(msg.contains("either image_id"), "{msg}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn segment_a_stored_frame_or_an_upload() {
     let f = fixture().await;

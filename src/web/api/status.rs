@@ -198,8 +198,9 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
                 let live = s.engine.segment_live(ids).await?;
                 return Ok(Json(live).into_response());
             }
+            // As a body with a missing field is answered (422), not as a bad value.
             _ => {
-                return Err(ApiError::bad_request(
+                return Err(ApiError::unprocessable(
                     "give either image_id (a stored frame) or \"live\": true (the camera's newest frame)",
                 ))
             }
