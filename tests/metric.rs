@@ -205,9 +205,10 @@ fn needle_segment_gives_millimetres_in_the_robots_frame() {
         }
     }
     // Without a calibration: pixels only, as before.
-    let a: Vec<&str> = base[..7]
+    // (base[5..7] is `--calibration FILE`.)
+    let a: Vec<&str> = base[..5]
         .iter()
-        .chain(&base[9..])
+        .chain(&base[7..])
         .map(String::as_str)
         .collect();
     let o = needle(&home, &a);
