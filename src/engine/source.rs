@@ -371,7 +371,9 @@ pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
             };
             Ok(Box::new(SequenceSource::from_dir(Path::new(dir), fps)?))
         }
-        ("gst", Some(p)) if !p.trim().is_empty() => super::gst_source(GstSpec::Pipeline(p.to_string())),
+        ("gst", Some(p)) if !p.trim().is_empty() => {
+            super::gst_source(GstSpec::Pipeline(p.to_string()))
+        }
         ("v4l2", Some(dev)) if !dev.is_empty() => super::gst_source(GstSpec::V4l2(dev.to_string())),
         _ => Err(bad()),
     }
