@@ -25,6 +25,8 @@ use needle::store::Origin;
 
 /// The environment variable that turns [`rtsp_server_child`] into the server.
 const SERVER_ENV: &str = "NEEDLE_TEST_RTSP_SERVICE";
+/// What the RTSP server child prints before its port.
+const PORT_MARK: &str = "rtsp-port ";
 
 struct Reaper(Child);
 
@@ -105,7 +107,9 @@ async fn a_videotestsrc_pipeline_with_depth_feeds_the_engine_and_is_segmented() 
         segmented += 1;
         if let Some(d) = &r.frame.depth {
             assert_eq!(d.len(), 160 * 120);
-            assert!(d.iter().all(|v| *v == 0xffff), "white is 65535 mm");
+            // A solid colour is one reading everywhere (which one is videotestsrc's
+            // choice for white in GRAY16: not always 65535).
+            assert!(d[0] > 0 && d.iter().all(|v| *v == d[0]), "{:?}", &d[..8]);
             with_depth += 1;
         }
     }
@@ -153,10 +157,13 @@ fn rtsp_server_child() {
     server.set_address("127.0.0.1");
     server.set_service(&service);
     let factory = gstreamer_rtsp_server::RTSPMediaFactory::new();
+    // I420 before the encoder: RTP's JPEG (RFC 2435) carries 4:2:0 or 4:2:2 only, and
+    // from RGB videoconvert would otherwise give jpegenc 4:4:4.
     factory.set_launch(
         "( appsrc name=src is-live=true format=time do-timestamp=true \
            caps=video/x-raw,format=RGB,width=320,height=240,framerate=10/1 \
-           ! videoconvert ! jpegenc quality=90 ! rtpjpegpay name=pay0 pt=26 )",
+           ! videoconvert ! video/x-raw,format=I420 ! jpegenc quality=90 \
+           ! rtpjpegpay name=pay0 pt=26 )",
     );
     factory.set_shared(true);
     factory.connect_media_configure(move |_, media| {
@@ -179,7 +186,9 @@ fn rtsp_server_child() {
     });
     server.mount_points().unwrap().add_factory("/live", factory);
     let _source = server.attach(None).unwrap();
-    println!("{}", server.bound_port());
+    // On a line of its own, marked: the harness writes "test rtsp_server_child ... "
+    // before it without a line break.
+    println!("\n{PORT_MARK}{}", server.bound_port());
     std::io::stdout().flush().unwrap();
     main.run();
 }
@@ -202,8 +211,8 @@ fn rtsp_camera(service: &str) -> (Reaper, u16) {
     // The harness prints its own lines first ("running 1 test").
     let port = loop {
         let line = lines.next().expect("the RTSP server's port").unwrap();
-        if let Ok(p) = line.trim().parse::<u16>() {
-            break p;
+        if let Some(p) = line.trim().strip_prefix(PORT_MARK) {
+            break p.parse::<u16>().expect("the RTSP server's port");
         }
     };
     std::thread::spawn(move || for _ in lines.by_ref() {});
