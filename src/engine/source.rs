@@ -414,4 +414,22 @@ mod spec_tests {
         // An empty folder cannot be a sequence.
         assert!(from_spec(&format!("sequence:{}", dir.path().display())).is_err());
     }
+
+    /// Without the feature, every GStreamer spelling says in one line how to get it.
+    #[cfg(not(feature = "camera-gst"))]
+    #[test]
+    fn gstreamer_cameras_without_the_feature_say_how_to_get_them() {
+        for spec in [
+            "gst:videotestsrc",
+            "rtsp://127.0.0.1:8554/live",
+            "v4l2:/dev/video0",
+        ] {
+            let e = from_spec(spec).err().expect(spec).to_string();
+            assert_eq!(e, GST_MISSING, "{spec}");
+            assert!(
+                !e.contains('\n') && e.contains("--features camera-gst"),
+                "{e}"
+            );
+        }
+    }
 }
