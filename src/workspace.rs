@@ -674,6 +674,7 @@ mod tests {
                 mask: None,
                 width: 64,
                 height: 48,
+                calibration: None,
                 objects: objs
                     .into_iter()
                     .map(|(c, x, y)| ObjectMeta {
@@ -682,6 +683,8 @@ mod tests {
                         y,
                         radius: 3.75,
                         depth_mm: None,
+                        robot_mm: None,
+                        table_mm: None,
                     })
                     .collect(),
             });

@@ -1,5 +1,6 @@
 //! `needle segment`: one-shot segmentation of two files through `infer` (the model from
-//! `infer::resolve`): pickup points and scores, optionally the belief map and an overlay.
+//! `infer::resolve`): pickup points and scores, in millimetres in the robot's frame with a
+//! calibration (`engine::locate`), optionally the belief map and an overlay.
 
 use std::path::PathBuf;
 
@@ -11,7 +12,7 @@ use needle::data::image_io::DecodeLimits;
 use needle::infer::{self, BundledModel};
 use serde::Serialize;
 
-use super::{check_threshold, device, infer_err, runtime, BadInput, Home};
+use super::{check_threshold, device, infer_err, load_calibration, runtime, BadInput, Home};
 
 #[derive(Args, Debug)]
 pub struct SegmentArgs {
@@ -44,6 +45,11 @@ pub struct SegmentArgs {
     /// Belief above which a pixel belongs to an instance.
     #[arg(long, default_value_t = 0.5)]
     pub threshold: f32,
+    /// The haystack camera's calibration (ROS camera_info YAML plus camera_to_robot): each
+    /// instance then gets x_mm, y_mm, z_mm in the robot's frame, from --haystack-depth or
+    /// on the table plane. Default: the home's calibration.yaml.
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
 }
 
 /// A frame from a colour file and an optional 16-bit depth file of the same size.
@@ -107,18 +113,44 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
                 .into()
         ));
     }
+    let calibration = load_calibration(home, a.calibration.as_deref())?;
+    if let (Some(c), Some(path)) = (&calibration, &a.calibration) {
+        // Given for this image: it must be this camera's.
+        c.check_size(hay_frame.width(), hay_frame.height())
+            .map_err(|e| BadInput(format!("{}: {e}", path.display())))?;
+    }
     let prototype = model.prototype(&needle_frame, None).map_err(infer_err)?;
     let input = model.input(&hay_frame).map_err(infer_err)?;
-    let answer = model
+    let mut answer = model
         .answer_in(&hay_frame, &input, &[&prototype], a.threshold)
         .map_err(infer_err)?
         .pop()
         .context("the model gave no answer")?;
     let (fw, fh) = (hay_frame.width(), hay_frame.height());
+    let robot_frame = calibration.as_ref().map(|c| {
+        let belief = needle::engine::locate::Belief {
+            width: answer.belief.width,
+            height: answer.belief.height,
+            data: &answer.belief.data,
+            threshold: a.threshold,
+        };
+        needle::engine::locate::locate(
+            c,
+            &hay_frame,
+            (fw, fh),
+            &mut answer.instances,
+            Some(&belief),
+        )
+    });
+    if let Some(e) = robot_frame.as_ref().and_then(|r| r.error.as_ref()) {
+        // The home's calibration is another camera's: no millimetres, and why.
+        eprintln!("needle: no millimetres: {e}");
+    }
     let out = Output {
         height: fh,
         instances: answer.instances.iter().map(Shown::of).collect(),
         model: model.label(),
+        robot_frame,
         threshold: round_to(a.threshold, 1000.0),
         width: fw,
     };
@@ -151,8 +183,12 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
             a.haystack.display()
         );
         for (k, i) in out.instances.iter().enumerate() {
+            let mm = match (i.x_mm, i.y_mm, i.z_mm) {
+                (Some(x), Some(y), Some(z)) => format!(", robot ({x}, {y}, {z}) mm"),
+                _ => String::new(),
+            };
             println!(
-                "  {:>2}. pickup at ({}, {}), area {} px, score {}",
+                "  {:>2}. pickup at ({}, {}){mm}, area {} px, score {}",
                 k + 1,
                 i.x,
                 i.y,
@@ -170,6 +206,9 @@ struct Output {
     height: u32,
     instances: Vec<Shown>,
     model: String,
+    /// With a calibration: how the millimetres were found, or why there are none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    robot_frame: Option<needle::engine::locate::RobotFrame>,
     threshold: f64,
     width: u32,
 }
@@ -182,7 +221,14 @@ struct Shown {
     peak: f64,
     score: f64,
     x: f64,
+    /// The pickup point in the robot's frame, mm (with a calibration).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    x_mm: Option<f64>,
     y: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    y_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    z_mm: Option<f64>,
 }
 
 impl Shown {
@@ -192,7 +238,10 @@ impl Shown {
             peak: round_to(i.peak, 1000.0),
             score: round_to(i.score, 1000.0),
             x: round_to(i.x, 100.0),
+            x_mm: i.x_mm.map(|v| round_to(v, 10.0)),
             y: round_to(i.y, 100.0),
+            y_mm: i.y_mm.map(|v| round_to(v, 10.0)),
+            z_mm: i.z_mm.map(|v| round_to(v, 10.0)),
         }
     }
 }

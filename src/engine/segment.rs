@@ -7,8 +7,10 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use super::locate::RobotFrame;
 use super::{encode_frame, Engine, EngineError, EngineEvent, Result};
 use crate::data::Frame;
+use crate::domain::camera::Calibration;
 use crate::domain::Circle;
 use crate::store::{ImageSource, NewCircle, NewImage, Origin};
 
@@ -41,6 +43,10 @@ pub struct Segmentation {
     pub height: u32,
     pub detections: Vec<Detection>,
     pub elapsed_ms: f64,
+    /// With a calibration: how the instances' `x_mm`, `y_mm`, `z_mm` were found, or why
+    /// they are missing (see [`super::locate`]); absent without one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robot_frame: Option<RobotFrame>,
 }
 
 impl Engine {
@@ -48,12 +54,63 @@ impl Engine {
     /// one) on the model active when the call starts. Blocking CPU work: call it from a
     /// thread of your own, or use [`Engine::segment_async`] from async code.
     pub fn segment(&self, frame: &Frame, class_ids: &[i64]) -> Result<Segmentation> {
-        self.segment_at(frame, class_ids, None)
+        self.segment_calibrated(frame, class_ids, None, None)
     }
 
-    /// [`Engine::segment`] with one confidence threshold for every class (a request's own),
-    /// instead of each class's ([`Engine::threshold_of`]).
-    pub fn segment_at(
+    /// [`Engine::segment`] with the pickup points in millimetres from `calibration` (a
+    /// frame's own, from the synthetic camera) or, without one, the engine's; `threshold`:
+    /// one for every class (a request's own), else each class's.
+    pub fn segment_calibrated(
+        &self,
+        frame: &Frame,
+        class_ids: &[i64],
+        calibration: Option<&Calibration>,
+        threshold: Option<f32>,
+    ) -> Result<Segmentation> {
+        let mut seg = self.segment_pixels(frame, class_ids, threshold)?;
+        let full = (frame.width(), frame.height());
+        self.locate(&mut seg, frame, full, calibration);
+        Ok(seg)
+    }
+
+    /// The millimetres of `seg`'s instances (pixels of a `full`-size image; `frame` may be
+    /// a reduction of it), when a calibration is known.
+    fn locate(
+        &self,
+        seg: &mut Segmentation,
+        frame: &Frame,
+        full: (u32, u32),
+        calibration: Option<&Calibration>,
+    ) {
+        let Some(cal) = calibration.or(self.inner.opts.calibration.as_deref()) else {
+            return;
+        };
+        let mut rf = None;
+        for d in &mut seg.detections {
+            let threshold = self.threshold_of(d.class_id);
+            let belief = super::locate::Belief {
+                width: d.belief_size.0,
+                height: d.belief_size.1,
+                data: &d.belief,
+                threshold,
+            };
+            rf = Some(super::locate::locate(
+                cal,
+                frame,
+                full,
+                &mut d.instances,
+                Some(&belief),
+            ));
+        }
+        seg.robot_frame = rf.or_else(|| {
+            // No detection to place: still say how points would be found, or why not.
+            Some(super::locate::locate(cal, frame, full, &mut [], None))
+        });
+    }
+
+    /// The segmentation in pixels only; `threshold`: one for every class (a request's own),
+    /// else each class's ([`Engine::threshold_of`]).
+    fn segment_pixels(
         &self,
         frame: &Frame,
         class_ids: &[i64],
@@ -139,6 +196,7 @@ impl Engine {
             height: h,
             detections,
             elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
+            robot_frame: None,
         })
     }
 
@@ -191,8 +249,9 @@ impl Engine {
         threshold: Option<f32>,
     ) -> Result<Segmentation> {
         let (w, h) = (frame.width(), frame.height());
+        let f = frame.clone();
         let mut seg = self
-            .blocking(move |e| e.segment_at(&frame, &class_ids, threshold))
+            .blocking(move |e| e.segment_pixels(&f, &class_ids, threshold))
             .await?;
         if (w, h) != full && w > 0 && h > 0 {
             for d in &mut seg.detections {
@@ -203,6 +262,7 @@ impl Engine {
             seg.width = full.0;
             seg.height = full.1;
         }
+        self.locate(&mut seg, &frame, full, None);
         Ok(seg)
     }
 

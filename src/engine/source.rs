@@ -1,7 +1,9 @@
 //! Frame sources behind one trait: a folder that a camera program writes into, a looping
-//! image sequence, and the synthetic scene stream (the demo default). A source answers
+//! image sequence, the synthetic scene stream (the demo default) and, with the `camera-gst`
+//! feature, any GStreamer pipeline (`super::gst`: RTSP and V4L2 cameras). A source answers
 //! "the newest frame you have not given me yet"; the live loop ([`super::live`]) polls it
-//! on its own thread and keeps only the latest frame.
+//! on its own thread, keeps only the latest frame, and owns retrying and the watchdog: a
+//! source only reports what went wrong and reopens itself when asked.
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -12,18 +14,23 @@ use super::{EngineError, Result};
 use crate::data::image_io::{self, DecodeLimits};
 use crate::data::synth::{self, SynthConfig};
 use crate::data::Frame;
+use crate::domain::camera::Calibration;
 
 /// One frame from a source, with a name that says where it came from.
 #[derive(Debug, Clone)]
 pub struct SourceFrame {
     pub id: String,
     pub frame: Arc<Frame>,
+    /// The camera that took this frame, when the source knows it better than the cell's
+    /// calibration file (the synthetic camera: every scene has its own).
+    pub calibration: Option<Arc<Calibration>>,
 }
 
 /// A camera, or something that stands in for one.
 pub trait FrameSource: Send {
     /// The newest frame not returned before; `None` when there is nothing new. Decoding
-    /// happens here, on the caller's (source) thread.
+    /// happens here, on the caller's (source) thread. An error means the camera is lost;
+    /// the caller calls [`FrameSource::reset`] and tries again later.
     fn latest(&mut self) -> Result<Option<SourceFrame>>;
     /// How long the caller waits between calls (the frame rate or the poll interval).
     fn interval(&self) -> Duration;
@@ -32,6 +39,14 @@ pub trait FrameSource: Send {
     /// The operator asked for the next scene (a step key). Only a source that can be asked
     /// acts on it (the synthetic camera); a real camera shows what it sees.
     fn advance(&mut self) {}
+    /// Whether the source should deliver frames all the time, so that silence means it is
+    /// lost (a network or USB camera), rather than wait for frames that come when they
+    /// come (a folder a camera program writes into).
+    fn watched(&self) -> bool {
+        false
+    }
+    /// Closes whatever the source holds open, so that the next `latest` opens it again.
+    fn reset(&mut self) {}
 }
 
 fn is_image_name(p: &Path) -> bool {
@@ -161,6 +176,7 @@ impl FrameSource for FolderSource {
                     return Ok(Some(SourceFrame {
                         id,
                         frame: Arc::new(frame),
+                        calibration: None,
                     }));
                 }
                 Err(e) => {
@@ -244,6 +260,7 @@ impl FrameSource for SequenceSource {
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default(),
             frame: Arc::new(frame),
+            calibration: None,
         }))
     }
 
@@ -256,10 +273,10 @@ impl FrameSource for SequenceSource {
     }
 }
 
-/// The synthetic camera: scenes of `synth::render_scene`, with depth, delivered at a
-/// camera's frame rate. A scene stays in view for a while (as a bin does under a fixed
-/// camera) and changes at its own rate, or only when asked ([`FrameSource::advance`]), so
-/// an operator can keep the frame they chose.
+/// The synthetic camera: scenes of `synth::render_scene`, with depth and each scene's own
+/// calibration, delivered at a camera's frame rate. A scene stays in view for a while (as a
+/// bin does under a fixed camera) and changes at its own rate, or only when asked
+/// ([`FrameSource::advance`]), so an operator can keep the frame they chose.
 pub struct SynthSource {
     cfg: SynthConfig,
     seed: u64,
@@ -268,7 +285,8 @@ pub struct SynthSource {
     /// How long one scene stays (None: until asked).
     scene_every: Option<Duration>,
     shown_since: Option<std::time::Instant>,
-    current: Option<Arc<Frame>>,
+    /// The scene in view, rendered once: its frame and its own camera.
+    current: Option<(Arc<Frame>, Option<Arc<Calibration>>)>,
 }
 
 /// The demo camera's scene rate: one new scene every 2 s, slow enough to keep a chosen one.
@@ -332,22 +350,26 @@ impl FrameSource for SynthSource {
             self.index = self.index.wrapping_add(1);
             self.current = None;
         }
-        let frame = match &self.current {
-            Some(f) => f.clone(),
+        let (frame, calibration) = match &self.current {
+            Some(c) => c.clone(),
             None => {
                 let scene = synth::render_scene(&self.cfg, self.seed, self.index);
-                let f = Arc::new(Frame {
-                    rgb: scene.rgb,
-                    depth: scene.depth,
-                });
-                self.current = Some(f.clone());
+                let c = (
+                    Arc::new(Frame {
+                        rgb: scene.rgb,
+                        depth: scene.depth,
+                    }),
+                    scene.calibration.map(Arc::new),
+                );
+                self.current = Some(c.clone());
                 self.shown_since = Some(now);
-                f
+                c
             }
         };
         Ok(Some(SourceFrame {
             id: format!("synth-{}-{}", self.seed, self.index),
             frame,
+            calibration,
         }))
     }
 
@@ -369,17 +391,24 @@ impl FrameSource for SynthSource {
     }
 }
 
+/// What `--camera` accepts, for the error message.
+const SPECS: &str = "synth, synth:SEED, synth:SEED@SCENES_PER_S, folder:DIR, sequence:DIR, sequence:DIR@FPS, gst:PIPELINE, rtsp://HOST/PATH or v4l2:/dev/videoN";
+
+/// How to get the GStreamer cameras into a build without them, in one line.
+pub const GST_MISSING: &str = "this needle was built without GStreamer cameras: install Debian's libgstreamer1.0-dev, libgstreamer-plugins-base1.0-dev, gstreamer1.0-plugins-base and gstreamer1.0-plugins-good, then build with `cargo build --release --features camera-gst` (README: Connecting a real camera and a robot)";
+
 /// Opens a source from the command line's `--camera` spelling:
 /// `synth` (the demo default), `synth:SEED`, `synth:SEED@RATE` (a new scene RATE times a
 /// second; 0 holds each scene until the step key asks for the next), `folder:DIR` (a camera program writes into
 /// DIR; only files that appear after the start), `sequence:DIR` (DIR's images in a loop, at
-/// 10 frames per second) or `sequence:DIR@FPS`.
+/// 10 frames per second) or `sequence:DIR@FPS`; with the `camera-gst` feature,
+/// `gst:PIPELINE` (a GStreamer pipeline ending in raw video), `rtsp://…` (an IP camera) and
+/// `v4l2:/dev/videoN` (a USB camera).
 pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
-    let bad = || {
-        EngineError::Invalid(format!(
-            "unknown camera {spec:?}: use synth, synth:SEED, synth:SEED@SCENES_PER_S, folder:DIR, sequence:DIR or sequence:DIR@FPS"
-        ))
-    };
+    let bad = || EngineError::Invalid(format!("unknown camera {spec:?}: use {SPECS}"));
+    if spec.starts_with("rtsp://") || spec.starts_with("rtsps://") {
+        return super::gst_source(GstSpec::Rtsp(spec.to_string()));
+    }
     let (kind, arg) = match spec.split_once(':') {
         Some((k, a)) => (k, Some(a)),
         None => (spec, None),
@@ -408,8 +437,21 @@ pub fn from_spec(spec: &str) -> Result<Box<dyn FrameSource>> {
             };
             Ok(Box::new(SequenceSource::from_dir(Path::new(dir), fps)?))
         }
+        ("gst", Some(p)) if !p.trim().is_empty() => {
+            super::gst_source(GstSpec::Pipeline(p.to_string()))
+        }
+        ("v4l2", Some(dev)) if !dev.is_empty() => super::gst_source(GstSpec::V4l2(dev.to_string())),
         _ => Err(bad()),
     }
+}
+
+/// The GStreamer cameras' spellings (the parent opens them: `gst` needs this module's
+/// `FrameSource`, so this module does not name `gst`).
+#[cfg_attr(not(feature = "camera-gst"), allow(dead_code))]
+pub enum GstSpec {
+    Pipeline(String),
+    Rtsp(String),
+    V4l2(String),
 }
 
 #[cfg(test)]
@@ -435,6 +477,8 @@ mod spec_tests {
             "folder:",
             "sequence:",
             "sequence:d@x",
+            "gst:",
+            "v4l2:",
         ] {
             let e = from_spec(bad).err().expect(bad).to_string();
             assert!(e.contains("camera") || e.contains("cannot"), "{bad}: {e}");
@@ -453,6 +497,7 @@ mod spec_tests {
         // The same scene, the same pixels, without rendering it again.
         assert_eq!(a.id, b.id);
         assert!(Arc::ptr_eq(&a.frame, &b.frame));
+        assert!(a.calibration.is_some());
         held.advance();
         let c = held.latest().unwrap().unwrap();
         assert_ne!(a.id, c.id);
@@ -462,5 +507,23 @@ mod spec_tests {
         let first = fast.latest().unwrap().unwrap().id;
         std::thread::sleep(Duration::from_millis(20));
         assert_ne!(fast.latest().unwrap().unwrap().id, first);
+    }
+
+    /// Without the feature, every GStreamer spelling says in one line how to get it.
+    #[cfg(not(feature = "camera-gst"))]
+    #[test]
+    fn gstreamer_cameras_without_the_feature_say_how_to_get_them() {
+        for spec in [
+            "gst:videotestsrc",
+            "rtsp://127.0.0.1:8554/live",
+            "v4l2:/dev/video0",
+        ] {
+            let e = from_spec(spec).err().expect(spec).to_string();
+            assert_eq!(e, GST_MISSING, "{spec}");
+            assert!(
+                !e.contains('\n') && e.contains("--features camera-gst"),
+                "{e}"
+            );
+        }
     }
 }

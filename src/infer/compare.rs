@@ -348,6 +348,9 @@ pub fn instances(
             // The highest belief of its region: the belief map paints the disc with the
             // score (the objectness is the candidate's, not the map's).
             peak: s.score,
+            x_mm: None,
+            y_mm: None,
+            z_mm: None,
         })
         .collect()
 }

@@ -279,6 +279,9 @@ mod tests {
             area: 1.0,
             score,
             peak: score,
+            x_mm: None,
+            y_mm: None,
+            z_mm: None,
         }
     }
 

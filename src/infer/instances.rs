@@ -23,6 +23,14 @@ pub struct Instance {
     /// API's answer does not carry it).
     #[serde(skip)]
     pub peak: f32,
+    /// The pickup point in millimetres in the robot's base frame, when a calibration is
+    /// known (`engine::locate` fills them; absent otherwise).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub x_mm: Option<f32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub y_mm: Option<f32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub z_mm: Option<f32>,
 }
 
 impl Instance {
@@ -118,6 +126,9 @@ pub fn in_frame(
                 area: i.area as f32 / (sx * sy),
                 score: i.score,
                 peak: i.peak,
+                x_mm: None,
+                y_mm: None,
+                z_mm: None,
             }
             .clamped(frame)
         })
@@ -183,6 +194,9 @@ mod tests {
             area: 8.0,
             score: 0.9,
             peak: 0.8,
+            x_mm: None,
+            y_mm: None,
+            z_mm: None,
         };
         let c = i.clamped((20, 10));
         assert_eq!((c.x, c.y), (19.0, 0.0));

@@ -8,7 +8,7 @@ use std::time::Instant;
 use image::RgbImage;
 
 use super::{Action, App, Effect, Msg};
-use crate::engine::live::LiveStats;
+use crate::engine::live::{CameraStatus, LiveStats};
 use crate::engine::{EngineEvent, LiveResult, Segmentation};
 
 pub(super) const KEYS: &[(&str, &str)] = &[
@@ -36,6 +36,8 @@ pub struct Live {
     pub step: bool,
     /// Results that arrived while the view was held.
     pub held_back: u64,
+    /// The camera's own health, polled by the loop.
+    pub status: Option<CameraStatus>,
 }
 
 impl Live {
@@ -133,6 +135,7 @@ impl App {
                 self.refresh_picture();
             }
             Msg::Camera(c) => self.live.camera = c,
+            Msg::CameraStatus(st) => self.live.status = Some(*st),
             Msg::Prototypes(p) => {
                 self.prototypes = p;
                 if self

@@ -33,7 +33,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::data::Frame;
-use crate::engine::live::LiveStats;
+use crate::engine::live::{CameraStatus, LiveStats};
 use crate::engine::{CropBox, EngineEvent, LiveResult, PrototypeInfo, Segmentation};
 use crate::store::{ClassRow, FrameLabels, ImageRow, LabelState, ModelRow, NewCircle};
 
@@ -180,6 +180,8 @@ pub enum Msg {
         frame: Arc<Frame>,
         points: Vec<(f32, f32)>,
     },
+    /// The shared camera's health (rate, dropped frames, the newest frame's age, a loss).
+    CameraStatus(Box<CameraStatus>),
     Engine(EngineEvent),
     Prototypes(Vec<PrototypeInfo>),
     Classes(Vec<ClassRow>),
@@ -518,9 +520,11 @@ impl App {
         match m {
             Msg::Engine(e) => self.engine_event(e, fx),
             Msg::Classes(c) => self.classes = c,
-            Msg::Live { .. } | Msg::Camera(_) | Msg::Prototypes(_) | Msg::Kept { .. } => {
-                self.live_message(m, fx)
-            }
+            Msg::Live { .. }
+            | Msg::Camera(_)
+            | Msg::CameraStatus(_)
+            | Msg::Prototypes(_)
+            | Msg::Kept { .. } => self.live_message(m, fx),
             Msg::Captured(_) | Msg::Proposals { .. } => self.capture_message(m, fx),
             Msg::Queue(_) | Msg::FrameLoaded { .. } | Msg::Saved(_) | Msg::Conflict(_) => {
                 self.labels_message(m, fx)

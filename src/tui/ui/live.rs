@@ -23,13 +23,17 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
     } else {
         ""
     };
-    let title = match &app.live.camera {
-        Some(c) => format!(" Live{held} · {c} · {:.1} fps ", app.live.fps),
-        None => format!(" Live{held} "),
+    let title = match (&app.live.camera, &app.live.status) {
+        // The camera's own rate, its dropped frames and the newest frame's age.
+        (Some(c), Some(st)) if st.lost.is_none() => format!(" Live{held} · {c} · {} ", st.line()),
+        (Some(c), _) => format!(" Live{held} · {c} · {:.1} fps ", app.live.fps),
+        (None, _) => format!(" Live{held} "),
     };
     let block = Block::bordered().title(title);
     let inner = block.inner(img_area);
     f.render_widget(block, img_area);
+    // A lost camera says so at once, over whatever frame was last seen.
+    let lost = app.live.status.as_ref().and_then(|s| s.lost.clone());
     let det = app.shown_detection();
     match &app.live.picture {
         None => placeholder(
@@ -92,6 +96,12 @@ pub(super) fn draw(f: &mut Frame, app: &App, body: Rect, gfx: &mut Graphics) {
                 );
             }
         }
+    }
+    if let Some(l) = lost {
+        f.render_widget(
+            Line::from(format!(" {l} ")).fg(Color::White).bg(Color::Red),
+            Rect::new(inner.x, inner.y, inner.width, 1.min(inner.height)),
+        );
     }
     // The side panel: prototypes, then what the model found.
     let np = app.prototypes.len().clamp(1, 6) as u16 + 2;

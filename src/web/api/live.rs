@@ -63,7 +63,12 @@ async fn live(State(s): State<AppState>) -> ApiResult<Json<Value>> {
         .latest()
         .ok_or_else(|| ApiError::not_found("the camera has not delivered a frame yet"))?;
     let h = s.live.hold(latest);
-    Ok(Json(live_json(&h, cam.describe(), &cam.selection())))
+    let mut v = live_json(&h, cam.describe(), &cam.selection());
+    // The camera's health: the page says "camera lost: …" over the last frame it has.
+    let st = cam.status();
+    v["camera_line"] = json!(st.line());
+    v["camera_status"] = json!(st);
+    Ok(Json(v))
 }
 
 async fn live_png(State(s): State<AppState>, Path(seq): Path<String>) -> ApiResult<Response> {
@@ -128,6 +133,7 @@ async fn live_keep(State(s): State<AppState>, ApiJson(body): ApiJson<Keep>) -> A
             height: r.frame.height(),
             detections: Vec::new(),
             elapsed_ms: 0.0,
+            robot_frame: None,
         },
     };
     let id = s

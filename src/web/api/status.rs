@@ -45,6 +45,7 @@ async fn status(State(s): State<AppState>) -> ApiResult<Json<Value>> {
         })),
         "training_run": s.engine.training_run(),
         "camera": s.engine.camera().map(|c| c.describe().to_string()),
+        "camera_status": s.engine.camera().map(|c| c.status()),
         "images": s.engine.store().count_images().await?,
         "uptime_s": s.engine.uptime_s(),
     })))
@@ -170,7 +171,12 @@ struct SegmentJson {
     class_id: Option<i64>,
     #[serde(default)]
     class_ids: Vec<i64>,
-    image_id: i64,
+    #[serde(default)]
+    image_id: Option<i64>,
+    /// The shared camera's newest frame instead of a stored one (503 while it is older
+    /// than `--max-frame-age` or the camera is lost).
+    #[serde(default)]
+    live: bool,
     /// The request's own confidence threshold, instead of each class's.
     #[serde(default)]
     threshold: Option<f32>,
@@ -202,8 +208,9 @@ fn classes_from(one: Option<i64>, many: Vec<i64>) -> ApiResult<Vec<i64>> {
     Ok(v)
 }
 
-/// One-shot segmentation of a stored frame (JSON `{class_id, image_id}`) or of an uploaded
-/// image (multipart: `class_id` and `image`).
+/// One-shot segmentation of a stored frame (JSON `{class_id, image_id}`), of the camera's
+/// newest frame (JSON `{class_id, live: true}`) or of an uploaded image (multipart:
+/// `class_id` and `image`).
 async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response> {
     let ty = req
         .headers()
@@ -216,47 +223,61 @@ async fn segment(State(s): State<AppState>, req: Request) -> ApiResult<Response>
     } else {
         None
     };
-    let (frame, full, class_ids, image_id, threshold, slot) =
-        if ty.starts_with("multipart/form-data") {
-            let mp = Multipart::from_request(req, &s)
-                .await
-                .map_err(|e| ApiError::new(e.status(), e.body_text()))?;
-            let up = read_upload(&s, mp).await?;
-            let mut ids = Vec::new();
-            for raw in up.all("class_id") {
-                ids.push(parse_id("class", raw.trim())?);
-            }
-            let ids = classes_from(None, ids)?;
-            let threshold = match up.all("threshold").first() {
-                Some(raw) => threshold_from(Some(raw.trim().parse::<f32>().map_err(|_| {
-                    ApiError::bad_request(format!("threshold {raw:?} is not a number"))
-                })?))?,
-                None => None,
-            };
-            let bytes = up
-                .image
-                .ok_or_else(|| ApiError::bad_request("attach the image (field image)"))?;
-            // Cheap refusals first: no model or no prototype costs no decode.
-            s.engine.can_segment(&ids)?;
-            check_upload_header(&bytes)?;
-            let slot = decode_slot(&s).await?;
-            let (frame, full) = decode_upload(bytes).await?;
-            (frame, full, ids, None, threshold, slot)
-        } else {
-            let ApiJson(body) = ApiJson::<SegmentJson>::from_request(req, &s).await?;
-            let ids = classes_from(body.class_id, body.class_ids)?;
-            let threshold = threshold_from(body.threshold)?;
-            s.engine.can_segment(&ids)?;
-            let row = s.engine.store().image(body.image_id).await?;
-            let slot = decode_slot(&s).await?;
-            let ws = s.engine.workspace().clone();
-            ws.fetch_image(s.engine.store(), &row).await?;
-            let frame = tokio::task::spawn_blocking(move || ws.read_frame(&row, true))
-                .await
-                .map_err(ApiError::internal)??;
-            let full = (frame.width(), frame.height());
-            (frame, full, ids, Some(body.image_id), threshold, slot)
+    let (frame, full, class_ids, image_id, threshold, slot) = if ty
+        .starts_with("multipart/form-data")
+    {
+        let mp = Multipart::from_request(req, &s)
+            .await
+            .map_err(|e| ApiError::new(e.status(), e.body_text()))?;
+        let up = read_upload(&s, mp).await?;
+        let mut ids = Vec::new();
+        for raw in up.all("class_id") {
+            ids.push(parse_id("class", raw.trim())?);
+        }
+        let ids = classes_from(None, ids)?;
+        let threshold = match up.all("threshold").first() {
+            Some(raw) => threshold_from(Some(raw.trim().parse::<f32>().map_err(|_| {
+                ApiError::bad_request(format!("threshold {raw:?} is not a number"))
+            })?))?,
+            None => None,
         };
+        let bytes = up
+            .image
+            .ok_or_else(|| ApiError::bad_request("attach the image (field image)"))?;
+        // Cheap refusals first: no model or no prototype costs no decode.
+        s.engine.can_segment(&ids)?;
+        check_upload_header(&bytes)?;
+        let slot = decode_slot(&s).await?;
+        let (frame, full) = decode_upload(bytes).await?;
+        (frame, full, ids, None, threshold, slot)
+    } else {
+        let ApiJson(body) = ApiJson::<SegmentJson>::from_request(req, &s).await?;
+        let ids = classes_from(body.class_id, body.class_ids)?;
+        let threshold = threshold_from(body.threshold)?;
+        let image_id = match (body.image_id, body.live) {
+                (Some(id), false) => id,
+                (None, true) => {
+                    let live = s.engine.segment_live(ids, threshold).await?;
+                    return Ok(Json(live).into_response());
+                }
+                // As a body with a missing field is answered (422), not as a bad value.
+                _ => {
+                    return Err(ApiError::unprocessable(
+                        "give either image_id (a stored frame) or \"live\": true (the camera's newest frame)",
+                    ))
+                }
+            };
+        s.engine.can_segment(&ids)?;
+        let row = s.engine.store().image(image_id).await?;
+        let slot = decode_slot(&s).await?;
+        let ws = s.engine.workspace().clone();
+        ws.fetch_image(s.engine.store(), &row).await?;
+        let frame = tokio::task::spawn_blocking(move || ws.read_frame(&row, true))
+            .await
+            .map_err(ApiError::internal)??;
+        let full = (frame.width(), frame.height());
+        (frame, full, ids, Some(image_id), threshold, slot)
+    };
     // The body's bytes are gone; the decoded frame stays until the answer is done.
     drop(room);
     let seg = s
