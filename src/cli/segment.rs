@@ -133,6 +133,7 @@ pub(super) fn run(home: &Home, a: SegmentArgs) -> Result<()> {
             height: answer.belief.height,
             data: &answer.belief.data,
             threshold: a.threshold,
+            point_instances: model.method().point_instances,
         };
         needle::engine::locate::locate(
             c,

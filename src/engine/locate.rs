@@ -30,6 +30,10 @@ pub struct Belief<'a> {
     pub height: usize,
     pub data: &'a [f32],
     pub threshold: f32,
+    /// The method's instances are candidate points whose region in the map is only the
+    /// label disc (compare, match): their own pixels are their extent in the frame
+    /// (`infer::extent`), not the map's region.
+    pub point_instances: bool,
 }
 
 /// The instance's own mask in the pixels of a `width` x `height` frame, row-major indices:
@@ -200,9 +204,17 @@ pub fn locate(
         };
         let pixels = match depth {
             Some(_) => {
-                let own = belief
-                    .map(|b| mask_pixels(b, (scaled.x, scaled.y), w, h))
-                    .unwrap_or_default();
+                let own = match belief {
+                    Some(b) if b.point_instances => crate::infer::extent::extent(
+                        &frame.rgb,
+                        (scaled.x, scaled.y),
+                        crate::domain::Circle::default_radius(w),
+                    )
+                    .map(|e| e.pixels(w, h))
+                    .unwrap_or_default(),
+                    Some(b) => mask_pixels(b, (scaled.x, scaled.y), w, h),
+                    None => Vec::new(),
+                };
                 if own.is_empty() {
                     instance_pixels(&scaled, w, h)
                 } else {
@@ -324,6 +336,7 @@ mod tests {
             height: mh,
             data: &belief,
             threshold: 0.5,
+            point_instances: false,
         };
         let own = mask_pixels(&b, (60.0, 50.0), w, h);
         assert_eq!(own.len(), 4 * 60);
@@ -336,5 +349,32 @@ mod tests {
         assert_eq!(v[0].z_mm, Some(0.0));
         // A pickup point off every region: no mask (the disc is used).
         assert!(mask_pixels(&b, (150.0, 110.0), w, h).is_empty());
+
+        // A point method (compare, match): the map holds only label discs, so the bar's
+        // own pixels come from the frame (the dark bar on the grey table), and its height
+        // is still the bar's.
+        let mut rgb = image::RgbImage::from_pixel(w, h, image::Rgb([128, 128, 128]));
+        for y in 20..80u32 {
+            for x in 58..62u32 {
+                rgb.put_pixel(x, y, image::Rgb([30, 30, 30]));
+            }
+        }
+        let frame = Frame { rgb, ..frame };
+        let disc = crate::infer::compare::paint(&[(30.0, 25.0, 0.9)], 5.0, mw, mh);
+        let discs = Belief {
+            data: &disc.data,
+            point_instances: true,
+            ..b
+        };
+        let mut v = vec![inst(60.0, 50.0, 240.0)];
+        locate(&cal, &frame, (w, h), &mut v, Some(&discs));
+        assert_eq!(v[0].z_mm, Some(40.0));
+        // Read from the disc instead, the table's height.
+        let as_region = Belief {
+            point_instances: false,
+            ..discs
+        };
+        locate(&cal, &frame, (w, h), &mut v, Some(&as_region));
+        assert_eq!(v[0].z_mm, Some(0.0));
     }
 }

@@ -86,6 +86,9 @@ impl Engine {
             return;
         };
         let mut rf = None;
+        let point_instances = self
+            .active()
+            .is_some_and(|h| h.model.method().point_instances);
         for d in &mut seg.detections {
             let threshold = self.threshold_of(d.class_id);
             let belief = super::locate::Belief {
@@ -93,6 +96,7 @@ impl Engine {
                 height: d.belief_size.1,
                 data: &d.belief,
                 threshold,
+                point_instances,
             };
             rf = Some(super::locate::locate(
                 cal,

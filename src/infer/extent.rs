@@ -47,6 +47,26 @@ pub struct Extent {
 }
 
 impl Extent {
+    /// The frame pixels of a `width` x `height` frame the part covers (row-major indices):
+    /// where the depth under it is read.
+    pub fn pixels(&self, width: u32, height: u32) -> Vec<usize> {
+        let mut out = Vec::new();
+        for &(u, v) in &self.cells {
+            let x0 = ((u as f32 / self.scale).floor() as i64).max(0);
+            let y0 = ((v as f32 / self.scale).floor() as i64).max(0);
+            let x1 = (((u + 1) as f32 / self.scale).ceil() as i64).min(width as i64);
+            let y1 = (((v + 1) as f32 / self.scale).ceil() as i64).min(height as i64);
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    out.push((y * width as i64 + x) as usize);
+                }
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
     /// Whether the frame point (x, y) lies on the part.
     pub fn contains(&self, x: f32, y: f32) -> bool {
         let c = (
@@ -293,6 +313,12 @@ mod tests {
         let e = extent(&img, (115.0, 110.0), 20.0).unwrap();
         assert!((e.area - 600.0).abs() < 60.0, "{}", e.area);
         assert!(e.contains(103.0, 103.0) && !e.contains(140.0, 110.0));
+        // Its pixels are the block's, within the grid's rounding.
+        let px = e.pixels(320, 240);
+        assert!((px.len() as f32 - 600.0).abs() < 90.0, "{}", px.len());
+        assert!(px
+            .iter()
+            .all(|&i| (98..133).contains(&(i % 320)) && (98..123).contains(&(i / 320))));
         // A bright one too (the contrast is a distance, not a sign).
         let mut img = table(320, 240);
         paint(&mut img, 50, 60, 16, 16, [250, 240, 10]);
