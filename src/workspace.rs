@@ -401,7 +401,11 @@ impl Workspace {
         bytes: &[u8],
         ext: &str,
     ) -> Result<(String, String), WorkspaceError> {
-        let (sha, rel) = self.put_file(bytes, ext)?;
+        let (sha, rel) = self.put_file(bytes, ext).inspect_err(|e| {
+            if let WorkspaceError::Data(DataError::DiskFull(m)) = e {
+                store.note_disk_full(m);
+            }
+        })?;
         if store.is_shared() {
             store.put_files(&[(&rel, bytes)]).await?;
         }
@@ -411,6 +415,17 @@ impl Workspace {
     /// Copies files under the home (relative paths) into a shared store, in one
     /// transaction; nothing for a home's own store.
     pub async fn share(&self, store: &Store, rels: &[&str]) -> Result<(), WorkspaceError> {
+        self.share_for(store, rels, None).await
+    }
+
+    /// [`Workspace::share`] for a training run's files: refused in the same transaction
+    /// once the run's lease epoch has moved past `fence`'s.
+    pub async fn share_for(
+        &self,
+        store: &Store,
+        rels: &[&str],
+        fence: Option<crate::store::Fence>,
+    ) -> Result<(), WorkspaceError> {
         if !store.is_shared() || rels.is_empty() {
             return Ok(());
         }
@@ -422,7 +437,10 @@ impl Workspace {
             files.push((*rel, bytes));
         }
         let refs: Vec<(&str, &[u8])> = files.iter().map(|(r, b)| (*r, b.as_slice())).collect();
-        store.put_files(&refs).await?;
+        match fence {
+            Some(f) => store.put_run_files(f, &refs, &[]).await?,
+            None => store.put_files(&refs).await?,
+        }
         Ok(())
     }
 

@@ -69,17 +69,30 @@ const needle = (() => {
     }
   }
 
+  // The station's state in the header, every 2 s: its model, its run, and an outage of
+  // the store (unreachable, disk full) in red while it lasts.
   async function statusLine() {
     const line = document.getElementById("status-line");
     if (!line) return;
     const r = await api("GET", "/api/status");
-    if (!r.ok || !r.data) return;
+    if (!r.ok || !r.data) {
+      line.textContent = errorText(r);
+      line.classList.add("outage");
+      return;
+    }
     const d = r.data;
     let t = d.model ? ("model " + (d.model.id === null ? "bundled" : "#" + d.model.id)) : "no model";
     if (d.training_run) t += " · training run " + d.training_run;
+    if (d.store_line) t = d.store_line + " · " + t;
     line.textContent = t;
+    line.classList.toggle("outage", !!d.store_line);
+    document.documentElement.dataset.store = d.store ? d.store.state : "";
   }
 
-  document.addEventListener("DOMContentLoaded", () => { paintSwatches(); statusLine(); });
+  document.addEventListener("DOMContentLoaded", () => {
+    paintSwatches();
+    statusLine();
+    setInterval(() => { if (!document.hidden) statusLine(); }, 2000);
+  });
   return { api, el, message, errorText, paintSwatches };
 })();

@@ -433,7 +433,7 @@ pub(super) fn run(home: &Home, a: TrainArgs) -> Result<()> {
     pb.finish_and_clear();
     let (row, iterations, seconds) = match end.map_err(bad)? {
         RunEnd::Stopped { iteration } => {
-            rt.block_on(store.cancel_run(run.id, Origin::Cli))?;
+            rt.block_on(store.cancel_run(run.fence(), Origin::Cli))?;
             bail!(Interrupted(format!(
                 "stopped at iteration {iteration} after saving a checkpoint; continue with: needle train --resume"
             )));

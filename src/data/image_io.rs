@@ -339,6 +339,7 @@ fn prefix(path: &Path, e: DataError) -> DataError {
     let p = path.display();
     match e {
         DataError::Io(m) => DataError::Io(m),
+        DataError::DiskFull(m) => DataError::DiskFull(m),
         DataError::Invalid(m) => DataError::Invalid(format!("{p}: {m}")),
         DataError::Unsupported(m) => DataError::Unsupported(format!("{p}: {m}")),
         DataError::TooLarge(m) => DataError::TooLarge(format!("{p}: {m}")),

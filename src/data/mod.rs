@@ -28,6 +28,9 @@ pub enum DataError {
     Unsupported(String),
     #[error("{0}")]
     TooLarge(String),
+    /// No room left on the disk: nothing was written (what was half-written is removed).
+    #[error("{0}")]
+    DiskFull(String),
 }
 
 /// Writes a file so that readers see the old content or the new one, never a mix: a temp
@@ -47,7 +50,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
     static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let tmp = dir.join(format!(".{name}.tmp-{}-{seq}", std::process::id()));
-    let io = |e: std::io::Error| DataError::Io(format!("cannot write {}: {e}", path.display()));
+    let io = |e: std::io::Error| {
+        // A half-written temp file would hold on to the room a full disk needs back.
+        let _ = std::fs::remove_file(&tmp);
+        if crate::store::is_disk_full(&e) {
+            DataError::DiskFull(format!(
+                "the disk is full: cannot write {} ({e}); nothing was saved",
+                path.display()
+            ))
+        } else {
+            DataError::Io(format!("cannot write {}: {e}", path.display()))
+        }
+    };
     {
         let mut o = std::fs::OpenOptions::new();
         o.write(true).create_new(true);
@@ -58,10 +72,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
         f.write_all(bytes).map_err(io)?;
         f.sync_all().map_err(io)?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io(e)
-    })?;
+    std::fs::rename(&tmp, path).map_err(io)?;
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }

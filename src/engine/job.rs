@@ -358,7 +358,7 @@ impl Engine {
                 }))
                 .unwrap_or_else(|_| {
                     let error = "the training thread failed unexpectedly (a panic inside training); start a new run".to_string();
-                    let _ = this.inner.rt.block_on(this.inner.store.fail_run(run.id, &error, origin));
+                    let _ = this.inner.rt.block_on(this.inner.store.fail_run(run.fence(), &error, origin));
                     this.emit(EngineEvent::JobFailed { run_id: run.id, error: error.clone() });
                     JobEnd::Failed { run_id: run.id, error }
                 });
@@ -496,8 +496,10 @@ impl Engine {
                 let kind = *stop_kind.lock().unwrap_or_else(|p| p.into_inner());
                 let store = &self.inner.store;
                 let ended = match kind {
-                    StopKind::Cancel(by) => rt.block_on(store.cancel_run(run_id, by)).map(|_| ()),
-                    StopKind::Release => rt.block_on(store.release_run(run_id)).map(|_| ()),
+                    StopKind::Cancel(by) => {
+                        rt.block_on(store.cancel_run(run.fence(), by)).map(|_| ())
+                    }
+                    StopKind::Release => rt.block_on(store.release_run(run.fence())).map(|_| ()),
                     StopKind::Lost => Ok(()),
                 };
                 if let Err(e) = ended {
@@ -505,6 +507,16 @@ impl Engine {
                 }
                 self.emit(EngineEvent::JobCancelled { run_id, iteration });
                 JobEnd::Cancelled { run_id, iteration }
+            }
+            Err(e) if e.is_fenced() => {
+                // One line, and nothing written: the run is the other worker's.
+                let error = e.to_string();
+                tracing::warn!("{error}");
+                self.emit(EngineEvent::JobFailed {
+                    run_id,
+                    error: error.clone(),
+                });
+                JobEnd::Failed { run_id, error }
             }
             Err(e) => {
                 let error = e.to_string();

@@ -522,6 +522,7 @@ impl Engine {
         if let Some(feed) = feed {
             engine.follow(feed);
         }
+        engine.monitor_store();
         Ok(engine)
     }
 

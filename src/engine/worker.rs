@@ -152,7 +152,7 @@ impl Engine {
             Err(e) => {
                 // A run that cannot even start here fails, rather than being claimed in a loop.
                 let error = format!("the worker could not start it: {e}");
-                let _ = store.fail_run(run.id, &error, Origin::Engine).await;
+                let _ = store.fail_run(run.fence(), &error, Origin::Engine).await;
                 self.emit(EngineEvent::JobFailed {
                     run_id: run.id,
                     error: error.clone(),

@@ -177,6 +177,7 @@ mod tests {
                     classes_json: "[]".into(),
                     metrics_json: "{}".into(),
                     training_run_id: None,
+                    run_epoch: None,
                 })
                 .await
                 .unwrap();

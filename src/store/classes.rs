@@ -56,7 +56,7 @@ impl Db {
         }
         let mut tx = self.write().await?;
         let row = ensure_class_on(&mut tx, name, origin).await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -128,7 +128,7 @@ impl Db {
         .await?;
         self.notify(&mut tx, &Change::Prototype { class_id })
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -175,7 +175,7 @@ impl Db {
         .await?;
         self.notify(&mut tx, &Change::Prototype { class_id })
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 }

@@ -51,7 +51,7 @@ impl Db {
             .bind(id)
             .fetch_one(&mut *tx)
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 

@@ -80,7 +80,7 @@ impl Db {
             return Ok((row, false));
         }
         let row = insert_image_on(&mut tx, &new, origin).await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok((row, true))
     }
 

@@ -40,7 +40,7 @@ impl Db {
             .fetch_one(&mut *tx)
             .await?;
         if circles.is_empty() || own > 0 || row.label_state != LabelState::None {
-            tx.commit().await?;
+            crate::store::commit(tx).await?;
             return Ok(ImportedImage {
                 row,
                 created,
@@ -80,7 +80,7 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         let row = ImageRow {
             labels_version: frame.labels_version,
             label_state: frame.label_state,

@@ -188,7 +188,7 @@ impl Db {
     pub async fn frame_labels(&self, image_id: i64) -> Result<FrameLabels> {
         let mut tx = self.read().await?;
         let frame = frame_on(&mut tx, image_id).await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(frame)
     }
 
@@ -233,7 +233,7 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -312,7 +312,7 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -356,7 +356,7 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(())
     }
 
@@ -404,7 +404,7 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(frame)
     }
 
@@ -476,7 +476,7 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(Some(frame))
     }
 

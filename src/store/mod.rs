@@ -32,6 +32,7 @@
 //! Queries are checked at run time (`sqlx::query*` with bound `$N` parameters, which both
 //! drivers read), so building needle needs no `DATABASE_URL`.
 
+mod health;
 mod postgres;
 mod rows;
 mod sqlite;
@@ -49,9 +50,11 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 
+pub use health::StoreHealth;
 pub use rows::{
-    ClassRow, EventRow, FileRow, FrameLabels, ImageFilter, ImageOrder, ImageRow, ImportCircle,
-    ImportedImage, LabelEdit, LabelRow, ModelRow, NewCircle, NewImage, NewLabel, NewModel, RunRow,
+    ClassRow, EventRow, Fence, FileRow, FrameLabels, ImageFilter, ImageOrder, ImageRow,
+    ImportCircle, ImportedImage, LabelEdit, LabelRow, ModelRow, NewCircle, NewImage, NewLabel,
+    NewModel, RunRow,
 };
 pub use states::{ImageSource, LabelState, ModelState, Origin, RunStatus, UnknownState};
 pub use watch::StoreWatch;
@@ -96,13 +99,103 @@ pub enum StoreError {
     },
     #[error("{0}")]
     Invalid(String),
+    /// The database cannot be reached now (a restarted or stopped server, a cut network, a
+    /// full pool): nothing was written. A state to wait out: connections come back by
+    /// themselves (the web layer answers 503).
+    #[error("{0}")]
+    Unavailable(String),
+    /// The connection died while a commit was on its way: the change may or may not have
+    /// been recorded (the web layer answers 503 and says so; reload to see).
+    #[error("{0}")]
+    OutcomeUnknown(String),
+    /// No room left on the disk (the home's or the database server's): nothing was written
+    /// (the web layer answers 507).
+    #[error("{0}")]
+    DiskFull(String),
+    /// A write for a training run whose lease moved on: another worker claimed the run
+    /// (a later epoch), so this one's checkpoints, progress and model are refused.
+    #[error("training run {run} was taken over by another worker (lease epoch {now}; this worker held epoch {held}): stopping it here")]
+    Fenced { run: i64, held: i64, now: i64 },
     #[error("the workspace database failed: {0}")]
     Db(String),
 }
 
 impl From<sqlx::Error> for StoreError {
     fn from(e: sqlx::Error) -> Self {
-        StoreError::Db(e.to_string())
+        classify(e, false)
+    }
+}
+
+/// What a database error means to the caller. `committing`: the error came from the
+/// commit itself, where a lost connection leaves the outcome unknown (the server may have
+/// committed before it died) rather than "not saved".
+fn classify(e: sqlx::Error, committing: bool) -> StoreError {
+    use sqlx::Error as E;
+    let lost = |what: String| {
+        if committing {
+            StoreError::OutcomeUnknown(format!(
+                "the connection to the workspace database was lost while saving ({what}): the change may or may not have been recorded; reload to see"
+            ))
+        } else {
+            StoreError::Unavailable(format!(
+                "the workspace database cannot be reached ({what}): nothing was changed; needle reconnects by itself"
+            ))
+        }
+    };
+    match &e {
+        E::PoolTimedOut => StoreError::Unavailable(format!(
+            "the workspace database cannot be reached (no connection within {} s): nothing was changed; needle reconnects by itself",
+            UNAVAILABLE_AFTER.as_secs()
+        )),
+        E::Io(io) if is_disk_full(io) => disk_full(io),
+        E::Io(_) | E::Tls(_) | E::Protocol(_) | E::WorkerCrashed => lost(e.to_string()),
+        E::Database(d) => match d.code().as_deref() {
+            // PostgreSQL's disk_full; SQLite's SQLITE_FULL (and its extended codes).
+            Some("53100") => StoreError::DiskFull(format!(
+                "the database server's disk is full: nothing was saved ({})",
+                d.message()
+            )),
+            Some(c) if c.parse::<i64>().is_ok_and(|n| n & 0xff == 13) => StoreError::DiskFull(
+                format!("the disk is full: nothing was saved ({})", d.message()),
+            ),
+            // Connection exceptions, and a server shutting down or starting up.
+            Some(c) if c.starts_with("08") || matches!(c, "57P01" | "57P02" | "57P03") => {
+                lost(d.message().to_string())
+            }
+            _ => StoreError::Db(e.to_string()),
+        },
+        _ => StoreError::Db(e.to_string()),
+    }
+}
+
+/// ENOSPC (and EDQUOT: a quota is a full disk to its user).
+pub fn is_disk_full(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::StorageFull
+        || e.kind() == std::io::ErrorKind::QuotaExceeded
+        || matches!(e.raw_os_error(), Some(libc::ENOSPC) | Some(libc::EDQUOT))
+}
+
+fn disk_full(e: &std::io::Error) -> StoreError {
+    StoreError::DiskFull(format!("the disk is full: nothing was saved ({e})"))
+}
+
+/// Commits a write transaction; a connection lost during the commit is
+/// [`StoreError::OutcomeUnknown`], not "not saved".
+pub(crate) async fn commit<DB: sqlx::Database>(tx: sqlx::Transaction<'_, DB>) -> Result<()> {
+    tx.commit().await.map_err(|e| classify(e, true))
+}
+
+/// How long a caller waits for a connection of a shared store before the store is
+/// [`StoreError::Unavailable`] (a label save is answered within it during an outage).
+pub const UNAVAILABLE_AFTER: Duration = Duration::from_secs(4);
+
+impl StoreError {
+    /// A state the caller waits out (an outage, a full disk), not a wrong request.
+    pub fn is_outage(&self) -> bool {
+        matches!(
+            self,
+            StoreError::Unavailable(_) | StoreError::OutcomeUnknown(_) | StoreError::DiskFull(_)
+        )
     }
 }
 
@@ -230,26 +323,32 @@ enum Backend {
 #[derive(Debug, Clone)]
 pub struct Store {
     backend: Backend,
+    /// What calls have seen of the database lately (shared by every clone).
+    health: std::sync::Arc<health::Health>,
 }
 
 /// Runs the same call on whichever backend the store has.
 macro_rules! on_backend {
-    ($self:ident, $db:ident => $call:expr) => {
-        match &$self.backend {
+    ($self:ident, $db:ident => $call:expr) => {{
+        let r = match &$self.backend {
             Backend::Sqlite($db) => $call,
             Backend::Postgres($db) => $call,
-        }
-    };
+        };
+        $self.health.observe(&r);
+        r
+    }};
 }
 
 /// Runs a call only a shared store can answer; a home's own file says why not.
 macro_rules! shared_only {
-    ($self:ident, $what:literal, $db:ident => $call:expr) => {
-        match &$self.backend {
+    ($self:ident, $what:literal, $db:ident => $call:expr) => {{
+        let r = match &$self.backend {
             Backend::Postgres($db) => $call,
             Backend::Sqlite(_) => Err(not_shared($what)),
-        }
-    };
+        };
+        $self.health.observe(&r);
+        r
+    }};
 }
 
 fn not_shared(what: &str) -> StoreError {
@@ -265,6 +364,7 @@ impl Store {
     pub async fn open(db_path: &Path) -> Result<Store> {
         Ok(Store {
             backend: Backend::Sqlite(sqlite::Db::open(db_path).await?),
+            health: Default::default(),
         })
     }
 
@@ -273,6 +373,7 @@ impl Store {
     pub async fn connect(url: &str, opts: &SharedOptions) -> Result<Store> {
         Ok(Store {
             backend: Backend::Postgres(postgres::Db::connect(url, opts).await?),
+            health: Default::default(),
         })
     }
 
@@ -312,10 +413,50 @@ impl Store {
         on_backend!(self, db => db.integrity_check().await)
     }
 
+    /// The store as its callers have seen it lately (reachable, the disk's room).
+    pub fn health(&self) -> StoreHealth {
+        self.health.get()
+    }
+
+    /// Asks the database for an answer within `UNAVAILABLE_AFTER` (the monitor's ping): its
+    /// outcome goes into [`Store::health`] like every call's.
+    pub async fn ping(&self) -> Result<()> {
+        let r = match tokio::time::timeout(UNAVAILABLE_AFTER, self.integrity_check_light()).await {
+            Ok(r) => r,
+            Err(_) => Err(StoreError::Unavailable(format!(
+                "the workspace database did not answer within {} s",
+                UNAVAILABLE_AFTER.as_secs()
+            ))),
+        };
+        self.health.observe(&r);
+        r
+    }
+
+    async fn integrity_check_light(&self) -> Result<()> {
+        match &self.backend {
+            Backend::Sqlite(db) => db.ping().await,
+            Backend::Postgres(db) => db.integrity_check().await.map(|_| ()),
+        }
+    }
+
+    /// A write of the home's own files (images, checkpoints, models) found the disk full:
+    /// the store's health says so too.
+    pub fn note_disk_full(&self, why: &str) {
+        self.health.disk_full(why)
+    }
+
+    /// The home's disk has room again (the monitor's check).
+    pub fn note_room(&self) {
+        self.health.room_again()
+    }
+
     /// Waits for queries in flight, then closes every connection (SQLite: and checkpoints
     /// the WAL; PostgreSQL: this session's leases stop being renewed).
     pub async fn close(&self) {
-        on_backend!(self, db => db.close().await)
+        match &self.backend {
+            Backend::Sqlite(db) => db.close().await,
+            Backend::Postgres(db) => db.close().await,
+        }
     }
 
     /// The changes other processes make, as they commit: `None` for a home's own file (one
@@ -608,29 +749,32 @@ impl Store {
     }
 
     /// Records progress of a running run. No event (it is called often): one statement.
-    pub async fn update_run_progress(&self, id: i64, done: i64, seconds: f64) -> Result<()> {
-        on_backend!(self, db => db.update_run_progress(id, done, seconds).await)
+    /// Refused ([`StoreError::Fenced`]) once the lease's epoch has moved past `fence`'s.
+    pub async fn update_run_progress(&self, fence: Fence, done: i64, seconds: f64) -> Result<()> {
+        on_backend!(self, db => db.update_run_progress(fence, done, seconds).await)
     }
 
     /// Ends a running run successfully, with the model it produced (if one was registered).
+    /// Refused ([`StoreError::Fenced`]) once the lease's epoch has moved past `fence`'s.
     pub async fn finish_run(
         &self,
-        id: i64,
+        fence: Fence,
         model_id: Option<i64>,
         seconds: f64,
         origin: Origin,
     ) -> Result<RunRow> {
-        on_backend!(self, db => db.finish_run(id, model_id, seconds, origin).await)
+        on_backend!(self, db => db.finish_run(fence, model_id, seconds, origin).await)
     }
 
-    /// Ends a running run with an error message.
-    pub async fn fail_run(&self, id: i64, error: &str, origin: Origin) -> Result<RunRow> {
-        on_backend!(self, db => db.fail_run(id, error, origin).await)
+    /// Ends a running run with an error message (fenced like [`Store::finish_run`]).
+    pub async fn fail_run(&self, fence: Fence, error: &str, origin: Origin) -> Result<RunRow> {
+        on_backend!(self, db => db.fail_run(fence, error, origin).await)
     }
 
-    /// Ends a running run at the caller's request (its last checkpoint stays resumable).
-    pub async fn cancel_run(&self, id: i64, origin: Origin) -> Result<RunRow> {
-        on_backend!(self, db => db.cancel_run(id, origin).await)
+    /// Ends a running run at the caller's request (its last checkpoint stays resumable;
+    /// fenced like [`Store::finish_run`]).
+    pub async fn cancel_run(&self, fence: Fence, origin: Origin) -> Result<RunRow> {
+        on_backend!(self, db => db.cancel_run(fence, origin).await)
     }
 
     /// Marks one `running` run `interrupted` (its process is known to be gone: the caller
@@ -686,8 +830,8 @@ impl Store {
     /// Gives a run this session trains back to the queue (a worker stopping cleanly): the
     /// next claim resumes it from its last checkpoint. `None` when it was no longer this
     /// session's.
-    pub async fn release_run(&self, id: i64) -> Result<Option<RunRow>> {
-        shared_only!(self, "releasing a run", db => db.release_run(id).await)
+    pub async fn release_run(&self, fence: Fence) -> Result<Option<RunRow>> {
+        shared_only!(self, "releasing a run", db => db.release_run(fence).await)
     }
 
     /// Puts an interrupted or cancelled run back in the worker's queue.
@@ -717,7 +861,21 @@ impl Store {
     /// home can fetch them: a path already there with the same sha256 is left alone, with
     /// other bytes it is replaced.
     pub async fn put_files(&self, files: &[(&str, &[u8])]) -> Result<()> {
-        shared_only!(self, "keeping files in the store", db => db.put_files(files).await)
+        shared_only!(self, "keeping files in the store", db => db.put_files(files, None, &[]).await)
+    }
+
+    /// A training run's files (a checkpoint, its model), refused in the same transaction
+    /// ([`StoreError::Fenced`]) once the lease's epoch has moved past `fence`'s; `delete`
+    /// (the run's older checkpoints) goes in the same transaction.
+    pub async fn put_run_files(
+        &self,
+        fence: Fence,
+        files: &[(&str, &[u8])],
+        delete: &[&str],
+    ) -> Result<()> {
+        shared_only!(self, "keeping files in the store", db => {
+            db.put_files(files, Some(fence), delete).await
+        })
     }
 
     /// A stored file's bytes, checked against its sha256; `None` when it is not stored.

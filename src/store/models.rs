@@ -43,7 +43,9 @@ impl Db {
         let classes = parse_json("model classes", &new.classes_json)?;
         let metrics = parse_json("model metrics", &new.metrics_json)?;
         let mut tx = self.write().await?;
-        if let Some(run_id) = new.training_run_id {
+        if let (Some(run), Some(epoch)) = (new.training_run_id, new.run_epoch) {
+            super::runs::fenced_run_on(&mut tx, crate::store::Fence { run, epoch }).await?;
+        } else if let Some(run_id) = new.training_run_id {
             let found: Option<i64> =
                 sqlx::query_scalar("SELECT id FROM training_runs WHERE id = $1")
                     .bind(run_id)
@@ -80,7 +82,7 @@ impl Db {
                      "training_run_id": row.training_run_id }),
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -189,6 +191,24 @@ impl Db {
                 allowed.join(" or ")
             )));
         }
+        // The fence on a promote: a model of a run is its run's only once the run finished
+        // with it. A worker cut off past its lease may have registered a model before it
+        // found itself fenced; the run, taken over, is still running or ended with another.
+        if let Some(run_id) = target.training_run_id {
+            let run: Option<(crate::store::RunStatus, Option<i64>)> =
+                sqlx::query_as("SELECT status, model_id FROM training_runs WHERE id = $1")
+                    .bind(run_id)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if let Some((status, model)) = run {
+                if status == crate::store::RunStatus::Running || model.is_some_and(|m| m != id) {
+                    return Err(invalid(format!(
+                        "model {id} is not training run {run_id}'s model (the run is {status}{}): another worker took the run over",
+                        model.map(|m| format!(" with model {m}")).unwrap_or_default()
+                    )));
+                }
+            }
+        }
         // Retire first: the partial unique index allows one active row at any moment.
         let previous: Option<i64> = sqlx::query_scalar(
             "UPDATE models SET state = 'retired' WHERE state = 'active' RETURNING id",
@@ -212,7 +232,7 @@ impl Db {
         )
         .await?;
         self.notify(&mut tx, &Change::Model { active: id }).await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(Some(row))
     }
 
@@ -242,7 +262,7 @@ impl Db {
             &json!({ "reason": reason, "from_state": target.state }),
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -265,7 +285,7 @@ impl Db {
             &json!({ "metrics": row.metrics }),
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -292,7 +312,7 @@ impl Db {
             &json!({ "file": target.file, "sha256": target.sha256, "state": target.state }),
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(())
     }
 }

@@ -181,6 +181,9 @@ pub struct NewModel {
     pub classes_json: String,
     pub metrics_json: String,
     pub training_run_id: Option<i64>,
+    /// The lease epoch its trainer holds: with it, the model is refused
+    /// ([`super::StoreError::Fenced`]) once another trainer has claimed the run.
+    pub run_epoch: Option<i64>,
 }
 
 // ---- training runs -----------------------------------------------------------------
@@ -221,6 +224,28 @@ pub struct RunRow {
     #[sqlx(default)]
     #[serde(default)]
     pub cancel_requested: bool,
+    /// Bumped by every claim, start and resume: the trainer's writes name the epoch they
+    /// hold ([`RunRow::fence`]) and are refused once it has moved on.
+    #[sqlx(default)]
+    #[serde(default)]
+    pub lease_epoch: i64,
+}
+
+impl RunRow {
+    /// What this trainer's writes for the run carry: the run and the epoch it holds.
+    pub fn fence(&self) -> Fence {
+        Fence {
+            run: self.id,
+            epoch: self.lease_epoch,
+        }
+    }
+}
+
+/// A training run and the lease epoch its trainer holds (see [`RunRow::fence`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Fence {
+    pub run: i64,
+    pub epoch: i64,
 }
 
 // ---- files (shared stores) -------------------------------------------------------------

@@ -12,10 +12,10 @@ use serde_json::json;
 use sqlx::types::Json;
 
 use super::events::append_event;
-use super::LIVE_RUN;
 use super::{Conn, Db};
+use super::{LIVE_RUN, RUN_LOCKED};
 use crate::store::{
-    check_seconds, check_text, invalid, now_ms, parse_json, Change, Origin, Result, RunRow,
+    check_seconds, check_text, invalid, now_ms, parse_json, Change, Fence, Origin, Result, RunRow,
     RunStatus, StoreError,
 };
 
@@ -28,6 +28,28 @@ pub(super) async fn run_on(conn: &mut Conn, id: i64) -> Result<RunRow> {
             what: "training run",
             id,
         })
+}
+
+/// The run as it is now, its row locked until the caller's transaction ends (PostgreSQL:
+/// a claim waits for it, or skips it), refused as [`StoreError::Fenced`] unless its
+/// lease epoch is still the one `fence` holds.
+pub(super) async fn fenced_run_on(conn: &mut Conn, fence: Fence) -> Result<RunRow> {
+    let row: RunRow = sqlx::query_as(RUN_LOCKED)
+        .bind(fence.run)
+        .fetch_optional(conn)
+        .await?
+        .ok_or(StoreError::NotFound {
+            what: "training run",
+            id: fence.run,
+        })?;
+    if row.lease_epoch != fence.epoch {
+        return Err(StoreError::Fenced {
+            run: fence.run,
+            held: fence.epoch,
+            now: row.lease_epoch,
+        });
+    }
+    Ok(row)
 }
 
 async fn running_on(conn: &mut Conn) -> Result<Option<i64>> {
@@ -82,8 +104,9 @@ impl Db {
         let now = now_ms();
         let row: RunRow = sqlx::query_as(
             "INSERT INTO training_runs (status, iterations_done, iterations_total, config,
-                                        checkpoint_dir, started_at, updated_at, seconds)
-             VALUES ('running', 0, $1, $2, $3, $4, $5, 0)
+                                        checkpoint_dir, started_at, updated_at, seconds,
+                                        lease_epoch)
+             VALUES ('running', 0, $1, $2, $3, $4, $5, 0, 1)
              RETURNING *",
         )
         .bind(iterations_total)
@@ -98,32 +121,42 @@ impl Db {
             json!({ "iterations_total": iterations_total, "checkpoint_dir": checkpoint_dir });
         self.run_event(&mut tx, "train.start", origin, &row, &detail)
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
-    /// Records progress of a running run. No event (it is called often): one statement.
-    pub async fn update_run_progress(&self, id: i64, done: i64, seconds: f64) -> Result<()> {
+    /// Records progress of a running run, refused unless its trainer still holds the
+    /// lease's epoch (in the same statement). No event (it is called often).
+    pub async fn update_run_progress(&self, fence: Fence, done: i64, seconds: f64) -> Result<()> {
         check_seconds(seconds)?;
         if done < 0 {
             return Err(invalid("a run's iterations done cannot be negative"));
         }
+        let id = fence.run;
         let mut tx = self.write().await?;
         let updated = sqlx::query(
             "UPDATE training_runs SET iterations_done = $1, seconds = $2, updated_at = $3
-             WHERE id = $4 AND status = 'running' AND $5 <= iterations_total",
+             WHERE id = $4 AND status = 'running' AND $5 <= iterations_total
+               AND lease_epoch = $6",
         )
         .bind(done)
         .bind(seconds)
         .bind(now_ms())
         .bind(id)
         .bind(done)
+        .bind(fence.epoch)
         .execute(&mut *tx)
         .await?
         .rows_affected();
         if updated == 0 {
             let run = run_on(&mut tx, id).await?;
-            return Err(if run.status != RunStatus::Running {
+            return Err(if run.lease_epoch != fence.epoch {
+                StoreError::Fenced {
+                    run: id,
+                    held: fence.epoch,
+                    now: run.lease_epoch,
+                }
+            } else if run.status != RunStatus::Running {
                 invalid(format!("training run {id} is {}, not running", run.status))
             } else {
                 invalid(format!(
@@ -140,21 +173,23 @@ impl Db {
             },
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(())
     }
 
-    /// Ends a running run successfully, with the model it produced (if one was registered).
+    /// Ends a running run successfully, with the model it produced (if one was
+    /// registered), refused unless its trainer still holds the lease's epoch.
     pub async fn finish_run(
         &self,
-        id: i64,
+        fence: Fence,
         model_id: Option<i64>,
         seconds: f64,
         origin: Origin,
     ) -> Result<RunRow> {
         check_seconds(seconds)?;
+        let id = fence.run;
         let mut tx = self.write().await?;
-        let run = run_on(&mut tx, id).await?;
+        let run = fenced_run_on(&mut tx, fence).await?;
         if run.status != RunStatus::Running {
             return Err(invalid(format!(
                 "training run {id} is {}; only a running run can finish",
@@ -193,33 +228,34 @@ impl Db {
         let detail = json!({ "model_id": model_id, "seconds": seconds });
         self.run_event(&mut tx, "train.finish", origin, &row, &detail)
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
-    /// Ends a running run with an error message.
-    pub async fn fail_run(&self, id: i64, error: &str, origin: Origin) -> Result<RunRow> {
+    /// Ends a running run with an error message (its trainer's, at the epoch it holds).
+    pub async fn fail_run(&self, fence: Fence, error: &str, origin: Origin) -> Result<RunRow> {
         let error: String = error.chars().take(4000).collect();
-        self.end_run(id, RunStatus::Failed, Some(&error), "train.fail", origin)
+        self.end_run(fence, RunStatus::Failed, Some(&error), "train.fail", origin)
             .await
     }
 
     /// Ends a running run at the caller's request (its last checkpoint stays resumable).
-    pub async fn cancel_run(&self, id: i64, origin: Origin) -> Result<RunRow> {
-        self.end_run(id, RunStatus::Cancelled, None, "train.cancel", origin)
+    pub async fn cancel_run(&self, fence: Fence, origin: Origin) -> Result<RunRow> {
+        self.end_run(fence, RunStatus::Cancelled, None, "train.cancel", origin)
             .await
     }
 
     async fn end_run(
         &self,
-        id: i64,
+        fence: Fence,
         status: RunStatus,
         error: Option<&str>,
         kind: &str,
         origin: Origin,
     ) -> Result<RunRow> {
+        let id = fence.run;
         let mut tx = self.write().await?;
-        let run = run_on(&mut tx, id).await?;
+        let run = fenced_run_on(&mut tx, fence).await?;
         if run.status != RunStatus::Running {
             return Err(invalid(format!(
                 "training run {id} is {}, not running",
@@ -244,7 +280,7 @@ impl Db {
         }
         let detail = json!({ "error": error, "iterations_done": row.iterations_done });
         self.run_event(&mut tx, kind, origin, &row, &detail).await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -266,7 +302,7 @@ impl Db {
             self.run_event(&mut tx, "train.interrupted", origin, row, &detail)
                 .await?;
         }
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -288,7 +324,8 @@ impl Db {
         }
         let row: RunRow = sqlx::query_as(
             "UPDATE training_runs
-             SET status = 'running', error = NULL, finished_at = NULL, updated_at = $1
+             SET status = 'running', error = NULL, finished_at = NULL, updated_at = $1,
+                 lease_epoch = lease_epoch + 1
              WHERE id = $2
              RETURNING *",
         )
@@ -300,7 +337,7 @@ impl Db {
         let detail = json!({ "from_status": run.status, "iterations_done": run.iterations_done });
         self.run_event(&mut tx, "train.resume", origin, &row, &detail)
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 

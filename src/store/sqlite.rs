@@ -64,6 +64,8 @@ pub(super) type Conn = sqlx::SqliteConnection;
 const CLASS_BY_NAME: &str = "SELECT * FROM classes WHERE name = $1";
 
 /// The running run, if any (one process per home: its lock file tells a dead one).
+/// A run's row (the write lock, taken by `BEGIN IMMEDIATE`, already keeps it).
+const RUN_LOCKED: &str = "SELECT * FROM training_runs WHERE id = $1";
 const LIVE_RUN: &str = "SELECT id FROM training_runs WHERE status = 'running' ORDER BY id LIMIT 1";
 
 #[derive(Debug, Clone)]
@@ -128,6 +130,11 @@ impl Db {
 
     /// No other process listens to a home's own file.
     async fn notify(&self, _conn: &mut Conn, _change: &Change) -> Result<()> {
+        Ok(())
+    }
+
+    pub(super) async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
         Ok(())
     }
 

@@ -284,7 +284,7 @@ fn remove_stale(root: &Path) {
         let name = e.file_name().to_string_lossy().into_owned();
         let Some(pid) = name
             .strip_prefix("needle-pg-")
-            .and_then(|p| p.parse::<i32>().ok())
+            .and_then(|p| p.split('-').next()?.parse::<i32>().ok())
         else {
             continue;
         };
@@ -293,5 +293,206 @@ fn remove_stale(root: &Path) {
         if !alive {
             let _ = std::fs::remove_dir_all(e.path());
         }
+    }
+}
+
+/// A PostgreSQL server of one test's (or one harness section's) own, which it may kill -9
+/// and start again on the same port and data: the plant's fault tests and the reliability
+/// harness's outage and partition sections. Never the shared server of [`ENV`], which
+/// other tests use at the same time. It listens on 127.0.0.1 and on `extra_listen` (a
+/// veth address for a worker in its own network namespace), trusting every address: a
+/// throw-away server on this machine only.
+pub struct OwnServer {
+    bin: PathBuf,
+    dir: PathBuf,
+    user: Option<(u32, u32)>,
+    pub port: u16,
+    listen: String,
+    child: Option<std::process::Child>,
+}
+
+impl OwnServer {
+    /// `initdb` and a started server; `Err` (why) when PostgreSQL is not installed.
+    pub fn start(extra_listen: Option<&str>) -> Result<OwnServer, String> {
+        let bin = find_bin().ok_or("no PostgreSQL server programs (initdb) were found")?;
+        let root = std::env::temp_dir();
+        remove_stale(&root);
+        static SEQ: AtomicUsize = AtomicUsize::new(0);
+        let dir = root.join(format!(
+            "needle-pg-{}-own{}",
+            std::process::id(),
+            SEQ.fetch_add(1, Ordering::Relaxed)
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+        let user = run_as();
+        if let Some((uid, gid)) = user {
+            chown(&dir, uid, gid)?;
+        }
+        let out = as_user(Command::new(bin.join("initdb")), user)
+            .args(["-U", "needle", "-A", "trust", "-E", "UTF8", "--no-sync"])
+            .arg("--locale=C")
+            .arg("-D")
+            .arg(dir.join("data"))
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| format!("cannot run initdb: {e}"))?;
+        if !out.status.success() {
+            return Err(format!(
+                "initdb failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ));
+        }
+        // Trust for the namespace's addresses too (initdb trusts loopback only).
+        let hba = dir.join("data/pg_hba.conf");
+        let mut h = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&hba)
+            .map_err(|e| format!("cannot open {}: {e}", hba.display()))?;
+        writeln!(h, "host all all 0.0.0.0/0 trust").map_err(|e| e.to_string())?;
+        let listen = match extra_listen {
+            Some(a) => format!("127.0.0.1,{a}"),
+            None => "127.0.0.1".to_string(),
+        };
+        let mut s = OwnServer {
+            bin,
+            dir,
+            user,
+            port: free_port()?,
+            listen,
+            child: None,
+        };
+        s.restart()?;
+        Ok(s)
+    }
+
+    /// `postgres://needle@HOST:PORT/DB`.
+    pub fn url(&self, host: &str, db: &str) -> String {
+        format!("postgres://needle@{host}:{}/{db}", self.port)
+    }
+
+    /// A new empty database; its loopback URL.
+    pub fn create_database(&self, name: &str) -> Result<String, String> {
+        let admin = self.url("127.0.0.1", "postgres");
+        let create = name.to_string();
+        std::thread::spawn(move || {
+            block_on(async move {
+                use sqlx::{Connection, Executor};
+                let mut c = sqlx::PgConnection::connect(&admin).await?;
+                c.execute(sqlx::AssertSqlSafe(format!("CREATE DATABASE \"{create}\"")))
+                    .await?;
+                c.close().await
+            })
+        })
+        .join()
+        .map_err(|_| "creating the database panicked".to_string())?
+        .map_err(|e| format!("cannot create database {name}: {e}"))?;
+        Ok(self.url("127.0.0.1", name))
+    }
+
+    /// SIGKILL to the postmaster (its backends notice and exit), and reaped.
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    pub fn running(&self) -> bool {
+        self.child.is_some()
+    }
+
+    /// Starts the server again on its data and port (after `kill9`: crash recovery first;
+    /// retried while the killed server's backends still hold its shared memory), and waits
+    /// until it accepts connections.
+    pub fn restart(&mut self) -> Result<(), String> {
+        self.kill9();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let log = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(self.dir.join("server.log"))
+                .map_err(|e| format!("cannot open the server log: {e}"))?;
+            if let Some((uid, gid)) = self.user {
+                chown(&self.dir.join("server.log"), uid, gid)?;
+            }
+            let mut cmd = as_user(Command::new(self.bin.join("postgres")), self.user);
+            cmd.arg("-D")
+                .arg(self.dir.join("data"))
+                .args(["-p", &self.port.to_string(), "-k"])
+                .arg(&self.dir)
+                .args(["-c", &format!("listen_addresses={}", self.listen)])
+                .args(["-c", "max_connections=200"])
+                .args(["-c", "shared_buffers=16MB"])
+                // Durable commits: the outage section counts acknowledged saves lost
+                // across kill -9, which fsync=off would make meaningless.
+                .args(["-c", "fsync=on", "-c", "synchronous_commit=on"])
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(log);
+            // SAFETY: only async-signal-safe calls between fork and exec.
+            unsafe {
+                use std::os::unix::process::CommandExt;
+                cmd.pre_exec(|| {
+                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                    Ok(())
+                });
+            }
+            let mut child = cmd
+                .spawn()
+                .map_err(|e| format!("cannot start postgres: {e}"))?;
+            // Accepting connections, or exited (its shared memory still held): again.
+            loop {
+                if let Ok(Some(_)) = child.try_wait() {
+                    break;
+                }
+                if std::net::TcpStream::connect(("127.0.0.1", self.port)).is_ok() && self.answers()
+                {
+                    self.child = Some(child);
+                    return Ok(());
+                }
+                if Instant::now() > deadline {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    return Err(format!("postgres did not start again: {}", self.log_tail()));
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            if Instant::now() > deadline {
+                return Err(format!("postgres did not start again: {}", self.log_tail()));
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// Whether it answers a query (past "the database system is starting up").
+    fn answers(&self) -> bool {
+        let admin = self.url("127.0.0.1", "postgres");
+        std::thread::spawn(move || {
+            block_on(async move {
+                use sqlx::Connection;
+                match sqlx::PgConnection::connect(&admin).await {
+                    Ok(c) => c.close().await.is_ok(),
+                    Err(_) => false,
+                }
+            })
+        })
+        .join()
+        .unwrap_or(false)
+    }
+
+    fn log_tail(&self) -> String {
+        let s = std::fs::read_to_string(self.dir.join("server.log")).unwrap_or_default();
+        let lines: Vec<&str> = s.lines().rev().take(4).collect();
+        lines.into_iter().rev().collect::<Vec<_>>().join(" | ")
+    }
+}
+
+impl Drop for OwnServer {
+    fn drop(&mut self) {
+        self.kill9();
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }

@@ -89,6 +89,7 @@ fn new_model(n: u32, run: Option<i64>) -> NewModel {
         classes_json: r#"["Axis","M20"]"#.into(),
         metrics_json: r#"{"accuracy":0.5}"#.into(),
         training_run_id: run,
+        run_epoch: None,
     }
 }
 
@@ -641,15 +642,20 @@ async fn story(store: Store) {
         store.start_run(10, "{}", "runs/2", Origin::Web).await,
         Err(StoreError::Invalid(_))
     ));
-    store.update_run_progress(run.id, 500, 12.5).await.unwrap();
+    store
+        .update_run_progress(run.fence(), 500, 12.5)
+        .await
+        .unwrap();
     let r = store.run(run.id).await.unwrap();
     assert_eq!((r.iterations_done, r.seconds), (500, 12.5));
     assert!(matches!(
-        store.update_run_progress(run.id, 4001, 13.0).await,
+        store.update_run_progress(run.fence(), 4001, 13.0).await,
         Err(StoreError::Invalid(_))
     ));
     assert!(matches!(
-        store.update_run_progress(999, 1, 1.0).await,
+        store
+            .update_run_progress(crate::store::Fence { run: 999, epoch: 1 }, 1, 1.0)
+            .await,
         Err(StoreError::NotFound { .. })
     ));
     let m4 = store
@@ -658,7 +664,7 @@ async fn story(store: Store) {
         .unwrap();
     assert_eq!(m4.training_run_id, Some(run.id));
     let done = store
-        .finish_run(run.id, Some(m4.id), 99.0, Origin::Engine)
+        .finish_run(run.fence(), Some(m4.id), 99.0, Origin::Engine)
         .await
         .unwrap();
     assert_eq!(done.status, RunStatus::Finished);
@@ -666,11 +672,13 @@ async fn story(store: Store) {
     assert_eq!(done.model_id, Some(m4.id));
     assert!(done.finished_at.is_some());
     assert!(matches!(
-        store.update_run_progress(run.id, 1, 1.0).await,
+        store.update_run_progress(run.fence(), 1, 1.0).await,
         Err(StoreError::Invalid(_))
     ));
     assert!(matches!(
-        store.finish_run(run.id, None, 1.0, Origin::Engine).await,
+        store
+            .finish_run(run.fence(), None, 1.0, Origin::Engine)
+            .await,
         Err(StoreError::Invalid(_))
     ));
     let run2 = store
@@ -678,7 +686,7 @@ async fn story(store: Store) {
         .await
         .unwrap();
     let failed = store
-        .fail_run(run2.id, "out of memory", Origin::Engine)
+        .fail_run(run2.fence(), "out of memory", Origin::Engine)
         .await
         .unwrap();
     assert_eq!(failed.status, RunStatus::Failed);
@@ -691,10 +699,10 @@ async fn story(store: Store) {
         .start_run(100, "{}", "runs/3", Origin::Tui)
         .await
         .unwrap();
-    let cancelled = store.cancel_run(run3.id, Origin::Tui).await.unwrap();
+    let cancelled = store.cancel_run(run3.fence(), Origin::Tui).await.unwrap();
     assert_eq!(cancelled.status, RunStatus::Cancelled);
     assert!(matches!(
-        store.cancel_run(run3.id, Origin::Tui).await,
+        store.cancel_run(run3.fence(), Origin::Tui).await,
         Err(StoreError::Invalid(_))
     ));
     let resumed = store.resume_run(run3.id, Origin::Cli).await.unwrap();
@@ -719,8 +727,17 @@ async fn story(store: Store) {
         [run3.id, run2.id, run.id]
     );
     assert_eq!(store.last_run().await.unwrap().unwrap().id, run3.id);
-    store.resume_run(run3.id, Origin::Cli).await.unwrap();
-    store.update_run_progress(run3.id, 100, 5.0).await.unwrap();
+    let again = store.resume_run(run3.id, Origin::Cli).await.unwrap();
+    // Every resume is a new lease epoch: the earlier holder's writes are refused.
+    assert!(again.lease_epoch > run3.lease_epoch);
+    assert!(matches!(
+        store.update_run_progress(run3.fence(), 100, 5.0).await,
+        Err(StoreError::Fenced { .. })
+    ));
+    store
+        .update_run_progress(again.fence(), 100, 5.0)
+        .await
+        .unwrap();
 
     // A caller's own event.
     let ev = store
@@ -1521,7 +1538,11 @@ async fn workers_claim_each_queued_run_once_and_a_dead_workers_run_is_claimed_ag
     dead_runs.sort_unstable();
     assert!(!dead_runs.is_empty());
     for id in &dead_runs {
-        station.update_run_progress(*id, 5, 1.0).await.unwrap();
+        let r = station.run(*id).await.unwrap();
+        station
+            .update_run_progress(r.fence(), 5, 1.0)
+            .await
+            .unwrap();
     }
     dead.close().await;
     // A station's own recovery leaves a worker's run alone: it is the queue's.
@@ -1542,9 +1563,10 @@ async fn workers_claim_each_queued_run_once_and_a_dead_workers_run_is_claimed_ag
     assert_eq!(taken, dead_runs);
 
     // A worker stopping cleanly gives its run back; a cancel asked elsewhere is marked.
-    let back = heir.release_run(taken[0]).await.unwrap().unwrap();
+    let held = heir.run(taken[0]).await.unwrap().fence();
+    let back = heir.release_run(held).await.unwrap().unwrap();
     assert_eq!(back.status, RunStatus::Queued);
-    assert!(station.release_run(taken[0]).await.unwrap().is_none());
+    assert!(station.release_run(held).await.unwrap().is_none());
     let asked = station.request_cancel(taken[0], Origin::Web).await.unwrap();
     assert_eq!(asked.status, RunStatus::Cancelled);
     let r = heir.claim_run().await.unwrap();
@@ -1973,4 +1995,124 @@ async fn the_database_is_readable_by_its_owner_only() {
     let _s = Store::open(&p).await.unwrap();
     let mode = std::fs::metadata(&p).unwrap().permissions().mode();
     assert_eq!(mode & 0o077, 0, "{mode:o}");
+}
+
+/// Fencing: a worker whose lease ran out while it was cut off, and whose run another
+/// worker claimed, can write nothing more for the run (progress, checkpoint files, a model,
+/// its end), and the model it registered before is never promoted as the run's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_fenced_by_a_later_claim_can_write_nothing_for_the_run() {
+    let Some(url) = fresh_pg_url("fence").await else {
+        return;
+    };
+    let opts = SharedOptions::default();
+    let station = Store::connect(&url, &opts).await.unwrap();
+    let a = Store::connect(&url, &opts).await.unwrap();
+    let b = Store::connect(&url, &opts).await.unwrap();
+    let queued = station
+        .queue_run(100, &run_config(), Origin::Web)
+        .await
+        .unwrap();
+    let held_a = a.claim_run().await.unwrap().unwrap();
+    assert_eq!(held_a.lease_epoch, queued.lease_epoch + 1);
+    a.update_run_progress(held_a.fence(), 10, 1.0)
+        .await
+        .unwrap();
+    let ckpt = |n: u32| format!("{}/ckpt-{n:06}.json", held_a.checkpoint_dir);
+    a.put_run_files(held_a.fence(), &[(&ckpt(10), b"ten")], &[])
+        .await
+        .unwrap();
+    let mut m_a = new_model(1, Some(held_a.id));
+    m_a.run_epoch = Some(held_a.lease_epoch);
+    let m_a = a.register_model(m_a).await.unwrap();
+    // A is cut off: its renewals stop reaching the server, its lease runs out, B claims.
+    {
+        use sqlx::Connection;
+        let mut c = sqlx::PgConnection::connect(&url).await.unwrap();
+        sqlx::query("UPDATE training_runs SET lease_expires_at = 0 WHERE id = $1")
+            .bind(held_a.id)
+            .execute(&mut c)
+            .await
+            .unwrap();
+        c.close().await.unwrap();
+    }
+    let held_b = b.claim_run().await.unwrap().unwrap();
+    assert_eq!(held_b.id, held_a.id);
+    assert_eq!(held_b.lease_epoch, held_a.lease_epoch + 1);
+    assert_eq!(held_b.iterations_done, 10);
+    // Every write A still makes for the run is refused.
+    let fenced = |r: std::result::Result<(), StoreError>| {
+        assert!(matches!(r, Err(StoreError::Fenced { .. })), "{r:?}");
+    };
+    fenced(a.update_run_progress(held_a.fence(), 20, 2.0).await);
+    fenced(
+        a.put_run_files(held_a.fence(), &[(&ckpt(20), b"twenty")], &[&ckpt(10)])
+            .await,
+    );
+    let mut late = new_model(2, Some(held_a.id));
+    late.run_epoch = Some(held_a.lease_epoch);
+    fenced(a.register_model(late).await.map(|_| ()));
+    fenced(
+        a.finish_run(held_a.fence(), Some(m_a.id), 3.0, Origin::Engine)
+            .await
+            .map(|_| ()),
+    );
+    fenced(
+        a.fail_run(held_a.fence(), "lost", Origin::Engine)
+            .await
+            .map(|_| ()),
+    );
+    fenced(
+        a.cancel_run(held_a.fence(), Origin::Engine)
+            .await
+            .map(|_| ()),
+    );
+    assert!(a.release_run(held_a.fence()).await.unwrap().is_none());
+    let e = a
+        .update_run_progress(held_a.fence(), 20, 2.0)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("taken over") && !e.contains('\n'), "{e}");
+    // Nothing of it landed: the progress, the files and the models are B's view.
+    let now = station.run(held_a.id).await.unwrap();
+    assert_eq!((now.iterations_done, now.status), (10, RunStatus::Running));
+    assert!(station.file(&ckpt(20)).await.unwrap().is_none());
+    assert!(station.file(&ckpt(10)).await.unwrap().is_some());
+    // A's earlier model is not the run's: no promote while B trains, nor after B's.
+    assert!(matches!(
+        station.promote(m_a.id, Origin::Web, None).await,
+        Err(StoreError::Invalid(_))
+    ));
+    b.update_run_progress(held_b.fence(), 20, 2.0)
+        .await
+        .unwrap();
+    b.put_run_files(held_b.fence(), &[(&ckpt(20), b"twenty")], &[&ckpt(10)])
+        .await
+        .unwrap();
+    assert!(station.file(&ckpt(10)).await.unwrap().is_none());
+    let mut m_b = new_model(3, Some(held_b.id));
+    m_b.run_epoch = Some(held_b.lease_epoch);
+    let m_b = b.register_model(m_b).await.unwrap();
+    b.finish_run(held_b.fence(), Some(m_b.id), 4.0, Origin::Engine)
+        .await
+        .unwrap();
+    let e = station
+        .promote(m_a.id, Origin::Web, None)
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("took the run over"), "{e}");
+    station.promote(m_b.id, Origin::Web, None).await.unwrap();
+    let claims: Vec<_> = station
+        .events(100, None)
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|e| e.kind == "train.claim")
+        .map(|e| e.detail["lease_epoch"].as_i64())
+        .collect();
+    assert_eq!(claims, [Some(held_b.lease_epoch), Some(held_a.lease_epoch)]);
+    for s in [station, a, b] {
+        s.close().await;
+    }
 }

@@ -64,6 +64,19 @@ pub enum TrainError {
     ModelFile(#[from] crate::modelfile::ModelFileError),
 }
 
+impl TrainError {
+    /// A write for the run was refused: another trainer holds its lease now.
+    pub fn is_fenced(&self) -> bool {
+        matches!(
+            self,
+            TrainError::Store(crate::store::StoreError::Fenced { .. })
+                | TrainError::Workspace(crate::workspace::WorkspaceError::Store(
+                    crate::store::StoreError::Fenced { .. }
+                ))
+        )
+    }
+}
+
 impl From<crate::data::DataError> for TrainError {
     fn from(e: crate::data::DataError) -> Self {
         TrainError::Data(e.to_string())

@@ -19,7 +19,7 @@ use crate::data::Frame;
 use crate::domain::Circle;
 use crate::model::preset::{Channels, ModelConfig};
 use crate::modelfile::{self, ModelCard};
-use crate::store::{ModelRow, NewModel, Origin, RunRow, RunStatus, Store};
+use crate::store::{ModelRow, NewModel, Origin, RunRow, RunStatus, Store, StoreError};
 use crate::workspace::{RunLock, Workspace};
 
 /// What [`execute_run`] produced.
@@ -142,8 +142,30 @@ pub fn execute_run(
 ) -> Result<RunEnd, TrainError> {
     let (rt, store, run, origin) = (p.rt, p.store, p.run, p.origin);
     let r = execute_inner(p, eval, on_event);
-    if let Err(e) = &r {
-        let _ = rt.block_on(store.fail_run(run.id, &e.to_string(), origin));
+    match &r {
+        // The run is another trainer's now: nothing more is written for it here.
+        Err(e) if e.is_fenced() => {}
+        Err(e) => {
+            let msg = e.to_string();
+            match rt.block_on(store.fail_run(run.fence(), &msg, origin)) {
+                // The store cannot take it now (a full disk, an outage): marked as soon
+                // as it can, so that the run does not stay "running" with no trainer.
+                Err(err) if err.is_outage() => {
+                    let (store, fence) = (store.clone(), run.fence());
+                    rt.spawn(async move {
+                        for _ in 0..300 {
+                            tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+                            match store.fail_run(fence, &msg, origin).await {
+                                Err(e) if e.is_outage() => continue,
+                                _ => return,
+                            }
+                        }
+                    });
+                }
+                _ => {}
+            }
+        }
+        Ok(_) => {}
     }
     r
 }
@@ -208,19 +230,44 @@ fn execute_inner(
         .append(true)
         .open(&log_path)
         .map_err(|e| TrainError::Io(format!("cannot open {}: {e}", log_path.display())))?;
+    // Set when a write for the run is refused because another trainer holds its lease
+    // now: the loop stops at once and the run is left to that trainer.
+    let fenced: std::cell::RefCell<Option<StoreError>> = Default::default();
     let mut events = |e: TrainEvent| {
         if let Ok(s) = serde_json::to_string(&e) {
             use std::io::Write;
             let _ = writeln!(log, "{s}");
         }
         if let TrainEvent::Checkpoint { iteration, file } = &e {
+            if fenced.borrow().is_some() {
+                // The stop's own checkpoint: the run is not this trainer's any more.
+                on_event(e);
+                return;
+            }
             // Into a shared store first, so that the progress it records can be resumed.
             let pushed =
                 super::shared::push_checkpoint(store, run, Path::new(file), cfg.keep_checkpoints);
-            if let Err(err) = rt.block_on(pushed) {
-                tracing::warn!("could not copy checkpoint {iteration} into the store: {err}");
+            let progress = match rt.block_on(pushed) {
+                Err(TrainError::Store(f @ StoreError::Fenced { .. })) => Err(f),
+                Err(err) => {
+                    tracing::warn!("could not copy checkpoint {iteration} into the store: {err}");
+                    Ok(())
+                }
+                Ok(()) => rt
+                    .block_on(store.update_run_progress(run.fence(), *iteration as i64, 0.0))
+                    .or_else(|e| match e {
+                        f @ StoreError::Fenced { .. } => Err(f),
+                        other => {
+                            tracing::warn!("could not record iteration {iteration}: {other}");
+                            Ok(())
+                        }
+                    }),
+            };
+            if let Err(f) = progress {
+                tracing::warn!("{f}");
+                *fenced.borrow_mut() = Some(f);
+                stop.store(true, std::sync::atomic::Ordering::SeqCst);
             }
-            let _ = rt.block_on(store.update_run_progress(run.id, *iteration as i64, 0.0));
         }
         on_event(e);
     };
@@ -240,9 +287,12 @@ fn execute_inner(
         eval,
         &mut events,
     )?;
+    if let Some(f) = fenced.take() {
+        return Err(f.into());
+    }
     if outcome.stopped {
         rt.block_on(store.update_run_progress(
-            run.id,
+            run.fence(),
             outcome.iterations_done as i64,
             outcome.seconds,
         ))?;
@@ -271,8 +321,8 @@ fn execute_inner(
         created_ms: modelfile::now_ms(),
     };
     let path = modelfile::write(&ws.models_dir(), weights, card)?;
-    let row = rt.block_on(register_file(ws, store, &path, &metrics, Some(run.id)))?;
-    rt.block_on(store.finish_run(run.id, Some(row.id), outcome.seconds, origin))?;
+    let row = rt.block_on(register_file(ws, store, &path, &metrics, Some(run)))?;
+    rt.block_on(store.finish_run(run.fence(), Some(row.id), outcome.seconds, origin))?;
     Ok(RunEnd::Model {
         row: Box::new(row),
         iterations: outcome.iterations_done,
@@ -305,7 +355,7 @@ pub async fn register_file(
     store: &Store,
     path: &Path,
     metrics: &serde_json::Value,
-    run_id: Option<i64>,
+    run: Option<&RunRow>,
 ) -> Result<ModelRow, TrainError> {
     let rel = path
         .strip_prefix(&ws.root)
@@ -323,7 +373,8 @@ pub async fn register_file(
     let card_rel = modelfile::card_path(Path::new(&rel))
         .to_string_lossy()
         .into_owned();
-    ws.share(store, &[&rel, &card_rel]).await?;
+    ws.share_for(store, &[&rel, &card_rel], run.map(RunRow::fence))
+        .await?;
     let enc = |v: serde_json::Result<String>| {
         v.map_err(|e| TrainError::Config(format!("cannot encode the model card: {e}")))
     };
@@ -334,7 +385,8 @@ pub async fn register_file(
             preset_json: enc(serde_json::to_string(&card.config))?,
             classes_json: enc(serde_json::to_string(&card.classes))?,
             metrics_json: metrics.to_string(),
-            training_run_id: run_id,
+            training_run_id: run.map(|r| r.id),
+            run_epoch: run.map(|r| r.lease_epoch),
         })
         .await?)
 }

@@ -37,15 +37,14 @@ pub async fn push_checkpoint(
         rel(&loaded.meta.adam_file),
         rel(&side_name),
     );
-    store
-        .put_files(&[(&w, &loaded.weights), (&a, &loaded.adam), (&s, &side_bytes)])
-        .await?;
-    // Older checkpoints of this run, beyond `keep`: their three files go.
+    // Older checkpoints of this run, beyond `keep` counting this one: their three files go
+    // in the same transaction as this one comes in, which also checks the lease's epoch.
     let mut iterations: Vec<u64> = stored_checkpoints(store, dir).await?;
+    iterations.retain(|&n| n != loaded.meta.iteration);
     iterations.sort_unstable_by(|a, b| b.cmp(a));
     let old: Vec<String> = iterations
         .iter()
-        .skip(keep.max(1))
+        .skip(keep.max(1) - 1)
         .flat_map(|n| {
             let stem = format!("ckpt-{n:06}");
             [
@@ -55,10 +54,14 @@ pub async fn push_checkpoint(
             ]
         })
         .collect();
-    if !old.is_empty() {
-        let refs: Vec<&str> = old.iter().map(String::as_str).collect();
-        store.delete_files(&refs).await?;
-    }
+    let refs: Vec<&str> = old.iter().map(String::as_str).collect();
+    store
+        .put_run_files(
+            run.fence(),
+            &[(&w, &loaded.weights), (&a, &loaded.adam), (&s, &side_bytes)],
+            &refs,
+        )
+        .await?;
     Ok(())
 }
 

@@ -497,6 +497,12 @@ pub fn run(engine: Engine, rt: Handle, opts: TuiOptions) -> Result<(), TuiError>
             effects.extend(app.update(Action::Msg(msg)));
             dirty = true;
         }
+        // The store's outage, as the engine's calls and its monitor see it.
+        let store_line = engine.store().health().line();
+        if store_line != app.store_line {
+            effects.extend(app.update(Action::Msg(Msg::Store(store_line))));
+            dirty = true;
+        }
         // The shared camera may be started or replaced by another front end.
         if let Some(cam) = engine.camera() {
             // Its health, a few times a second: a lost camera sends no results to show.

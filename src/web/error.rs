@@ -65,7 +65,8 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         // A 503 is a state the client waits out (the camera is lost): its reason is
         // written for the client; other server errors' details are for the log only.
-        let for_client = self.status == StatusCode::SERVICE_UNAVAILABLE;
+        let for_client = self.status == StatusCode::SERVICE_UNAVAILABLE
+            || self.status == StatusCode::INSUFFICIENT_STORAGE;
         if self.status.is_server_error() && !for_client && self.message != INTERNAL {
             tracing::error!("web request failed: {}", self.message);
             return (self.status, Json(json!({ "error": INTERNAL }))).into_response();
@@ -99,6 +100,24 @@ impl From<StoreError> for ApiError {
                 }
             }
             StoreError::Invalid(m) => ApiError::unprocessable(m),
+            // A client tells "not saved, send it again" from "may have been saved, reload
+            // first" by `outcome`.
+            StoreError::Unavailable(m) => ApiError {
+                status: StatusCode::SERVICE_UNAVAILABLE,
+                message: m,
+                extra: Some(("outcome", json!("not_saved"))),
+            },
+            StoreError::OutcomeUnknown(m) => ApiError {
+                status: StatusCode::SERVICE_UNAVAILABLE,
+                message: m,
+                extra: Some(("outcome", json!("unknown"))),
+            },
+            StoreError::DiskFull(m) => ApiError {
+                status: StatusCode::INSUFFICIENT_STORAGE,
+                message: m,
+                extra: Some(("outcome", json!("not_saved"))),
+            },
+            StoreError::Fenced { .. } => ApiError::new(StatusCode::CONFLICT, e.to_string()),
             StoreError::Db(m) => ApiError::internal(m),
         }
     }
@@ -110,6 +129,11 @@ impl From<DataError> for ApiError {
             DataError::Invalid(m) => ApiError::unprocessable(m),
             DataError::Unsupported(m) => ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, m),
             DataError::TooLarge(m) => ApiError::unprocessable(m),
+            DataError::DiskFull(m) => ApiError {
+                status: StatusCode::INSUFFICIENT_STORAGE,
+                message: m,
+                extra: Some(("outcome", json!("not_saved"))),
+            },
             DataError::Io(m) => ApiError::internal(m),
         }
     }

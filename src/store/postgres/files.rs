@@ -7,18 +7,37 @@
 
 use sqlx::Row;
 
+use super::runs::fenced_run_on;
 use super::Db;
-use crate::store::{check_relative_path, now_ms, FileRow, Result, StoreError};
+use crate::store::{check_relative_path, now_ms, Fence, FileRow, Result, StoreError};
 
 /// Bytes per stored chunk: small enough for one bind, many per model file.
 const CHUNK: usize = 4 << 20;
 
 impl Db {
-    pub(crate) async fn put_files(&self, files: &[(&str, &[u8])]) -> Result<()> {
+    /// With `fence`, the files are a run's (its checkpoints, its model): refused, in the
+    /// same transaction, unless its trainer still holds the lease's epoch, and `delete`
+    /// (its older checkpoints) goes in the same transaction.
+    pub(crate) async fn put_files(
+        &self,
+        files: &[(&str, &[u8])],
+        fence: Option<Fence>,
+        delete: &[&str],
+    ) -> Result<()> {
         for (path, _) in files {
             check_relative_path("stored file", path)?;
         }
         let mut tx = self.pool.begin().await?;
+        if let Some(fence) = fence {
+            fenced_run_on(&mut tx, fence).await?;
+        }
+        if !delete.is_empty() {
+            let paths: Vec<String> = delete.iter().map(|p| p.to_string()).collect();
+            sqlx::query("DELETE FROM files WHERE path = ANY($1)")
+                .bind(&paths)
+                .execute(&mut *tx)
+                .await?;
+        }
         for (path, bytes) in files {
             let sha = data_sha256(bytes);
             // Inserted or replaced (other bytes): write the chunks; the same bytes: done.
@@ -52,7 +71,7 @@ impl Db {
                     .await?;
             }
         }
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(())
     }
 
@@ -67,7 +86,7 @@ impl Db {
             .bind(path)
             .fetch_all(&mut *tx)
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         let mut bytes = Vec::with_capacity(row.size.max(0) as usize);
         for r in rows {
             let chunk: &[u8] = r.try_get("data")?;

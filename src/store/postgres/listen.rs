@@ -11,6 +11,9 @@ use sqlx::postgres::PgListener;
 use super::{Db, CHANNEL};
 use crate::store::{Change, ChangeFeed};
 
+/// How soon a lost listening connection is tried again.
+const RETRY: Duration = Duration::from_millis(500);
+
 /// What a notification carries: the change, and the session that made it (its own feeds
 /// skip it: the process already knows).
 #[derive(Debug, Serialize, Deserialize)]
@@ -56,9 +59,11 @@ impl Db {
                             let _ = tx.send(Change::Lost);
                         }
                         Err(e) => {
-                            tracing::warn!("cannot listen for the store's changes: {e}");
+                            tracing::debug!("cannot listen for the store's changes: {e}");
+                            // Soon again: a promote after the server's return must reach
+                            // this station within 2 s.
                             tokio::select! {
-                                _ = tokio::time::sleep(Duration::from_secs(1)) => continue,
+                                _ = tokio::time::sleep(RETRY) => continue,
                                 _ = alive.changed() => return,
                             }
                         }
@@ -89,7 +94,7 @@ impl Db {
                         listener = None;
                         let _ = tx.send(Change::Lost);
                         tokio::select! {
-                            _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                            _ = tokio::time::sleep(RETRY) => {}
                             _ = alive.changed() => return,
                         }
                     }
@@ -99,8 +104,15 @@ impl Db {
     }
 }
 
+/// A listening connection, or an error within `UNAVAILABLE_AFTER` (a cut network never
+/// answers: the loop must get to try again).
 async fn connect(pool: &sqlx::PgPool) -> Result<PgListener, sqlx::Error> {
-    let mut l = PgListener::connect_with(pool).await?;
-    l.listen(CHANNEL).await?;
-    Ok(l)
+    let attempt = async {
+        let mut l = PgListener::connect_with(pool).await?;
+        l.listen(CHANNEL).await?;
+        Ok(l)
+    };
+    tokio::time::timeout(crate::store::UNAVAILABLE_AFTER, attempt)
+        .await
+        .map_err(|_| sqlx::Error::PoolTimedOut)?
 }

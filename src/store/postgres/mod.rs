@@ -57,14 +57,15 @@ mod labels;
 mod models;
 #[allow(clippy::duplicate_mod)]
 #[path = "../runs.rs"]
-mod runs;
+pub(super) mod runs;
 
 pub(super) static MIGRATOR: Migrator = sqlx::migrate!("src/store/migrations_postgres");
 
 /// The key of the advisory lock every write takes ("needle" in ASCII).
 const WRITE_LOCK: i64 = 0x6e65_6564_6c65;
-/// How long a caller waits for a free pooled connection.
-const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long a caller waits for a pooled connection: during an outage, a save is refused
+/// (503) within it rather than hanging, and the pool keeps reconnecting behind it.
+const ACQUIRE_TIMEOUT: Duration = crate::store::UNAVAILABLE_AFTER;
 /// How long connecting may take before it is an error (a wrong host should not hang).
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(20);
 /// The channel every change is announced on.
@@ -81,6 +82,9 @@ pub(super) use db_now_ms;
 
 /// The connection the shared statements run on.
 pub(super) type Conn = sqlx::PgConnection;
+
+/// A run's row, locked for the rest of the transaction (a claim skips it meanwhile).
+const RUN_LOCKED: &str = "SELECT * FROM training_runs WHERE id = $1 FOR UPDATE";
 
 /// A class by name, any case (the unique index is on `lower(name)`).
 const CLASS_BY_NAME: &str = "SELECT * FROM classes WHERE lower(name) = lower($1)";
@@ -134,7 +138,14 @@ impl Db {
                     CONNECT_TIMEOUT.as_secs()
                 ))
             })?
-            .map_err(|e| StoreError::Db(format!("could not connect to the store {shown}: {e}")))?;
+            .map_err(|e| match e {
+                // Refused connections are retried until the acquire timeout.
+                sqlx::Error::PoolTimedOut => StoreError::Db(format!(
+                    "could not reach the store {shown} within {} s (is the server running?)",
+                    ACQUIRE_TIMEOUT.as_secs()
+                )),
+                e => StoreError::Db(format!("could not connect to the store {shown}: {e}")),
+            })?;
         MIGRATOR.run(&pool).await?;
         let (alive_tx, alive) = watch::channel(());
         let db = Db {

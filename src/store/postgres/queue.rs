@@ -52,7 +52,7 @@ impl Db {
             json!({ "iterations_total": iterations_total, "checkpoint_dir": row.checkpoint_dir });
         self.run_event(&mut tx, "train.queue", origin, &row, &detail)
             .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -77,7 +77,8 @@ impl Db {
             "UPDATE training_runs
              SET status = 'running', lease_owner = $1, lease_expires_at = ",
             db_now_ms!(),
-            " + $2, cancel_requested = FALSE, error = NULL, finished_at = NULL, updated_at = $3
+            " + $2, cancel_requested = FALSE, error = NULL, finished_at = NULL, updated_at = $3,
+                 lease_epoch = lease_epoch + 1
              WHERE id = $4
              RETURNING *"
         ))
@@ -95,24 +96,28 @@ impl Db {
             &json!({
                 "worker": self.session(), "from_status": from,
                 "previous_worker": previous_owner, "iterations_done": row.iterations_done,
+                "lease_epoch": row.lease_epoch,
             }),
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(Some(row))
     }
 
-    pub(crate) async fn release_run(&self, id: i64) -> Result<Option<RunRow>> {
+    pub(crate) async fn release_run(&self, fence: crate::store::Fence) -> Result<Option<RunRow>> {
+        let id = fence.run;
         let mut tx = self.write().await?;
         let row: Option<RunRow> = sqlx::query_as(
             "UPDATE training_runs
              SET status = 'queued', lease_owner = NULL, lease_expires_at = NULL, updated_at = $1
              WHERE id = $2 AND status = 'running' AND lease_owner = $3 AND for_worker
+               AND lease_epoch = $4
              RETURNING *",
         )
         .bind(now_ms())
         .bind(id)
         .bind(self.session())
+        .bind(fence.epoch)
         .fetch_optional(&mut *tx)
         .await?;
         if let Some(row) = &row {
@@ -125,7 +130,7 @@ impl Db {
             )
             .await?;
         }
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -158,7 +163,7 @@ impl Db {
             &json!({ "from_status": run.status, "iterations_done": run.iterations_done }),
         )
         .await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -201,7 +206,7 @@ impl Db {
         };
         let detail = json!({ "from_status": run.status, "iterations_done": run.iterations_done });
         self.run_event(&mut tx, kind, origin, &row, &detail).await?;
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(row)
     }
 
@@ -224,7 +229,7 @@ impl Db {
             self.run_event(&mut tx, "train.interrupted", origin, row, &detail)
                 .await?;
         }
-        tx.commit().await?;
+        crate::store::commit(tx).await?;
         Ok(rows)
     }
 }

@@ -182,6 +182,9 @@ pub enum Msg {
     },
     /// The shared camera's health (rate, dropped frames, the newest frame's age, a loss).
     CameraStatus(Box<CameraStatus>),
+    /// The store's outage in one line ("store unreachable for 4 s: …", "disk full …"),
+    /// None while it answers.
+    Store(Option<String>),
     Engine(EngineEvent),
     Prototypes(Vec<PrototypeInfo>),
     Classes(Vec<ClassRow>),
@@ -312,6 +315,8 @@ pub struct App {
     pub graphics: &'static str,
     /// The engine's confidence threshold for a class without its own.
     pub default_threshold: f32,
+    /// The store's outage, shown in red on the top bar of every screen while it lasts.
+    pub store_line: Option<String>,
 }
 
 impl App {
@@ -335,6 +340,7 @@ impl App {
             models: Models::default(),
             graphics: "half blocks",
             default_threshold: 0.5,
+            store_line: None,
         }
     }
 
@@ -520,6 +526,7 @@ impl App {
         match m {
             Msg::Engine(e) => self.engine_event(e, fx),
             Msg::Classes(c) => self.classes = c,
+            Msg::Store(line) => self.store_line = line,
             Msg::Live { .. }
             | Msg::Camera(_)
             | Msg::CameraStatus(_)

@@ -139,6 +139,18 @@ fn draw_top(f: &mut Frame, app: &App, area: Rect) {
     } else {
         String::new()
     };
+    // A store outage outranks the tabs: the operator must see that saves are refused.
+    if let Some(line) = &app.store_line {
+        let text = fit(&format!(" {line} "), area.width as usize);
+        f.render_widget(
+            Line::from(Span::styled(
+                text,
+                Style::new().bold().fg(Color::White).bg(Color::Red),
+            )),
+            area,
+        );
+        return;
+    }
     let [l, r] = Layout::horizontal([
         Constraint::Min(0),
         Constraint::Length(right.chars().count() as u16),

@@ -37,6 +37,9 @@ pub(super) fn upload_routes() -> Router<AppState> {
 
 async fn status(State(s): State<AppState>) -> ApiResult<Json<Value>> {
     let active = s.engine.active();
+    // Answered during a store outage too (the station serves on): the count is null then.
+    let images = s.engine.store().count_images().await.ok();
+    let store = s.engine.store().health();
     Ok(Json(json!({
         "model_id": active.as_ref().and_then(|m| m.id),
         "model": active.as_ref().map(|m| json!({
@@ -46,7 +49,9 @@ async fn status(State(s): State<AppState>) -> ApiResult<Json<Value>> {
         "training_run": s.engine.training_run(),
         "camera": s.engine.camera().map(|c| c.describe().to_string()),
         "camera_status": s.engine.camera().map(|c| c.status()),
-        "images": s.engine.store().count_images().await?,
+        "images": images,
+        "store": store,
+        "store_line": store.line(),
         "uptime_s": s.engine.uptime_s(),
     })))
 }
