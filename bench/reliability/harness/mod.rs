@@ -10,19 +10,26 @@
 //! - 32 concurrent label savers: latency, 409s, nothing lost ([`labels`]);
 //! - slow and idle connections: the page still answers, the slow ones are closed
 //!   ([`slow`]);
-//! - the cross-site matrix: Origin x Sec-Fetch-Site x method x route ([`matrix`]).
+//! - the cross-site matrix: Origin x Sec-Fetch-Site x method x route ([`matrix`]);
+//! - a plant's faults (issue 26): its database killed and restarted under load
+//!   ([`outage`]), a worker cut off past its lease while another takes its run
+//!   ([`partition`]), a home's disk filled while it saves and trains ([`disk`]).
 //!
 //! Everything is bounded in count and time by a [`Config`]; [`Config::short`] is what CI
 //! runs (`tests/reliability.rs`), [`Config::full`] the figures of `RELIABILITY.md`
-//! (`bench/reliability/run.sh`). All traffic stays on 127.0.0.1.
+//! (`bench/reliability/run.sh`). All traffic stays on this machine (127.0.0.1, and a veth
+//! pair into a network namespace of the partition section's own).
 
 #![allow(dead_code)]
 
+pub mod disk;
 pub mod hostile;
 pub mod http;
 pub mod kills;
 pub mod labels;
 pub mod matrix;
+pub mod outage;
+pub mod partition;
 pub mod server;
 pub mod slow;
 pub mod swaps;
@@ -52,6 +59,21 @@ pub struct Config {
     pub slow_connections: usize,
     pub header_timeout_s: u64,
     pub body_timeout_s: u64,
+    /// kill -9/restart cycles of the plant's database, the uploads per second segmented
+    /// meanwhile, the label saves per second (from `label_clients` clients), and how long
+    /// the server stays up and down in each cycle.
+    pub outage_cycles: usize,
+    pub outage_rate: f64,
+    pub outage_save_rate: f64,
+    pub outage_up_s: f64,
+    pub outage_down_s: f64,
+    /// Partitions of a worker from the database, and the iterations of each run.
+    pub partitions: usize,
+    pub partition_iterations: u64,
+    /// The small disk: its size, how often it is filled, and how long it stays full.
+    pub disk_mb: u64,
+    pub disk_fills: usize,
+    pub disk_full_s: f64,
 }
 
 impl Config {
@@ -75,6 +97,16 @@ impl Config {
             slow_connections: 100,
             header_timeout_s: 2,
             body_timeout_s: 3,
+            outage_cycles: 3,
+            outage_rate: 50.0,
+            outage_save_rate: 50.0,
+            outage_up_s: 1.5,
+            outage_down_s: 5.0,
+            partitions: 1,
+            partition_iterations: 60,
+            disk_mb: 48,
+            disk_fills: 1,
+            disk_full_s: 3.0,
         }
     }
 
@@ -98,6 +130,16 @@ impl Config {
             slow_connections: 500,
             header_timeout_s: 10,
             body_timeout_s: 30,
+            outage_cycles: 50,
+            outage_rate: 200.0,
+            outage_save_rate: 100.0,
+            outage_up_s: 2.0,
+            outage_down_s: 5.0,
+            partitions: 20,
+            partition_iterations: 60,
+            disk_mb: 48,
+            disk_fills: 5,
+            disk_full_s: 4.0,
         }
     }
 }
@@ -118,6 +160,9 @@ impl Config {
         self.swaps = n(self.swaps);
         self.swap_seconds = s(self.swap_seconds);
         self.label_seconds = s(self.label_seconds);
+        self.outage_cycles = n(self.outage_cycles);
+        self.partitions = n(self.partitions);
+        self.disk_fills = n(self.disk_fills);
         self
     }
 }
@@ -140,9 +185,21 @@ impl Ctx {
 
     /// `needle ARGS` on `home` (bundled model off unless `bundled`), to completion.
     pub fn needle(&self, home: &Path, args: &[&str], bundled: bool) -> std::process::Output {
+        self.needle_env(home, args, bundled, &[])
+    }
+
+    /// [`Ctx::needle`] with more environment (a plant's `NEEDLE_STORE`).
+    pub fn needle_env(
+        &self,
+        home: &Path,
+        args: &[&str],
+        bundled: bool,
+        envs: &[(&str, &str)],
+    ) -> std::process::Output {
         let mut c = Command::new(&self.bin);
         c.arg("--home").arg(home).args(args);
         c.env_remove("NEEDLE_HOME").env("RUST_LOG", "warn");
+        c.envs(envs.iter().copied());
         if !bundled {
             c.env("NEEDLE_BUNDLED", "off");
         }
@@ -163,8 +220,19 @@ impl Ctx {
 
     /// Trains a tiny model on `home`'s labels; returns its (id, file relative to home).
     pub fn train_tiny(&self, home: &Path, iterations: u32, promote: &str) -> (i64, String) {
+        self.train_tiny_env(home, iterations, promote, &[])
+    }
+
+    /// [`Ctx::train_tiny`] with more environment (a plant's store).
+    pub fn train_tiny_env(
+        &self,
+        home: &Path,
+        iterations: u32,
+        promote: &str,
+        envs: &[(&str, &str)],
+    ) -> (i64, String) {
         let it = iterations.to_string();
-        let o = self.needle(
+        let o = self.needle_env(
             home,
             &[
                 "train",
@@ -177,6 +245,7 @@ impl Ctx {
                 promote,
             ],
             false,
+            envs,
         );
         assert!(
             o.status.success(),
@@ -342,6 +411,9 @@ pub fn run(ctx: &Ctx, cfg: &Config, only: &[String]) -> Vec<Figure> {
     section("swaps", &|| swaps::run(ctx, cfg));
     section("hostile", &|| hostile::run(ctx, cfg));
     section("kills", &|| kills::run(ctx, cfg));
+    section("outage", &|| outage::run(ctx, cfg));
+    section("partition", &|| partition::run(ctx, cfg));
+    section("disk", &|| disk::run(ctx, cfg));
     figs
 }
 

@@ -16,6 +16,17 @@ pub struct Server {
 impl Server {
     /// Starts `needle serve --addr 127.0.0.1:0 --camera none EXTRA` on `home`.
     pub fn start(bin: &Path, home: &Path, extra: &[&str], bundled: bool) -> Server {
+        Self::start_env(bin, home, extra, bundled, &[])
+    }
+
+    /// [`Server::start`] with more environment (a plant's `NEEDLE_STORE`, its lease).
+    pub fn start_env(
+        bin: &Path,
+        home: &Path,
+        extra: &[&str],
+        bundled: bool,
+        envs: &[(&str, &str)],
+    ) -> Server {
         let log = home
             .parent()
             .unwrap_or(home)
@@ -33,6 +44,7 @@ impl Server {
             .env_remove("NEEDLE_HOME")
             .env_remove("NEEDLE_TOKEN")
             .env("RUST_LOG", "warn")
+            .envs(envs.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::from(err));
         if !bundled {
