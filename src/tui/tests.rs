@@ -569,6 +569,21 @@ fn live_screen_says_frozen_fits_long_names_and_shows_an_alert_until_dismissed() 
 }
 
 #[test]
+fn a_store_outage_shows_on_every_screen_until_it_ends() {
+    let mut a = app();
+    let line = "store unreachable for 3 s: the workspace database cannot be reached";
+    a.update(Action::Msg(Msg::Store(Some(line.into()))));
+    for screen in Screen::ALL {
+        a.update(Action::Show(screen));
+        assert_has(&render(&a, 100, 24), &["store unreachable for 3 s"]);
+    }
+    a.update(Action::Msg(Msg::Store(None)));
+    let s = render(&a, 100, 24);
+    assert!(!s.contains("store unreachable"), "{s}");
+    assert_has(&s, &["Live"]);
+}
+
+#[test]
 fn capture_screen_shows_the_box_and_the_name() {
     let mut a = app();
     a.update(live_msg(1, true, Instant::now()));

@@ -106,6 +106,9 @@ struct Seen {
     other: usize,
     /// Saves acknowledged while the filler held the disk.
     ok_while_full: usize,
+    /// Image uploads (new prototypes, each a file never stored before): stored / 507 /
+    /// other.
+    images: (usize, usize, usize),
 }
 
 pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
@@ -215,6 +218,47 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
                 }
                 drop(s);
                 std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    // New images while it fills: prototypes whose files are new each time (the same PNG
+    // with other bytes after its end, which decoders ignore), so every one is a write.
+    let uploader = {
+        let (addr, stop, seen, png, class) = (
+            addr.clone(),
+            stop.clone(),
+            seen.clone(),
+            png.clone(),
+            class.clone(),
+        );
+        std::thread::spawn(move || {
+            let mut k = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                k += 1;
+                let mut img = png.clone();
+                img.extend_from_slice(format!("needle-disk-{k}").as_bytes());
+                let r = http::upload(
+                    &addr,
+                    "/api/prototypes",
+                    &[("class_name", class.as_str())],
+                    Some(&img),
+                    T,
+                );
+                let mut s = seen.lock().unwrap();
+                match r {
+                    Ok(r) if r.status == 201 || r.status == 200 => s.images.0 += 1,
+                    Ok(r) if r.status == 507 => s.images.1 += 1,
+                    Ok(r) => {
+                        eprintln!("disk: an upload answered {} {}", r.status, r.text());
+                        s.images.2 += 1
+                    }
+                    Err(e) => {
+                        eprintln!("disk: an upload failed: {e}");
+                        s.images.2 += 1
+                    }
+                }
+                drop(s);
+                std::thread::sleep(Duration::from_millis(250));
             }
         })
     };
@@ -346,6 +390,7 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
         let _ = t.join();
     }
     let _ = watcher.join();
+    let _ = uploader.join();
     // What became of the training: it failed with one line (its exit 1 and message), or
     // it is still going (it never hit the full disk at a checkpoint).
     let still = matches!(trainer.try_wait(), Ok(None));
@@ -403,6 +448,13 @@ pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
             format!("{} / {} / {} / {}", s.ok, s.conflicts, s.full, s.other),
             "other 0, some 507",
             s.other == 0 && s.full > 0,
+        ),
+        Figure::new(
+            "disk",
+            "image uploads (new prototypes): stored / 507 disk full / other",
+            format!("{} / {} / {}", s.images.0, s.images.1, s.images.2),
+            "other 0, some 507",
+            s.images.2 == 0 && s.images.1 > 0 && s.images.0 > 0,
         ),
         Figure::new(
             "disk",
