@@ -50,6 +50,22 @@ pub const DESCRIPTOR: usize = 40 + 112 + 320;
 /// A whole needle image's part is looked for above this objectness (as the compare method).
 const NEEDLE_THRESHOLD: f32 = 0.05;
 
+/// A benchmark's switch (`NEEDLE_BENCH_CANDIDATES=8 needle bench --live`): every frame
+/// describes exactly this many candidates, the best peaks of the centre map whatever
+/// their objectness, so that a frame's cost is the same from frame to frame (the
+/// operating point of issue 28's live target). Never set in use: it changes the answers.
+pub const BENCH_CANDIDATES: &str = "NEEDLE_BENCH_CANDIDATES";
+
+fn bench_candidates() -> Option<usize> {
+    static K: std::sync::OnceLock<Option<usize>> = std::sync::OnceLock::new();
+    *K.get_or_init(|| {
+        std::env::var(BENCH_CANDIDATES)
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&k| (1..=64).contains(&k))
+    })
+}
+
 /// The grey outside a crop's disc and outside the frame, in [0, 1].
 const GREY: f32 = 128.0 / 255.0;
 
@@ -158,11 +174,16 @@ impl MatchNet {
         Ok(Tensor::cat(&parts, 1)?.to_device(x.device())?)
     }
 
-    /// The candidates of image `i` of `x`, best objectness first, at most the table's count.
+    /// The candidates of image `i` of `x`, best objectness first, at most the table's count
+    /// (with [`BENCH_CANDIDATES`] set: exactly that many, whatever their objectness).
     fn top_candidates(&self, x: &Tensor, i: usize) -> Result<Vec<Candidate>> {
         let f = self.head.forward(&x.narrow(0, i, 1)?)?;
-        let mut c = self.head.candidates(&f, 0, CANDIDATE_THRESHOLD)?;
-        c.truncate(self.table.candidates);
+        let (threshold, k) = match bench_candidates() {
+            Some(k) => (0.0, k),
+            None => (CANDIDATE_THRESHOLD, self.table.candidates),
+        };
+        let mut c = self.head.candidates(&f, 0, threshold)?;
+        c.truncate(k);
         Ok(c)
     }
 
