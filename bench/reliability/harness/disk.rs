@@ -21,9 +21,9 @@ use std::time::{Duration, Instant};
 use serde_json::json;
 
 use super::http;
-use super::outage::skipped;
 use super::server::Server;
-use super::{Config, Ctx, Figure, Rng};
+use super::{canon, Canon};
+use super::{skipped, Config, Ctx, Figure, Rng};
 
 const T: Duration = Duration::from_secs(30);
 
@@ -73,26 +73,6 @@ fn fill(path: &Path) -> u64 {
     }
     let _ = f.sync_all();
     n
-}
-
-type Canon = Vec<(i64, i64, i64, i64)>;
-
-fn canon(labels: &serde_json::Value) -> Canon {
-    labels
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .map(|l| {
-                    (
-                        l["class_id"].as_i64().unwrap_or(-1),
-                        (l["x"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["y"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["radius"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                    )
-                })
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 #[derive(Default)]

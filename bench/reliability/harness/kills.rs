@@ -17,11 +17,11 @@ use serde_json::json;
 
 use super::http;
 use super::server::Server;
+use super::Canon;
 use super::{pause, Config, Ctx, Figure, Rng};
 
 const T: Duration = Duration::from_secs(10);
 
-type Canon = Vec<(i64, i64, i64, i64)>;
 /// Each frame's (labels_version, circles).
 type Frames = HashMap<i64, (i64, Canon)>;
 /// What a training run announced: (last checkpoint, start iteration, when it started).
@@ -38,23 +38,6 @@ fn canon_rows(rows: &[needle::store::LabelRow]) -> Canon {
             )
         })
         .collect()
-}
-
-fn canon_json(v: &serde_json::Value) -> Canon {
-    v.as_array()
-        .map(|a| {
-            a.iter()
-                .map(|l| {
-                    (
-                        l["class_id"].as_i64().unwrap_or(-1),
-                        (l["x"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["y"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["radius"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                    )
-                })
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 /// Opens the store as a restarted process would; (opened, integrity ok, frames' state).
@@ -144,7 +127,7 @@ fn label_kills(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
                                 acked
                                     .lock()
                                     .unwrap()
-                                    .insert(f, (ver, canon_json(&v["labels"])));
+                                    .insert(f, (ver, super::canon(&v["labels"])));
                                 *count.lock().unwrap() += 1;
                             }
                             _ => return,

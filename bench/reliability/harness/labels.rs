@@ -11,34 +11,13 @@ use serde_json::json;
 
 use super::http;
 use super::server::Server;
+use super::{canon, Canon};
 use super::{percentile, Config, Ctx, Figure, Rng};
 
 const T: Duration = Duration::from_secs(30);
 
-/// A frame's circles as compared: (class, x, y, radius), in hundredths of a pixel.
-type Canon = Vec<(i64, i64, i64, i64)>;
-
 /// Each frame's last acknowledged (labels_version, circles).
 type Frames = HashMap<i64, (i64, Canon)>;
-
-/// The circles of a frame's JSON, rounded to [`Canon`].
-fn canon(labels: &serde_json::Value) -> Canon {
-    labels
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .map(|l| {
-                    (
-                        l["class_id"].as_i64().unwrap_or(-1),
-                        (l["x"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["y"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["radius"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                    )
-                })
-                .collect()
-        })
-        .unwrap_or_default()
-}
 
 pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {
     let home = ctx.home_with_fixture("labels");

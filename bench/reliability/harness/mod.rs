@@ -314,6 +314,42 @@ impl Rng {
     }
 }
 
+/// A frame's circles as the sections compare them: (class, x, y, radius), in hundredths
+/// of a pixel.
+pub type Canon = Vec<(i64, i64, i64, i64)>;
+
+/// The circles of a frame's labels JSON, rounded to [`Canon`].
+pub fn canon(labels: &serde_json::Value) -> Canon {
+    labels
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|l| {
+                    (
+                        l["class_id"].as_i64().unwrap_or(-1),
+                        (l["x"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
+                        (l["y"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
+                        (l["radius"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// One line for a section that cannot run here; under `CI=true` it is a failing figure.
+pub fn skipped(section: &'static str, why: &str) -> Vec<Figure> {
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+    eprintln!("note: skipping the reliability section {section}: {why}");
+    vec![Figure::new(
+        section,
+        "section ran",
+        format!("skipped: {why}"),
+        "ran (CI=true fails a skip)",
+        !ci,
+    )]
+}
+
 /// Percentile (0..=100) of milliseconds, nearest rank.
 pub fn percentile(xs: &[f64], p: f64) -> f64 {
     if xs.is_empty() {

@@ -21,31 +21,11 @@ use serde_json::json;
 
 use super::http;
 use super::server::Server;
-use super::{percentile, Config, Ctx, Figure, Rng};
+use super::{canon, Canon};
+use super::{percentile, skipped, Config, Ctx, Figure, Rng};
 use needle::store::test_server::OwnServer;
 
 const T: Duration = Duration::from_secs(30);
-
-/// A frame's circles, rounded (as the labels section compares them).
-type Canon = Vec<(i64, i64, i64, i64)>;
-
-fn canon(labels: &serde_json::Value) -> Canon {
-    labels
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .map(|l| {
-                    (
-                        l["class_id"].as_i64().unwrap_or(-1),
-                        (l["x"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["y"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                        (l["radius"].as_f64().unwrap_or(-1.0) * 100.0).round() as i64,
-                    )
-                })
-                .collect()
-        })
-        .unwrap_or_default()
-}
 
 /// What the savers saw.
 #[derive(Default)]
@@ -61,19 +41,6 @@ struct Saves {
     other: usize,
     /// How long each refusal took, ms.
     refusal_ms: Vec<f64>,
-}
-
-/// One line for a section that cannot run here; under `CI=true` it is a failing figure.
-pub fn skipped(section: &'static str, why: &str) -> Vec<Figure> {
-    let ci = std::env::var("CI").is_ok_and(|v| v == "true");
-    eprintln!("note: skipping the reliability section {section}: {why}");
-    vec![Figure::new(
-        section,
-        "section ran",
-        format!("skipped: {why}"),
-        "ran (CI=true fails a skip)",
-        !ci,
-    )]
 }
 
 pub fn run(ctx: &Ctx, cfg: &Config) -> Vec<Figure> {

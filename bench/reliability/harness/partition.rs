@@ -17,8 +17,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use super::outage::skipped;
-use super::{Config, Ctx, Figure};
+use super::{skipped, Config, Ctx, Figure};
 use needle::store::test_server::OwnServer;
 use needle::store::{Origin, RunStatus, SharedOptions, Store};
 
